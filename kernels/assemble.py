@@ -1,0 +1,515 @@
+"""Batched energy, gradient and banded-Hessian kernels of the step functional R_Δt (Eq. 49).
+
+``build(dtype, features)`` returns the kernels of one compiled variant; terms a scene does not
+need (no wall, no friction, no plug, no activity) are removed with ``wp.static`` rather than
+multiplied by zero. Variants are cached per (dtype, features).
+
+Layout (one batch = C cells with the same knot vector):
+- state ``x[c, 4·I + f]``, control point I, field f ∈ (ρ, z, ψ, γ) = 0..3;
+- per-cell parameters ``cellp[c, P_*]``; per-step values ``stepv[c, S_*]``;
+- per-quadrature-point tables ``refq[c, q]`` = (ρ₀, a₀, dS₀, ω, σ), ``oldq[c, q]`` = the
+  previous state (ρⁿ, zⁿ, ψⁿ, γⁿ), ``kappa[c, q]`` [D5], ``v0q[c, q]`` [D7];
+- basis: ``first[q]`` (first of the 4 nonzero basis functions) and ``Nb[q, j, d]``.
+Evaluation is three passes: per point (values and local partials), per cell (sums, the
+global multipliers of the volume and flow-rate terms), per DOF (gather, no atomics, so sums
+are deterministic on every device).
+"""
+
+import functools
+from dataclasses import dataclass
+from typing import Any
+
+import warp as wp
+
+from .terms import (activation_v0, bend_density, contact_potential, contact_pressure,
+                    flow_density, friction_density, mean_curvature, motor_density,
+                    smoothstep, stretch_density, volume_density)
+
+# per-cell parameter columns
+(P_Y, P_D, P_K, P_KC, P_DELTA, P_MU, P_ZETA, P_TAU, P_W, P_VEPS, P_CG, P_DT, P_R, P_VBAR,
+ P_AMP, P_PERIOD, P_WIDTH, P_WAVE, P_DIR, P_PHASE, P_RSTART, P_TSQ, P_TRAMP) = range(23)
+NP = 23
+# per-step columns
+S_T, S_RWALL, S_RAMP = range(3)
+NS = 3
+# per-cell reductions (float64)
+(R_VAL, R_VOL, R_Q, R_LAMV, R_LAMQ, R_MZ, R_MPSI, R_ELOC, R_AEFF, R_FFRIC, R_E,
+ R_AREA, R_ZC, R_CONTACT) = range(14)
+NR = 14
+# local quantities ξ at a point: (ρ, ρ', ρ'', z, z', z'', ψ, ψ', γ); field and derivative order
+XI_FIELD = (0, 0, 0, 1, 1, 1, 2, 2, 3)
+XI_DERIV = (0, 1, 2, 0, 1, 2, 0, 1, 0)
+NXI = 9
+NH = NXI * (NXI + 1) // 2
+BAND = wp.constant(19)   # half-bandwidth: 15 from cubic support, +4 fill-in of the projected z ties
+NBAND = wp.constant(20)
+
+
+@dataclass(frozen=True)
+class Features:
+    """Which terms a batch needs; each False compiles the term out."""
+    wall: bool = True
+    friction: bool = True
+    plug: bool = True
+    activity: bool = True
+
+    def __post_init__(self):
+        if not self.wall and (self.friction or self.plug):
+            object.__setattr__(self, "friction", False)
+            object.__setattr__(self, "plug", False)
+
+
+def _hidx(a: int, b: int) -> int:
+    if a < b:
+        a, b = b, a
+    return a * (a + 1) // 2 + b
+
+
+@functools.cache
+def build(dtype, features: Features):
+    WALL, FRICTION, PLUG, ACTIVE = features.wall, features.friction, features.plug, features.activity
+    vec9 = wp.types.vector(length=NXI, dtype=dtype)
+    vec5 = wp.types.vector(length=5, dtype=dtype)
+    vec4 = wp.types.vector(length=4, dtype=dtype)
+    NPC = 22
+    vecP = wp.types.vector(length=NPC, dtype=dtype)
+    vecT = wp.types.vector(length=8, dtype=dtype)
+    f64 = wp.float64
+    ZERO = dtype(0.0)
+
+    # --- point functions -------------------------------------------------------------
+    # pc layout: 0 ρ0, 1 a0, 2 dS0, 3 ω, 4 ρⁿ, 5 zⁿ, 6 ψⁿ, 7 γⁿ, 8 κ, 9 v0, 10 Y, 11 D,
+    # 12 k, 13 δ, 14 r, 15 µ̄, 16 τ, 17 w, 18 v_ε, 19 Δt, 20 λ_V, 21 λ_Q
+    @wp.func
+    def point_terms(xi: vec9, pc: vecP):
+        """Local densities at one point: stretch, bend, contact, friction, motor (× dS₀),
+        volume, flow (× ω) and contact pressure × dS₀ (the contact weight c_q)."""
+        rho = xi[0]
+        drho = xi[1]
+        dz = xi[4]
+        e_st = stretch_density(rho, drho, dz, xi[7], xi[8], pc[0], pc[1], pc[10])
+        H = mean_curvature(rho, drho, xi[2], dz, xi[5])
+        e_b = bend_density(H, pc[11])
+        e_c = ZERO
+        e_f = ZERO
+        e_q = ZERO
+        cw = ZERO
+        if wp.static(WALL):
+            e_c = contact_potential(rho, pc[14], pc[12], pc[13])
+            p = contact_pressure(rho, pc[14], pc[12], pc[13])
+            cw = p * pc[2]
+            if wp.static(FRICTION):
+                e_f = friction_density(p, xi[3] - pc[5], rho, xi[6] - pc[6], pc[15], pc[19])
+        if wp.static(PLUG):
+            e_q = flow_density(rho, drho, dz, rho - pc[4], xi[3] - pc[5], pc[8], pc[19]) * pc[3]
+        v0 = ZERO
+        if wp.static(ACTIVE):
+            v0 = pc[9]
+        e_m = motor_density(xi[8] - pc[7], v0, pc[16], pc[17], pc[18], pc[19])
+        dS0 = pc[2]
+        return vecT(e_st * dS0, e_b * dS0, e_c * dS0, e_f * dS0, e_m * dS0,
+                    volume_density(rho, dz) * pc[3], e_q, cw)
+
+    @wp.func
+    def point_local(xi: vec9, pc: vecP):
+        t = point_terms(xi, pc)
+        return t[0] + t[1] + t[2] + t[3] + t[4]
+
+    @wp.func
+    def point_volume(xi: vec9, pc: vecP):
+        return volume_density(xi[0], xi[4]) * pc[3]
+
+    @wp.func
+    def point_flow(xi: vec9, pc: vecP):
+        return flow_density(xi[0], xi[1], xi[4], xi[0] - pc[4], xi[3] - pc[5], pc[8], pc[19]) * pc[3]
+
+    @wp.func
+    def point_total(xi: vec9, pc: vecP):
+        """Local part of R_Δt plus the frozen multipliers of the two global terms: its
+        Hessian is the banded part of the Hessian of R_Δt."""
+        f = point_local(xi, pc) + pc[20] * point_volume(xi, pc)
+        if wp.static(PLUG):
+            f = f + pc[21] * point_flow(xi, pc)
+        return f
+
+    # --- helpers -------------------------------------------------------------------------
+    @wp.func
+    def local_xi(x: wp.array2d(dtype=dtype), c: int, q: int, first: wp.array(dtype=wp.int32),
+                 Nb: wp.array3d(dtype=dtype)):
+        xi = vec9()
+        f0 = first[q]
+        for j in range(4):
+            I = f0 + j
+            n0 = Nb[q, j, 0]
+            n1 = Nb[q, j, 1]
+            n2 = Nb[q, j, 2]
+            r = x[c, 4 * I + 0]
+            z = x[c, 4 * I + 1]
+            p = x[c, 4 * I + 2]
+            g = x[c, 4 * I + 3]
+            xi[0] = xi[0] + r * n0
+            xi[1] = xi[1] + r * n1
+            xi[2] = xi[2] + r * n2
+            xi[3] = xi[3] + z * n0
+            xi[4] = xi[4] + z * n1
+            xi[5] = xi[5] + z * n2
+            xi[6] = xi[6] + p * n0
+            xi[7] = xi[7] + p * n1
+            xi[8] = xi[8] + g * n0
+        return xi
+
+    @wp.func
+    def pack(c: int, q: int, cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype),
+             red: wp.array2d(dtype=f64), refq: wp.array2d(dtype=vec5),
+             oldq: wp.array2d(dtype=vec4), kappa: wp.array2d(dtype=dtype),
+             v0q: wp.array2d(dtype=dtype)):
+        pc = vecP()
+        rf = refq[c, q]
+        od = oldq[c, q]
+        pc[0] = rf[0]
+        pc[1] = rf[1]
+        pc[2] = rf[2]
+        pc[3] = rf[3]
+        pc[4] = od[0]
+        pc[5] = od[1]
+        pc[6] = od[2]
+        pc[7] = od[3]
+        pc[8] = kappa[c, q]
+        pc[9] = v0q[c, q]
+        pc[10] = cellp[c, P_Y]
+        pc[11] = cellp[c, P_D]
+        pc[12] = cellp[c, P_KC]
+        pc[13] = cellp[c, P_DELTA]
+        pc[14] = stepv[c, S_RWALL]
+        pc[15] = cellp[c, P_MU]
+        pc[16] = cellp[c, P_TAU]
+        pc[17] = cellp[c, P_W]
+        pc[18] = cellp[c, P_VEPS]
+        pc[19] = cellp[c, P_DT]
+        pc[20] = dtype(red[c, R_LAMV])
+        pc[21] = dtype(red[c, R_LAMQ])
+        return pc
+
+    # --- per-step preparation ------------------------------------------------------------
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_set_time(step: int, cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype)):
+        """[D9] Clock, wall radius (squeeze) and activation ramp at t^{n+1} of step ``step``."""
+        c = wp.tid()
+        dt = f64(cellp[c, P_DT])
+        tau = f64(step + 1) * dt
+        tsq = f64(cellp[c, P_TSQ])
+        tr = f64(cellp[c, P_TRAMP])
+        stepv[c, S_T] = dtype(tau - tsq - tr)
+        r = cellp[c, P_R]
+        rw = r
+        if tsq > f64(0.0) and wp.isfinite(r):
+            s = smoothstep(tau / tsq)
+            rw = dtype(f64(cellp[c, P_RSTART]) + (f64(r) - f64(cellp[c, P_RSTART])) * s)
+        stepv[c, S_RWALL] = rw
+        ramp = f64(1.0)
+        if tr > f64(0.0):
+            ramp = smoothstep((tau - tsq) / tr)
+        elif tau <= tsq:
+            ramp = f64(0.0)
+        stepv[c, S_RAMP] = dtype(ramp)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_v0(cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype),
+             refq: wp.array2d(dtype=vec5), v0q: wp.array2d(dtype=dtype)):
+        c, q = wp.tid()
+        v0q[c, q] = activation_v0(refq[c, q][4], stepv[c, S_T], cellp[c, P_AMP],
+                                  cellp[c, P_PERIOD], cellp[c, P_WIDTH], cellp[c, P_WAVE],
+                                  cellp[c, P_DIR], cellp[c, P_PHASE], stepv[c, S_RAMP])
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_old_values(x: wp.array2d(dtype=dtype), first: wp.array(dtype=wp.int32),
+                     Nb: wp.array3d(dtype=dtype), oldq: wp.array2d(dtype=vec4)):
+        c, q = wp.tid()
+        xi = local_xi(x, c, q, first, Nb)
+        oldq[c, q] = vec4(xi[0], xi[3], xi[6], xi[8])
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_kappa(nq: int, oldq: wp.array2d(dtype=vec4), refq: wp.array2d(dtype=vec5),
+                cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype),
+                kappa: wp.array2d(dtype=dtype)):
+        """[D5] Cumulative contact weight of the previous state, frozen for the step."""
+        c = wp.tid()
+        total = f64(0.0)
+        for q in range(nq):
+            p = contact_pressure(oldq[c, q][0], stepv[c, S_RWALL], cellp[c, P_KC], cellp[c, P_DELTA])
+            total += f64(p * refq[c, q][2])
+        acc = f64(0.0)
+        for q in range(nq):
+            cq = f64(0.0)
+            if total > f64(0.0):
+                p = contact_pressure(oldq[c, q][0], stepv[c, S_RWALL], cellp[c, P_KC], cellp[c, P_DELTA])
+                cq = f64(p * refq[c, q][2])
+                kappa[c, q] = dtype((acc + f64(0.5) * cq) / total)
+            else:
+                kappa[c, q] = ZERO
+            acc += cq
+
+    # --- evaluation ------------------------------------------------------------------------
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_point(mask: wp.array(dtype=wp.int32), x: wp.array2d(dtype=dtype),
+                first: wp.array(dtype=wp.int32), Nb: wp.array3d(dtype=dtype),
+                cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype),
+                red: wp.array2d(dtype=f64), refq: wp.array2d(dtype=vec5),
+                oldq: wp.array2d(dtype=vec4), kappa: wp.array2d(dtype=dtype),
+                v0q: wp.array2d(dtype=dtype),
+                e_loc: wp.array2d(dtype=dtype), e_vol: wp.array2d(dtype=dtype),
+                e_flow: wp.array2d(dtype=dtype), d_loc: wp.array2d(dtype=vec9),
+                d_vol: wp.array2d(dtype=vec9), d_flow: wp.array2d(dtype=vec9)):
+        """Values and local partials ∂/∂ξ of the local, volume and flow densities."""
+        c, q = wp.tid()
+        if mask[c] == 0:
+            return
+        xi = local_xi(x, c, q, first, Nb)
+        pc = pack(c, q, cellp, stepv, red, refq, oldq, kappa, v0q)
+        # Gradients before values: in Warp 1.19 a forward call of a function placed before
+        # wp.grad of the same function in one kernel makes that gradient zero.
+        gl, gpl = wp.grad(point_local)(xi, pc)
+        d_loc[c, q] = gl
+        gv, gpv = wp.grad(point_volume)(xi, pc)
+        d_vol[c, q] = gv
+        if wp.static(PLUG):
+            gf, gpf = wp.grad(point_flow)(xi, pc)
+            d_flow[c, q] = gf
+            e_flow[c, q] = point_flow(xi, pc)
+        e_loc[c, q] = point_local(xi, pc)
+        e_vol[c, q] = point_volume(xi, pc)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_reduce(mask: wp.array(dtype=wp.int32), nq: int, nc: int, x: wp.array2d(dtype=dtype),
+                 xold: wp.array2d(dtype=dtype), cellp: wp.array2d(dtype=dtype),
+                 e_loc: wp.array2d(dtype=dtype), e_vol: wp.array2d(dtype=dtype),
+                 e_flow: wp.array2d(dtype=dtype), red: wp.array2d(dtype=f64)):
+        """Per-cell sums in float64 and the multipliers λ_V = K(V − V̄), λ_Q = ζΔtQ/π."""
+        c = wp.tid()
+        if mask[c] == 0:
+            return
+        el = f64(0.0)
+        vol = f64(0.0)
+        Q = f64(0.0)
+        for q in range(nq):
+            el += f64(e_loc[c, q])
+            vol += f64(e_vol[c, q])
+            if wp.static(PLUG):
+                Q += f64(e_flow[c, q])
+        mz = f64(0.0)
+        mp = f64(0.0)
+        for I in range(nc):
+            mz += f64(x[c, 4 * I + 1] - xold[c, 4 * I + 1])
+            mp += f64(x[c, 4 * I + 2] - xold[c, 4 * I + 2])
+        mz = mz / f64(nc)
+        mp = mp / f64(nc)
+        K = f64(cellp[c, P_K])
+        dt = f64(cellp[c, P_DT])
+        cg = f64(cellp[c, P_CG])
+        zeta = f64(cellp[c, P_ZETA])
+        dv = vol - f64(cellp[c, P_VBAR])
+        val = el + f64(0.5) * K * dv * dv + f64(0.5) * cg / dt * (mz * mz + mp * mp)
+        lq = f64(0.0)
+        if wp.static(PLUG):
+            val += dt * zeta / f64(2.0 * 3.141592653589793) * Q * Q
+            lq = zeta * dt * Q / f64(3.141592653589793)
+        red[c, R_VAL] = val
+        red[c, R_VOL] = vol
+        red[c, R_Q] = Q
+        red[c, R_LAMV] = K * dv
+        red[c, R_LAMQ] = lq
+        red[c, R_MZ] = mz
+        red[c, R_MPSI] = mp
+        red[c, R_ELOC] = el
+
+    @wp.func
+    def field_of(a: int):
+        f = 3
+        if a < 3:
+            f = 0
+        elif a < 6:
+            f = 1
+        elif a < 8:
+            f = 2
+        return f
+
+    @wp.func
+    def deriv_of(a: int):
+        d = 0
+        if a < 3:
+            d = a
+        elif a < 6:
+            d = a - 3
+        elif a < 8:
+            d = a - 6
+        return d
+
+    @wp.func
+    def gather_row(c: int, i: int, n_el: int, ng: int, Nb: wp.array3d(dtype=dtype),
+                   src: wp.array2d(dtype=vec9), wa: f64, srcb: wp.array2d(dtype=vec9), wb: f64,
+                   srcc: wp.array2d(dtype=vec9), wc: f64):
+        I = i // 4
+        f = i % 4
+        acc = f64(0.0)
+        e0 = wp.max(I - 3, 0)
+        e1 = wp.min(I, n_el - 1)
+        for e in range(e0, e1 + 1):
+            j = I - e
+            for g in range(ng):
+                q = e * ng + g
+                sa = src[c, q]
+                sb = srcb[c, q]
+                sc = srcc[c, q]
+                for a in range(9):
+                    if field_of(a) == f:
+                        s = wa * f64(sa[a])
+                        if wb != f64(0.0):
+                            s = s + wb * f64(sb[a])
+                        if wc != f64(0.0):
+                            s = s + wc * f64(sc[a])
+                        acc += f64(Nb[q, j, deriv_of(a)]) * s
+        return acc
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_gather_grad(mask: wp.array(dtype=wp.int32), n_el: int, ng: int,
+                      Nb: wp.array3d(dtype=dtype), d_loc: wp.array2d(dtype=vec9),
+                      d_vol: wp.array2d(dtype=vec9), d_flow: wp.array2d(dtype=vec9),
+                      red: wp.array2d(dtype=f64), cellp: wp.array2d(dtype=dtype),
+                      g: wp.array2d(dtype=dtype)):
+        """∂R/∂x_i = Σ_q (∂f_loc + λ_V ∂f_vol + λ_Q ∂f_flow)·∂ξ/∂x_i + gauge."""
+        c, i = wp.tid()
+        if mask[c] == 0:
+            return
+        lq = f64(0.0)
+        if wp.static(PLUG):
+            lq = red[c, R_LAMQ]
+        acc = gather_row(c, i, n_el, ng, Nb, d_loc, f64(1.0), d_vol, red[c, R_LAMV], d_flow, lq)
+        nc = n_el + 3
+        f = i % 4
+        cg = f64(cellp[c, P_CG]) / f64(cellp[c, P_DT]) / f64(nc)
+        if f == 1:
+            acc += cg * red[c, R_MZ]
+        if f == 2:
+            acc += cg * red[c, R_MPSI]
+        g[c, i] = dtype(acc)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_gather(mask: wp.array(dtype=wp.int32), n_el: int, ng: int, Nb: wp.array3d(dtype=dtype),
+                 src: wp.array2d(dtype=vec9), out: wp.array2d(dtype=f64)):
+        c, i = wp.tid()
+        if mask[c] == 0:
+            return
+        out[c, i] = gather_row(c, i, n_el, ng, Nb, src, f64(1.0), src, f64(0.0), src, f64(0.0))
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_project(mask: wp.array(dtype=wp.int32), nc: int, g: wp.array2d(dtype=dtype)):
+        """The BC projector P: ρ_0 = ρ_{n−1} = 0 fixed, z_0 ≡ z_1 and z_{n−2} ≡ z_{n−1} tied."""
+        c = wp.tid()
+        if mask[c] == 0:
+            return
+        g[c, 0] = ZERO
+        g[c, 4 * (nc - 1)] = ZERO
+        m = dtype(0.5) * (g[c, 1] + g[c, 5])
+        g[c, 1] = m
+        g[c, 5] = m
+        a = 4 * (nc - 2) + 1
+        m2 = dtype(0.5) * (g[c, a] + g[c, a + 4])
+        g[c, a] = m2
+        g[c, a + 4] = m2
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_project64(mask: wp.array(dtype=wp.int32), nc: int, g: wp.array2d(dtype=f64)):
+        c = wp.tid()
+        if mask[c] == 0:
+            return
+        g[c, 0] = f64(0.0)
+        g[c, 4 * (nc - 1)] = f64(0.0)
+        m = f64(0.5) * (g[c, 1] + g[c, 5])
+        g[c, 1] = m
+        g[c, 5] = m
+        a = 4 * (nc - 2) + 1
+        m2 = f64(0.5) * (g[c, a] + g[c, a + 4])
+        g[c, a] = m2
+        g[c, a + 4] = m2
+
+    # --- Hessian -------------------------------------------------------------------------
+    HREL = 1e-5 if dtype == wp.float64 else 3e-3
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_point_hess(mask: wp.array(dtype=wp.int32), x: wp.array2d(dtype=dtype),
+                     first: wp.array(dtype=wp.int32), Nb: wp.array3d(dtype=dtype),
+                     cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype),
+                     red: wp.array2d(dtype=f64), refq: wp.array2d(dtype=vec5),
+                     oldq: wp.array2d(dtype=vec4), kappa: wp.array2d(dtype=dtype),
+                     v0q: wp.array2d(dtype=dtype), hxi: wp.array3d(dtype=f64),
+                     d_vol: wp.array2d(dtype=vec9), d_flow: wp.array2d(dtype=vec9)):
+        """9×9 local Hessian of ``point_total`` by central differences of its exact
+        gradient (lower triangle, float64), and the local partials of V and Q."""
+        c, q = wp.tid()
+        if mask[c] == 0:
+            return
+        xi = local_xi(x, c, q, first, Nb)
+        pc = pack(c, q, cellp, stepv, red, refq, oldq, kappa, v0q)
+        gv, gpv = wp.grad(point_volume)(xi, pc)
+        d_vol[c, q] = gv
+        if wp.static(PLUG):
+            gf, gpf = wp.grad(point_flow)(xi, pc)
+            d_flow[c, q] = gf
+        for a in range(9):
+            h = dtype(HREL) * (dtype(1.0) + wp.abs(xi[a]))
+            xp = xi
+            xm = xi
+            xp[a] = xi[a] + h
+            xm[a] = xi[a] - h
+            gp, gpp = wp.grad(point_total)(xp, pc)
+            gm, gpm = wp.grad(point_total)(xm, pc)
+            hh = f64(xp[a] - xm[a])
+            for b in range(9):
+                col = f64(gp[b] - gm[b]) / hh
+                if b == a:
+                    hxi[c, q, a * (a + 1) // 2 + a] = col
+                elif b < a:
+                    k = a * (a + 1) // 2 + b
+                    hxi[c, q, k] = hxi[c, q, k] + f64(0.5) * col
+                else:
+                    k = b * (b + 1) // 2 + a
+                    hxi[c, q, k] = hxi[c, q, k] + f64(0.5) * col
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_band(mask: wp.array(dtype=wp.int32), n_el: int, ng: int, Nb: wp.array3d(dtype=dtype),
+               hxi: wp.array3d(dtype=f64), band: wp.array3d(dtype=f64)):
+        """Row i of the lower band of Σ_q Bᵀ ∇²f B (B: ξ from control points)."""
+        c, i = wp.tid()
+        if mask[c] == 0:
+            return
+        I = i // 4
+        fi = i % 4
+        for k in range(wp.static(NBAND)):
+            band[c, i, k] = f64(0.0)
+        for k in range(16):
+            j = i - k
+            if j >= 0:
+                J = j // 4
+                fj = j % 4
+                if I - J <= 3:
+                    acc = f64(0.0)
+                    e0 = wp.max(I - 3, 0)
+                    e1 = wp.min(J, n_el - 1)
+                    for e in range(e0, e1 + 1):
+                        for gq in range(ng):
+                            q = e * ng + gq
+                            for a in range(9):
+                                if field_of(a) == fi:
+                                    na = f64(Nb[q, I - e, deriv_of(a)])
+                                    for b in range(9):
+                                        if field_of(b) == fj:
+                                            nb = f64(Nb[q, J - e, deriv_of(b)])
+                                            kk = wp.max(a, b) * (wp.max(a, b) + 1) // 2 + wp.min(a, b)
+                                            acc += na * hxi[c, q, kk] * nb
+                    band[c, i, k] = acc
+
+    return dict(k_set_time=k_set_time, k_v0=k_v0, k_old_values=k_old_values, k_kappa=k_kappa,
+                k_point=k_point, k_reduce=k_reduce, k_gather_grad=k_gather_grad,
+                k_gather=k_gather, k_project=k_project, k_project64=k_project64,
+                k_point_hess=k_point_hess, k_band=k_band, point_terms=point_terms,
+                local_xi=local_xi, pack=pack, vec9=vec9, vec5=vec5, vec4=vec4, vecT=vecT)

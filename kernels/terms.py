@@ -1,0 +1,119 @@
+"""One ``@wp.func`` density per energy, dissipation or activity term of SI Note 5.
+
+Each function is generic in the float type (``Any``), takes local quantities at one
+quadrature point and returns a density per reference area (multiplied by dS₀ by the caller)
+unless it says otherwise. The kernels get their local derivatives from ``wp.grad``; the
+NumPy reference (``warp_metaboly/reference.py``) derives them by hand, and tests compare both
+with finite differences. Equations and decisions [Dn] refer to docs/model.md.
+"""
+from typing import Any
+
+import warp as wp
+
+SQRT_E = 1.6487212707001282
+PI = 3.141592653589793
+
+
+@wp.func
+def stretch_density(rho: Any, drho: Any, dz: Any, dpsi: Any, gam: Any, rho0: Any, a0: Any,
+                    Y: Any):
+    """Kirchhoff–Saint Venant (Y/2)|C − C̄(γ)|², Eqs. (46)–(47)."""
+    one = type(rho)(1.0)
+    c11 = (drho * drho + dz * dz + rho * rho * dpsi * dpsi) / (a0 * a0)
+    c12 = rho * rho * dpsi / (rho0 * a0)
+    q = rho / rho0
+    e1 = c11 - one
+    e2 = c12 - gam
+    e3 = q * q - one - gam * gam
+    return type(rho)(0.5) * Y * (e1 * e1 + type(rho)(2.0) * e2 * e2 + e3 * e3)
+
+
+@wp.func
+def mean_curvature(rho: Any, drho: Any, ddrho: Any, dz: Any, ddz: Any):
+    """[D1] H = κ₁ + κ₂ of the surface of revolution (2/R on a sphere). [D2]: no pole clamp."""
+    s2 = drho * drho + dz * dz
+    s = wp.sqrt(s2)
+    k1 = (drho * ddz - dz * ddrho) / (s2 * s)
+    k2 = dz / (rho * s)
+    return k1 + k2
+
+
+@wp.func
+def bend_density(H: Any, D: Any):
+    """Helfrich (D/2) H² (SI Note 5, "Elastic energy")."""
+    return type(H)(0.5) * D * H * H
+
+
+@wp.func
+def contact_potential(rho: Any, r: Any, k: Any, delta: Any):
+    """[D8] 𝒱(ρ) = (k/3)((ρ − r)/δ)³ for ρ ≥ r (p = 3), else 0."""
+    d = (rho - r) / delta
+    e = type(rho)(0.0)
+    if d > type(rho)(0.0):
+        e = k * d * d * d / type(rho)(3.0)
+    return e
+
+
+@wp.func
+def contact_pressure(rho: Any, r: Any, k: Any, delta: Any):
+    """𝒱'(ρ) = (k/δ)((ρ − r)/δ)², the normal contact pressure."""
+    d = (rho - r) / delta
+    p = type(rho)(0.0)
+    if d > type(rho)(0.0):
+        p = k * d * d / delta
+    return p
+
+
+@wp.func
+def friction_density(pressure: Any, dz_step: Any, rho: Any, dpsi_step: Any, mu_bar: Any,
+                     dt: Any):
+    """Δt·W_wall density: µ̄𝒱'(ρ)/(2Δt)·[Δz² + (ρΔψ)²] (SI "Friction with the capillary wall")."""
+    rp = rho * dpsi_step
+    return mu_bar * pressure / (type(rho)(2.0) * dt) * (dz_step * dz_step + rp * rp)
+
+
+@wp.func
+def motor_density(dgam: Any, v0: Any, tau_stall: Any, w: Any, v_eps: Any, dt: Any):
+    """[D4] Δt·(1/w)·a_ε(wΔγ/Δt, v⁰), a_ε = τ_stall/(2|v⁰|_ε)(v² − 2vv⁰).
+
+    The potential that reproduces Eq. (48) exactly (the SI's printed one lacks the 1/2);
+    |v⁰|_ε = sqrt(v⁰² + v_ε²) regularizes the locked motor.
+    """
+    v = w * dgam / dt
+    m = wp.sqrt(v0 * v0 + v_eps * v_eps)
+    return dt / w * tau_stall / (type(v)(2.0) * m) * (v * v - type(v)(2.0) * v * v0)
+
+
+@wp.func
+def volume_density(rho: Any, dz: Any):
+    """π ρ² z': volume of revolution per unit u (integrated with ω, not dS₀)."""
+    return type(rho)(PI) * rho * rho * dz
+
+
+@wp.func
+def flow_density(rho: Any, drho: Any, dz: Any, drho_step: Any, dz_step: Any, kappa: Any,
+                 dt: Any):
+    """[D5] κ·2πρ(ρ̇z' − ρ'ż) per unit u: the contact-averaged displaced-fluid flux."""
+    return kappa * type(rho)(2.0 * PI) * rho * (drho_step * dz - drho * dz_step) / dt
+
+
+@wp.func
+def smoothstep(x: Any):
+    y = wp.clamp(x, type(x)(0.0), type(x)(1.0))
+    return y * y * (type(x)(3.0) - type(x)(2.0) * y)
+
+
+@wp.func
+def activation_v0(sigma: Any, t: Any, amp: Any, period: Any, width: Any, wavelength: Any,
+                  direction: Any, phase: Any, ramp: Any):
+    """[D7] Travelling-bulge v⁰(σ, t); the same formula as ``warp_metaboly.activation.v0``."""
+    y = type(sigma)(1.0) - sigma
+    if direction < type(sigma)(0.0):
+        y = sigma
+    c = wavelength / period
+    arg = y - c * t - phase * wavelength
+    xm = arg - wavelength * wp.floor(arg / wavelength)
+    xs0 = xm / width
+    xs1 = (xm - wavelength) / width
+    f = xs0 * wp.exp(type(sigma)(-0.5) * xs0 * xs0) + xs1 * wp.exp(type(sigma)(-0.5) * xs1 * xs1)
+    return ramp * amp * wp.sin(type(sigma)(PI) * sigma) * type(sigma)(SQRT_E) * f

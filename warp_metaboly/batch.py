@@ -1,0 +1,177 @@
+"""Many cells → structure-of-arrays Warp arrays, and the feature set that picks the kernels.
+
+A batch shares one resolution (knot vector, quadrature) and one precision; every physical
+parameter, the wall, the activation and the time step are per cell. A cell's numbers do not
+depend on the other cells of its batch: every kernel reads and writes only its own rows.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import warp as wp
+
+from . import geometry
+from .params import Cell, Numerics
+from .kernels import assemble as A
+from .kernels.assemble import Features
+
+SQUEEZE_CLEARANCE = 1.02   # [D9] the squeeze starts 2 % outside the reference radius
+
+
+def features_for(cells: list[Cell]) -> Features:
+    """The smallest feature set that serves every cell of the batch."""
+    wall = any(c.confinement is not None for c in cells)
+    return Features(
+        wall=wall,
+        friction=wall and any(c.confinement is not None and c.mu_bar > 0 for c in cells),
+        plug=wall and any(c.confinement is not None and c.zeta > 0 for c in cells),
+        activity=any(c.activation.kind != "none" and c.activation.amplitude > 0 for c in cells),
+    )
+
+
+def dtype_of(precision: str):
+    return wp.float64 if precision == "f64" else wp.float32
+
+
+def np_dtype_of(precision: str):
+    return np.float64 if precision == "f64" else np.float32
+
+
+def cell_time_step(cell: Cell, numerics: Numerics) -> float:
+    return cell.activation.period / numerics.steps_per_cycle
+
+
+def prep_steps(numerics: Numerics) -> int:
+    """[D9] Steps of preparation (squeeze, then ramp) before t = 0."""
+    return int(round((numerics.squeeze_cycles + numerics.ramp_cycles) * numerics.steps_per_cycle))
+
+
+def run_steps(numerics: Numerics) -> int:
+    return int(round(numerics.cycles * numerics.steps_per_cycle))
+
+
+def cell_parameter_row(cell: Cell, numerics: Numerics, ref: geometry.Reference) -> np.ndarray:
+    row = np.zeros(A.NP)
+    act = cell.activation
+    dt = cell_time_step(cell, numerics)
+    r = cell.capillary_radius
+    rmax0 = float(np.max(ref.ctrl[:, geometry.RHO]))
+    row[A.P_Y], row[A.P_D], row[A.P_K] = cell.Y, cell.D, cell.K
+    row[A.P_KC], row[A.P_DELTA] = cell.k_contact, cell.delta
+    row[A.P_MU] = cell.mu_bar if cell.confinement is not None else 0.0
+    row[A.P_ZETA] = cell.zeta if cell.confinement is not None else 0.0
+    row[A.P_TAU], row[A.P_W], row[A.P_VEPS] = cell.tau_stall, cell.strip_width, cell.v_eps
+    row[A.P_CG], row[A.P_DT], row[A.P_R] = cell.gauge_drag, dt, r
+    row[A.P_VBAR] = ref.volume
+    active = act.kind != "none"
+    row[A.P_AMP] = act.amplitude if active else 0.0
+    row[A.P_PERIOD], row[A.P_WIDTH], row[A.P_WAVE] = act.period, act.width, act.wavelength
+    row[A.P_DIR], row[A.P_PHASE] = float(act.direction), act.phase
+    row[A.P_RSTART] = max(r, SQUEEZE_CLEARANCE * rmax0) if math.isfinite(r) else r
+    row[A.P_TSQ] = numerics.squeeze_cycles * act.period
+    row[A.P_TRAMP] = numerics.ramp_cycles * act.period
+    return row
+
+
+@dataclass
+class Batch:
+    """Device arrays of one batch; ``x``/``xold`` hold the state as (cells, 4·n_ctrl)."""
+    cells: list[Cell]
+    numerics: Numerics
+    device: str
+    features: Features
+    quad: geometry.Quadrature
+    refs: list[geometry.Reference]
+    arrays: dict = field(default_factory=dict)
+
+    @property
+    def n_cells(self) -> int:
+        return len(self.cells)
+
+    @property
+    def n_ctrl(self) -> int:
+        return self.quad.n_ctrl
+
+    @property
+    def n_dof(self) -> int:
+        return geometry.N_FIELDS * self.quad.n_ctrl
+
+    @property
+    def nq(self) -> int:
+        return self.quad.nq
+
+    @property
+    def dtype(self):
+        return dtype_of(self.numerics.precision)
+
+    @property
+    def np_dtype(self):
+        return np_dtype_of(self.numerics.precision)
+
+    def __getitem__(self, name):
+        return self.arrays[name]
+
+    def initial_state(self) -> np.ndarray:
+        return np.stack([r.ctrl.reshape(-1) for r in self.refs]).astype(self.np_dtype)
+
+    def set_state(self, x: np.ndarray, name: str = "x") -> None:
+        self.arrays[name].assign(np.ascontiguousarray(x, dtype=self.np_dtype))
+
+    def state(self, name: str = "x") -> np.ndarray:
+        return self.arrays[name].numpy().astype(np.float64)
+
+
+def make_batch(cells: list[Cell], numerics: Numerics, device: str | None = None,
+               features: Features | None = None) -> Batch:
+    """Validate the cells and lay out their arrays on ``device`` (default: Warp's default)."""
+    if not cells:
+        raise ValueError("a batch needs at least one cell")
+    for i, c in enumerate(cells):
+        c.validate(f"cell[{i}]")
+    numerics.validate()
+    device = str(wp.get_device(device))
+    features = features or features_for(cells)
+    quad = geometry.quadrature(numerics.n_el, numerics.n_gauss, numerics.pole_grading)
+    refs = [geometry.reference(numerics.n_el, numerics.n_gauss, numerics.pole_grading, c.a, c.b)
+            for c in cells]
+    b = Batch(cells, numerics, device, features, quad, refs)
+    C, nq, n = len(cells), quad.nq, b.n_dof
+    dt, npdt = b.dtype, b.np_dtype
+    K = A.build(dt, features)
+    vec5, vec4, vec9 = K["vec5"], K["vec4"], K["vec9"]
+    arr = b.arrays
+
+    def put(name, value, dtype):
+        arr[name] = wp.array(value, dtype=dtype, device=device)
+
+    def zeros(name, shape, dtype):
+        arr[name] = wp.zeros(shape, dtype=dtype, device=device)
+
+    put("cellp", np.stack([cell_parameter_row(c, numerics, r) for c, r in zip(cells, refs)]).astype(npdt), dt)
+    refq = np.stack([np.stack([r.rho0, r.a0, r.dS0, quad.weight, r.sigma], axis=1) for r in refs])
+    put("refq", refq.astype(npdt), vec5)
+    put("first", quad.first.astype(np.int32), wp.int32)
+    put("Nb", quad.N.astype(npdt), dt)
+    for name in ("x", "xold", "xtrial", "g", "gtrial", "d"):
+        zeros(name, (C, n), dt)
+    zeros("stepv", (C, A.NS), dt)
+    for name in ("red", "redtrial"):
+        zeros(name, (C, A.NR), wp.float64)
+    zeros("oldq", (C, nq), vec4)
+    for name in ("kappa", "v0q", "e_loc", "e_vol", "e_flow"):
+        zeros(name, (C, nq), dt)
+    for name in ("d_loc", "d_vol", "d_flow"):
+        zeros(name, (C, nq), vec9)
+    zeros("hxi", (C, nq, A.NH), wp.float64)
+    zeros("band", (C, n, A.NBAND), wp.float64)
+    zeros("fact", (C, n, A.NBAND), wp.float64)
+    zeros("U", (C, 4, n), wp.float64)
+    zeros("S", (C, 4), wp.float64)
+    zeros("buf", (C, 8, n), wp.float64)
+    zeros("gradV", (C, n), wp.float64)
+    zeros("gradQ", (C, n), wp.float64)
+    b.set_state(b.initial_state(), "x")
+    b.set_state(b.initial_state(), "xold")
+    return b

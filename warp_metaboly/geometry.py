@@ -1,0 +1,186 @@
+"""Knot vectors, Gauss quadrature, B-spline tables and the fitted reference shape (NumPy).
+
+The one piece of discretization shared by the kernels and the reference implementation:
+both evaluate the same discrete functional (docs/model.md) on these tables.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+from scipy.interpolate import BSpline
+
+DEGREE = 3
+N_FIELDS = 4          # rho, z, psi, gamma, interleaved as DOF 4*I + f
+RHO, Z, PSI, GAMMA = range(N_FIELDS)
+
+
+def graded(u: np.ndarray, g: float) -> np.ndarray:
+    """[D2] Map of [0, 1] onto itself that concentrates points at both ends (g = 0: identity)."""
+    return (1.0 - g) * u + g * (u - np.sin(2.0 * np.pi * u) / (2.0 * np.pi))
+
+
+def knot_vector(n_el: int, pole_grading: float = 0.0) -> np.ndarray:
+    """Clamped cubic knot vector with ``n_el`` spans on [0, 1]."""
+    breaks = graded(np.linspace(0.0, 1.0, n_el + 1), pole_grading)
+    return np.concatenate([[0.0] * DEGREE, breaks, [1.0] * DEGREE])
+
+
+def basis_matrices(knots: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Dense (len(u), n_ctrl) matrices of N, N', N'' at the points u."""
+    n_ctrl = len(knots) - DEGREE - 1
+    eye = np.eye(n_ctrl)
+    spl = BSpline(knots, eye, DEGREE, extrapolate=False)
+    u = np.clip(u, 0.0, 1.0)
+    out = [np.nan_to_num(spl(u))]
+    for d in (1, 2):
+        out.append(np.nan_to_num(spl.derivative(d)(u)))
+    # BSpline leaves u == 1 outside the last half-open span: take the left limit.
+    right = u >= 1.0
+    if right.any():
+        for d, m in enumerate(out):
+            m[right] = (spl.derivative(d) if d else spl)(np.nextafter(1.0, 0.0))
+    return tuple(out)
+
+
+@dataclass(frozen=True)
+class Quadrature:
+    """Gauss points of all spans, with the 4 nonzero basis functions at each point."""
+    knots: np.ndarray      # (n_ctrl + 4,)
+    u: np.ndarray          # (nq,) quadrature points
+    weight: np.ndarray     # (nq,) Gauss weights times span length
+    first: np.ndarray      # (nq,) int index of the first of the 4 nonzero basis functions
+    N: np.ndarray          # (nq, 4, 3): N, N', N'' of basis first+j
+    n_el: int
+    n_gauss: int
+
+    @property
+    def n_ctrl(self) -> int:
+        return self.n_el + DEGREE
+
+    @property
+    def nq(self) -> int:
+        return len(self.u)
+
+    def dense(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Dense (nq, n_ctrl) N, N', N'' (for tests and NumPy code)."""
+        mats = [np.zeros((self.nq, self.n_ctrl)) for _ in range(3)]
+        for j in range(4):
+            for d in range(3):
+                mats[d][np.arange(self.nq), self.first + j] = self.N[:, j, d]
+        return tuple(mats)
+
+
+@lru_cache(maxsize=64)
+def quadrature(n_el: int, n_gauss: int = 4, pole_grading: float = 0.0) -> Quadrature:
+    knots = knot_vector(n_el, pole_grading)
+    xg, wg = np.polynomial.legendre.leggauss(n_gauss)
+    breaks = knots[DEGREE:DEGREE + n_el + 1]
+    lo, hi = breaks[:-1], breaks[1:]
+    u = (0.5 * (hi - lo)[:, None] * (xg[None, :] + 1.0) + lo[:, None]).ravel()
+    weight = (0.5 * (hi - lo)[:, None] * wg[None, :]).ravel()
+    span = np.repeat(np.arange(n_el), n_gauss)
+    first = span  # clamped knots: span e has basis functions e .. e+3
+    Nd = basis_matrices(knots, u)
+    N = np.empty((len(u), 4, 3))
+    for j in range(4):
+        for d in range(3):
+            N[:, j, d] = Nd[d][np.arange(len(u)), first + j]
+    for arr in (u, weight, first, N, knots):
+        arr.setflags(write=False)
+    return Quadrature(knots, u, weight, first, N, n_el, n_gauss)
+
+
+def constraint_projector(n_ctrl: int) -> np.ndarray:
+    """Dense orthogonal projector P on the interleaved DOFs enforcing the BCs.
+
+    ρ_0 = ρ_{n−1} = 0 and z_0 = z_1, z_{n−2} = z_{n−1} (z'(0) = z'(1) = 0 for clamped cubics).
+    """
+    n = N_FIELDS * n_ctrl
+    P = np.eye(n)
+    for I in (0, n_ctrl - 1):
+        i = N_FIELDS * I + RHO
+        P[i, i] = 0.0
+    for I, J in ((0, 1), (n_ctrl - 2, n_ctrl - 1)):
+        a, b = N_FIELDS * I + Z, N_FIELDS * J + Z
+        P[a, a] = P[b, b] = P[a, b] = P[b, a] = 0.5
+    return P
+
+
+def project(x: np.ndarray) -> np.ndarray:
+    """Apply the BC projector to (..., n_ctrl, 4) control arrays (copy)."""
+    x = np.array(x, dtype=float, copy=True)
+    x[..., 0, RHO] = 0.0
+    x[..., -1, RHO] = 0.0
+    for a, b in ((0, 1), (-2, -1)):
+        m = 0.5 * (x[..., a, Z] + x[..., b, Z])
+        x[..., a, Z] = m
+        x[..., b, Z] = m
+    return x
+
+
+@dataclass(frozen=True)
+class Reference:
+    """The fitted prolate reference: control points and the reference fields at the qps."""
+    ctrl: np.ndarray      # (n_ctrl, 4) reference state X⁰ = (ρ₀, z₀, 0, 0)
+    rho0: np.ndarray      # (nq,)
+    a0: np.ndarray        # (nq,) |x₀'|
+    dS0: np.ndarray       # (nq,) 2π ρ₀ a₀ ω
+    sigma: np.ndarray     # (nq,) reference arc length fraction from the posterior pole
+    volume: float         # V̄ = V[X⁰] with the discrete volume
+
+
+def prolate_controls(quad: Quadrature, a: float, b: float) -> np.ndarray:
+    """Constrained least-squares fit of (b sin πu, −a cos πu) with the BCs built in."""
+    n = quad.n_ctrl
+    us = np.linspace(0.0, 1.0, 40 * quad.n_el + 1)
+    B = basis_matrices(quad.knots, us)[0]
+    ctrl = np.zeros((n, N_FIELDS))
+    # ρ: free controls 1..n-2 (ends fixed at zero)
+    c_rho, *_ = np.linalg.lstsq(B[:, 1:-1], b * np.sin(np.pi * us), rcond=None)
+    ctrl[1:-1, RHO] = c_rho
+    # z: tied pairs merge their basis functions
+    T = np.zeros((n, n - 2))
+    T[0, 0] = T[1, 0] = 1.0
+    T[2:n - 2, 1:n - 3] = np.eye(n - 4)
+    T[n - 2, n - 3] = T[n - 1, n - 3] = 1.0
+    c_z, *_ = np.linalg.lstsq(B @ T, -a * np.cos(np.pi * us), rcond=None)
+    ctrl[:, Z] = T @ c_z
+    return ctrl
+
+
+@lru_cache(maxsize=64)
+def reference(n_el: int, n_gauss: int, pole_grading: float, a: float, b: float) -> Reference:
+    quad = quadrature(n_el, n_gauss, pole_grading)
+    ctrl = prolate_controls(quad, a, b)
+    N, N1, _ = quad.dense()
+    rho0 = N @ ctrl[:, RHO]
+    drho0 = N1 @ ctrl[:, RHO]
+    dz0 = N1 @ ctrl[:, Z]
+    a0 = np.sqrt(drho0**2 + dz0**2)
+    dS0 = 2.0 * np.pi * rho0 * a0 * quad.weight
+    # arc length at the qps: exact quadrature of a0 over [0, u_q] on a fine Gauss rule
+    xg, wg = np.polynomial.legendre.leggauss(8)
+    s = np.empty(quad.nq)
+    for q, uq in enumerate(quad.u):
+        uu = 0.5 * uq * (xg + 1.0)
+        _, d1, _ = basis_matrices(quad.knots, uu)
+        s[q] = 0.5 * uq * np.sum(wg * np.hypot(d1 @ ctrl[:, RHO], d1 @ ctrl[:, Z]))
+    uu = 0.5 * (xg + 1.0)
+    total = 0.0
+    for e in range(quad.n_el):
+        lo, hi = quad.knots[DEGREE + e], quad.knots[DEGREE + e + 1]
+        uu = 0.5 * (hi - lo) * (xg + 1.0) + lo
+        _, d1, _ = basis_matrices(quad.knots, uu)
+        total += 0.5 * (hi - lo) * np.sum(wg * np.hypot(d1 @ ctrl[:, RHO], d1 @ ctrl[:, Z]))
+    volume = float(np.sum(np.pi * rho0**2 * dz0 * quad.weight))
+    out = Reference(ctrl, rho0, a0, dS0, s / total, volume)
+    for arr in (ctrl, rho0, a0, dS0, out.sigma):
+        arr.setflags(write=False)
+    return out
+
+
+def node_grid(n_nodes: int) -> np.ndarray:
+    """The fixed u-grid, pole to pole, on which stored fields are sampled."""
+    return np.linspace(0.0, 1.0, n_nodes)

@@ -1,0 +1,256 @@
+"""Typed parameters of a cell and of the numerics, with SI defaults and validation.
+
+Units are the kernels' µm, s, nN throughout (see ``docs/model.md``); ``warp_metaboly.units``
+converts other units on the way in. Every check raises :class:`ConfigError` naming the field,
+the value and the allowed range, before any compute.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field, fields
+from typing import Any, Mapping
+
+
+class ConfigError(ValueError):
+    """A configuration value is missing, of the wrong type, or out of range."""
+
+    def __init__(self, field_name: str, value: Any, allowed: str):
+        self.field = field_name
+        self.value = value
+        self.allowed = allowed
+        super().__init__(f"{field_name} = {value!r}: {allowed}")
+
+
+def _check_number(name: str, value: Any, lo: float | None = None, hi: float | None = None,
+                  lo_open: bool = False, hi_open: bool = False, allow_inf: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(name, value, "must be a number")
+    v = float(value)
+    if math.isnan(v) or (math.isinf(v) and not allow_inf):
+        raise ConfigError(name, value, "must be finite")
+    lo_s = "" if lo is None else (f"> {lo:g}" if lo_open else f">= {lo:g}")
+    hi_s = "" if hi is None else (f"< {hi:g}" if hi_open else f"<= {hi:g}")
+    rng = " and ".join(s for s in (lo_s, hi_s) if s)
+    if lo is not None and (v < lo or (lo_open and v == lo)):
+        raise ConfigError(name, value, f"must be {rng}")
+    if hi is not None and (v > hi or (hi_open and v == hi)):
+        raise ConfigError(name, value, f"must be {rng}")
+    return v
+
+
+def _check_int(name: str, value: Any, lo: int, hi: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ConfigError(name, value, f"must be an integer in [{lo}, {hi}]")
+    if not lo <= value <= hi:
+        raise ConfigError(name, value, f"must be an integer in [{lo}, {hi}]")
+    return value
+
+
+ACTIVATION_KINDS = ("euglena", "none")
+
+
+@dataclass(frozen=True)
+class Activation:
+    """The travelling-bulge family of v⁰(σ, t) [D7], see ``warp_metaboly.activation``.
+
+    amplitude: max |v⁰| in µm/s (≤ the cell's v_max); period: T in s; width: bulge width ℓ
+    as a fraction of the strip length; wavelength: Λ, spatial period of the bulge train in
+    strip lengths (> 1 leaves a pause between bulges); direction: +1 bulge travels from the
+    anterior (u = 1) to the posterior pole, −1 the reverse; phase: fraction of a period.
+    """
+    kind: str = "euglena"
+    amplitude: float = 0.5
+    period: float = 15.0
+    width: float = 0.12
+    wavelength: float = 1.5
+    direction: int = 1
+    phase: float = 0.0
+
+    def validate(self, prefix: str = "activation", v_max: float | None = None) -> "Activation":
+        if self.kind not in ACTIVATION_KINDS:
+            raise ConfigError(f"{prefix}.kind", self.kind, f"must be one of {ACTIVATION_KINDS}")
+        _check_number(f"{prefix}.amplitude", self.amplitude, 0.0, v_max)
+        _check_number(f"{prefix}.period", self.period, 1e-3, 1e5)
+        _check_number(f"{prefix}.width", self.width, 0.01, 1.0)
+        _check_number(f"{prefix}.wavelength", self.wavelength, 1.0, 10.0)
+        if self.direction not in (1, -1) or isinstance(self.direction, bool):
+            raise ConfigError(f"{prefix}.direction", self.direction, "must be +1 or -1")
+        _check_number(f"{prefix}.phase", self.phase, 0.0, 1.0)
+        return self
+
+    @property
+    def peak_free_shear(self) -> float:
+        """Peak shear the pattern produces unloaded, √e·v_amp·ℓ·T/(w·Λ) per unit strip width."""
+        return math.sqrt(math.e) * self.amplitude * self.width * self.period / self.wavelength
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One cell's physics: moduli, wall, friction, plug, motors, reference shape.
+
+    ``confinement`` is d_cap/d_cell (capillary diameter over the reference cell diameter 2b);
+    ``None`` means no wall. Units: µm, s, nN (docs/model.md, "Units").
+    """
+    Y: float = 400.0            # nN/µm, stretching modulus
+    D: float = 5.0              # nN·µm, bending modulus [D1: H = κ1 + κ2]
+    K: float = 1.0              # nN/µm⁵, volume penalty
+    k_contact: float = 1.0      # nN/µm, contact stiffness k
+    delta: float = 0.1          # µm, contact thickness δ
+    mu_bar: float = 1e-5        # s/µm, friction per contact pressure
+    zeta: float = 5e-5          # nN·s/µm⁵, hydraulic resistance (5e16 N·s/m⁵)
+    tau_stall: float = 1.0      # nN/µm
+    v_max: float = 0.5          # µm/s, motor bound
+    strip_width: float = 0.7    # µm [D3]
+    motor_v_eps: float | None = None  # µm/s [D4], None → 1e-3·v_max
+    gauge_drag: float = 1e-9    # nN·s/µm [D6]
+    a: float = 25.0             # µm, reference semi-major axis
+    b: float = 4.5              # µm, reference semi-minor axis
+    confinement: float | None = None
+    activation: Activation = field(default_factory=Activation)
+
+    @property
+    def capillary_radius(self) -> float:
+        """Wall radius r in µm (inf without a wall)."""
+        return math.inf if self.confinement is None else self.confinement * self.b
+
+    @property
+    def v_eps(self) -> float:
+        return 1e-3 * self.v_max if self.motor_v_eps is None else self.motor_v_eps
+
+    def validate(self, prefix: str = "cell") -> "Cell":
+        _check_number(f"{prefix}.Y", self.Y, 0.0, None, lo_open=True)
+        _check_number(f"{prefix}.D", self.D, 0.0, None, lo_open=True)
+        _check_number(f"{prefix}.K", self.K, 0.0, None, lo_open=True)
+        _check_number(f"{prefix}.k_contact", self.k_contact, 0.0, None, lo_open=True)
+        _check_number(f"{prefix}.delta", self.delta, 0.0, None, lo_open=True)
+        _check_number(f"{prefix}.mu_bar", self.mu_bar, 0.0, None)
+        _check_number(f"{prefix}.zeta", self.zeta, 0.0, None)
+        _check_number(f"{prefix}.tau_stall", self.tau_stall, 0.0, None, lo_open=True)
+        _check_number(f"{prefix}.v_max", self.v_max, 0.0, None, lo_open=True)
+        _check_number(f"{prefix}.strip_width", self.strip_width, 0.0, None, lo_open=True)
+        if self.motor_v_eps is not None:
+            _check_number(f"{prefix}.motor_v_eps", self.motor_v_eps, 0.0, self.v_max, lo_open=True)
+        _check_number(f"{prefix}.gauge_drag", self.gauge_drag, 0.0, None, lo_open=True)
+        _check_number(f"{prefix}.a", self.a, 0.0, None, lo_open=True)
+        _check_number(f"{prefix}.b", self.b, 0.0, self.a, lo_open=True)
+        if self.confinement is not None:
+            # Narrower than ~0.3 the cell's volume needs a body longer than ~10 a: no gait.
+            _check_number(f"{prefix}.confinement", self.confinement, 0.3, 10.0)
+            if self.delta >= 0.5 * self.capillary_radius:
+                raise ConfigError(f"{prefix}.delta", self.delta,
+                                  f"must be < half the capillary radius ({self.capillary_radius:g} µm)")
+        self.activation.validate(f"{prefix}.activation", v_max=self.v_max)
+        return self
+
+
+SOLVERS = ("newton", "lbfgs")
+PRECISIONS = ("f64", "f32")
+
+
+@dataclass(frozen=True)
+class Numerics:
+    """Resolution, time stepping and solver settings shared by a batch."""
+    n_el: int = 16              # knot spans per field
+    n_gauss: int = 4            # Gauss points per span
+    pole_grading: float = 0.0   # 0: uniform knots; → 1: spans concentrated at the poles [D2]
+    steps_per_cycle: int = 100  # Δt = T / steps_per_cycle, per cell
+    cycles: float = 2.0         # simulated cycles after preparation
+    output_every: int = 5       # steps between stored frames
+    squeeze_cycles: float = 0.5  # [D9] wall brought down, activation off
+    ramp_cycles: float = 1.0     # [D9] activation ramped in
+    n_nodes: int = 65           # u-grid of the stored fields
+    solver: str = "newton"
+    precision: str = "f64"
+    max_iter: int = 50          # per step
+    gtol: float = 1e-9          # relative projected-gradient tolerance
+    xtol: float = 1e-10         # µm: bound on the last correction of any control point
+    translation_rtol: float = 1e-6  # bound on the error of the step's rigid translation [D6]
+    lbfgs_history: int = 8
+
+    def validate(self, prefix: str = "numerics") -> "Numerics":
+        _check_int(f"{prefix}.n_el", self.n_el, 4, 512)
+        _check_int(f"{prefix}.n_gauss", self.n_gauss, 2, 8)
+        _check_number(f"{prefix}.pole_grading", self.pole_grading, 0.0, 1.0)
+        _check_int(f"{prefix}.steps_per_cycle", self.steps_per_cycle, 4, 1_000_000)
+        _check_number(f"{prefix}.cycles", self.cycles, 0.0, 1e4, lo_open=True)
+        _check_int(f"{prefix}.output_every", self.output_every, 1, 1_000_000)
+        _check_number(f"{prefix}.squeeze_cycles", self.squeeze_cycles, 0.0, 100.0)
+        _check_number(f"{prefix}.ramp_cycles", self.ramp_cycles, 0.0, 100.0)
+        _check_int(f"{prefix}.n_nodes", self.n_nodes, 3, 100_000)
+        if self.solver not in SOLVERS:
+            raise ConfigError(f"{prefix}.solver", self.solver, f"must be one of {SOLVERS}")
+        if self.precision not in PRECISIONS:
+            raise ConfigError(f"{prefix}.precision", self.precision, f"must be one of {PRECISIONS}")
+        _check_int(f"{prefix}.max_iter", self.max_iter, 1, 100_000)
+        _check_number(f"{prefix}.gtol", self.gtol, 0.0, 1.0, lo_open=True)
+        _check_number(f"{prefix}.xtol", self.xtol, 0.0, 1.0, lo_open=True)
+        _check_number(f"{prefix}.translation_rtol", self.translation_rtol, 0.0, 1.0, lo_open=True)
+        _check_int(f"{prefix}.lbfgs_history", self.lbfgs_history, 1, 64)
+        return self
+
+    @property
+    def n_ctrl(self) -> int:
+        return self.n_el + 3
+
+
+def check_contact_calibration(cell: Cell, pressure: float = 1.0) -> dict:
+    """[D8] Penetration and µ_wall implied by k, δ, µ̄ at a contact pressure (nN/µm²).
+
+    Returns penetration (ρ − r)/r and µ_wall in nN·s/µm³ and in Pa·s/m.
+    """
+    d = cell.delta * math.sqrt(pressure * cell.delta / cell.k_contact)
+    mu_wall = cell.mu_bar * pressure
+    return {"penetration": d / cell.capillary_radius if cell.confinement else 0.0,
+            "mu_wall": mu_wall, "mu_wall_Pa_s_per_m": mu_wall * 1e9}
+
+
+def _from_mapping(cls, data: Mapping[str, Any], prefix: str):
+    if not isinstance(data, Mapping):
+        raise ConfigError(prefix, data, "must be a table")
+    names = {f.name: f for f in fields(cls)}
+    unknown = sorted(set(data) - set(names))
+    if unknown:
+        raise ConfigError(f"{prefix}.{unknown[0]}", data[unknown[0]],
+                          f"unknown key; allowed keys: {', '.join(sorted(names))}")
+    kwargs = {}
+    for key, value in data.items():
+        if key == "activation" and cls is Cell:
+            value = _from_mapping(Activation, value, f"{prefix}.activation")
+        kwargs[key] = value
+    return cls(**kwargs)
+
+
+def cell_from_dict(data: Mapping[str, Any], base: Cell | None = None, prefix: str = "cell") -> Cell:
+    """A validated :class:`Cell` from a TOML-like table, on top of ``base`` defaults."""
+    base = base or Cell()
+    if not isinstance(data, Mapping):
+        raise ConfigError(prefix, data, "must be a table")
+    merged = dataclasses.asdict(base)
+    act = dict(merged.pop("activation"))
+    for key, value in data.items():
+        if key == "activation":
+            if not isinstance(value, Mapping):
+                raise ConfigError(f"{prefix}.activation", value, "must be a table")
+            act.update(value)
+        else:
+            merged[key] = value
+    merged["activation"] = act
+    return _from_mapping(Cell, merged, prefix).validate(prefix)
+
+
+def numerics_from_dict(data: Mapping[str, Any], prefix: str = "numerics") -> Numerics:
+    return _from_mapping(Numerics, data, prefix).validate(prefix)
+
+
+def to_dict(obj) -> dict:
+    """Plain-dict form of a dataclass, TOML/JSON friendly (None and inf as strings)."""
+    def clean(v):
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items()}
+        if v is None:
+            return "none"
+        if isinstance(v, float) and math.isinf(v):
+            return "inf"
+        return v
+    return clean(dataclasses.asdict(obj))

@@ -1,0 +1,277 @@
+"""One implicit step (Eq. 49) for a whole batch: batched projected Newton on R_Δt.
+
+Per cell: its own Hessian (banded + rank-one, factorized in float64), its own line search,
+its own convergence test and status code; a cell that has converged or failed stops costing
+work (every kernel returns early on a masked cell).
+
+Why Newton and not plain L-BFGS: SOLVER-NOTES.md measured L-BFGS-B stalling near a 1e-6
+relative gradient on this functional and leaving the per-step rigid translation — the
+locomotion — unresolved (condition ~1e9, the two rigid modes held only by wall friction).
+Here (a) the preconditioner is the full banded Hessian, (b) the rigid modes get an exact 2×2
+coarse correction (kernels/linalg.py), (c) the line search accepts on the directional
+derivative when function values are below their rounding (c), and (d) a cell converges when
+its Newton correction — the error estimate of the current iterate — is below ``xtol`` for
+every control point and below ``translation_rtol`` of the step's rigid translation.
+"""
+
+import functools
+
+import numpy as np
+import warp as wp
+
+from .batch import Batch
+from .kernels import assemble as A
+from .kernels import linalg as L
+
+RUNNING, CONVERGED, MAX_ITER, LINESEARCH_FAILED, NONFINITE = 0, 1, 2, 3, 4
+STATUS_NAMES = {-1: "not computed", RUNNING: "running", CONVERGED: "converged",
+                MAX_ITER: "max_iter", LINESEARCH_FAILED: "linesearch_failed",
+                NONFINITE: "nonfinite"}
+MAX_LINESEARCH = 40
+ARMIJO_C1 = 1e-4
+f64 = wp.float64
+
+
+@functools.cache
+def _step_kernels(dtype):
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_trial(mask: wp.array(dtype=wp.int32), x: wp.array2d(dtype=dtype),
+                d: wp.array2d(dtype=dtype), alpha: wp.array(dtype=f64),
+                xt: wp.array2d(dtype=dtype)):
+        c, i = wp.tid()
+        if mask[c] == 0:
+            return
+        xt[c, i] = x[c, i] + dtype(alpha[c]) * d[c, i]
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_ls_test(pending: wp.array(dtype=wp.int32), n: int, red: wp.array2d(dtype=f64),
+                  redt: wp.array2d(dtype=f64), gt: wp.array2d(dtype=dtype),
+                  d: wp.array2d(dtype=dtype), info: wp.array2d(dtype=f64),
+                  alpha: wp.array(dtype=f64), accepted: wp.array(dtype=wp.int32),
+                  status: wp.array(dtype=wp.int32), eps_f: f64):
+        """Armijo on R, or — where the decrease is below the rounding of R — a decrease of
+        the directional derivative (SOLVER-NOTES: function differences near machine
+        precision are invisible)."""
+        c = wp.tid()
+        if pending[c] == 0:
+            return
+        phi0 = red[c, A.R_VAL]
+        phia = redt[c, A.R_VAL]
+        dphi0 = info[c, L.I_DPHI0]
+        a = alpha[c]
+        dphia = f64(0.0)
+        for i in range(n):
+            dphia += f64(gt[c, i]) * f64(d[c, i])
+        ok = int(0)
+        if wp.isfinite(phia) and wp.isfinite(dphia):
+            if phia - phi0 <= f64(1e-4) * a * dphi0:
+                ok = 1
+            elif wp.abs(phia - phi0) <= eps_f * wp.abs(phi0) and wp.abs(dphia) <= f64(0.9) * wp.abs(dphi0):
+                ok = 1
+        if ok == 1:
+            accepted[c] = 1
+            pending[c] = 0
+        else:
+            alpha[c] = a * f64(0.5)
+            if a < f64(1e-10):
+                pending[c] = 0
+                status[c] = 3
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_take(accepted: wp.array(dtype=wp.int32), xt: wp.array2d(dtype=dtype),
+               gt: wp.array2d(dtype=dtype), x: wp.array2d(dtype=dtype),
+               g: wp.array2d(dtype=dtype)):
+        c, i = wp.tid()
+        if accepted[c] == 0:
+            return
+        x[c, i] = xt[c, i]
+        g[c, i] = gt[c, i]
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_take_red(accepted: wp.array(dtype=wp.int32), redt: wp.array2d(dtype=f64),
+                   red: wp.array2d(dtype=f64), iters: wp.array(dtype=wp.int32)):
+        c = wp.tid()
+        if accepted[c] == 0:
+            return
+        for k in range(A.NR):
+            red[c, k] = redt[c, k]
+        accepted[c] = 0
+        iters[c] = iters[c] + 1
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_apply_conv(conv: wp.array(dtype=wp.int32), x: wp.array2d(dtype=dtype),
+                     d: wp.array2d(dtype=dtype)):
+        c, i = wp.tid()
+        if conv[c] == 0:
+            return
+        x[c, i] = x[c, i] + d[c, i]
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_masks(status: wp.array(dtype=wp.int32), conv: wp.array(dtype=wp.int32),
+                red: wp.array2d(dtype=f64), mask: wp.array(dtype=wp.int32),
+                pending: wp.array(dtype=wp.int32), alpha: wp.array(dtype=f64)):
+        c = wp.tid()
+        if conv[c] == 1 and status[c] == 0:
+            status[c] = 1
+        conv[c] = 0
+        if status[c] == 0 and not wp.isfinite(red[c, A.R_VAL]):
+            status[c] = 4
+        m = int(0)
+        if status[c] == 0:
+            m = 1
+        mask[c] = m
+        pending[c] = m
+        alpha[c] = f64(1.0)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_fill_U(mask: wp.array(dtype=wp.int32), gv: wp.array2d(dtype=f64),
+                 gq: wp.array2d(dtype=f64), U: wp.array3d(dtype=f64)):
+        c, i = wp.tid()
+        if mask[c] == 0:
+            return
+        U[c, 0, i] = gv[c, i]
+        U[c, 1, i] = gq[c, i]
+
+    return dict(k_trial=k_trial, k_ls_test=k_ls_test, k_take=k_take, k_take_red=k_take_red,
+                k_apply_conv=k_apply_conv, k_masks=k_masks, k_fill_U=k_fill_U)
+
+
+class StepSolver:
+    """Advances a :class:`Batch` by one backward-Euler step per call of :meth:`step`."""
+
+    def __init__(self, batch: Batch):
+        self.b = batch
+        dt = batch.dtype
+        self.K = A.build(dt, batch.features)
+        self.LK = L.build(dt)
+        self.SK = _step_kernels(dt)
+        C, dev = batch.n_cells, batch.device
+        z = lambda dtype: wp.zeros(C, dtype=dtype, device=dev)
+        self.status = z(wp.int32)
+        self.iters = z(wp.int32)
+        self.conv = z(wp.int32)
+        self.mask = z(wp.int32)
+        self.pending = z(wp.int32)
+        self.accepted = z(wp.int32)
+        self.alpha = z(wp.float64)
+        self.all = wp.ones(C, dtype=wp.int32, device=dev)
+        self.info = wp.zeros((C, L.NI), dtype=wp.float64, device=dev)
+        eps = float(np.finfo(batch.np_dtype).eps)
+        self.eps_f = 50.0 * eps
+        num = batch.numerics
+        scale = max(c.a for c in batch.cells)
+        self.xtol = max(num.xtol, 10.0 * eps * scale)
+        self.rtol = max(num.translation_rtol, 10.0 * eps)
+        self._init_rank_one()
+
+    # -- setup ---------------------------------------------------------------------------
+    def _init_rank_one(self):
+        b = self.b
+        nc, n = b.n_ctrl, b.n_dof
+        U = np.zeros((b.n_cells, 4, n))
+        U[:, 2, 1::4] = 1.0 / nc
+        U[:, 3, 2::4] = 1.0 / nc
+        S = np.zeros((b.n_cells, 4))
+        for i, c in enumerate(b.cells):
+            dt = c.activation.period / b.numerics.steps_per_cycle
+            S[i, 0] = c.K
+            if b.features.plug and c.confinement is not None:
+                S[i, 1] = c.zeta * dt / np.pi
+            S[i, 2] = S[i, 3] = c.gauge_drag / dt
+        b["U"].assign(U)
+        b["S"].assign(S)
+
+    def _launch(self, kernel, dim, inputs):
+        wp.launch(kernel, dim=dim, inputs=inputs, device=self.b.device)
+
+    # -- per step ------------------------------------------------------------------------
+    def prepare(self, step: int) -> None:
+        """Clock, wall and activation at t^{n+1}; previous state at the points; κ [D5]."""
+        b, K = self.b, self.K
+        C, nq = b.n_cells, b.nq
+        self._launch(K["k_set_time"], C, [step, b["cellp"], b["stepv"]])
+        self._launch(K["k_old_values"], (C, nq), [b["xold"], b["first"], b["Nb"], b["oldq"]])
+        if b.features.plug:
+            self._launch(K["k_kappa"], C, [nq, b["oldq"], b["refq"], b["cellp"], b["stepv"], b["kappa"]])
+        if b.features.activity:
+            self._launch(K["k_v0"], (C, nq), [b["cellp"], b["stepv"], b["refq"], b["v0q"]])
+
+    def evaluate(self, x="x", g="g", red="red", mask=None) -> None:
+        """R_Δt and its projected gradient for the masked cells."""
+        b, K = self.b, self.K
+        mask = self.all if mask is None else mask
+        C, nq, n = b.n_cells, b.nq, b.n_dof
+        self._launch(K["k_point"], (C, nq), [mask, b[x], b["first"], b["Nb"], b["cellp"],
+                     b["stepv"], b[red], b["refq"], b["oldq"], b["kappa"], b["v0q"],
+                     b["e_loc"], b["e_vol"], b["e_flow"], b["d_loc"], b["d_vol"], b["d_flow"]])
+        self._launch(K["k_reduce"], C, [mask, nq, b.n_ctrl, b[x], b["xold"], b["cellp"],
+                     b["e_loc"], b["e_vol"], b["e_flow"], b[red]])
+        self._launch(K["k_gather_grad"], (C, n), [mask, b.numerics.n_el, b.numerics.n_gauss,
+                     b["Nb"], b["d_loc"], b["d_vol"], b["d_flow"], b[red], b["cellp"], b[g]])
+        self._launch(K["k_project"], C, [mask, b.n_ctrl, b[g]])
+
+    def hessian(self, mask=None, x="x", red="red") -> None:
+        """Banded local Hessian and the rank-one vectors ∇V, ∇Q at ``x`` (λ's from ``red``)."""
+        b, K = self.b, self.K
+        mask = self.all if mask is None else mask
+        C, nq, n = b.n_cells, b.nq, b.n_dof
+        b["hxi"].zero_()
+        self._launch(K["k_point_hess"], (C, nq), [mask, b[x], b["first"], b["Nb"], b["cellp"],
+                     b["stepv"], b[red], b["refq"], b["oldq"], b["kappa"], b["v0q"], b["hxi"],
+                     b["d_vol"], b["d_flow"]])
+        ne, ng = b.numerics.n_el, b.numerics.n_gauss
+        self._launch(K["k_band"], (C, n), [mask, ne, ng, b["Nb"], b["hxi"], b["band"]])
+        self._launch(K["k_gather"], (C, n), [mask, ne, ng, b["Nb"], b["d_vol"], b["gradV"]])
+        if b.features.plug:
+            self._launch(K["k_gather"], (C, n), [mask, ne, ng, b["Nb"], b["d_flow"], b["gradQ"]])
+        self._launch(self.SK["k_fill_U"], (C, n), [mask, b["gradV"], b["gradQ"], b["U"]])
+
+    def step(self, step: int) -> None:
+        """Solve X^{n+1} = argmin R_Δt(X; Xⁿ) from X = Xⁿ; leaves ``status`` and ``iters``."""
+        b, SK = self.b, self.SK
+        C, n = b.n_cells, b.n_dof
+        wp.copy(b["xold"], b["x"])
+        self.prepare(step)
+        self.status.zero_()
+        self.iters.zero_()
+        self.conv.zero_()
+        self.evaluate()
+        num = b.numerics
+        for _ in range(num.max_iter):
+            self._launch(SK["k_masks"], C, [self.status, self.conv, b["red"], self.mask,
+                                            self.pending, self.alpha])
+            if int(self.mask.numpy().sum()) == 0:
+                break
+            self.hessian(self.mask)
+            self._launch(self.LK["k_newton_dir"], C, [self.mask, n, b.n_ctrl, b["band"],
+                         b["fact"], b["U"], b["S"], b["buf"], b["g"], b["x"], b["xold"], b["d"],
+                         self.info, self.conv, self.xtol, self.rtol])
+            self._launch(SK["k_apply_conv"], (C, n), [self.conv, b["x"], b["d"]])
+            self._launch(SK["k_masks"], C, [self.status, self.conv, b["red"], self.mask,
+                                            self.pending, self.alpha])
+            if int(self.mask.numpy().sum()) == 0:
+                break
+            for _ls in range(MAX_LINESEARCH):
+                self._launch(SK["k_trial"], (C, n), [self.pending, b["x"], b["d"], self.alpha, b["xtrial"]])
+                self.evaluate("xtrial", "gtrial", "redtrial", mask=self.pending)
+                self._launch(SK["k_ls_test"], C, [self.pending, n, b["red"], b["redtrial"],
+                             b["gtrial"], b["d"], self.info, self.alpha, self.accepted,
+                             self.status, self.eps_f])
+                self._launch(SK["k_take"], (C, n), [self.accepted, b["xtrial"], b["gtrial"], b["x"], b["g"]])
+                self._launch(SK["k_take_red"], C, [self.accepted, b["redtrial"], b["red"], self.iters])
+                if int(self.pending.numpy().sum()) == 0:
+                    break
+        st = self.status.numpy()
+        st[st == RUNNING] = MAX_ITER
+        self.status.assign(st)
+        self.evaluate()
+
+    # -- inspection (tests, reference comparison) -------------------------------------------
+    def value_and_grad(self, x: np.ndarray, xold: np.ndarray, step: int):
+        """R_Δt and its projected gradient at ``x`` for the step ``step`` from ``xold``."""
+        b = self.b
+        b.set_state(xold, "xold")
+        self.prepare(step)
+        b.set_state(x, "x")
+        self.evaluate()
+        return b["red"].numpy()[:, A.R_VAL].copy(), b["g"].numpy().astype(np.float64)
