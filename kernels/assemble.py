@@ -27,11 +27,11 @@ from .terms import (activation_v0, bend_density, contact_potential, contact_pres
 
 # per-cell parameter columns
 (P_Y, P_D, P_K, P_KC, P_DELTA, P_MU, P_ZETA, P_TAU, P_W, P_VEPS, P_CG, P_DT, P_R, P_VBAR,
- P_AMP, P_PERIOD, P_WIDTH, P_WAVE, P_DIR, P_PHASE, P_RSTART, P_TSQ, P_TRAMP) = range(23)
-NP = 23
-# per-step columns
-S_T, S_RWALL, S_RAMP = range(3)
-NS = 3
+ P_AMP, P_PERIOD, P_WIDTH, P_WAVE, P_DIR, P_PHASE, P_RSTART, P_TSQ, P_TRAMP, P_CGFREE) = range(24)
+NP = 24
+# per-step columns: clock, wall radius, activation ramp, gauge drag in force this step
+S_T, S_RWALL, S_RAMP, S_CG = range(4)
+NS = 4
 # per-cell reductions (float64)
 (R_VAL, R_VOL, R_Q, R_LAMV, R_LAMQ, R_MZ, R_MPSI, R_ELOC, R_AEFF, R_FFRIC, R_E,
  R_AREA, R_ZC, R_CONTACT) = range(14)
@@ -249,6 +249,26 @@ def build(dtype, features: Features):
                 kappa[c, q] = ZERO
             acc += cq
 
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_gauge(nq: int, oldq: wp.array2d(dtype=vec4), refq: wp.array2d(dtype=vec5),
+                cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype),
+                S: wp.array2d(dtype=f64)):
+        """[D6] Gauge drag of the step: the tiny c_g while the previous state touches the wall
+        (friction holds the rigid modes), the free-cell c_g,free otherwise (nothing else
+        holds them; any value pins exactly, a larger one keeps them above rounding)."""
+        c = wp.tid()
+        total = f64(0.0)
+        if wp.static(WALL):
+            for q in range(nq):
+                p = contact_pressure(oldq[c, q][0], stepv[c, S_RWALL], cellp[c, P_KC], cellp[c, P_DELTA])
+                total += f64(p * refq[c, q][2])
+        cg = cellp[c, P_CGFREE]
+        if total > f64(0.0):
+            cg = cellp[c, P_CG]
+        stepv[c, S_CG] = cg
+        S[c, 2] = f64(cg) / f64(cellp[c, P_DT])
+        S[c, 3] = f64(cg) / f64(cellp[c, P_DT])
+
     # --- evaluation ------------------------------------------------------------------------
     @wp.kernel(enable_backward=False, module="unique")
     def k_point(mask: wp.array(dtype=wp.int32), x: wp.array2d(dtype=dtype),
@@ -282,6 +302,7 @@ def build(dtype, features: Features):
     @wp.kernel(enable_backward=False, module="unique")
     def k_reduce(mask: wp.array(dtype=wp.int32), nq: int, nc: int, x: wp.array2d(dtype=dtype),
                  xold: wp.array2d(dtype=dtype), cellp: wp.array2d(dtype=dtype),
+                 stepv: wp.array2d(dtype=dtype),
                  e_loc: wp.array2d(dtype=dtype), e_vol: wp.array2d(dtype=dtype),
                  e_flow: wp.array2d(dtype=dtype), red: wp.array2d(dtype=f64)):
         """Per-cell sums in float64 and the multipliers λ_V = K(V − V̄), λ_Q = ζΔtQ/π."""
@@ -305,7 +326,7 @@ def build(dtype, features: Features):
         mp = mp / f64(nc)
         K = f64(cellp[c, P_K])
         dt = f64(cellp[c, P_DT])
-        cg = f64(cellp[c, P_CG])
+        cg = f64(stepv[c, S_CG])
         zeta = f64(cellp[c, P_ZETA])
         dv = vol - f64(cellp[c, P_VBAR])
         val = el + f64(0.5) * K * dv * dv + f64(0.5) * cg / dt * (mz * mz + mp * mp)
@@ -375,7 +396,7 @@ def build(dtype, features: Features):
                       Nb: wp.array3d(dtype=dtype), d_loc: wp.array2d(dtype=vec9),
                       d_vol: wp.array2d(dtype=vec9), d_flow: wp.array2d(dtype=vec9),
                       red: wp.array2d(dtype=f64), cellp: wp.array2d(dtype=dtype),
-                      g: wp.array2d(dtype=dtype)):
+                      stepv: wp.array2d(dtype=dtype), g: wp.array2d(dtype=dtype)):
         """∂R/∂x_i = Σ_q (∂f_loc + λ_V ∂f_vol + λ_Q ∂f_flow)·∂ξ/∂x_i + gauge."""
         c, i = wp.tid()
         if mask[c] == 0:
@@ -386,7 +407,7 @@ def build(dtype, features: Features):
         acc = gather_row(c, i, n_el, ng, Nb, d_loc, f64(1.0), d_vol, red[c, R_LAMV], d_flow, lq)
         nc = n_el + 3
         f = i % 4
-        cg = f64(cellp[c, P_CG]) / f64(cellp[c, P_DT]) / f64(nc)
+        cg = f64(stepv[c, S_CG]) / f64(cellp[c, P_DT]) / f64(nc)
         if f == 1:
             acc += cg * red[c, R_MZ]
         if f == 2:
@@ -509,7 +530,7 @@ def build(dtype, features: Features):
                     band[c, i, k] = acc
 
     return dict(k_set_time=k_set_time, k_v0=k_v0, k_old_values=k_old_values, k_kappa=k_kappa,
-                k_point=k_point, k_reduce=k_reduce, k_gather_grad=k_gather_grad,
+                k_gauge=k_gauge, k_point=k_point, k_reduce=k_reduce, k_gather_grad=k_gather_grad,
                 k_gather=k_gather, k_project=k_project, k_project64=k_project64,
                 k_point_hess=k_point_hess, k_band=k_band, point_terms=point_terms,
                 local_xi=local_xi, pack=pack, vec9=vec9, vec5=vec5, vec4=vec4, vecT=vecT)

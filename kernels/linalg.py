@@ -19,8 +19,8 @@ from .assemble import BAND, NBAND
 f64 = wp.float64
 NW = wp.constant(4)  # rank-one columns: ∇V, ∇Q, gauge z, gauge ψ
 # per-cell solver info columns
-I_DMAX, I_DTRANS, I_DPHI0, I_MU, I_GNORM, I_STEPTRANS = range(6)
-NI = 6
+I_DMAX, I_DTRANS, I_DPHI0, I_MU, I_GNORM, I_STEPTRANS, I_RIGIDTOL = range(7)
+NI = 7
 
 
 @wp.func
@@ -164,16 +164,20 @@ def build(dtype):
                      buf: wp.array3d(dtype=f64), g: wp.array2d(dtype=dtype),
                      x: wp.array2d(dtype=dtype), xold: wp.array2d(dtype=dtype),
                      d: wp.array2d(dtype=dtype), info: wp.array2d(dtype=f64),
-                     conv: wp.array(dtype=wp.int32), xtol: f64, rtol: f64):
+                     conv: wp.array(dtype=wp.int32), rigid_scale: wp.array(dtype=wp.vec2d),
+                     xtol: f64, rtol: f64, eps: f64):
         """Newton direction d = −H⁻¹Pg per cell; flags cells whose correction is below the
-        tolerances (then x + d is the converged state). buf slots: 0 y, 1–4 Z, 5 r, 6–7 Ht."""
+        tolerances (then x + d is the converged state). buf slots: 0 d, 1–4 Z = B̃⁻¹U,
+        5–6 rigid modes T, 7–8 H·T, 9 residual."""
         c = wp.tid()
         if mask[c] == 0:
             return
         for k in range(NW):
             project_vec(U, c, k, nc)
         scale = project_band(band, c, n, nc)
-        mu = f64(0.0)
+        # a tiny shift always: B alone is singular along the rigid modes off the wall (only
+        # the rank-one gauge holds them); the sweeps below use the unshifted H
+        mu = f64(1e-9) * scale
         ok = int(0)
         for attempt in range(14):
             if ok == 0:
@@ -183,10 +187,7 @@ def build(dtype):
                     fact[c, i, 0] = fact[c, i, 0] + mu
                 ok = band_cholesky(fact, c, n)
                 if ok == 0:
-                    if mu == f64(0.0):
-                        mu = f64(1e-8) * scale
-                    else:
-                        mu = mu * f64(10.0)
+                    mu = mu * f64(10.0)
         info[c, I_MU] = mu
         # y = B⁻¹ b, b = −Pg
         gn = f64(0.0)
@@ -201,18 +202,14 @@ def build(dtype):
             info[c, I_DPHI0] = -gn / scale
             conv[c] = 0
             return
-        band_solve(fact, c, n, buf, 0)
-        # Woodbury: d = y − Z S (I + M S)⁻¹ Uᵀy
+        # Woodbury with the (shifted) band B̃: (B̃ + USUᵀ)⁻¹r = B̃⁻¹r − Z S (I + M S)⁻¹ Uᵀ B̃⁻¹r
         for k in range(NW):
             for i in range(n):
                 buf[c, 1 + k, i] = U[c, k, i]
             if S[c, k] != f64(0.0):
                 band_solve(fact, c, n, buf, 1 + k)
         M = wp.mat44d()
-        w = wp.vec4d()
         for k in range(NW):
-            for i in range(n):
-                w[k] = w[k] + U[c, k, i] * buf[c, 0, i]
             for l in range(NW):
                 acc = f64(0.0)
                 for i in range(n):
@@ -222,58 +219,88 @@ def build(dtype):
         for k in range(NW):
             for l in range(NW):
                 A[k, l] = A[k, l] + M[k, l] * S[c, l]
-        tt = wp.inverse(A) @ w
-        for i in range(n):
-            acc = buf[c, 0, i]
-            for l in range(NW):
-                acc -= buf[c, 1 + l, i] * S[c, l] * tt[l]
-            buf[c, 0, i] = acc
-        # coarse correction of the two rigid modes on the residual r = b − H y
-        hv(band, c, n, mu, U, S, buf, 0, buf, 5)
-        for i in range(n):
-            buf[c, 5, i] = -f64(g[c, i]) - buf[c, 5, i]
+        Ainv = wp.inverse(A)
+        # coarse space: the rigid translation (z) and rotation (ψ), true H (no shift)
         for m in range(2):
             for i in range(n):
-                buf[c, 1 + m, i] = f64(0.0)
+                buf[c, 1 + NW + m, i] = f64(0.0)
                 if i % 4 == 1 + m:
-                    buf[c, 1 + m, i] = f64(1.0)
-            hv(band, c, n, mu, U, S, buf, 1 + m, buf, 6 + m)
+                    buf[c, 1 + NW + m, i] = f64(1.0)
+            hv(band, c, n, f64(0.0), U, S, buf, 1 + NW + m, buf, 3 + NW + m)
         a00 = f64(0.0)
         a01 = f64(0.0)
         a11 = f64(0.0)
-        r0 = f64(0.0)
-        r1 = f64(0.0)
         for i in range(n):
             if i % 4 == 1:
-                a00 += buf[c, 6, i]
-                a01 += buf[c, 7, i]
-                r0 += buf[c, 5, i]
+                a00 += buf[c, 3 + NW, i]
+                a01 += buf[c, 4 + NW, i]
             if i % 4 == 2:
-                a11 += buf[c, 7, i]
-                r1 += buf[c, 5, i]
+                a11 += buf[c, 4 + NW, i]
         det = a00 * a11 - a01 * a01
-        if det > f64(0.0):
-            cz = (a11 * r0 - a01 * r1) / det
-            cp = (a00 * r1 - a01 * r0) / det
+        # two sweeps of: fine solve of the residual (B̃ + USUᵀ), then exact coarse solve, with
+        # residuals of the true H — the shift only preconditions, the rigid modes are exact
+        for i in range(n):
+            buf[c, 0, i] = f64(0.0)
+            buf[c, 5 + NW, i] = -f64(g[c, i])
+        for sweep in range(2):
+            band_solve(fact, c, n, buf, 5 + NW)
+            w = wp.vec4d()
+            for k in range(NW):
+                for i in range(n):
+                    w[k] = w[k] + U[c, k, i] * buf[c, 5 + NW, i]
+            tt = Ainv @ w
             for i in range(n):
-                if i % 4 == 1:
-                    buf[c, 0, i] = buf[c, 0, i] + cz
-                if i % 4 == 2:
-                    buf[c, 0, i] = buf[c, 0, i] + cp
+                acc = buf[c, 5 + NW, i]
+                for l in range(NW):
+                    acc -= buf[c, 1 + l, i] * S[c, l] * tt[l]
+                buf[c, 0, i] = buf[c, 0, i] + acc
+            for pass_ in range(2):
+                hv(band, c, n, f64(0.0), U, S, buf, 0, buf, 5 + NW)
+                for i in range(n):
+                    buf[c, 5 + NW, i] = -f64(g[c, i]) - buf[c, 5 + NW, i]
+                if pass_ == 0 and det > f64(0.0):
+                    r0 = f64(0.0)
+                    r1 = f64(0.0)
+                    for i in range(n):
+                        if i % 4 == 1:
+                            r0 += buf[c, 5 + NW, i]
+                        if i % 4 == 2:
+                            r1 += buf[c, 5 + NW, i]
+                    cz = (a11 * r0 - a01 * r1) / det
+                    cp = (a00 * r1 - a01 * r0) / det
+                    for i in range(n):
+                        if i % 4 == 1:
+                            buf[c, 0, i] = buf[c, 0, i] + cz
+                        if i % 4 == 2:
+                            buf[c, 0, i] = buf[c, 0, i] + cp
         project_vec(buf, c, 0, nc)
-        dmax = f64(0.0)
         dtr = f64(0.0)
+        dpr = f64(0.0)
         st = f64(0.0)
+        sp = f64(0.0)
         dphi = f64(0.0)
         for i in range(n):
             di = buf[c, 0, i]
-            dmax = wp.max(dmax, wp.abs(di))
             dphi += f64(g[c, i]) * di
             if i % 4 == 1:
                 dtr += di
                 st += f64(x[c, i] - xold[c, i])
+            if i % 4 == 2:
+                dpr += di
+                sp += f64(x[c, i] - xold[c, i])
         dtr = dtr / f64(nc)
+        dpr = dpr / f64(nc)
         st = st / f64(nc) + dtr
+        sp = sp / f64(nc) + dpr
+        # the deformation part of the correction: d without its two rigid components
+        dmax = f64(0.0)
+        for i in range(n):
+            di = buf[c, 0, i]
+            if i % 4 == 1:
+                di = di - dtr
+            if i % 4 == 2:
+                di = di - dpr
+            dmax = wp.max(dmax, wp.abs(di))
         if not (dphi < f64(0.0)):
             # not a descent direction (should not happen with a positive definite H): fall back
             for i in range(n):
@@ -285,8 +312,19 @@ def build(dtype):
         info[c, I_DTRANS] = dtr
         info[c, I_DPHI0] = dphi
         info[c, I_STEPTRANS] = st
+        # [D6] the rigid translation and rotation are tested relative to the step's own, with a
+        # floor of rtol times the motor-limited motion of one step (rigid_scale = v_max·Δt)
+        # Below the rounding floor of the gradient a rigid mode cannot be resolved at all: its
+        # correction is noise of size ~ε·|H|·L / (its stiffness a00, a11).
+        ts = rigid_scale[c]
+        tz = rtol * wp.max(wp.abs(st), ts[0])
+        tp = rtol * wp.max(wp.abs(sp), ts[1])
+        if det > f64(0.0):
+            tz = wp.max(tz, f64(10.0) * eps * scale * ts[0] / (ts[1] * a00))
+            tp = wp.max(tp, f64(10.0) * eps * scale / a11)
+        info[c, I_RIGIDTOL] = tz
         cv = int(0)
-        if dmax <= xtol and wp.abs(dtr) <= wp.max(rtol * wp.abs(st), xtol):
+        if dmax <= xtol and wp.abs(dtr) <= tz and wp.abs(dpr) <= tp:
             cv = 1
         conv[c] = cv
 

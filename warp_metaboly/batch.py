@@ -72,6 +72,7 @@ def cell_parameter_row(cell: Cell, numerics: Numerics, ref: geometry.Reference) 
     row[A.P_RSTART] = max(r, SQUEEZE_CLEARANCE * rmax0) if math.isfinite(r) else r
     row[A.P_TSQ] = numerics.squeeze_cycles * act.period
     row[A.P_TRAMP] = numerics.ramp_cycles * act.period
+    row[A.P_CGFREE] = cell.gauge_drag_free
     return row
 
 
@@ -169,7 +170,7 @@ def make_batch(cells: list[Cell], numerics: Numerics, device: str | None = None,
     zeros("fact", (C, n, A.NBAND), wp.float64)
     zeros("U", (C, 4, n), wp.float64)
     zeros("S", (C, 4), wp.float64)
-    zeros("buf", (C, 8, n), wp.float64)
+    zeros("buf", (C, 10, n), wp.float64)
     zeros("gradV", (C, n), wp.float64)
     zeros("gradQ", (C, n), wp.float64)
     b.set_state(b.initial_state(), "x")

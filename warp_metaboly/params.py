@@ -94,7 +94,7 @@ class Cell:
     """
     Y: float = 400.0            # nN/µm, stretching modulus
     D: float = 5.0              # nN·µm, bending modulus [D1: H = κ1 + κ2]
-    K: float = 1.0              # nN/µm⁵, volume penalty
+    K: float = 10.0             # nN/µm⁵, volume penalty (volume within 0.1–1 % at d_cap/d_cell = 0.875)
     k_contact: float = 1.0      # nN/µm, contact stiffness k
     delta: float = 0.1          # µm, contact thickness δ
     mu_bar: float = 1e-5        # s/µm, friction per contact pressure
@@ -103,7 +103,8 @@ class Cell:
     v_max: float = 0.5          # µm/s, motor bound
     strip_width: float = 0.7    # µm [D3]
     motor_v_eps: float | None = None  # µm/s [D4], None → 1e-3·v_max
-    gauge_drag: float = 1e-9    # nN·s/µm [D6]
+    gauge_drag: float = 1e-9    # nN·s/µm [D6], while touching the wall
+    gauge_drag_free: float = 1e-3  # nN·s/µm [D6], while not touching it
     a: float = 25.0             # µm, reference semi-major axis
     b: float = 4.5              # µm, reference semi-minor axis
     confinement: float | None = None
@@ -132,6 +133,7 @@ class Cell:
         if self.motor_v_eps is not None:
             _check_number(f"{prefix}.motor_v_eps", self.motor_v_eps, 0.0, self.v_max, lo_open=True)
         _check_number(f"{prefix}.gauge_drag", self.gauge_drag, 0.0, None, lo_open=True)
+        _check_number(f"{prefix}.gauge_drag_free", self.gauge_drag_free, 0.0, None, lo_open=True)
         _check_number(f"{prefix}.a", self.a, 0.0, None, lo_open=True)
         _check_number(f"{prefix}.b", self.b, 0.0, self.a, lo_open=True)
         if self.confinement is not None:
@@ -165,7 +167,7 @@ class Numerics:
     max_iter: int = 50          # per step
     gtol: float = 1e-9          # relative projected-gradient tolerance
     xtol: float = 1e-10         # µm: bound on the last correction of any control point
-    translation_rtol: float = 1e-6  # bound on the error of the step's rigid translation [D6]
+    translation_rtol: float = 1e-6  # bound on the error of the step's rigid translation and rotation, relative [D6]
     lbfgs_history: int = 8
 
     def validate(self, prefix: str = "numerics") -> "Numerics":

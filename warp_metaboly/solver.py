@@ -48,7 +48,7 @@ def _step_kernels(dtype):
                   redt: wp.array2d(dtype=f64), gt: wp.array2d(dtype=dtype),
                   d: wp.array2d(dtype=dtype), info: wp.array2d(dtype=f64),
                   alpha: wp.array(dtype=f64), accepted: wp.array(dtype=wp.int32),
-                  status: wp.array(dtype=wp.int32), eps_f: f64):
+                  status: wp.array(dtype=wp.int32), eps_f: f64, xtol: f64):
         """Armijo on R, or — where the decrease is below the rounding of R — a decrease of
         the directional derivative (SOLVER-NOTES: function differences near machine
         precision are invisible)."""
@@ -75,7 +75,12 @@ def _step_kernels(dtype):
             alpha[c] = a * f64(0.5)
             if a < f64(1e-10):
                 pending[c] = 0
-                status[c] = 3
+                # no decrease visible in R or in its slope: at the rounding floor this is
+                # convergence (the deformation correction is already below xtol), else failure
+                if info[c, L.I_DMAX] <= xtol and wp.abs(dphi0) <= eps_f * wp.abs(phi0):
+                    status[c] = 1
+                else:
+                    status[c] = 3
 
     @wp.kernel(enable_backward=False, module="unique")
     def k_take(accepted: wp.array(dtype=wp.int32), xt: wp.array2d(dtype=dtype),
@@ -100,11 +105,13 @@ def _step_kernels(dtype):
 
     @wp.kernel(enable_backward=False, module="unique")
     def k_apply_conv(conv: wp.array(dtype=wp.int32), x: wp.array2d(dtype=dtype),
-                     d: wp.array2d(dtype=dtype)):
+                     d: wp.array2d(dtype=dtype), iters: wp.array(dtype=wp.int32)):
         c, i = wp.tid()
         if conv[c] == 0:
             return
         x[c, i] = x[c, i] + d[c, i]
+        if i == 0:
+            iters[c] = iters[c] + 1
 
     @wp.kernel(enable_backward=False, module="unique")
     def k_masks(status: wp.array(dtype=wp.int32), conv: wp.array(dtype=wp.int32),
@@ -157,12 +164,16 @@ class StepSolver:
         self.all = wp.ones(C, dtype=wp.int32, device=dev)
         self.info = wp.zeros((C, L.NI), dtype=wp.float64, device=dev)
         eps = float(np.finfo(batch.np_dtype).eps)
+        self.eps = eps
         self.eps_f = 50.0 * eps
         num = batch.numerics
         scale = max(c.a for c in batch.cells)
         self.xtol = max(num.xtol, 10.0 * eps * scale)
         self.rtol = max(num.translation_rtol, 10.0 * eps)
         self._init_rank_one()
+        rs = [(c.v_max * c.activation.period / num.steps_per_cycle,
+               c.v_max * c.activation.period / num.steps_per_cycle / c.b) for c in batch.cells]
+        self.rigid_scale = wp.array(np.array(rs), dtype=wp.vec2d, device=dev)
 
     # -- setup ---------------------------------------------------------------------------
     def _init_rank_one(self):
@@ -177,7 +188,6 @@ class StepSolver:
             S[i, 0] = c.K
             if b.features.plug and c.confinement is not None:
                 S[i, 1] = c.zeta * dt / np.pi
-            S[i, 2] = S[i, 3] = c.gauge_drag / dt
         b["U"].assign(U)
         b["S"].assign(S)
 
@@ -191,6 +201,7 @@ class StepSolver:
         C, nq = b.n_cells, b.nq
         self._launch(K["k_set_time"], C, [step, b["cellp"], b["stepv"]])
         self._launch(K["k_old_values"], (C, nq), [b["xold"], b["first"], b["Nb"], b["oldq"]])
+        self._launch(K["k_gauge"], C, [nq, b["oldq"], b["refq"], b["cellp"], b["stepv"], b["S"]])
         if b.features.plug:
             self._launch(K["k_kappa"], C, [nq, b["oldq"], b["refq"], b["cellp"], b["stepv"], b["kappa"]])
         if b.features.activity:
@@ -205,9 +216,9 @@ class StepSolver:
                      b["stepv"], b[red], b["refq"], b["oldq"], b["kappa"], b["v0q"],
                      b["e_loc"], b["e_vol"], b["e_flow"], b["d_loc"], b["d_vol"], b["d_flow"]])
         self._launch(K["k_reduce"], C, [mask, nq, b.n_ctrl, b[x], b["xold"], b["cellp"],
-                     b["e_loc"], b["e_vol"], b["e_flow"], b[red]])
+                     b["stepv"], b["e_loc"], b["e_vol"], b["e_flow"], b[red]])
         self._launch(K["k_gather_grad"], (C, n), [mask, b.numerics.n_el, b.numerics.n_gauss,
-                     b["Nb"], b["d_loc"], b["d_vol"], b["d_flow"], b[red], b["cellp"], b[g]])
+                     b["Nb"], b["d_loc"], b["d_vol"], b["d_flow"], b[red], b["cellp"], b["stepv"], b[g]])
         self._launch(K["k_project"], C, [mask, b.n_ctrl, b[g]])
 
     def hessian(self, mask=None, x="x", red="red") -> None:
@@ -245,8 +256,8 @@ class StepSolver:
             self.hessian(self.mask)
             self._launch(self.LK["k_newton_dir"], C, [self.mask, n, b.n_ctrl, b["band"],
                          b["fact"], b["U"], b["S"], b["buf"], b["g"], b["x"], b["xold"], b["d"],
-                         self.info, self.conv, self.xtol, self.rtol])
-            self._launch(SK["k_apply_conv"], (C, n), [self.conv, b["x"], b["d"]])
+                         self.info, self.conv, self.rigid_scale, self.xtol, self.rtol, self.eps])
+            self._launch(SK["k_apply_conv"], (C, n), [self.conv, b["x"], b["d"], self.iters])
             self._launch(SK["k_masks"], C, [self.status, self.conv, b["red"], self.mask,
                                             self.pending, self.alpha])
             if int(self.mask.numpy().sum()) == 0:
@@ -256,7 +267,7 @@ class StepSolver:
                 self.evaluate("xtrial", "gtrial", "redtrial", mask=self.pending)
                 self._launch(SK["k_ls_test"], C, [self.pending, n, b["red"], b["redtrial"],
                              b["gtrial"], b["d"], self.info, self.alpha, self.accepted,
-                             self.status, self.eps_f])
+                             self.status, self.eps_f, self.xtol])
                 self._launch(SK["k_take"], (C, n), [self.accepted, b["xtrial"], b["gtrial"], b["x"], b["g"]])
                 self._launch(SK["k_take_red"], C, [self.accepted, b["redtrial"], b["red"], self.iters])
                 if int(self.pending.numpy().sum()) == 0:

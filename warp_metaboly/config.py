@@ -1,0 +1,460 @@
+"""TOML run configurations → a validated :class:`RunConfig`.
+
+Format (every table optional except that at least one cell must result)::
+
+    description = "free text"        # optional
+    device = "auto"                  # optional: "auto" (→ None), "cpu", "cuda", "cuda:N"
+
+    [numerics]                       # keys of params.Numerics; the rest keep their defaults
+    n_el = 16
+
+    [defaults]                       # keys of params.Cell, applied to every cell
+    mu_bar = 1e-5
+    [defaults.activation]            # keys of params.Activation
+    period = 15.0
+
+    [[cell]]                         # one or more; keys of params.Cell plus "name", "replicates"
+    name = "d=1.0"
+    confinement = 1.0                # d_cap/d_cell; "none" or omitted: no wall
+    [cell.activation]
+    kind = "euglena"
+
+    [grid]                           # cartesian product over Cell keys (arrays of values)
+    confinement = [0.875, 1.0, "none"]
+    mu_bar = [1e-5, 1e-4]
+    [grid.activation]
+    period = [10.0, 15.0]
+
+Precedence: params defaults < ``[defaults]`` < ``[[cell]]`` < ``[grid]``. The grid is a product
+*with* the cells: every ``[[cell]]`` entry (or, with no ``[[cell]]``, one cell made of the
+defaults) is expanded over all grid combinations; a key set both in a ``[[cell]]`` entry and
+in ``[grid]`` is an error. Expansion order: cell entries in file order, then grid
+combinations in ``itertools.product`` order (first grid key slowest), then replicates.
+``replicates = n`` repeats an entry n times (labels get " #k").
+
+Labels (``RunConfig.names``, one per cell, unique): the entry's ``name`` (default
+``"cell<i>"`` for the i-th ``[[cell]]``, nothing for the defaults-only base), then
+``key=value`` for each grid key, joined with ", "; e.g. ``"ref, confinement=0.875"``.
+
+Quantities: any float field may be given with a unit, ``zeta = {value = 5e16, unit =
+"N*s/m^5"}`` or ``zeta = "5e16 N*s/m^5"``, converted by :mod:`warp_metaboly.units` (the unit
+must measure the field's quantity, :data:`FIELD_QUANTITIES`); bare numbers are kernel units
+(µm, s, nN). ``"none"`` is None for the optional fields (``confinement``, ``motor_v_eps``).
+Integers given for float fields become floats.
+
+Every problem raises :class:`~warp_metaboly.params.ConfigError` naming the dotted path where
+the offending value was written (``cell[2].activation.period``, ``grid.mu_bar[1]``,
+``defaults.zeta``), the value and what is allowed, before any cell is built for compute.
+
+``RunConfig.raw`` is the validated configuration fully expanded: ``device``, optional
+``description``, every ``numerics`` key, and one ``[[cell]]`` entry per cell with its label
+and every Cell key (None as "none"). ``load_config(dump_toml(cfg.raw)) == cfg``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import importlib.resources
+import itertools
+import math
+import os
+import re
+import tomllib
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any, Mapping
+
+from .params import (Activation, Cell, ConfigError, Numerics, cell_from_dict,
+                     numerics_from_dict, to_dict)
+from .units import parse_quantity
+
+__all__ = ["RunConfig", "load_config", "config_from_dict", "demo_config", "dump_toml",
+           "FIELD_QUANTITIES", "TOP_LEVEL_KEYS"]
+
+TOP_LEVEL_KEYS = ("description", "device", "numerics", "defaults", "cell", "grid")
+CELL_EXTRA_KEYS = ("name", "replicates")
+MAX_REPLICATES = 1_000_000
+
+#: (table, field) → quantity of :mod:`warp_metaboly.units` for every float field.
+FIELD_QUANTITIES: dict[tuple[str, str], str] = {
+    ("Cell", "Y"): "modulus_per_length",
+    ("Cell", "D"): "energy",
+    ("Cell", "K"): "volume_modulus",
+    ("Cell", "k_contact"): "modulus_per_length",
+    ("Cell", "delta"): "length",
+    ("Cell", "mu_bar"): "inverse_velocity",
+    ("Cell", "zeta"): "hydraulic_resistance",
+    ("Cell", "tau_stall"): "modulus_per_length",
+    ("Cell", "v_max"): "velocity",
+    ("Cell", "strip_width"): "length",
+    ("Cell", "motor_v_eps"): "velocity",
+    ("Cell", "gauge_drag"): "drag_coefficient",
+    ("Cell", "gauge_drag_free"): "drag_coefficient",
+    ("Cell", "a"): "length",
+    ("Cell", "b"): "length",
+    ("Cell", "confinement"): "dimensionless",
+    ("Activation", "amplitude"): "velocity",
+    ("Activation", "period"): "time",
+    ("Activation", "width"): "dimensionless",
+    ("Activation", "wavelength"): "dimensionless",
+    ("Activation", "phase"): "dimensionless",
+    ("Numerics", "pole_grading"): "dimensionless",
+    ("Numerics", "cycles"): "dimensionless",
+    ("Numerics", "squeeze_cycles"): "dimensionless",
+    ("Numerics", "ramp_cycles"): "dimensionless",
+    ("Numerics", "gtol"): "dimensionless",
+    ("Numerics", "xtol"): "length",
+    ("Numerics", "translation_rtol"): "dimensionless",
+}
+
+
+def _field_kinds(cls) -> dict[str, tuple[str, bool]]:
+    """name → (base type 'float'|'int'|'str'|'table', optional) from the annotations."""
+    out = {}
+    for f in fields(cls):
+        t = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
+        optional = "None" in t
+        base = t.replace("| None", "").replace("None |", "").strip()
+        out[f.name] = (base if base in ("float", "int", "str") else "table", optional)
+    return out
+
+
+_KINDS = {cls.__name__: _field_kinds(cls) for cls in (Cell, Activation, Numerics)}
+CELL_KEYS = tuple(_KINDS["Cell"])
+ACTIVATION_KEYS = tuple(_KINDS["Activation"])
+NUMERICS_KEYS = tuple(_KINDS["Numerics"])
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """A validated run: shared numerics, one :class:`Cell` and one label per batch cell."""
+    numerics: Numerics
+    cells: list[Cell]
+    names: list[str]
+    device: str | None = None
+    raw: dict = dataclasses.field(default_factory=dict, compare=True)
+
+    @property
+    def n_cells(self) -> int:
+        return len(self.cells)
+
+
+# ---------------------------------------------------------------------------------------
+# value conversion
+
+def _convert(cls_name: str, key: str, value: Any, path: str) -> Any:
+    """One table value → its Python value in kernel units (no range checks here)."""
+    base, optional = _KINDS[cls_name][key]
+    if optional and isinstance(value, str) and value.strip().lower() == "none":
+        return None
+    if base == "float":
+        quantity = FIELD_QUANTITIES.get((cls_name, key))
+        if quantity is None and not isinstance(value, (int, float)):
+            # a float field params gained without a documented quantity: numbers only
+            raise ConfigError(path, value, "must be a number (kernel units); no unit is "
+                              "documented for this field in config.FIELD_QUANTITIES")
+        return parse_quantity(value, quantity, field=path)
+    return value    # ints, strings: type and range checked by params (with the allowed set)
+
+
+def _require_table(value: Any, path: str) -> Mapping:
+    if not isinstance(value, Mapping):
+        raise ConfigError(path, value, "must be a table")
+    return value
+
+
+def _unknown(path: str, tbl: Mapping, allowed) -> None:
+    for key in tbl:
+        if key not in allowed:
+            raise ConfigError(f"{path}.{key}" if path else str(key), tbl[key],
+                              f"unknown key; allowed keys: {', '.join(allowed)}")
+
+
+def _convert_flat(cls_name: str, tbl: Mapping, path: str) -> dict:
+    keys = tuple(_KINDS[cls_name])
+    _unknown(path, tbl, keys)
+    return {k: _convert(cls_name, k, v, f"{path}.{k}") for k, v in tbl.items()}
+
+
+def _convert_cell_table(tbl: Any, path: str, extra: bool) -> tuple[dict, dict, dict]:
+    """A [defaults] or [[cell]] table → (values, provenance, extras).
+
+    values: Cell keys (activation nested); provenance: "key" / "activation.key" → source
+    path; extras: name / replicates."""
+    tbl = _require_table(tbl, path)
+    _unknown(path, tbl, CELL_KEYS + (CELL_EXTRA_KEYS if extra else ()))
+    values, prov, extras = {}, {}, {}
+    for key, value in tbl.items():
+        p = f"{path}.{key}"
+        if key == "activation":
+            act = _convert_flat("Activation", _require_table(value, p), p)
+            values["activation"] = act
+            prov.update({f"activation.{k}": f"{p}.{k}" for k in act})
+        elif key == "name":
+            if not isinstance(value, str) or not value.strip():
+                raise ConfigError(p, value, "must be a non-empty string")
+            extras["name"] = value
+        elif key == "replicates":
+            if isinstance(value, bool) or not isinstance(value, int) \
+                    or not 1 <= value <= MAX_REPLICATES:
+                raise ConfigError(p, value, f"must be an integer in [1, {MAX_REPLICATES}]")
+            extras["replicates"] = value
+        else:
+            values[key] = _convert("Cell", key, value, p)
+            prov[key] = p
+    return values, prov, extras
+
+
+def _convert_grid(tbl: Any) -> list[tuple[str, list, list[str]]]:
+    """[grid] → axes [(field key, values, source paths)] in file order."""
+    tbl = _require_table(tbl, "grid")
+    _unknown("grid", tbl, CELL_KEYS)
+    items: list[tuple[str, str, str, Any]] = []   # (cls, key, dotted key, raw values)
+    for key, value in tbl.items():
+        if key == "activation":
+            act = _require_table(value, "grid.activation")
+            _unknown("grid.activation", act, ACTIVATION_KEYS)
+            items += [("Activation", k, f"activation.{k}", v) for k, v in act.items()]
+        else:
+            items.append(("Cell", key, key, value))
+    axes = []
+    for cls_name, key, dotted, values in items:
+        path = f"grid.{dotted}"
+        if not isinstance(values, list) or not values:
+            raise ConfigError(path, values, "must be a non-empty array of values")
+        conv = [_convert(cls_name, key, v, f"{path}[{j}]") for j, v in enumerate(values)]
+        for j, v in enumerate(conv):
+            if v in conv[:j]:
+                raise ConfigError(f"{path}[{j}]", values[j], "grid values must be distinct")
+        axes.append((dotted, conv, [f"{path}[{j}]" for j in range(len(values))]))
+    return axes
+
+
+def _parse_device(value: Any) -> str | None:
+    if not isinstance(value, str) or not re.fullmatch(r"auto|cpu|cuda(:\d+)?", value):
+        raise ConfigError("device", value, "must be 'auto', 'cpu', 'cuda' or 'cuda:N'")
+    return None if value == "auto" else value
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return "none"
+    if isinstance(v, float):
+        return f"{v:g}"
+    return str(v)
+
+
+# ---------------------------------------------------------------------------------------
+
+def config_from_dict(d: Mapping[str, Any]) -> RunConfig:
+    """A validated :class:`RunConfig` from a parsed TOML document (see the module doc)."""
+    if not isinstance(d, Mapping):
+        raise ConfigError("(config)", d, "must be a table")
+    _unknown("", d, TOP_LEVEL_KEYS)
+
+    description = d.get("description")
+    if description is not None and not isinstance(description, str):
+        raise ConfigError("description", description, "must be a string")
+    device = _parse_device(d.get("device", "auto"))
+
+    num_tbl = _convert_flat("Numerics", _require_table(d.get("numerics", {}), "numerics"),
+                            "numerics")
+    numerics = numerics_from_dict(num_tbl, "numerics")
+
+    defaults, def_prov, _ = _convert_cell_table(d.get("defaults", {}), "defaults", extra=False)
+
+    cell_list = d.get("cell", [])
+    if isinstance(cell_list, Mapping):
+        raise ConfigError("cell", cell_list, "must be an array of tables: write [[cell]], "
+                          "not [cell]")
+    if not isinstance(cell_list, list):
+        raise ConfigError("cell", cell_list, "must be an array of tables ([[cell]])")
+    entries = [_convert_cell_table(t, f"cell[{i}]", extra=True) + (f"cell[{i}]",)
+               for i, t in enumerate(cell_list)]
+
+    axes = _convert_grid(d["grid"]) if "grid" in d else []
+    if not entries and not axes:
+        raise ConfigError("cell", None, "at least one [[cell]] table or a [grid] is required")
+    if not entries:
+        entries = [({}, {}, {}, "defaults")]
+
+    cells: list[Cell] = []
+    names: list[str] = []
+    where: list[str] = []   # the entry each expanded cell came from, for duplicate names
+    combos = list(itertools.product(*[range(len(a[1])) for a in axes]))
+    for values, prov, extras, epath in entries:
+        for key, _, paths in axes:
+            if key in prov:
+                raise ConfigError(prov[key], _lookup_dotted(values, key),
+                                  f"also varied by grid.{key}; set it in one place only")
+        for combo in combos:
+            merged = {k: (dict(v) if k == "activation" else v) for k, v in defaults.items()}
+            merged_prov = dict(def_prov)
+            for k, v in values.items():
+                if k == "activation":
+                    merged.setdefault("activation", {}).update(v)
+                else:
+                    merged[k] = v
+            merged_prov.update(prov)
+            parts = [extras["name"]] if "name" in extras else \
+                    ([f"cell{epath[5:-1]}"] if epath != "defaults" else [])
+            for (key, vals, paths), j in zip(axes, combo):
+                if key.startswith("activation."):
+                    merged.setdefault("activation", {})[key[11:]] = vals[j]
+                else:
+                    merged[key] = vals[j]
+                merged_prov[key] = paths[j]
+                parts.append(f"{key}={_fmt(vals[j])}")
+            label = ", ".join(parts)
+            try:
+                cell = cell_from_dict(merged, prefix="cell")
+            except ConfigError as e:
+                key = e.field[5:] if e.field.startswith("cell.") else e.field
+                src = merged_prov.get(key, f"{epath}.{key}")
+                allowed = e.allowed
+                if axes or not src.startswith("cell["):
+                    allowed += f" (in cell {len(cells)}, {label!r})"
+                raise ConfigError(src, e.value, allowed) from None
+            n_rep = extras.get("replicates", 1)
+            for r in range(n_rep):
+                name = label if n_rep == 1 else f"{label} #{r}"
+                if name in names:
+                    raise ConfigError(f"{epath}.name", extras.get("name", name),
+                                      f"cell labels must be unique; {name!r} is also the "
+                                      f"label of {where[names.index(name)]}")
+                cells.append(cell)
+                names.append(name)
+                where.append(epath)
+
+    raw: dict[str, Any] = {}
+    if description is not None:
+        raw["description"] = description
+    raw["device"] = device or "auto"
+    raw["numerics"] = to_dict(numerics)
+    raw["cell"] = [{"name": n, **to_dict(c)} for n, c in zip(names, cells)]
+    return RunConfig(numerics=numerics, cells=cells, names=names, device=device, raw=raw)
+
+
+def _lookup_dotted(values: Mapping, key: str) -> Any:
+    if key.startswith("activation."):
+        return values.get("activation", {}).get(key[11:])
+    return values.get(key)
+
+
+def load_config(source: str | bytes | os.PathLike) -> RunConfig:
+    """Load a run config from a TOML file path or from TOML text.
+
+    A ``PathLike`` is always a path; a ``str`` is a path if it names an existing file or
+    ends in ``.toml`` without a newline, otherwise TOML text. Invalid TOML raises
+    :class:`ConfigError` (field ``"(toml)"``)."""
+    if isinstance(source, bytes):
+        text, where = source.decode("utf-8"), "<text>"
+    elif isinstance(source, os.PathLike) or (
+            isinstance(source, str) and "\n" not in source
+            and (source.endswith(".toml") or os.path.isfile(source))):
+        where = os.fspath(source)
+        text = Path(where).read_text(encoding="utf-8")
+    elif isinstance(source, str):
+        text, where = source, "<text>"
+    else:
+        raise TypeError(f"load_config needs a path or TOML text, not {type(source).__name__}")
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError("(toml)", where, f"invalid TOML: {e}") from None
+    return config_from_dict(doc)
+
+
+def demo_config() -> RunConfig:
+    """The packaged demo (``warp_metaboly/data/demo.toml``): the SI's confinements
+    d_cap/d_cell = 0.875, 1.0, 1.375, 1.8 and one unconfined cell, default activation,
+    n_el = 16, steps_per_cycle = 100, cycles = 2."""
+    text = (importlib.resources.files("warp_metaboly") / "data" / "demo.toml").read_text(
+        encoding="utf-8")
+    return load_config(text)
+
+
+# ---------------------------------------------------------------------------------------
+# minimal TOML writer
+
+_BARE_KEY = re.compile(r"[A-Za-z0-9_-]+")
+_ESCAPES = {'"': '\\"', "\\": "\\\\", "\b": "\\b", "\t": "\\t", "\n": "\\n", "\f": "\\f",
+            "\r": "\\r"}
+
+
+def _toml_str(s: str) -> str:
+    out = []
+    for ch in s:
+        if ch in _ESCAPES:
+            out.append(_ESCAPES[ch])
+        elif ord(ch) < 0x20 or ord(ch) == 0x7F:
+            out.append(f"\\u{ord(ch):04X}")
+        else:
+            out.append(ch)
+    return '"' + "".join(out) + '"'
+
+
+def _toml_key(k: Any) -> str:
+    if not isinstance(k, str):
+        raise TypeError(f"TOML keys must be strings, not {k!r}")
+    return k if _BARE_KEY.fullmatch(k) else _toml_str(k)
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "nan"
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return repr(v)
+    if isinstance(v, str):
+        return _toml_str(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, Mapping):
+        return "{" + ", ".join(f"{_toml_key(k)} = {_toml_value(x)}" for k, x in v.items()) + "}"
+    if v is None:
+        raise TypeError("TOML has no null; write None as the string \"none\"")
+    if hasattr(v, "item"):          # numpy scalar
+        return _toml_value(v.item())
+    raise TypeError(f"cannot write {type(v).__name__} {v!r} as TOML")
+
+
+def _is_table_array(v: Any) -> bool:
+    return isinstance(v, (list, tuple)) and len(v) > 0 and all(isinstance(x, Mapping) for x in v)
+
+
+def _emit(tbl: Mapping, path: list[str], lines: list[str], header: str | None) -> None:
+    if header is not None:
+        if lines:
+            lines.append("")
+        lines.append(header)
+    subtables = []
+    for k, v in tbl.items():
+        if isinstance(v, Mapping) or _is_table_array(v):
+            subtables.append((k, v))
+        else:
+            lines.append(f"{_toml_key(k)} = {_toml_value(v)}")
+    for k, v in subtables:
+        dotted = ".".join(_toml_key(p) for p in path + [k])
+        if isinstance(v, Mapping):
+            _emit(v, path + [k], lines, f"[{dotted}]")
+        else:
+            for item in v:
+                _emit(item, path + [k], lines, f"[[{dotted}]]")
+
+
+def dump_toml(data: Mapping[str, Any]) -> str:
+    """A TOML document for a plain nested dict (e.g. ``RunConfig.raw``).
+
+    Tables become ``[a.b]`` sections, lists of tables ``[[a]]`` sections, other lists
+    inline arrays; floats are written with ``repr`` (exact round trip), nan/inf as TOML's
+    nan/inf. None has no TOML form and raises TypeError."""
+    if not isinstance(data, Mapping):
+        raise TypeError("dump_toml needs a mapping")
+    lines: list[str] = []
+    _emit(data, [], lines, None)
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,512 @@
+"""The one store format: a zarr v3 group that ``xarray.open_zarr(path)`` reads as a Dataset.
+
+Layout (all quantities in kernel units µm, s, nN; each array has ``dimension_names``, a
+``units`` attribute (absent for strings and codes) and a ``long_name``)::
+
+    <path>/zarr.json              root attrs: the caller's attrs (JSON-safe) + store_format,
+                                  complete, status_not_computed, units_system
+    cell coordinates  (cell,)     confinement [1], capillary_radius [um], mu_bar [s/um],
+                                  zeta [nN*s/um^5], activation (str), name (str),
+                                  optionally period [s]
+    node coordinate   (node,)     u [1]
+    time coordinate   (cell, time)  t [s]  (per cell: Δt = T/steps_per_cycle differs)
+    per frame         (cell, time)  centroid_z, volume, area, max_radius, contact_length,
+                                  flow_rate, friction_force, hydraulic_force, energy,
+                                  iterations (int32), status (int8)
+    per frame & node  (cell, time, node)  rho, z, psi, gamma
+    per cell summary  (cell,)     written by write_cell_summary (final_status, steps_done,
+                                  wall_time, or any name given with units and long_name)
+
+Conventions:
+
+* **No wall** is NaN in both ``confinement`` and ``capillary_radius`` (``Cell`` says
+  ``confinement=None`` and ``capillary_radius=inf``; the writer stores inf as NaN, so one test
+  ``isnan(confinement)`` finds the free cells and plots need no inf handling).
+* Float arrays start as NaN; ``iterations``, ``status`` and the integer summaries start as
+  :data:`NOT_COMPUTED` (−1). Codes ≥ 0 belong to the solver.
+* **Commit order**: :meth:`StoreWriter.write_frame` writes ``status`` last, so a frame whose
+  ``status`` is not −1 for every cell is complete; :func:`last_complete_frame` gives the end
+  of the complete prefix, where a resumed run restarts.
+* **Chunks**: one time index per chunk and all cells (and all nodes) in it, so each frame
+  write fills whole chunks of its own; cell coordinates and summaries are one chunk.
+* Coordinates are declared through the ``coordinates`` attribute of every data variable
+  (the CF way xarray decodes), so ``ds.confinement``, ``ds.name``, ``ds.t``, ``ds.u`` appear
+  as coords. Strings use zarr v3's variable-length ``string`` dtype.
+* :meth:`StoreWriter.close` sets ``complete = True`` and writes zarr's consolidated metadata
+  (so xarray opens the finished store without a warning); an unfinished store opens too,
+  with xarray's "no consolidated metadata" RuntimeWarning (pass ``consolidated=False``).
+"""
+from __future__ import annotations
+
+import dataclasses
+import enum
+import json
+import math
+import operator
+import os
+import shutil
+import warnings
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import zarr
+
+__all__ = ["VARIABLES", "CELL_COORDS", "REQUIRED_CELL_COORDS", "FRAME_VARIABLES",
+           "SUMMARY_VARIABLES", "NOT_COMPUTED", "STORE_FORMAT", "StoreExistsError",
+           "StoreWriter", "open_store", "read_store", "last_complete_frame", "cell_coords",
+           "json_safe"]
+
+STORE_FORMAT = "warp_metaboly.store/1"
+NOT_COMPUTED = -1
+
+_C, _CT, _CTN = ("cell",), ("cell", "time"), ("cell", "time", "node")
+
+#: name → (dims, units, long description) of every variable a store may hold. Units "" mean
+#: no ``units`` attribute (strings, codes).
+VARIABLES: dict[str, tuple[tuple[str, ...], str, str]] = {
+    # cell coordinates
+    "confinement": (_C, "1", "confinement d_cap/d_cell (capillary over reference cell "
+                             "diameter 2b); NaN: no wall"),
+    "capillary_radius": (_C, "um", "capillary (wall) radius r; NaN: no wall"),
+    "mu_bar": (_C, "s/um", "wall friction per contact pressure mu_bar"),
+    "zeta": (_C, "nN*s/um^5", "hydraulic resistance zeta of the plug"),
+    "activation": (_C, "", "activation pattern kind (params.Activation.kind)"),
+    "name": (_C, "", "cell label from the run config"),
+    "period": (_C, "s", "activation period T"),
+    # node coordinate
+    "u": (("node",), "1", "spline parameter u of the stored node grid (0: posterior pole, "
+                          "1: anterior pole)"),
+    # time coordinate
+    "t": (_CT, "s", "time of the frame; t = 0 at the end of the preparation [D9]"),
+    # per frame
+    "centroid_z": (_CT, "um", "axial centroid of the enclosed volume"),
+    "volume": (_CT, "um^3", "enclosed volume V"),
+    "area": (_CT, "um^2", "surface area"),
+    "max_radius": (_CT, "um", "max of rho over the node grid"),
+    "contact_length": (_CT, "um", "axial length in wall contact"),
+    "flow_rate": (_CT, "um^3/s", "flow rate Q of the hydraulic plug over the last step [D5]"),
+    "friction_force": (_CT, "nN", "axial wall friction drag on the cell [D5]"),
+    "hydraulic_force": (_CT, "nN", "axial hydraulic drag zeta*A_eff*Q on the cell [D5]"),
+    "energy": (_CT, "nN*um", "elastic + contact + volume energy E"),
+    "iterations": (_CT, "1", "solver iterations of the last step (-1: not computed)"),
+    "status": (_CT, "", "solver status code of the last step (-1: not computed)"),
+    # per frame and node
+    "rho": (_CTN, "um", "radius rho(u) of the generating curve"),
+    "z": (_CTN, "um", "axial coordinate z(u) of the generating curve"),
+    "psi": (_CTN, "rad", "twist angle psi(u)"),
+    "gamma": (_CTN, "1", "pellicle shear gamma(u)"),
+    # per cell summaries
+    "final_status": (_C, "", "status code of the last step attempted (-1: not computed)"),
+    "steps_done": (_C, "1", "time steps completed after preparation (-1: not computed)"),
+    "wall_time": (_C, "s", "wall-clock time spent on the cell's batch"),
+}
+
+CELL_COORDS = ("confinement", "capillary_radius", "mu_bar", "zeta", "activation", "name",
+               "period")
+REQUIRED_CELL_COORDS = CELL_COORDS[:6]
+_STRING_VARS = ("activation", "name")
+FRAME_VARIABLES = tuple(k for k, v in VARIABLES.items() if v[0] in (_CT, _CTN))
+SUMMARY_VARIABLES = ("final_status", "steps_done", "wall_time")
+_COORDS = CELL_COORDS + ("u", "t")
+_INT_DTYPES = {"iterations": np.int32, "status": np.int8, "final_status": np.int8,
+               "steps_done": np.int64}
+_RESERVED_NAMES = ("attrs", "var_attrs")
+_RESERVED_ATTRS = ("store_format", "complete", "status_not_computed", "units_system")
+
+
+class StoreExistsError(FileExistsError):
+    """The store path exists and ``overwrite`` was not requested."""
+
+
+# ---------------------------------------------------------------------------------------
+
+def json_safe(obj: Any) -> Any:
+    """A JSON-serializable copy of ``obj``: numpy scalars/arrays → Python numbers/lists,
+    tuples → lists, non-finite floats → "nan"/"inf"/"-inf" (the params.to_dict spelling),
+    dataclasses → dicts, Paths → str, enums → their value. Other objects raise TypeError."""
+    if obj is None or isinstance(obj, (bool, str)):
+        return obj
+    if isinstance(obj, np.generic):
+        return json_safe(obj.item())
+    if isinstance(obj, int):
+        return int(obj)
+    if isinstance(obj, float):
+        if math.isnan(obj):
+            return "nan"
+        if math.isinf(obj):
+            return "inf" if obj > 0 else "-inf"
+        return float(obj)
+    if isinstance(obj, np.ndarray):
+        return json_safe(obj.tolist())
+    if isinstance(obj, Mapping):
+        return {str(k): json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return json_safe(dataclasses.asdict(obj))
+    if isinstance(obj, os.PathLike):
+        return os.fspath(obj)
+    if isinstance(obj, enum.Enum):
+        return json_safe(obj.value)
+    raise TypeError(f"cannot store {type(obj).__name__} {obj!r} in the store attrs")
+
+
+def cell_coords(cells: Sequence, names: Sequence[str]) -> dict[str, np.ndarray]:
+    """The cell coordinates of :class:`StoreWriter` for a list of ``params.Cell``."""
+    if len(cells) != len(names):
+        raise ValueError(f"{len(cells)} cells but {len(names)} names")
+    nan = float("nan")
+    return {
+        "confinement": np.array([nan if c.confinement is None else c.confinement
+                                 for c in cells], dtype=np.float64),
+        "capillary_radius": np.array([nan if c.confinement is None else c.capillary_radius
+                                      for c in cells], dtype=np.float64),
+        "mu_bar": np.array([c.mu_bar for c in cells], dtype=np.float64),
+        "zeta": np.array([c.zeta for c in cells], dtype=np.float64),
+        "activation": np.array([c.activation.kind for c in cells], dtype=str),
+        "name": np.array(list(names), dtype=str),
+        "period": np.array([c.activation.period for c in cells], dtype=np.float64),
+    }
+
+
+def _var_attrs(name: str, units: str, long_name: str, coords: Sequence[str]) -> dict:
+    attrs: dict[str, Any] = {"long_name": long_name}
+    if units:
+        attrs["units"] = units
+    if name in _INT_DTYPES:
+        attrs["not_computed"] = NOT_COMPUTED
+    if coords:
+        attrs["coordinates"] = " ".join(coords)
+    return attrs
+
+
+def _as_int(name: str, values: Any, dtype, shape: tuple[int, ...]) -> np.ndarray:
+    arr = np.asarray(values)
+    if arr.shape != shape:
+        raise ValueError(f"{name}: shape {arr.shape}, expected {shape}")
+    if arr.dtype.kind == "f":
+        if not np.all(np.isfinite(arr)) or not np.all(arr == np.round(arr)):
+            raise ValueError(f"{name}: must hold integers, got {arr!r}")
+    elif arr.dtype.kind not in "iub":
+        raise ValueError(f"{name}: must hold integers, got dtype {arr.dtype}")
+    info = np.iinfo(dtype)
+    if arr.size and (arr.min() < info.min or arr.max() > info.max):
+        raise ValueError(f"{name}: values outside [{info.min}, {info.max}] of {np.dtype(dtype)}")
+    return arr.astype(dtype)
+
+
+def _as_float(name: str, values: Any, dtype, shape: tuple[int, ...]) -> np.ndarray:
+    arr = np.asarray(values)
+    if arr.dtype.kind not in "iuf":
+        raise ValueError(f"{name}: must be numeric, got dtype {arr.dtype}")
+    if arr.shape != shape:
+        raise ValueError(f"{name}: shape {arr.shape}, expected {shape}")
+    return arr.astype(dtype)
+
+
+def _quiet_consolidate(path: str) -> None:
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Consolidated metadata is currently not")
+        zarr.consolidate_metadata(path)
+
+
+class StoreWriter:
+    """Creates a store and fills it frame by frame (see the module doc for the layout).
+
+    ``cell_coords`` holds arrays of shape (n_cells,) for every name of
+    :data:`REQUIRED_CELL_COORDS` (optionally ``period``); :func:`cell_coords` builds them
+    from ``params.Cell`` objects. ``attrs`` (e.g. the validated config dict, versions,
+    device, precision, preparation protocol) becomes the root attributes, JSON-safe.
+    ``dtype`` (float64 or float32) is that of the per-frame float arrays; coordinates and
+    ``t`` are always float64. All arguments are checked before the file system is touched;
+    an existing ``path`` raises :class:`StoreExistsError` unless ``overwrite``, and
+    ``overwrite`` only ever deletes a zarr store or an empty directory.
+    """
+
+    def __init__(self, path, *, n_cells: int, n_times: int, n_nodes: int,
+                 u_nodes: np.ndarray, cell_coords: dict[str, np.ndarray], attrs: dict,
+                 overwrite: bool = False, dtype=np.float64):
+        path = os.fspath(path)
+        n_cells, n_times, n_nodes = (operator.index(n) for n in (n_cells, n_times, n_nodes))
+        if n_cells < 1 or n_times < 1 or n_nodes < 2:
+            raise ValueError(f"need n_cells >= 1, n_times >= 1, n_nodes >= 2; got "
+                             f"{n_cells}, {n_times}, {n_nodes}")
+        dtype = np.dtype(dtype)
+        if dtype not in (np.dtype(np.float64), np.dtype(np.float32)):
+            raise ValueError(f"dtype must be float64 or float32, not {dtype}")
+        u = np.asarray(u_nodes, dtype=np.float64)
+        if u.shape != (n_nodes,) or not np.all(np.isfinite(u)) or np.any(np.diff(u) <= 0):
+            raise ValueError(f"u_nodes must be {n_nodes} finite increasing values")
+        coords = self._check_coords(cell_coords, n_cells)
+        if not isinstance(attrs, Mapping):
+            raise TypeError("attrs must be a mapping")
+        clash = [k for k in attrs if k in _RESERVED_ATTRS]
+        if clash:
+            raise ValueError(f"attrs may not set the store's own keys {clash}")
+        root_attrs = json_safe(dict(attrs))
+        json.dumps(root_attrs, allow_nan=False)   # proves it is JSON
+        root_attrs.update(store_format=STORE_FORMAT, complete=False,
+                          status_not_computed=NOT_COMPUTED, units_system="um, s, nN")
+
+        if os.path.lexists(path):
+            if not overwrite:
+                raise StoreExistsError(f"store {path!r} exists; pass overwrite=True to "
+                                       f"replace it")
+            p = Path(path)
+            if not (p.is_dir() and ((p / "zarr.json").is_file() or not any(p.iterdir()))):
+                raise StoreExistsError(f"{path!r} exists and is not a zarr store; refusing "
+                                       f"to delete it")
+            shutil.rmtree(path)
+
+        self.path = path
+        self.n_cells, self.n_times, self.n_nodes = n_cells, n_times, n_nodes
+        self.dtype = dtype
+        self._closed = False
+        g = zarr.open_group(path, mode="w-", zarr_format=3, attributes=root_attrs)
+        self._group = g
+        cell_names = [k for k in CELL_COORDS if k in coords]
+        self._cell_coord_names = cell_names
+        for name in cell_names:
+            self._create(name, coords[name])
+        self._create("u", u)
+        for name in FRAME_VARIABLES:
+            self._create(name, None)
+
+    # -- creation helpers ---------------------------------------------------------------
+    @staticmethod
+    def _check_coords(cell_coords: Mapping, n_cells: int) -> dict[str, np.ndarray]:
+        if not isinstance(cell_coords, Mapping):
+            raise TypeError("cell_coords must be a mapping name -> array")
+        unknown = [k for k in cell_coords if k not in CELL_COORDS]
+        if unknown:
+            raise ValueError(f"unknown cell coordinates {unknown}; known: {CELL_COORDS}")
+        missing = [k for k in REQUIRED_CELL_COORDS if k not in cell_coords]
+        if missing:
+            raise ValueError(f"missing cell coordinates {missing}")
+        out = {}
+        for k, v in cell_coords.items():
+            vals = list(v) if not isinstance(v, np.ndarray) else v
+            if len(vals) != n_cells or (isinstance(vals, np.ndarray) and vals.ndim != 1):
+                raise ValueError(f"cell coordinate {k!r}: need shape ({n_cells},)")
+            if k in _STRING_VARS:
+                if not all(isinstance(x, str) for x in vals):
+                    raise ValueError(f"cell coordinate {k!r} must hold strings")
+                out[k] = np.array([str(x) for x in vals], dtype=object)
+            else:
+                arr = np.array([np.nan if x is None else x for x in vals], dtype=object)
+                try:
+                    arr = arr.astype(np.float64)
+                except (TypeError, ValueError):
+                    raise ValueError(f"cell coordinate {k!r} must be numeric") from None
+                if k == "capillary_radius":
+                    arr[np.isinf(arr)] = np.nan
+                if k != "confinement" and k != "capillary_radius" and not np.all(np.isfinite(arr)):
+                    raise ValueError(f"cell coordinate {k!r} must be finite")
+                out[k] = arr
+        if not np.array_equal(np.isnan(out["confinement"]), np.isnan(out["capillary_radius"])):
+            raise ValueError("confinement and capillary_radius disagree on which cells have "
+                             "no wall (NaN)")
+        if len(set(out["name"])) != n_cells:
+            raise ValueError("cell names must be unique")
+        return out
+
+    def _coords_for(self, dims: tuple[str, ...]) -> list[str]:
+        c = list(self._cell_coord_names) if "cell" in dims else []
+        if "time" in dims:
+            c.append("t")
+        if "node" in dims:
+            c.append("u")
+        return c
+
+    def _create(self, name: str, data: np.ndarray | None, units: str | None = None,
+                long_name: str | None = None, dtype=None):
+        if name in VARIABLES:
+            dims, units, long_name = VARIABLES[name]
+        else:
+            dims = _C
+        shape = tuple({"cell": self.n_cells, "time": self.n_times, "node": self.n_nodes}[d]
+                      for d in dims)
+        chunks = tuple(1 if d == "time" else s for d, s in zip(dims, shape))
+        if dtype is None:
+            if name in _STRING_VARS:
+                dtype = str
+            elif name in _INT_DTYPES:
+                dtype = _INT_DTYPES[name]
+            elif name in _COORDS:
+                dtype = np.float64
+            else:
+                dtype = self.dtype
+        dt = np.dtype(dtype) if dtype is not str else None
+        if dtype is str:
+            fill = ""
+        elif dt.kind in "iu":
+            fill = NOT_COMPUTED if dt.kind == "i" else 0
+        elif dt.kind == "b":
+            fill = False
+        else:
+            fill = np.nan
+        coords = [] if name in _COORDS else self._coords_for(dims)
+        arr = self._group.create_array(
+            name, shape=shape, dtype=dtype, chunks=chunks, fill_value=fill,
+            dimension_names=list(dims), attributes=_var_attrs(name, units, long_name, coords),
+            overwrite=True)
+        if data is not None:
+            arr[...] = data
+        return arr
+
+    # -- writing -------------------------------------------------------------------------
+    def _check_open(self) -> None:
+        if self._closed:
+            raise RuntimeError(f"store {self.path!r} is closed")
+
+    def write_frame(self, time_index: int, frame: dict[str, np.ndarray]) -> None:
+        """Store frame ``time_index``: each value of shape (n_cells,) or (n_cells, n_nodes)
+        for the names of :data:`FRAME_VARIABLES` (``t``, observables, fields). ``status`` is
+        required and written last (the frame's commit mark); names left out keep NaN / −1.
+        Everything is checked before anything is written."""
+        self._check_open()
+        ti = operator.index(time_index)
+        if not 0 <= ti < self.n_times:
+            raise IndexError(f"time_index {ti} outside [0, {self.n_times})")
+        unknown = [k for k in frame if k not in FRAME_VARIABLES]
+        if unknown:
+            raise KeyError(f"unknown frame variables {unknown}; known: {FRAME_VARIABLES}")
+        if "status" not in frame:
+            raise KeyError("a frame must contain 'status' (written last, it marks the frame "
+                           "complete)")
+        ready = {}
+        for name, values in frame.items():
+            dims = VARIABLES[name][0]
+            shape = (self.n_cells, self.n_nodes) if "node" in dims else (self.n_cells,)
+            if name in _INT_DTYPES:
+                ready[name] = _as_int(name, values, _INT_DTYPES[name], shape)
+            else:
+                ready[name] = _as_float(name, values, np.float64 if name == "t" else self.dtype,
+                                        shape)
+        for name in sorted(ready, key=lambda n: n == "status"):
+            arr = self._group[name]
+            if arr.ndim == 3:
+                arr[:, ti, :] = ready[name]
+            else:
+                arr[:, ti] = ready[name]
+
+    def write_cell_summary(self, name: str, values: np.ndarray, *, units: str | None = None,
+                           long_name: str | None = None) -> None:
+        """A per-cell array (n_cells,) such as ``final_status``. Names outside
+        :data:`VARIABLES` need ``units`` ("" for none) and ``long_name``; writing a name
+        again replaces it."""
+        self._check_open()
+        if name in VARIABLES:
+            if name not in SUMMARY_VARIABLES:
+                raise ValueError(f"{name!r} is not a per-cell summary variable; known: "
+                                 f"{SUMMARY_VARIABLES}")
+            if units is not None or long_name is not None:
+                raise ValueError(f"{name!r} has documented units/long_name (VARIABLES)")
+            dtype = _INT_DTYPES.get(name, np.float64)
+        else:
+            if not isinstance(name, str) or not name.isidentifier() or name in _RESERVED_NAMES:
+                raise ValueError(f"summary name {name!r} must be an identifier, not "
+                                 f"{_RESERVED_NAMES}")
+            if not isinstance(units, str) or not isinstance(long_name, str) or not long_name:
+                raise ValueError(f"summary {name!r} is not in VARIABLES: give units= and "
+                                 f"long_name=")
+            dtype = None
+        arr = np.asarray(values)
+        if arr.shape != (self.n_cells,):
+            raise ValueError(f"{name}: shape {arr.shape}, expected ({self.n_cells},)")
+        if dtype is None:
+            if arr.dtype.kind in "iu":
+                dtype = np.int64
+            elif arr.dtype.kind == "b":
+                dtype = np.bool_
+            elif arr.dtype.kind == "f":
+                dtype = np.float64
+            elif arr.dtype.kind in "UT" or arr.dtype == object:
+                if not all(isinstance(x, str) for x in arr):
+                    raise ValueError(f"{name}: object arrays must hold strings")
+                dtype = str
+            else:
+                raise ValueError(f"{name}: unsupported dtype {arr.dtype}")
+        if dtype is str:
+            data = arr.astype(object)
+        elif np.dtype(dtype).kind in "iu":
+            data = _as_int(name, arr, dtype, (self.n_cells,))
+        else:
+            data = arr.astype(dtype)
+        self._create(name, data, units=units, long_name=long_name, dtype=dtype)
+
+    def close(self, complete: bool = True) -> None:
+        """Finish: set ``attrs['complete']`` (True unless told otherwise) and consolidate
+        the metadata. Further writes raise; closing twice is a no-op."""
+        if self._closed:
+            return
+        self._group.attrs["complete"] = bool(complete)
+        _quiet_consolidate(self.path)
+        self._closed = True
+
+    def __enter__(self) -> "StoreWriter":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.close(complete=exc_type is None)
+
+    @classmethod
+    def reopen(cls, path) -> "StoreWriter":
+        """A writer on an existing store (e.g. to resume after
+        :func:`last_complete_frame`); ``complete`` goes back to False until :meth:`close`."""
+        g = _open(path, mode="r+")
+        self = cls.__new__(cls)
+        self.path = os.fspath(path)
+        self._group = g
+        self.n_cells, self.n_times, self.n_nodes = (g["rho"].shape[0], g["rho"].shape[1],
+                                                    g["rho"].shape[2])
+        self.dtype = np.dtype(g["rho"].dtype)
+        self._cell_coord_names = [k for k in CELL_COORDS if k in g]
+        self._closed = False
+        g.attrs["complete"] = False
+        return self
+
+
+# ---------------------------------------------------------------------------------------
+
+def _open(path, mode: str) -> zarr.Group:
+    p = os.fspath(path)
+    if not os.path.isfile(os.path.join(p, "zarr.json")):
+        raise FileNotFoundError(f"no zarr store at {p!r}")
+    g = zarr.open_group(p, mode=mode, zarr_format=3)
+    if g.attrs.get("store_format") != STORE_FORMAT:
+        raise ValueError(f"{p!r} is not a {STORE_FORMAT} store "
+                         f"(store_format = {g.attrs.get('store_format')!r})")
+    return g
+
+
+def open_store(path) -> zarr.Group:
+    """The store's zarr group, read-only."""
+    return _open(path, mode="r")
+
+
+def read_store(path) -> dict:
+    """Everything in the store as plain numpy: ``{name: array, ..., "attrs": root attrs,
+    "var_attrs": {name: attrs}}``; strings come back as numpy ``str_`` arrays."""
+    g = open_store(path)
+    out: dict[str, Any] = {}
+    var_attrs = {}
+    for name, arr in g.arrays():
+        data = arr[...]
+        if data.dtype.kind in "OT":
+            data = np.array(data.tolist(), dtype=str).reshape(data.shape)
+        out[name] = data
+        var_attrs[name] = dict(arr.attrs)
+    out["attrs"] = dict(g.attrs)
+    out["var_attrs"] = var_attrs
+    return out
+
+
+def last_complete_frame(store) -> int:
+    """Index of the last frame of the complete prefix (every cell's status ≠ −1 in frames
+    0..k), −1 if frame 0 is incomplete. ``store``: a path or a zarr group."""
+    g = store if isinstance(store, zarr.Group) else open_store(store)
+    status = np.asarray(g["status"][...])
+    done = np.all(status != NOT_COMPUTED, axis=0)
+    return int(np.argmin(done)) - 1 if not done.all() else len(done) - 1
