@@ -43,6 +43,9 @@ NXI = 9
 NH = NXI * (NXI + 1) // 2
 BAND = wp.constant(19)   # half-bandwidth: 15 from cubic support, +4 fill-in of the projected z ties
 NBAND = wp.constant(20)
+# float64 constants: Warp folds a constant expression such as f64(2.0 * pi) in float32
+PI64 = wp.constant(wp.float64(3.141592653589793))
+TWO_PI = wp.constant(wp.float64(6.283185307179586))
 
 
 @dataclass(frozen=True)
@@ -332,8 +335,8 @@ def build(dtype, features: Features):
         val = el + f64(0.5) * K * dv * dv + f64(0.5) * cg / dt * (mz * mz + mp * mp)
         lq = f64(0.0)
         if wp.static(PLUG):
-            val += dt * zeta / f64(2.0 * 3.141592653589793) * Q * Q
-            lq = zeta * dt * Q / f64(3.141592653589793)
+            val += dt * zeta / TWO_PI * Q * Q
+            lq = zeta * dt * Q / PI64
         red[c, R_VAL] = val
         red[c, R_VOL] = vol
         red[c, R_Q] = Q
@@ -453,6 +456,74 @@ def build(dtype, features: Features):
         g[c, a] = m2
         g[c, a + 4] = m2
 
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_observe(nq: int, x: wp.array2d(dtype=dtype), first: wp.array(dtype=wp.int32),
+                  Nb: wp.array3d(dtype=dtype), cellp: wp.array2d(dtype=dtype),
+                  stepv: wp.array2d(dtype=dtype), red: wp.array2d(dtype=f64),
+                  refq: wp.array2d(dtype=vec5), oldq: wp.array2d(dtype=vec4),
+                  kappa: wp.array2d(dtype=dtype), v0q: wp.array2d(dtype=dtype),
+                  out: wp.array2d(dtype=f64)):
+        """Per-cell observables of the step just taken (docs/model.md, "Observables").
+
+        out: 0 E, 1 V, 2 area, 3 centroid z, 4 contact length, 5 Q, 6 friction force,
+        7 hydraulic force, 8 A_eff, 9 stretch, 10 bend, 11 contact, 12 friction diss.·Δt,
+        13 motor·Δt.
+        """
+        c = wp.tid()
+        E = f64(0.0)
+        vol = f64(0.0)
+        area = f64(0.0)
+        zc = f64(0.0)
+        lc = f64(0.0)
+        ff = f64(0.0)
+        aeff = f64(0.0)
+        st = f64(0.0)
+        be = f64(0.0)
+        co = f64(0.0)
+        fr = f64(0.0)
+        mo = f64(0.0)
+        dt = f64(cellp[c, P_DT])
+        r = f64(stepv[c, S_RWALL])
+        for q in range(nq):
+            xi = local_xi(x, c, q, first, Nb)
+            pc = pack(c, q, cellp, stepv, red, refq, oldq, kappa, v0q)
+            t = point_terms(xi, pc)
+            w = f64(refq[c, q][3])
+            rho = f64(xi[0])
+            st += f64(t[0])
+            be += f64(t[1])
+            co += f64(t[2])
+            fr += f64(t[3])
+            mo += f64(t[4])
+            vol += f64(t[5])
+            zc += f64(t[5]) * f64(xi[3])
+            area += TWO_PI * rho * wp.sqrt(f64(xi[1] * xi[1] + xi[4] * xi[4])) * w
+            if rho > r:
+                lc += f64(xi[4]) * w
+            if wp.static(WALL):
+                p = contact_pressure(xi[0], pc[14], pc[12], pc[13])
+                ff += f64(cellp[c, P_MU]) * f64(p) * f64(xi[3] - pc[5]) / dt * f64(pc[2])
+            aeff -= f64(kappa[c, q]) * f64(2.0) * rho * f64(xi[1]) * w
+        dv = vol - f64(cellp[c, P_VBAR])
+        E = st + be + co + f64(0.5) * f64(cellp[c, P_K]) * dv * dv
+        Q = f64(0.0)
+        if wp.static(PLUG):
+            Q = red[c, R_Q]
+        out[c, 0] = E
+        out[c, 1] = vol
+        out[c, 2] = area
+        out[c, 3] = zc / vol
+        out[c, 4] = lc
+        out[c, 5] = Q
+        out[c, 6] = ff
+        out[c, 7] = f64(cellp[c, P_ZETA]) * aeff * Q
+        out[c, 8] = aeff
+        out[c, 9] = st
+        out[c, 10] = be
+        out[c, 11] = co
+        out[c, 12] = fr
+        out[c, 13] = mo
+
     # --- Hessian -------------------------------------------------------------------------
     HREL = 1e-5 if dtype == wp.float64 else 3e-3
 
@@ -530,7 +601,7 @@ def build(dtype, features: Features):
                     band[c, i, k] = acc
 
     return dict(k_set_time=k_set_time, k_v0=k_v0, k_old_values=k_old_values, k_kappa=k_kappa,
-                k_gauge=k_gauge, k_point=k_point, k_reduce=k_reduce, k_gather_grad=k_gather_grad,
+                k_gauge=k_gauge, k_point=k_point, k_observe=k_observe, k_reduce=k_reduce, k_gather_grad=k_gather_grad,
                 k_gather=k_gather, k_project=k_project, k_project64=k_project64,
                 k_point_hess=k_point_hess, k_band=k_band, point_terms=point_terms,
                 local_xi=local_xi, pack=pack, vec9=vec9, vec5=vec5, vec4=vec4, vecT=vecT)

@@ -12,6 +12,7 @@ import warp as wp
 
 SQRT_E = 1.6487212707001282
 PI = 3.141592653589793
+# Never write type(x)(2.0 * PI): Warp 1.19 folds the product in float32 first.
 
 
 @wp.func
@@ -94,7 +95,7 @@ def volume_density(rho: Any, dz: Any):
 def flow_density(rho: Any, drho: Any, dz: Any, drho_step: Any, dz_step: Any, kappa: Any,
                  dt: Any):
     """[D5] κ·2πρ(ρ̇z' − ρ'ż) per unit u: the contact-averaged displaced-fluid flux."""
-    return kappa * type(rho)(2.0 * PI) * rho * (drho_step * dz - drho * dz_step) / dt
+    return kappa * type(rho)(2.0) * type(rho)(PI) * rho * (drho_step * dz - drho * dz_step) / dt
 
 
 @wp.func

@@ -57,7 +57,7 @@ def rel_err(a, b):
                                                        (2, 10, 3, 0.5)])
 def test_fd_gradient_every_term(seed, n_el, n_gauss, grading):
     rng = np.random.default_rng(seed)
-    cell = Cell(zeta=5e-3, mu_bar=1e-3)          # enlarge the small terms
+    cell = Cell(rest_shear=0.0, zeta=5e-3, mu_bar=1e-3)          # enlarge the small terms
     m = ReferenceModel(cell, Numerics(n_el=n_el, n_gauss=n_gauss, pole_grading=grading))
     x_old = perturbed(m, rng)
     x = perturbed(m, rng, x_old)
@@ -106,7 +106,7 @@ def test_contact_and_motor_scalar_derivatives():
 
 # --------------------------------------------------------------------------- energy checks
 def test_initial_state_has_zero_stretch_and_volume_error():
-    cell = Cell()
+    cell = Cell(rest_shear=0.0)
     m = ReferenceModel(cell, Numerics(n_el=12))
     x0 = m.initial_state()
     e = m.energy_terms(x0, math.inf)
@@ -119,7 +119,7 @@ def test_initial_state_has_zero_stretch_and_volume_error():
 
 def test_sphere_bending_energy_tends_to_8_pi_D():
     """[D1] H = κ1 + κ2 = 2/R on a sphere: the bending energy is 8πD, independent of R."""
-    cell = Cell(a=5.0, b=5.0)
+    cell = Cell(rest_shear=0.0, a=5.0, b=5.0)
     errs = []
     for n_el in (4, 8, 16, 32):
         m = ReferenceModel(cell, Numerics(n_el=n_el))
@@ -134,7 +134,7 @@ def test_rigid_invariance(seed):
     """[D6] E and W_motor are invariant under z → z + ε, ψ → ψ + ε (partition of unity);
     every term of R_Δt is invariant when X and Xⁿ move together."""
     rng = np.random.default_rng(seed)
-    m = ReferenceModel(Cell(zeta=5e-3, mu_bar=1e-3), Numerics(n_el=10))
+    m = ReferenceModel(Cell(rest_shear=0.0, zeta=5e-3, mu_bar=1e-3), Numerics(n_el=10))
     x_old = perturbed(m, rng)
     x = perturbed(m, rng, x_old)
     E0 = m.energy_terms(x, R_WALL)
@@ -156,7 +156,7 @@ def test_pole_ratios_finite_and_converging():
     """[D2] Ratios at the poles evaluated as written: finite, and converging with grading."""
     bend = []
     for g in (0.0, 0.5, 0.9):
-        m = ReferenceModel(Cell(), Numerics(n_el=16, pole_grading=g))
+        m = ReferenceModel(Cell(rest_shear=0.0), Numerics(n_el=16, pole_grading=g))
         x = m.initial_state()
         e = m.energy_terms(x, math.inf)
         grad = m.energy_gradient(x, math.inf)
@@ -197,7 +197,7 @@ def test_motor_stall_and_lock(v0):
 
 def test_motor_term_matches_density():
     """W_motor = Σ dS₀ (Δt/w) a_ε(wΔγ/Δt, v⁰(σ, t)) with v⁰ from the activation module."""
-    cell = Cell(activation=Activation(phase=0.3))
+    cell = Cell(rest_shear=0.0, activation=Activation(phase=0.3))
     m = ReferenceModel(cell, Numerics(n_el=12))
     rng = np.random.default_rng(5)
     x_old = m.initial_state()
@@ -215,11 +215,11 @@ def test_motor_term_matches_density():
 
 # --------------------------------------------------------------------------- contact [D5]
 def test_contact_kappa():
-    m = ReferenceModel(Cell(), Numerics(n_el=12))
+    m = ReferenceModel(Cell(rest_shear=0.0), Numerics(n_el=12))
     x0 = m.initial_state()
     assert np.all(m.contact_kappa(x0, math.inf) == 0)
     assert np.all(m.contact_kappa(x0, 10.0) == 0)
-    assert np.all(m.contact_kappa(x0) == 0)              # Cell() has no wall
+    assert np.all(m.contact_kappa(x0) == 0)              # Cell(rest_shear=0.0) has no wall
     k = m.contact_kappa(x0, R_WALL)
     assert np.all(np.diff(k) >= 0) and k[0] == 0 and abs(k[-1] - 1) < 1e-14 and 0 < k[m.nq // 2] < 1
     # κ_q = (Σ_{q'<q} c + c_q/2)/Σc, c = 𝒱'(ρⁿ) dS₀
@@ -229,7 +229,7 @@ def test_contact_kappa():
 
 def test_rigid_translation_flow_rate():
     """A rigid translation at velocity v gives Q = π A_eff v, A_eff ≈ r² (the SI's ζr²Q)."""
-    m = ReferenceModel(Cell(), Numerics(n_el=16))
+    m = ReferenceModel(Cell(rest_shear=0.0), Numerics(n_el=16))
     x_old = m.initial_state()
     v = 0.2
     x = x_old.copy()
@@ -244,7 +244,7 @@ def test_rigid_translation_flow_rate():
 @pytest.fixture(scope="module")
 def confined():
     """A cell squeezed into r = 4.3 µm (activation off), and one activated step from it."""
-    cell = Cell(mu_bar=1e-5, zeta=5e-5)
+    cell = Cell(rest_shear=0.0, mu_bar=1e-5, zeta=5e-5)
     m = ReferenceModel(cell, Numerics(n_el=16))
     xs, info = m.solve_step(m.initial_state(), 0.0, 1.0, R_WALL, ramp=0.0)
     assert info["status"] == "converged"
@@ -298,7 +298,7 @@ def test_translation_accuracy(confined):
 def test_solve_from_random_state_and_unconfined_gauge():
     """Robust from a perturbed, activated state; unconfined: the gauge pins the rigid modes."""
     rng = np.random.default_rng(3)
-    m = ReferenceModel(Cell(), Numerics(n_el=12))
+    m = ReferenceModel(Cell(rest_shear=0.0), Numerics(n_el=12))
     x_old = perturbed(m, rng, amp=0.5)
     for r in (R_WALL, math.inf):
         x, info = m.solve_step(x_old, T_NEW, DT, r)
@@ -312,7 +312,7 @@ def test_solve_from_random_state_and_unconfined_gauge():
 
 # --------------------------------------------------------------------------- observables
 def test_observables_reference_state():
-    cell = Cell()
+    cell = Cell(rest_shear=0.0)
     m = ReferenceModel(cell, Numerics(n_el=16))
     x0 = m.initial_state()
     ob = m.observables(x0, x0, DT, 0.0, math.inf)

@@ -115,7 +115,10 @@ class Batch:
         return self.arrays[name]
 
     def initial_state(self) -> np.ndarray:
-        return np.stack([r.ctrl.reshape(-1) for r in self.refs]).astype(self.np_dtype)
+        """X⁰: each cell's reference controls with its resting shear γ₀ [D10]."""
+        x = np.stack([r.ctrl for r in self.refs])
+        x[:, :, geometry.GAMMA] = np.array([c.rest_shear for c in self.cells])[:, None]
+        return x.reshape(len(self.cells), -1).astype(self.np_dtype)
 
     def set_state(self, x: np.ndarray, name: str = "x") -> None:
         self.arrays[name].assign(np.ascontiguousarray(x, dtype=self.np_dtype))
@@ -135,8 +138,8 @@ def make_batch(cells: list[Cell], numerics: Numerics, device: str | None = None,
     device = str(wp.get_device(device))
     features = features or features_for(cells)
     quad = geometry.quadrature(numerics.n_el, numerics.n_gauss, numerics.pole_grading)
-    refs = [geometry.reference(numerics.n_el, numerics.n_gauss, numerics.pole_grading, c.a, c.b)
-            for c in cells]
+    refs = [geometry.reference(numerics.n_el, numerics.n_gauss, numerics.pole_grading,
+                               *c.reference_axes) for c in cells]
     b = Batch(cells, numerics, device, features, quad, refs)
     C, nq, n = len(cells), quad.nq, b.n_dof
     dt, npdt = b.dtype, b.np_dtype

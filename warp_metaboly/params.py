@@ -105,8 +105,9 @@ class Cell:
     motor_v_eps: float | None = None  # µm/s [D4], None → 1e-3·v_max
     gauge_drag: float = 1e-9    # nN·s/µm [D6], while touching the wall
     gauge_drag_free: float = 1e-3  # nN·s/µm [D6], while not touching it
-    a: float = 25.0             # µm, reference semi-major axis
-    b: float = 4.5              # µm, reference semi-minor axis
+    a: float = 25.0             # µm, semi-major axis of the resting cell (SI Note 3)
+    b: float = 4.5              # µm, semi-minor axis of the resting cell; d_cell = 2b
+    rest_shear: float = 0.75    # γ₀ of the resting cell [D10]
     confinement: float | None = None
     activation: Activation = field(default_factory=Activation)
 
@@ -114,6 +115,16 @@ class Cell:
     def capillary_radius(self) -> float:
         """Wall radius r in µm (inf without a wall)."""
         return math.inf if self.confinement is None else self.confinement * self.b
+
+    @property
+    def reference_axes(self) -> tuple[float, float]:
+        """[D10] Semi-axes of the unsheared reference prolate Γ (meridian strips).
+
+        The resting cell is Γ with a uniform shear γ₀, which makes it √(1+γ₀²) fatter and
+        shorter, so Γ is the prolate (a·√(1+γ₀²), b/√(1+γ₀²)).
+        """
+        f = math.sqrt(1.0 + self.rest_shear ** 2)
+        return self.a * f, self.b / f
 
     @property
     def v_eps(self) -> float:
@@ -136,6 +147,7 @@ class Cell:
         _check_number(f"{prefix}.gauge_drag_free", self.gauge_drag_free, 0.0, None, lo_open=True)
         _check_number(f"{prefix}.a", self.a, 0.0, None, lo_open=True)
         _check_number(f"{prefix}.b", self.b, 0.0, self.a, lo_open=True)
+        _check_number(f"{prefix}.rest_shear", self.rest_shear, 0.0, 3.0)
         if self.confinement is not None:
             # Narrower than ~0.3 the cell's volume needs a body longer than ~10 a: no gait.
             _check_number(f"{prefix}.confinement", self.confinement, 0.3, 10.0)

@@ -62,6 +62,7 @@ class _Ctx:
     dt: float = 1.0
     v0: np.ndarray | None = None         # (nq,)
     kappa: np.ndarray | None = None      # (nq,)
+    cg: float = 0.0                      # gauge drag of the step [D6]
 
 
 class ReferenceModel:
@@ -76,7 +77,7 @@ class ReferenceModel:
         self.numerics = numerics
         self.quad = geometry.quadrature(numerics.n_el, numerics.n_gauss, numerics.pole_grading)
         self.ref = geometry.reference(numerics.n_el, numerics.n_gauss, numerics.pole_grading,
-                                      cell.a, cell.b)
+                                      *cell.reference_axes)
         self.n_ctrl = self.quad.n_ctrl
         self.nq = self.quad.nq
         N0, N1, N2 = self.quad.dense()
@@ -172,7 +173,10 @@ class ReferenceModel:
         if kappa is None:
             kappa = self.contact_kappa(x_old, r_wall)
         kappa = np.asarray(kappa, dtype=float).reshape(self.nq)
-        return _Ctx(r=r, step=True, x_old=x_old, dt=dt, v0=v0, kappa=kappa)
+        # [D6] the gauge drag of the step: tiny while Xⁿ touches the wall, c_g,free otherwise
+        touching = bool(np.any(self.contact_kappa(x_old, r_wall) > 0.0))
+        cg = self.cell.gauge_drag if touching else self.cell.gauge_drag_free
+        return _Ctx(r=r, step=True, x_old=x_old, dt=dt, v0=v0, kappa=kappa, cg=cg)
 
     # ------------------------------------------------------------------ the evaluator
     def _evaluate(self, X, ctx: _Ctx, grad: bool = True, per_term: bool = False):
@@ -310,7 +314,7 @@ class ReferenceModel:
             # --- gauge [D6], on the control-point means
             mz = DX[..., Z].mean(-1)
             mpsi = DX[..., PSI].mean(-1)
-            cg = c.gauge_drag
+            cg = ctx.cg
             vals["gauge"] = cg / (2.0 * dt) * (mz * mz + mpsi * mpsi)
             extras["gauge_force"] = cg * mz / dt
             extras["gauge_torque"] = cg * mpsi / dt
@@ -344,8 +348,10 @@ class ReferenceModel:
 
     # ------------------------------------------------------------------ public API
     def initial_state(self) -> np.ndarray:
-        """X⁰ = (ρ₀, z₀, 0, 0): a copy of the fitted reference controls."""
-        return np.array(self.ref.ctrl, dtype=float, copy=True)
+        """X⁰ = (ρ₀, z₀, 0, γ₀): the fitted reference controls with the resting shear [D10]."""
+        x = np.array(self.ref.ctrl, dtype=float, copy=True)
+        x[:, geometry.GAMMA] = self.cell.rest_shear
+        return x
 
     def energy_terms(self, x, r_wall=None) -> dict:
         vals, *_ = self._evaluate(self._single(x), self._ctx(r_wall), grad=False)

@@ -237,7 +237,7 @@ class StepSolver:
             self._launch(K["k_gather"], (C, n), [mask, ne, ng, b["Nb"], b["d_flow"], b["gradQ"]])
         self._launch(self.SK["k_fill_U"], (C, n), [mask, b["gradV"], b["gradQ"], b["U"]])
 
-    def step(self, step: int) -> None:
+    def step(self, step: int, max_iter: int | None = None) -> None:
         """Solve X^{n+1} = argmin R_Δt(X; Xⁿ) from X = Xⁿ; leaves ``status`` and ``iters``."""
         b, SK = self.b, self.SK
         C, n = b.n_cells, b.n_dof
@@ -247,8 +247,7 @@ class StepSolver:
         self.iters.zero_()
         self.conv.zero_()
         self.evaluate()
-        num = b.numerics
-        for _ in range(num.max_iter):
+        for _ in range(max_iter or b.numerics.max_iter):
             self._launch(SK["k_masks"], C, [self.status, self.conv, b["red"], self.mask,
                                             self.pending, self.alpha])
             if int(self.mask.numpy().sum()) == 0:

@@ -89,8 +89,8 @@ VARIABLES: dict[str, tuple[tuple[str, ...], str, str]] = {
     "friction_force": (_CT, "nN", "axial wall friction drag on the cell [D5]"),
     "hydraulic_force": (_CT, "nN", "axial hydraulic drag zeta*A_eff*Q on the cell [D5]"),
     "energy": (_CT, "nN*um", "elastic + contact + volume energy E"),
-    "iterations": (_CT, "1", "solver iterations of the last step (-1: not computed)"),
-    "status": (_CT, "", "solver status code of the last step (-1: not computed)"),
+    "iterations": (_CT, "1", "max solver iterations of a step since the previous frame (-1: not computed)"),
+    "status": (_CT, "", "worst solver status code of the steps since the previous frame (-1: not computed)"),
     # per frame and node
     "rho": (_CTN, "um", "radius rho(u) of the generating curve"),
     "z": (_CTN, "um", "axial coordinate z(u) of the generating curve"),

@@ -1,0 +1,41 @@
+"""Shared pieces of the kernel and solver tests: a batch, its solver and the reference."""
+import numpy as np
+
+from warp_metaboly import geometry
+from warp_metaboly.batch import make_batch
+from warp_metaboly.params import Numerics
+from warp_metaboly.reference import ReferenceModel
+from warp_metaboly.solver import StepSolver
+
+STEP = 7    # step index used for comparisons: t_new = (STEP+1)·Δt (no preparation)
+
+
+def numerics(**kw):
+    base = dict(n_el=8, n_gauss=4, steps_per_cycle=50, squeeze_cycles=0.0, ramp_cycles=0.0)
+    base.update(kw)
+    return Numerics(**base)
+
+
+def pair(cells, num, device="cpu"):
+    b = make_batch(list(cells), num, device=device)
+    return b, StepSolver(b), [ReferenceModel(c, num) for c in cells]
+
+
+def perturb(x, rng, amp=1.0):
+    """Random BC-respecting perturbation of (C, n_dof) or (n_ctrl, 4) states."""
+    shape = x.shape
+    y = np.array(x, dtype=float).reshape(-1, shape[-1] if len(shape) == 2 and shape[-1] == 4 else 4)
+    n = y.shape[0]
+    scale = np.array([0.1, 0.3, 0.3, 0.3]) * amp
+    y = y + rng.uniform(-1, 1, (n, 4)) * scale
+    return y.reshape(shape)
+
+
+def projected(x, n_ctrl):
+    C = x.shape[0]
+    return geometry.project(x.reshape(C, n_ctrl, 4)).reshape(C, -1)
+
+
+def step_args(cell, num, step=STEP):
+    dt = cell.activation.period / num.steps_per_cycle
+    return (step + 1) * dt, dt

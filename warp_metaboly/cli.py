@@ -1,0 +1,129 @@
+"""Command line: ``warp-metaboly run | demo | theory``."""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+
+def _device(arg: str | None) -> str:
+    import warp as wp
+    if arg:
+        return arg
+    return "cuda:0" if wp.is_cuda_available() else "cpu"
+
+
+def _progress(label: str):
+    t0 = time.perf_counter()
+    last = [-1]
+
+    def report(done: int, total: int) -> None:
+        pct = int(100 * done / total)
+        if pct // 5 != last[0] // 5 or done == total:
+            last[0] = pct
+            el = time.perf_counter() - t0
+            eta = el / done * (total - done) if done else float("nan")
+            print(f"\r{label}: step {done}/{total} ({pct:3d} %), {el:6.1f} s, ETA {eta:6.1f} s",
+                  end="\n" if done == total else "", flush=True)
+    return report
+
+
+def _quiet_warp():
+    import logging
+    import warp as wp
+    wp.config.quiet = True
+    wp.config.log_level = logging.WARNING   # no per-module load lines
+    return wp
+
+
+def cmd_run(args) -> int:
+    from .config import load_config
+    from .params import ConfigError
+    try:
+        cfg = load_config(args.config)
+        numerics = cfg.numerics
+        if args.precision:
+            from .params import Numerics
+            import dataclasses
+            numerics = dataclasses.replace(numerics, precision=args.precision).validate()
+    except (ConfigError, OSError) as e:
+        print(f"warp-metaboly run: {e}", file=sys.stderr)
+        return 2
+    if os.path.exists(args.out) and not args.overwrite:
+        print(f"warp-metaboly run: {args.out} exists (use --overwrite)", file=sys.stderr)
+        return 2
+    wp = _quiet_warp()
+    device = _device(args.device or cfg.device)
+    from .simulate import simulate
+    raw = dict(cfg.raw)
+    raw["numerics"] = dict(raw.get("numerics", {}), precision=numerics.precision)
+    fr = simulate(cfg.cells, numerics, names=cfg.names, store=args.out, device=device,
+                  config_raw=raw, overwrite=args.overwrite, on_progress=_progress("run"))
+    _summary(fr, cfg.names)
+    print(f"store: {args.out} ({fr.wall_time:.1f} s on {device})")
+    return 0
+
+
+def _summary(fr, names) -> None:
+    import numpy as np
+    from .solver import STATUS_NAMES
+    print(f"{'cell':>12} {'net dz [µm]':>12} {'vol var':>8} {'max ρ':>7} {'status':>10} {'max it':>6}")
+    for c, name in enumerate(names):
+        zc = fr["centroid_z"][c]
+        V = fr["volume"][c]
+        worst = int(np.max(fr.status[c]))
+        print(f"{name:>12} {zc[-1] - zc[0]:12.3f} {(V.max() - V.min()) / V[0]:8.1e} "
+              f"{np.nanmax(fr['max_radius'][c]):7.3f} {STATUS_NAMES.get(worst, worst):>10} "
+              f"{int(fr.iterations[c].max()):6d}")
+
+
+def cmd_demo(args) -> int:
+    wp = _quiet_warp()
+    from .config import demo_config
+    from .plot import plot_shapes
+    from .simulate import simulate
+    cfg = demo_config()
+    device = _device(args.device)
+    os.makedirs(args.out, exist_ok=True)
+    store = os.path.join(args.out, "demo.zarr")
+    print(f"warp-metaboly demo: {cfg.n_cells} cells ({', '.join(cfg.names)}), "
+          f"{cfg.numerics.cycles:g} cycles after preparation, n_el = {cfg.numerics.n_el}, "
+          f"on {device}")
+    fr = simulate(cfg.cells, cfg.numerics, names=cfg.names, store=store, device=device,
+                  config_raw=cfg.raw, overwrite=True, on_progress=_progress("demo"))
+    _summary(fr, cfg.names)
+    png = plot_shapes(store, os.path.join(args.out, "demo_shapes.png"))
+    print(f"store: {store}\nfigure: {png}\nwall time: {fr.wall_time:.1f} s on {device}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+    p = argparse.ArgumentParser(prog="warp-metaboly",
+                                description="Batched simulation of euglenid metaboly in capillaries")
+    p.add_argument("--version", action="version", version=__version__)
+    sub = p.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run", help="simulate the cells of a TOML config into a zarr store")
+    r.add_argument("config")
+    r.add_argument("--out", required=True, help="output store (directory, .zarr)")
+    r.add_argument("--device", help="cpu, cuda or cuda:N (default: cuda:0 when present)")
+    r.add_argument("--precision", choices=("f32", "f64"))
+    r.add_argument("--overwrite", action="store_true")
+    r.set_defaults(func=cmd_run)
+    d = sub.add_parser("demo", help="the SI's four confinements and a free cell, 2 cycles")
+    d.add_argument("--out", default="warp_metaboly_demo", help="output directory")
+    d.add_argument("--device")
+    d.set_defaults(func=cmd_demo)
+    from . import cli_theory
+    cli_theory.add_parser(sub)
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,227 @@
+"""The time loop: preparation [D9], backward-Euler steps, observables at output times, store.
+
+``simulate`` is the one entry point used by the CLI, the demo and sweeps. Host reads happen
+at output times only (and, for now, once per Newton iteration to count active cells).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+import warp as wp
+
+from . import __version__, geometry
+from .batch import Batch, make_batch, prep_steps, run_steps
+from .params import Cell, Numerics, to_dict
+from .solver import StepSolver, STATUS_NAMES, CONVERGED
+
+OBS_NAMES = ("energy", "volume", "area", "centroid_z", "contact_length", "flow_rate",
+             "friction_force", "hydraulic_force")
+
+
+@dataclass
+class Frames:
+    """In-memory result: per (cell, time) observables and per (cell, time, node) fields."""
+    t: np.ndarray
+    obs: dict
+    fields: dict
+    status: np.ndarray
+    iterations: np.ndarray
+    u: np.ndarray
+    wall_time: float = 0.0
+    attrs: dict = field(default_factory=dict)
+
+    def __getitem__(self, name):
+        if name in self.obs:
+            return self.obs[name]
+        if name in self.fields:
+            return self.fields[name]
+        return {"t": self.t, "status": self.status, "iterations": self.iterations}[name]
+
+
+def prep_protocol(numerics: Numerics) -> dict:
+    """[D9] The preparation, as recorded in the store."""
+    return {"rest_shape": "Gamma with uniform rest_shear relaxed with K = 0, no wall, motors "
+                          "locked; its volume is the target volume [D10]",
+            "squeeze_cycles": numerics.squeeze_cycles, "ramp_cycles": numerics.ramp_cycles,
+            "squeeze": "wall radius from max(r, 1.02 max rest radius) to r by smoothstep, "
+                       "activation off",
+            "ramp": "activation multiplied by smoothstep 0 -> 1",
+            "prep_steps": prep_steps(numerics), "clock": "t = 0 at the end of the ramp"}
+
+
+class Simulation:
+    """A batch, its solver and the output sampling, advanced step by step."""
+
+    def __init__(self, cells: Sequence[Cell], numerics: Numerics, device: str | None = None):
+        self.cells = list(cells)
+        self.numerics = numerics
+        self.batch: Batch = make_batch(self.cells, numerics, device)
+        self.solver = StepSolver(self.batch)
+        self.n_prep = prep_steps(numerics)
+        self.n_run = run_steps(numerics)
+        self.n_times = self.n_run // numerics.output_every + 1
+        self.u = geometry.node_grid(numerics.n_nodes)
+        self._Bn = geometry.basis_matrices(self.batch.quad.knots, self.u)[0]
+        b = self.batch
+        self._obs = wp.zeros((b.n_cells, 14), dtype=wp.float64, device=b.device)
+
+    def relax_rest_shape(self, max_steps: int = 20, tol: float = 1e-8) -> int:
+        """[D10] Preparation stage 0: the resting cell.
+
+        From Γ with the uniform resting shear γ₀, relax ρ, z, ψ with the volume free (K = 0),
+        no wall and the motors locked (activation off), to the compatible rest shape; its
+        volume becomes the target V̄. The squeeze then starts 2 % outside its max radius.
+        Returns the number of relaxation steps.
+        """
+        b, s = self.batch, self.solver
+        from .kernels import assemble as A
+        cp0 = b["cellp"].numpy().copy()
+        cp = cp0.copy()
+        cp[:, A.P_K] = 0.0
+        cp[:, A.P_R] = np.inf
+        b["cellp"].assign(cp)
+        before = b.state()
+        steps = 0
+        for steps in range(1, max_steps + 1):
+            s.step(-10**6, max_iter=400)    # a time long before the ramp: activation off
+            now = b.state()
+            if np.max(np.abs(now - before)) < tol:
+                break
+            before = now
+        cp0[:, A.P_VBAR] = b["red"].numpy()[:, A.R_VOL]
+        x = b.state().reshape(b.n_cells, b.n_ctrl, geometry.N_FIELDS)
+        rmax = np.max(self._Bn @ x[:, :, geometry.RHO].T, axis=0)
+        r = cp0[:, A.P_R]
+        from .batch import SQUEEZE_CLEARANCE
+        cp0[:, A.P_RSTART] = np.where(np.isfinite(r), np.maximum(r, SQUEEZE_CLEARANCE * rmax), r)
+        b["cellp"].assign(cp0)
+        self.rest_volume = cp0[:, A.P_VBAR].copy()
+        self.rest_radius = rmax
+        self.relax_steps = steps
+        return steps
+
+    def observe(self) -> dict:
+        """Observables of the current state (and of the step that produced it)."""
+        b = self.batch
+        K = self.solver.K
+        wp.launch(K["k_observe"], dim=b.n_cells, inputs=[b.nq, b["x"], b["first"], b["Nb"],
+                  b["cellp"], b["stepv"], b["red"], b["refq"], b["oldq"], b["kappa"], b["v0q"],
+                  self._obs], device=b.device)
+        o = self._obs.numpy()
+        x = b.state().reshape(b.n_cells, b.n_ctrl, geometry.N_FIELDS)
+        fields = {name: np.einsum("nk,ck->cn", self._Bn, x[:, :, f])
+                  for f, name in enumerate(("rho", "z", "psi", "gamma"))}
+        out = {name: o[:, i] for i, name in enumerate(
+            ("energy", "volume", "area", "centroid_z", "contact_length", "flow_rate",
+             "friction_force", "hydraulic_force"))}
+        out["max_radius"] = fields["rho"].max(axis=1)
+        out["t"] = b["stepv"].numpy()[:, 0].astype(np.float64)
+        return out, fields
+
+    def initial_observation(self):
+        """Frame of the initial state (no step taken: Δ = 0)."""
+        b = self.batch
+        wp.copy(b["xold"], b["x"])
+        self.solver.prepare(-1)
+        self.solver.evaluate()
+        return self.observe()
+
+    def run(self, on_frame: Callable[[int, dict, dict, np.ndarray, np.ndarray], None],
+            on_progress: Callable[[int, int], None] | None = None) -> None:
+        """Advance through preparation and the run; call ``on_frame`` at each output time."""
+        total = self.n_prep + self.n_run
+        C = self.batch.n_cells
+        self.relax_rest_shape()
+        worst = np.zeros(C, dtype=np.int32)
+        iters = np.zeros(C, dtype=np.int32)
+        if self.n_prep == 0:
+            obs, fields = self.initial_observation()
+            on_frame(0, obs, fields, np.full(C, CONVERGED, dtype=np.int32), iters.copy())
+        for k in range(total):
+            self.solver.step(k)
+            st = self.solver.status.numpy()
+            worst = np.maximum(worst, st)
+            iters = np.maximum(iters, self.solver.iters.numpy())
+            done = k + 1
+            if done >= self.n_prep and (done - self.n_prep) % self.numerics.output_every == 0:
+                j = (done - self.n_prep) // self.numerics.output_every
+                if j < self.n_times:
+                    obs, fields = self.observe()
+                    on_frame(j, obs, fields, worst.copy(), iters.copy())
+                worst[:] = 0
+                iters[:] = 0
+            if on_progress is not None:
+                on_progress(done, total)
+
+
+def run_attrs(config_raw: dict | None, cells, numerics: Numerics, device: str) -> dict:
+    return {"config": config_raw if config_raw is not None else
+            {"numerics": to_dict(numerics), "cell": [to_dict(c) for c in cells]},
+            "package_version": __version__, "warp_version": wp.config.version,
+            "device": device, "precision": numerics.precision,
+            "preparation": prep_protocol(numerics),
+            "status_codes": {str(k): v for k, v in STATUS_NAMES.items()}}
+
+
+def simulate(cells: Sequence[Cell], numerics: Numerics, *, names: Sequence[str] | None = None,
+             store: str | None = None, device: str | None = None, config_raw: dict | None = None,
+             overwrite: bool = False, on_progress=None) -> Frames:
+    """Simulate a batch of cells; returns the frames and, with ``store``, writes a zarr store.
+
+    Inputs are validated before anything is computed or written.
+    """
+    from .store import StoreWriter, cell_coords
+
+    cells = [c.validate(f"cell[{i}]") for i, c in enumerate(cells)]
+    numerics = numerics.validate()
+    names = list(names) if names is not None else [f"cell{i}" for i in range(len(cells))]
+    if len(names) != len(cells):
+        raise ValueError(f"names: {len(names)} labels for {len(cells)} cells")
+    sim = Simulation(cells, numerics, device)
+    C, T, Nn = len(cells), sim.n_times, numerics.n_nodes
+    attrs = run_attrs(config_raw, cells, numerics, sim.batch.device)
+    writer = None
+    if store is not None:
+        coords = cell_coords(cells, names)
+        writer = StoreWriter(store, n_cells=C, n_times=T, n_nodes=Nn, u_nodes=sim.u,
+                             cell_coords=coords, attrs=attrs, overwrite=overwrite)
+    frames = Frames(t=np.full((C, T), np.nan),
+                    obs={k: np.full((C, T), np.nan) for k in OBS_NAMES + ("max_radius",)},
+                    fields={k: np.full((C, T, Nn), np.nan) for k in ("rho", "z", "psi", "gamma")},
+                    status=np.full((C, T), -1, dtype=np.int32),
+                    iterations=np.full((C, T), -1, dtype=np.int32), u=sim.u, attrs=attrs)
+
+    def on_frame(j, obs, fields, status, iters):
+        frames.t[:, j] = obs["t"]
+        for k in frames.obs:
+            frames.obs[k][:, j] = obs[k]
+        for k in frames.fields:
+            frames.fields[k][:, j] = fields[k]
+        frames.status[:, j] = status
+        frames.iterations[:, j] = iters
+        if writer is not None:
+            frame = {k: obs[k] for k in frames.obs}
+            frame.update(fields)
+            frame["t"] = obs["t"]
+            frame["iterations"] = iters
+            frame["status"] = status
+            writer.write_frame(j, frame)
+
+    t0 = time.perf_counter()
+    try:
+        sim.run(on_frame, on_progress)
+    except BaseException:
+        if writer is not None:
+            writer.close(complete=False)
+        raise
+    frames.wall_time = time.perf_counter() - t0
+    if writer is not None:
+        writer.write_cell_summary("final_status", frames.status[:, -1].astype(np.int8))
+        writer.write_cell_summary("steps_done", np.full(C, sim.n_run, dtype=np.int64))
+        writer.write_cell_summary("wall_time", np.full(C, frames.wall_time))
+        writer.close(complete=True)
+    return frames
