@@ -89,6 +89,7 @@ FIELD_QUANTITIES: dict[tuple[str, str], str] = {
     ("Cell", "motor_v_eps"): "velocity",
     ("Cell", "gauge_drag"): "drag_coefficient",
     ("Cell", "gauge_drag_free"): "drag_coefficient",
+    ("Cell", "rest_shear"): "dimensionless",
     ("Cell", "a"): "length",
     ("Cell", "b"): "length",
     ("Cell", "confinement"): "dimensionless",
@@ -101,7 +102,6 @@ FIELD_QUANTITIES: dict[tuple[str, str], str] = {
     ("Numerics", "cycles"): "dimensionless",
     ("Numerics", "squeeze_cycles"): "dimensionless",
     ("Numerics", "ramp_cycles"): "dimensionless",
-    ("Numerics", "gtol"): "dimensionless",
     ("Numerics", "xtol"): "length",
     ("Numerics", "translation_rtol"): "dimensionless",
 }

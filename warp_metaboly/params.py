@@ -158,7 +158,7 @@ class Cell:
         return self
 
 
-SOLVERS = ("newton", "lbfgs")
+SOLVERS = ("newton",)   # the preconditioned L-BFGS variant is not built yet
 PRECISIONS = ("f64", "f32")
 
 
@@ -177,10 +177,8 @@ class Numerics:
     solver: str = "newton"
     precision: str = "f64"
     max_iter: int = 50          # per step
-    gtol: float = 1e-9          # relative projected-gradient tolerance
     xtol: float = 1e-10         # µm: bound on the last correction of any control point
     translation_rtol: float = 1e-6  # bound on the error of the step's rigid translation and rotation, relative [D6]
-    lbfgs_history: int = 8
 
     def validate(self, prefix: str = "numerics") -> "Numerics":
         _check_int(f"{prefix}.n_el", self.n_el, 4, 512)
@@ -197,10 +195,8 @@ class Numerics:
         if self.precision not in PRECISIONS:
             raise ConfigError(f"{prefix}.precision", self.precision, f"must be one of {PRECISIONS}")
         _check_int(f"{prefix}.max_iter", self.max_iter, 1, 100_000)
-        _check_number(f"{prefix}.gtol", self.gtol, 0.0, 1.0, lo_open=True)
         _check_number(f"{prefix}.xtol", self.xtol, 0.0, 1.0, lo_open=True)
         _check_number(f"{prefix}.translation_rtol", self.translation_rtol, 0.0, 1.0, lo_open=True)
-        _check_int(f"{prefix}.lbfgs_history", self.lbfgs_history, 1, 64)
         return self
 
     @property

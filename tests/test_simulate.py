@@ -1,0 +1,131 @@
+"""The time loop, the demo, the store written by a run, and the CLI."""
+import os
+
+import numpy as np
+import pytest
+
+from warp_metaboly.cli import main
+from warp_metaboly.config import demo_config
+from warp_metaboly.params import Numerics
+from warp_metaboly.simulate import simulate
+from warp_metaboly.solver import CONVERGED
+
+xr = pytest.importorskip("xarray")
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    """The embedded default, exactly as `warp-metaboly demo` runs it."""
+    out = tmp_path_factory.mktemp("demo")
+    cfg = demo_config()
+    store = str(out / "demo.zarr")
+    fr = simulate(cfg.cells, cfg.numerics, names=cfg.names, store=store, device="cpu",
+                  config_raw=cfg.raw)
+    return cfg, fr, store
+
+
+def test_demo_converges_and_conserves_volume(demo):
+    cfg, fr, _ = demo
+    assert np.all(fr.status == CONVERGED)
+    V = fr["volume"]
+    assert np.all((V.max(1) - V.min(1)) / V[:, :1].ravel() < 0.01)
+
+
+def test_demo_penetration_below_two_percent(demo):
+    cfg, fr, _ = demo
+    r = np.array([c.capillary_radius for c in cfg.cells])
+    confined = np.isfinite(r)
+    assert np.all(fr["max_radius"][confined].max(1) < 1.02 * r[confined])
+
+
+def test_demo_axial_force_balance(demo):
+    """|friction + hydraulic| within solver tolerance of the larger, at every output time
+    where the plug exists; the remainder is the documented gauge drag [D6]."""
+    cfg, fr, _ = demo
+    ff, fh = fr["friction_force"], fr["hydraulic_force"]
+    big = np.maximum(np.abs(ff), np.abs(fh))
+    plug = np.abs(fr["flow_rate"]) > 0
+    assert plug[:2].mean() > 0.8      # the two narrowest tubes are plugged nearly throughout
+    rel = np.abs(ff + fh)[plug] / big[plug]
+    assert np.all(rel < 1e-3), rel.max()
+
+
+def test_demo_unconfined_cell_is_pinned(demo):
+    """[D6] The free cell's control-point mean never moves; its centroid only oscillates
+    with its shape (no drift beyond the shape's own excursion)."""
+    cfg, fr, _ = demo
+    free = [i for i, c in enumerate(cfg.cells) if c.confinement is None]
+    assert free
+    for i in free:
+        z = fr["z"][i]
+        zc = fr["centroid_z"][i]
+        assert np.all(np.isfinite(zc))
+        assert np.ptp(zc) < 0.5 * np.ptp(z[-1])
+
+
+def test_store_is_xarray_readable(demo):
+    cfg, fr, store = demo
+    ds = xr.open_zarr(store)
+    assert ds.rho.dims == ("cell", "time", "node")
+    assert ds.centroid_z.dims == ("cell", "time")
+    assert ds.centroid_z.attrs["units"] == "um"
+    assert ds.sizes["cell"] == cfg.n_cells
+    assert "confinement" in ds.coords and np.isnan(ds.confinement.values[-1])
+    assert ds.attrs["complete"] is True and ds.attrs["precision"] == "f64"
+    assert ds.attrs["config"]["numerics"]["n_el"] == cfg.numerics.n_el
+    assert "warp_version" in ds.attrs and "preparation" in ds.attrs
+    np.testing.assert_array_equal(ds.centroid_z.values, fr["centroid_z"])
+
+
+TOML = """
+[numerics]
+n_el = 6
+steps_per_cycle = 20
+cycles = 0.5
+output_every = 5
+squeeze_cycles = 0.25
+ramp_cycles = 0.25
+
+[[cell]]
+name = "tube"
+confinement = 1.0
+
+[[cell]]
+name = "free"
+"""
+
+
+def test_cli_run_writes_a_store(tmp_path, capsys):
+    cfg = tmp_path / "run.toml"
+    cfg.write_text(TOML)
+    out = tmp_path / "run.zarr"
+    assert main(["run", str(cfg), "--out", str(out), "--device", "cpu"]) == 0
+    ds = xr.open_zarr(out)
+    assert ds.sizes["time"] == 3 and list(ds.name.values) == ["tube", "free"]
+    assert "store:" in capsys.readouterr().out
+    # an existing store is refused and left untouched
+    before = sorted(os.listdir(out))
+    assert main(["run", str(cfg), "--out", str(out), "--device", "cpu"]) == 2
+    assert sorted(os.listdir(out)) == before
+
+
+@pytest.mark.parametrize("bad, field", [
+    ("[[cell]]\nconfinement = -1.0\n", "confinement"),
+    ("[[cell]]\ncolour = 3\n", "colour"),
+    ("[numerics]\nn_el = 2\n[[cell]]\n", "n_el"),
+    ("[[cell]]\n[cell.activation]\nperiod = \"long\"\n", "period"),
+])
+def test_cli_rejects_bad_config_before_writing(tmp_path, capsys, bad, field):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(bad)
+    out = tmp_path / "bad.zarr"
+    assert main(["run", str(cfg), "--out", str(out), "--device", "cpu"]) == 2
+    assert field in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_simulate_validates_before_compute(tmp_path):
+    from warp_metaboly.params import Cell, ConfigError
+    with pytest.raises(ConfigError, match="Y"):
+        simulate([Cell(Y=-1.0)], Numerics(), store=str(tmp_path / "x.zarr"))
+    assert not (tmp_path / "x.zarr").exists()

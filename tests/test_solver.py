@@ -1,0 +1,122 @@
+"""The batched Newton stepper: descent, agreement with the reference, locomotion, isolation."""
+import numpy as np
+import pytest
+
+from warp_metaboly import geometry
+from warp_metaboly.batch import make_batch
+from warp_metaboly.kernels import assemble as A
+from warp_metaboly.params import Activation, Cell
+from warp_metaboly.solver import CONVERGED, StepSolver
+
+from helpers import numerics, pair, step_args
+
+ACT = Activation(period=12.0, width=0.2)
+
+
+def confined_cells():
+    return [Cell(rest_shear=0.0, confinement=0.95, activation=ACT),
+            Cell(rest_shear=0.0, confinement=0.97, mu_bar=1e-4, zeta=5e-4, activation=ACT)]
+
+
+def run_steps(s, first, n):
+    """Advance n steps from step index ``first``; returns per-step states, R and iterations."""
+    xs, Rs, R0s, its = [], [], [], []
+    for k in range(first, first + n):
+        b = s.b
+        xold = b.state()
+        b.set_state(xold, "xold")
+        s.prepare(k)               # R at X = Xⁿ is E(Xⁿ): the value the step must not exceed
+        s.evaluate()
+        R0s.append(b["red"].numpy()[:, A.R_VAL].copy())
+        s.step(k)
+        assert np.all(s.status.numpy() == CONVERGED), s.status.numpy()
+        xs.append((xold, b.state()))
+        Rs.append(b["red"].numpy()[:, A.R_VAL].copy())
+        its.append(s.iters.numpy().copy())
+    return xs, np.array(Rs), np.array(R0s), np.array(its)
+
+
+def test_converged_step_never_raises_the_step_functional():
+    b, s, _ = pair(confined_cells() + [Cell(activation=ACT)], numerics(n_el=8))
+    _, R, R0, _ = run_steps(s, 0, 12)
+    assert np.all(R <= R0 + 1e-12 * np.abs(R0))
+    assert np.any(R < R0 - 1e-6 * np.abs(R0))           # the steps do something
+
+
+def _centroid_step(ref, xo, xn):
+    return ref.observables(xn, xo, 1.0, 0.0)["centroid_z"] - ref.observables(xo, xo, 1.0, 0.0)["centroid_z"]
+
+
+def test_step_matches_tight_reference_and_resolves_locomotion():
+    """Each step from the same Xⁿ: the kernels' X^{n+1} agrees with the reference driven to a
+    1e-10 relative gradient, and the centroid displacement of every step within 1e-3."""
+    cells = confined_cells()
+    num = numerics(n_el=12)
+    b, s, refs = pair(cells, num)
+    # get into contact and motion first
+    run_steps(s, 0, 15)
+    pairs, _, _, its = run_steps(s, 15, 8)
+    worst_x, worst_v = 0.0, 0.0
+    for k, (xold, xnew) in enumerate(pairs):
+        for c, (cell, ref) in enumerate(zip(cells, refs)):
+            t_new, dt = step_args(cell, num, 15 + k)
+            xo = xold[c].reshape(-1, 4)
+            xr, info = ref.solve_step(xo, t_new, dt, gtol=1e-10)
+            assert info["status"] == "converged"
+            xk = xnew[c].reshape(-1, 4)
+            worst_x = max(worst_x, np.abs(xk - xr).max())
+            dz_k, dz_r = _centroid_step(ref, xo, xk), _centroid_step(ref, xo, xr)
+            assert abs(dz_r) > 1e-6                            # the cell moves
+            worst_v = max(worst_v, abs(dz_k - dz_r) / abs(dz_r))
+    assert worst_x < 1e-7, worst_x
+    assert worst_v < 1e-3, worst_v
+    print(f"iterations per step: median {np.median(its):.0f}, max {its.max()}; "
+          f"max |x - x_ref| {worst_x:.1e}; max rel. centroid-step error {worst_v:.1e}")
+
+
+def test_force_balance_at_converged_steps():
+    """[D5] friction + hydraulic (+ the gauge drag) vanish at every converged step."""
+    cells = [confined_cells()[1]]
+    num = numerics(n_el=10)
+    b, s, refs = pair(cells, num)
+    pairs, _, _, _ = run_steps(s, 0, 12)
+    ref = refs[0]
+    checked = 0
+    for k, (xold, xnew) in enumerate(pairs):
+        t_new, dt = step_args(cells[0], num, k)
+        terms = ref.step_terms(xnew[0].reshape(-1, 4), xold[0].reshape(-1, 4), t_new, dt)
+        ff, fh = terms["friction_force"], terms["hydraulic_force"]
+        if terms["Q"] == 0.0:
+            continue                  # no contact at Xⁿ: no plug this step
+        mz = (xnew[0] - xold[0])[1::4].mean()
+        fg = cells[0].gauge_drag * mz / dt
+        assert abs(ff + fh + fg) <= 1e-6 * max(abs(ff), abs(fh)), (k, ff, fh, fg)
+        assert abs(fg) <= 1e-4 * max(abs(ff), abs(fh))
+        checked += 1
+    assert checked >= 8
+
+
+def test_cell_alone_equals_cell_in_a_mixed_batch():
+    """A cell's trajectory does not depend on its batch (bit-identical on CPU)."""
+    target = Cell(rest_shear=0.3, confinement=1.0, mu_bar=2e-5, activation=ACT)
+    others = [Cell(rest_shear=0.0, confinement=0.9, D=2.0, activation=Activation(period=9.0)),
+              Cell(activation=Activation(kind="none"))]
+    num = numerics(n_el=8)
+    alone = StepSolver(make_batch([target], num, device="cpu"))
+    mixed = StepSolver(make_batch([others[0], target, others[1]], num, device="cpu"))
+    for k in range(10):
+        alone.step(k)
+        mixed.step(k)
+    assert np.array_equal(alone.b.state()[0], mixed.b.state()[1])
+
+
+def test_float32_tracks_float64():
+    cells = [Cell(confinement=1.0, activation=ACT), Cell(activation=ACT)]
+    res = {}
+    for prec in ("f64", "f32"):
+        b, s, _ = pair(cells, numerics(n_el=8, precision=prec))
+        for k in range(10):
+            s.step(k)
+            assert np.all(s.status.numpy() == CONVERGED), (prec, k, s.status.numpy())
+        res[prec] = b.state()
+    assert np.abs(res["f32"] - res["f64"]).max() < 2e-3
