@@ -7,7 +7,7 @@ multiplied by zero. Variants are cached per (dtype, features).
 Layout (one batch = C cells with the same knot vector):
 - state ``x[c, 4·I + f]``, control point I, field f ∈ (ρ, z, ψ, γ) = 0..3;
 - per-cell parameters ``cellp[c, P_*]``; per-step values ``stepv[c, S_*]``;
-- per-quadrature-point tables ``refq[c, q]`` = (ρ₀, a₀, dS₀, ω, σ), ``oldq[c, q]`` = the
+- per-quadrature-point tables ``refq[c, q]`` = (ρ₀, a₀, dS₀, ω, σ, W = πρ₀²z₀′ω), ``oldq[c, q]`` = the
   previous state (ρⁿ, zⁿ, ψⁿ, γⁿ), ``kappa[c, q]`` [D5], ``v0q[c, q]`` [D7];
 - basis: ``first[q]`` (first of the 4 nonzero basis functions) and ``Nb[q, j, d]``.
 Evaluation is three passes: per point (values and local partials), per cell (sums, the
@@ -21,17 +21,18 @@ from typing import Any
 
 import warp as wp
 
-from .terms import (activation_v0, bend_density, contact_potential, contact_pressure,
+from .terms import (bulge, bend_density, contact_potential, contact_pressure,
                     flow_density, friction_density, mean_curvature, motor_density,
                     smoothstep, stretch_density, volume_density)
 
 # per-cell parameter columns
 (P_Y, P_D, P_K, P_KC, P_DELTA, P_MU, P_ZETA, P_TAU, P_W, P_VEPS, P_CG, P_DT, P_R, P_VBAR,
- P_AMP, P_PERIOD, P_WIDTH, P_WAVE, P_DIR, P_PHASE, P_RSTART, P_TSQ, P_TRAMP, P_CGFREE) = range(24)
-NP = 24
-# per-step columns: clock, wall radius, activation ramp, gauge drag in force this step
-S_T, S_RWALL, S_RAMP, S_CG = range(4)
-NS = 4
+ P_SHEAR, P_PERIOD, P_WIDTH, P_WAVE, P_DIR, P_PHASE, P_RSTART, P_TSQ, P_TRAMP, P_CGFREE,
+ P_VMAX, P_G0, P_COMP) = range(27)
+NP = 27
+# per-step columns: clock, wall radius, activation ramp, gauge drag in force this step, β̇ [D7]
+S_T, S_RWALL, S_RAMP, S_CG, S_BDOT = range(5)
+NS = 5
 # per-cell reductions (float64)
 (R_VAL, R_VOL, R_Q, R_LAMV, R_LAMQ, R_MZ, R_MPSI, R_ELOC, R_AEFF, R_FFRIC, R_E,
  R_AREA, R_ZC, R_CONTACT) = range(14)
@@ -72,7 +73,7 @@ def _hidx(a: int, b: int) -> int:
 def build(dtype, features: Features):
     WALL, FRICTION, PLUG, ACTIVE = features.wall, features.friction, features.plug, features.activity
     vec9 = wp.types.vector(length=NXI, dtype=dtype)
-    vec5 = wp.types.vector(length=5, dtype=dtype)
+    vec6 = wp.types.vector(length=6, dtype=dtype)
     vec4 = wp.types.vector(length=4, dtype=dtype)
     NPC = 22
     vecP = wp.types.vector(length=NPC, dtype=dtype)
@@ -163,7 +164,7 @@ def build(dtype, features: Features):
 
     @wp.func
     def pack(c: int, q: int, cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype),
-             red: wp.array2d(dtype=f64), refq: wp.array2d(dtype=vec5),
+             red: wp.array2d(dtype=f64), refq: wp.array2d(dtype=vec6),
              oldq: wp.array2d(dtype=vec4), kappa: wp.array2d(dtype=dtype),
              v0q: wp.array2d(dtype=dtype)):
         pc = vecP()
@@ -217,12 +218,59 @@ def build(dtype, features: Features):
         stepv[c, S_RAMP] = dtype(ramp)
 
     @wp.kernel(enable_backward=False, module="unique")
+    def k_beta(nq: int, cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype),
+               refq: wp.array2d(dtype=vec6)):
+        """[D7] β̇ of the volume-compensating offset: Newton on Σ W √(1+(B+β)²) = Σ W √(1+γ₀²)
+        from β = γ₀/2 (as ``activation.offset``), then β̇ = −Σ W h B_t / Σ W h."""
+        c = wp.tid()
+        if cellp[c, P_COMP] == dtype(0.0):
+            stepv[c, S_BDOT] = ZERO
+            return
+        g0 = f64(cellp[c, P_G0])
+        t = f64(stepv[c, S_T])
+        wsum = f64(0.0)
+        for q in range(nq):
+            wsum += f64(refq[c, q][5])
+        target = wsum * wp.sqrt(f64(1.0) + g0 * g0)
+        beta = f64(0.5) * g0
+        for it in range(60):
+            F = -target
+            dF = f64(0.0)
+            for q in range(nq):
+                bb = bulge(f64(refq[c, q][4]), t, f64(cellp[c, P_SHEAR]), f64(cellp[c, P_PERIOD]),
+                           f64(cellp[c, P_WIDTH]), f64(cellp[c, P_WAVE]), f64(cellp[c, P_DIR]),
+                           f64(cellp[c, P_PHASE]))
+                g = bb[0] + beta
+                sq = wp.sqrt(f64(1.0) + g * g)
+                F += f64(refq[c, q][5]) * sq
+                dF += f64(refq[c, q][5]) * g / sq
+            step = F / dF
+            beta = beta - step
+            if wp.abs(step) <= f64(1e-14) * (f64(1.0) + wp.abs(beta)):
+                break
+        num = f64(0.0)
+        den = f64(0.0)
+        for q in range(nq):
+            bb = bulge(f64(refq[c, q][4]), t, f64(cellp[c, P_SHEAR]), f64(cellp[c, P_PERIOD]),
+                       f64(cellp[c, P_WIDTH]), f64(cellp[c, P_WAVE]), f64(cellp[c, P_DIR]),
+                       f64(cellp[c, P_PHASE]))
+            g = bb[0] + beta
+            h = g / wp.sqrt(f64(1.0) + g * g)
+            num += f64(refq[c, q][5]) * h * bb[1]
+            den += f64(refq[c, q][5]) * h
+        stepv[c, S_BDOT] = dtype(-num / den)
+
+    @wp.kernel(enable_backward=False, module="unique")
     def k_v0(cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype),
-             refq: wp.array2d(dtype=vec5), v0q: wp.array2d(dtype=dtype)):
+             refq: wp.array2d(dtype=vec6), v0q: wp.array2d(dtype=dtype)):
+        """[D7] v⁰ = ramp·clip(w(∂B/∂t + β̇), ±v_max) at t^{n+1}."""
         c, q = wp.tid()
-        v0q[c, q] = activation_v0(refq[c, q][4], stepv[c, S_T], cellp[c, P_AMP],
-                                  cellp[c, P_PERIOD], cellp[c, P_WIDTH], cellp[c, P_WAVE],
-                                  cellp[c, P_DIR], cellp[c, P_PHASE], stepv[c, S_RAMP])
+        bb = bulge(f64(refq[c, q][4]), f64(stepv[c, S_T]), f64(cellp[c, P_SHEAR]),
+                   f64(cellp[c, P_PERIOD]), f64(cellp[c, P_WIDTH]), f64(cellp[c, P_WAVE]),
+                   f64(cellp[c, P_DIR]), f64(cellp[c, P_PHASE]))
+        vmax = f64(cellp[c, P_VMAX])
+        rate = f64(cellp[c, P_W]) * (bb[1] + f64(stepv[c, S_BDOT]))
+        v0q[c, q] = dtype(f64(stepv[c, S_RAMP]) * wp.clamp(rate, -vmax, vmax))
 
     @wp.kernel(enable_backward=False, module="unique")
     def k_old_values(x: wp.array2d(dtype=dtype), first: wp.array(dtype=wp.int32),
@@ -232,7 +280,7 @@ def build(dtype, features: Features):
         oldq[c, q] = vec4(xi[0], xi[3], xi[6], xi[8])
 
     @wp.kernel(enable_backward=False, module="unique")
-    def k_kappa(nq: int, oldq: wp.array2d(dtype=vec4), refq: wp.array2d(dtype=vec5),
+    def k_kappa(nq: int, oldq: wp.array2d(dtype=vec4), refq: wp.array2d(dtype=vec6),
                 cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype),
                 kappa: wp.array2d(dtype=dtype)):
         """[D5] Cumulative contact weight of the previous state, frozen for the step."""
@@ -253,7 +301,7 @@ def build(dtype, features: Features):
             acc += cq
 
     @wp.kernel(enable_backward=False, module="unique")
-    def k_gauge(nq: int, oldq: wp.array2d(dtype=vec4), refq: wp.array2d(dtype=vec5),
+    def k_gauge(nq: int, oldq: wp.array2d(dtype=vec4), refq: wp.array2d(dtype=vec6),
                 cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype),
                 S: wp.array2d(dtype=f64)):
         """[D6] Gauge drag of the step: the tiny c_g while the previous state touches the wall
@@ -277,7 +325,7 @@ def build(dtype, features: Features):
     def k_point(mask: wp.array(dtype=wp.int32), x: wp.array2d(dtype=dtype),
                 first: wp.array(dtype=wp.int32), Nb: wp.array3d(dtype=dtype),
                 cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype),
-                red: wp.array2d(dtype=f64), refq: wp.array2d(dtype=vec5),
+                red: wp.array2d(dtype=f64), refq: wp.array2d(dtype=vec6),
                 oldq: wp.array2d(dtype=vec4), kappa: wp.array2d(dtype=dtype),
                 v0q: wp.array2d(dtype=dtype),
                 e_loc: wp.array2d(dtype=dtype), e_vol: wp.array2d(dtype=dtype),
@@ -460,7 +508,7 @@ def build(dtype, features: Features):
     def k_observe(nq: int, x: wp.array2d(dtype=dtype), first: wp.array(dtype=wp.int32),
                   Nb: wp.array3d(dtype=dtype), cellp: wp.array2d(dtype=dtype),
                   stepv: wp.array2d(dtype=dtype), red: wp.array2d(dtype=f64),
-                  refq: wp.array2d(dtype=vec5), oldq: wp.array2d(dtype=vec4),
+                  refq: wp.array2d(dtype=vec6), oldq: wp.array2d(dtype=vec4),
                   kappa: wp.array2d(dtype=dtype), v0q: wp.array2d(dtype=dtype),
                   out: wp.array2d(dtype=f64)):
         """Per-cell observables of the step just taken (docs/model.md, "Observables").
@@ -531,7 +579,7 @@ def build(dtype, features: Features):
     def k_point_hess(mask: wp.array(dtype=wp.int32), x: wp.array2d(dtype=dtype),
                      first: wp.array(dtype=wp.int32), Nb: wp.array3d(dtype=dtype),
                      cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype),
-                     red: wp.array2d(dtype=f64), refq: wp.array2d(dtype=vec5),
+                     red: wp.array2d(dtype=f64), refq: wp.array2d(dtype=vec6),
                      oldq: wp.array2d(dtype=vec4), kappa: wp.array2d(dtype=dtype),
                      v0q: wp.array2d(dtype=dtype), hxi: wp.array3d(dtype=f64),
                      d_vol: wp.array2d(dtype=vec9), d_flow: wp.array2d(dtype=vec9)):
@@ -600,8 +648,8 @@ def build(dtype, features: Features):
                                             acc += na * hxi[c, q, kk] * nb
                     band[c, i, k] = acc
 
-    return dict(k_set_time=k_set_time, k_v0=k_v0, k_old_values=k_old_values, k_kappa=k_kappa,
+    return dict(k_set_time=k_set_time, k_beta=k_beta, k_v0=k_v0, k_old_values=k_old_values, k_kappa=k_kappa,
                 k_gauge=k_gauge, k_point=k_point, k_observe=k_observe, k_reduce=k_reduce, k_gather_grad=k_gather_grad,
                 k_gather=k_gather, k_project=k_project, k_project64=k_project64,
                 k_point_hess=k_point_hess, k_band=k_band, point_terms=point_terms,
-                local_xi=local_xi, pack=pack, vec9=vec9, vec5=vec5, vec4=vec4, vecT=vecT)
+                local_xi=local_xi, pack=pack, vec9=vec9, vec6=vec6, vec4=vec4, vecT=vecT)

@@ -105,16 +105,21 @@ def smoothstep(x: Any):
 
 
 @wp.func
-def activation_v0(sigma: Any, t: Any, amp: Any, period: Any, width: Any, wavelength: Any,
-                  direction: Any, phase: Any, ramp: Any):
-    """[D7] Travelling-bulge v⁰(σ, t); the same formula as ``warp_metaboly.activation.v0``."""
+def bulge(sigma: Any, t: Any, shear: Any, period: Any, width: Any, wavelength: Any,
+          direction: Any, phase: Any):
+    """[D7] B(σ, t) and ∂B/∂t of the travelling bulge (``warp_metaboly.activation.bulge``)."""
     y = type(sigma)(1.0) - sigma
     if direction < type(sigma)(0.0):
         y = sigma
     c = wavelength / period
     arg = y - c * t - phase * wavelength
     xm = arg - wavelength * wp.floor(arg / wavelength)
-    xs0 = xm / width
-    xs1 = (xm - wavelength) / width
-    f = xs0 * wp.exp(type(sigma)(-0.5) * xs0 * xs0) + xs1 * wp.exp(type(sigma)(-0.5) * xs1 * xs1)
-    return ramp * amp * wp.sin(type(sigma)(PI) * sigma) * type(sigma)(SQRT_E) * f
+    B = type(sigma)(0.0)
+    Bt = type(sigma)(0.0)
+    for k in range(-2, 2):
+        xs = (xm + type(sigma)(float(k)) * wavelength) / width
+        G = wp.exp(type(sigma)(-0.5) * xs * xs)
+        B = B + G
+        Bt = Bt + xs * G * (c / width)
+    env = shear * wp.sin(type(sigma)(PI) * sigma)
+    return wp.vec2d(wp.float64(env * B), wp.float64(env * Bt))

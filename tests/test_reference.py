@@ -65,7 +65,9 @@ def test_fd_gradient_every_term(seed, n_el, n_gauss, grading):
     assert 0.0 < kappa.max() and (kappa > 0).sum() < m.nq     # partial contact at Xⁿ
     terms = m.step_terms(x, x_old, T_NEW, DT, R_WALL)
     assert terms["contact"] > 0 and terms["friction"] > 0 and terms["fluid"] > 0
-    assert np.abs(activation_v0(m.sigma, T_NEW, cell.activation)).max() > 0.1
+    assert np.abs(activation_v0(m.sigma, T_NEW, cell.activation, strip_width=cell.strip_width,
+                                v_max=cell.v_max, weights=m.ref.volume_weight,
+                                rest_shear=cell.rest_shear)).max() > 0.1
     # kappa=None must mean kappa from x_old
     assert terms["total"] == m.step_functional(x, x_old, T_NEW, DT, R_WALL, kappa=kappa)
 
@@ -203,7 +205,9 @@ def test_motor_term_matches_density():
     x_old = m.initial_state()
     x = x_old.copy()
     x[:, geometry.GAMMA] = rng.uniform(-0.1, 0.1, m.n_ctrl)
-    v0 = activation_v0(m.sigma, 2.0, cell.activation, 0.7)
+    v0 = activation_v0(m.sigma, 2.0, cell.activation, strip_width=cell.strip_width,
+                       v_max=cell.v_max, weights=m.ref.volume_weight, rest_shear=cell.rest_shear,
+                       ramp=0.7)
     v = cell.strip_width * (m.N0 @ x[:, geometry.GAMMA]) / DT
     a = cell.tau_stall / (2 * np.sqrt(v0 ** 2 + cell.v_eps ** 2)) * (v ** 2 - 2 * v * v0)
     expect = np.sum(m.dS0 * DT / cell.strip_width * a)

@@ -10,7 +10,7 @@ import xarray as xr
 import zarr
 
 from warp_metaboly import units
-from warp_metaboly.params import Cell
+from warp_metaboly.params import Activation, Cell
 from warp_metaboly.store import (FRAME_VARIABLES, NOT_COMPUTED, VARIABLES, StoreExistsError,
                                  StoreWriter, cell_coords, last_complete_frame, open_store,
                                  read_store)
@@ -89,7 +89,7 @@ def test_cell_coordinates(store):
     assert np.isnan(d["capillary_radius"][2])          # inf (no wall) stored as NaN
     np.testing.assert_array_equal(d["mu_bar"], [1e-5, 1e-4, 1e-5])
     np.testing.assert_array_equal(d["zeta"], [5e-5] * 3)
-    np.testing.assert_array_equal(d["period"], [15.0] * 3)
+    np.testing.assert_array_equal(d["period"], [Activation().period] * 3)
     assert d["activation"].dtype.kind == "U" and list(d["activation"]) == ["euglena"] * 3
     assert list(d["name"]) == NAMES
 

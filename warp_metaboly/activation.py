@@ -1,20 +1,32 @@
 """[D7] The activation pattern v⁰(σ, t): the force-free sliding velocity of the motors.
 
-The SI infers v⁰ from unconfined shape dynamics but does not print it. This module defines
-the travelling-bulge family (docs/model.md, D7) in NumPy; ``kernels/terms.py`` evaluates the
-same formula on the device. σ ∈ [0, 1] is the reference arc length from the posterior pole
-(u = 0); the bulge is born at the anterior pole (σ = 1) and travels to the posterior one
-(``direction = +1``), so the cell crawls towards +z.
+The SI infers v⁰ from unconfined shape dynamics but does not print it. The family here is
+defined through the shear it would produce unloaded, γ̄(σ, t), with v⁰ = w·∂γ̄/∂t capped at
+v_max (MODEL.md §7):
+
+    γ̄(σ, t) = B(σ, t) + β(t),   B = A·sin(πσ)·Σ_k exp(−x_k²/(2ℓ²)),
+    x_k = ((1 − σ) − c·t − phase·Λ) mod Λ + kΛ,   c = Λ/T,
+
+a bulge of peak shear A and width ℓ (fractions of the strip length) born at the anterior pole
+(σ = 1, u = 1) and travelling to the posterior one in one period T (``direction = −1``
+mirrors it). β(t) is a uniform shear offset that keeps the pattern volume-neutral at every
+instant: Σ_q W_q √(1 + γ̄_q²) = Σ_q W_q √(1 + γ₀²), W_q = πρ₀²z₀′ω_q on the unsheared
+reference Γ — the volume of the shape a shear field γ produces on Γ is, to leading order,
+Σ W √(1+γ²) (radius ×√(1+γ²), axial length ×1/√(1+γ²)). Without it a bulge on a cell of
+fixed volume could only grow against the volume penalty through the locked motors elsewhere,
+and stalls (measured: shear ≲ 0.4, radius +3 %). ``compensate = False`` drops β.
+
+This module is the NumPy definition, used by the reference implementation and for analysis;
+``kernels/terms.py`` and ``kernels/assemble.py`` (k_beta, k_v0) evaluate the same formulas on
+the device.
 """
 from __future__ import annotations
-
-import math
 
 import numpy as np
 
 from .params import Activation
 
-SQRT_E = math.sqrt(math.e)
+IMAGES = (-2, -1, 0, 1)
 
 
 def smoothstep(x):
@@ -23,33 +35,91 @@ def smoothstep(x):
     return x * x * (3.0 - 2.0 * x)
 
 
-def v0(sigma: np.ndarray, t: float, act: Activation, ramp: float = 1.0) -> np.ndarray:
-    """v⁰ in µm/s at reference arc-length fractions ``sigma`` and time ``t`` (s).
-
-    ``ramp`` ∈ [0, 1] multiplies the pattern during preparation [D9].
-    """
+def bulge(sigma, t, act: Activation):
+    """B(σ, t) and ∂B/∂t (1/s) at reference arc-length fractions ``sigma``."""
     sigma = np.asarray(sigma, dtype=float)
-    if act.kind == "none" or ramp == 0.0:
-        return np.zeros_like(sigma)
-    y = 1.0 - sigma if act.direction > 0 else sigma   # distance from the pole of birth
-    c = act.wavelength / act.period
-    xm = np.mod(y - c * t - act.phase * act.wavelength, act.wavelength)
-    out = np.zeros_like(sigma)
-    for x in (xm, xm - act.wavelength):
-        xs = x / act.width
-        out += SQRT_E * xs * np.exp(-0.5 * xs * xs)
-    return ramp * act.amplitude * np.sin(np.pi * sigma) * out
-
-
-def free_shear(sigma: np.ndarray, t: float, act: Activation, strip_width: float) -> np.ndarray:
-    """γ̄(σ, t): the shear the pattern would produce with no load (w·∂γ̄/∂t = v⁰)."""
-    sigma = np.asarray(sigma, dtype=float)
-    if act.kind == "none":
-        return np.zeros_like(sigma)
     y = 1.0 - sigma if act.direction > 0 else sigma
     c = act.wavelength / act.period
     xm = np.mod(y - c * t - act.phase * act.wavelength, act.wavelength)
-    out = np.zeros_like(sigma)
-    for x in (xm, xm - act.wavelength):
-        out += np.exp(-0.5 * (x / act.width) ** 2)
-    return SQRT_E * act.amplitude * act.width / (c * strip_width) * np.sin(np.pi * sigma) * out
+    env = act.shear * np.sin(np.pi * sigma)
+    B = np.zeros_like(sigma)
+    Bt = np.zeros_like(sigma)
+    for k in IMAGES:
+        xs = (xm + k * act.wavelength) / act.width
+        G = np.exp(-0.5 * xs * xs)
+        B += G
+        Bt += xs * G * (c / act.width)
+    return env * B, env * Bt
+
+
+def offset(B, Bt, weights, rest_shear: float, beta0: float | None = None):
+    """β and β̇ keeping Σ W √(1 + (B + β)²) = Σ W √(1 + γ₀²) (Newton on β)."""
+    target = np.sum(weights) * np.sqrt(1.0 + rest_shear ** 2)
+    beta = 0.5 * rest_shear if beta0 is None else beta0
+    for _ in range(60):
+        g = B + beta
+        h = g / np.sqrt(1.0 + g * g)
+        F = np.sum(weights * np.sqrt(1.0 + g * g)) - target
+        dF = np.sum(weights * h)
+        step = F / dF
+        beta -= step
+        if abs(step) <= 1e-14 * (1.0 + abs(beta)):
+            break
+    g = B + beta
+    h = g / np.sqrt(1.0 + g * g)
+    beta_dot = -np.sum(weights * h * Bt) / np.sum(weights * h)
+    return beta, beta_dot
+
+
+def check_compensable(act: Activation, sigma, weights, rest_shear: float, n_times: int = 64,
+                      prefix: str = "activation") -> None:
+    """Raise ConfigError if no uniform offset β can make the pattern volume-neutral.
+
+    Σ W √(1 + (B + β)²) is minimal over β at Σ W h = 0; compensation needs that minimum below
+    the resting volume Σ W √(1 + γ₀²) at every time (γ₀ = 0 never allows it).
+    """
+    from .params import ConfigError
+    if act.kind == "none" or not act.compensate:
+        return
+    target = np.sum(weights) * np.sqrt(1.0 + rest_shear ** 2)
+    for t in np.linspace(0.0, act.period, n_times, endpoint=False):
+        B, _ = bulge(sigma, t, act)
+        lo, hi = -B.max() - 1.0, 1.0          # Σ W h is increasing in β: bisect its root
+        for _ in range(80):
+            mid = 0.5 * (lo + hi)
+            g = B + mid
+            if np.sum(weights * g / np.sqrt(1 + g * g)) > 0:
+                hi = mid
+            else:
+                lo = mid
+        g = B + 0.5 * (lo + hi)
+        if np.sum(weights * np.sqrt(1 + g * g)) >= target * (1.0 - 1e-9):
+            raise ConfigError(f"{prefix}.shear", act.shear,
+                              f"too large for rest_shear = {rest_shear:g}: no uniform offset keeps "
+                              "the pattern volume-neutral (raise rest_shear, lower shear, or set "
+                              "compensate = false)")
+
+
+def free_shear(sigma, t, act: Activation, weights=None, rest_shear: float = 0.0):
+    """γ̄(σ, t); ``weights`` (W at ``sigma``) are needed when the pattern compensates."""
+    B, Bt = bulge(sigma, t, act)
+    if act.kind == "none":
+        return np.zeros_like(B)
+    if act.compensate:
+        beta, _ = offset(B, Bt, weights, rest_shear)
+        return B + beta
+    return B
+
+
+def v0(sigma, t, act: Activation, *, strip_width: float, v_max: float, weights=None,
+       rest_shear: float = 0.0, ramp: float = 1.0):
+    """v⁰ = ramp·clip(w·∂γ̄/∂t, ±v_max) in µm/s; ``ramp`` ∈ [0, 1] during preparation [D9]."""
+    sigma = np.asarray(sigma, dtype=float)
+    if act.kind == "none" or ramp == 0.0:
+        return np.zeros_like(sigma)
+    B, Bt = bulge(sigma, t, act)
+    rate = Bt
+    if act.compensate:
+        _, beta_dot = offset(B, Bt, weights, rest_shear)
+        rate = Bt + beta_dot
+    return ramp * np.clip(strip_width * rate, -v_max, v_max)

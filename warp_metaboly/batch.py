@@ -27,7 +27,7 @@ def features_for(cells: list[Cell]) -> Features:
         wall=wall,
         friction=wall and any(c.confinement is not None and c.mu_bar > 0 for c in cells),
         plug=wall and any(c.confinement is not None and c.zeta > 0 for c in cells),
-        activity=any(c.activation.kind != "none" and c.activation.amplitude > 0 for c in cells),
+        activity=any(c.activation.kind != "none" and c.activation.shear > 0 for c in cells),
     )
 
 
@@ -66,7 +66,9 @@ def cell_parameter_row(cell: Cell, numerics: Numerics, ref: geometry.Reference) 
     row[A.P_CG], row[A.P_DT], row[A.P_R] = cell.gauge_drag, dt, r
     row[A.P_VBAR] = ref.volume
     active = act.kind != "none"
-    row[A.P_AMP] = act.amplitude if active else 0.0
+    row[A.P_SHEAR] = act.shear if active else 0.0
+    row[A.P_VMAX], row[A.P_G0] = cell.v_max, cell.rest_shear
+    row[A.P_COMP] = 1.0 if (active and act.compensate) else 0.0
     row[A.P_PERIOD], row[A.P_WIDTH], row[A.P_WAVE] = act.period, act.width, act.wavelength
     row[A.P_DIR], row[A.P_PHASE] = float(act.direction), act.phase
     row[A.P_RSTART] = max(r, SQUEEZE_CLEARANCE * rmax0) if math.isfinite(r) else r
@@ -140,11 +142,15 @@ def make_batch(cells: list[Cell], numerics: Numerics, device: str | None = None,
     quad = geometry.quadrature(numerics.n_el, numerics.n_gauss, numerics.pole_grading)
     refs = [geometry.reference(numerics.n_el, numerics.n_gauss, numerics.pole_grading,
                                *c.reference_axes) for c in cells]
+    from .activation import check_compensable
+    for i, (c, r) in enumerate(zip(cells, refs)):
+        check_compensable(c.activation, r.sigma, r.volume_weight, c.rest_shear,
+                          prefix=f"cell[{i}].activation")
     b = Batch(cells, numerics, device, features, quad, refs)
     C, nq, n = len(cells), quad.nq, b.n_dof
     dt, npdt = b.dtype, b.np_dtype
     K = A.build(dt, features)
-    vec5, vec4, vec9 = K["vec5"], K["vec4"], K["vec9"]
+    vec6, vec4, vec9 = K["vec6"], K["vec4"], K["vec9"]
     arr = b.arrays
 
     def put(name, value, dtype):
@@ -154,8 +160,9 @@ def make_batch(cells: list[Cell], numerics: Numerics, device: str | None = None,
         arr[name] = wp.zeros(shape, dtype=dtype, device=device)
 
     put("cellp", np.stack([cell_parameter_row(c, numerics, r) for c, r in zip(cells, refs)]).astype(npdt), dt)
-    refq = np.stack([np.stack([r.rho0, r.a0, r.dS0, quad.weight, r.sigma], axis=1) for r in refs])
-    put("refq", refq.astype(npdt), vec5)
+    refq = np.stack([np.stack([r.rho0, r.a0, r.dS0, quad.weight, r.sigma, r.volume_weight], axis=1)
+                     for r in refs])
+    put("refq", refq.astype(npdt), vec6)
     put("first", quad.first.astype(np.int32), wp.int32)
     put("Nb", quad.N.astype(npdt), dt)
     for name in ("x", "xold", "xtrial", "g", "gtrial", "d"):

@@ -15,17 +15,23 @@ def _device(arg: str | None) -> str:
 
 
 def _progress(label: str):
+    """Steps done, elapsed and ETA: one updating line on a terminal, a line per 25 % else."""
     t0 = time.perf_counter()
     last = [-1]
+    tty = sys.stdout.isatty()
+    every = 5 if tty else 25
 
     def report(done: int, total: int) -> None:
         pct = int(100 * done / total)
-        if pct // 5 != last[0] // 5 or done == total:
+        if pct // every != last[0] // every or done == total:
             last[0] = pct
             el = time.perf_counter() - t0
             eta = el / done * (total - done) if done else float("nan")
-            print(f"\r{label}: step {done}/{total} ({pct:3d} %), {el:6.1f} s, ETA {eta:6.1f} s",
-                  end="\n" if done == total else "", flush=True)
+            line = f"{label}: step {done}/{total} ({pct:3d} %), {el:6.1f} s, ETA {eta:6.1f} s"
+            if tty:
+                print("\r" + line, end="\n" if done == total else "", flush=True)
+            else:
+                print(line, flush=True)
     return report
 
 

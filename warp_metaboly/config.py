@@ -93,7 +93,7 @@ FIELD_QUANTITIES: dict[tuple[str, str], str] = {
     ("Cell", "a"): "length",
     ("Cell", "b"): "length",
     ("Cell", "confinement"): "dimensionless",
-    ("Activation", "amplitude"): "velocity",
+    ("Activation", "shear"): "dimensionless",
     ("Activation", "period"): "time",
     ("Activation", "width"): "dimensionless",
     ("Activation", "wavelength"): "dimensionless",
@@ -114,7 +114,7 @@ def _field_kinds(cls) -> dict[str, tuple[str, bool]]:
         t = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
         optional = "None" in t
         base = t.replace("| None", "").replace("None |", "").strip()
-        out[f.name] = (base if base in ("float", "int", "str") else "table", optional)
+        out[f.name] = (base if base in ("float", "int", "str", "bool") else "table", optional)
     return out
 
 

@@ -128,7 +128,8 @@ class Reference:
     a0: np.ndarray        # (nq,) |x₀'|
     dS0: np.ndarray       # (nq,) 2π ρ₀ a₀ ω
     sigma: np.ndarray     # (nq,) reference arc length fraction from the posterior pole
-    volume: float         # V̄ = V[X⁰] with the discrete volume
+    volume: float         # V[Γ] with the discrete volume
+    volume_weight: np.ndarray  # (nq,) W_q = π ρ₀² z₀' ω, the volume per point of Γ [D7]
 
 
 def prolate_controls(quad: Quadrature, a: float, b: float) -> np.ndarray:
@@ -174,9 +175,9 @@ def reference(n_el: int, n_gauss: int, pole_grading: float, a: float, b: float) 
         uu = 0.5 * (hi - lo) * (xg + 1.0) + lo
         _, d1, _ = basis_matrices(quad.knots, uu)
         total += 0.5 * (hi - lo) * np.sum(wg * np.hypot(d1 @ ctrl[:, RHO], d1 @ ctrl[:, Z]))
-    volume = float(np.sum(np.pi * rho0**2 * dz0 * quad.weight))
-    out = Reference(ctrl, rho0, a0, dS0, s / total, volume)
-    for arr in (ctrl, rho0, a0, dS0, out.sigma):
+    W = np.pi * rho0**2 * dz0 * quad.weight
+    out = Reference(ctrl, rho0, a0, dS0, s / total, float(np.sum(W)), W)
+    for arr in (ctrl, rho0, a0, dS0, out.sigma, W):
         arr.setflags(write=False)
     return out
 

@@ -52,37 +52,37 @@ ACTIVATION_KINDS = ("euglena", "none")
 
 @dataclass(frozen=True)
 class Activation:
-    """The travelling-bulge family of v⁰(σ, t) [D7], see ``warp_metaboly.activation``.
+    """The volume-compensated travelling bulge of docs/model.md [D7] (``warp_metaboly.activation``).
 
-    amplitude: max |v⁰| in µm/s (≤ the cell's v_max); period: T in s; width: bulge width ℓ
-    as a fraction of the strip length; wavelength: Λ, spatial period of the bulge train in
-    strip lengths (> 1 leaves a pause between bulges); direction: +1 bulge travels from the
-    anterior (u = 1) to the posterior pole, −1 the reverse; phase: fraction of a period.
+    Defined by the shear it would produce unloaded, γ̄ = B + β(t): ``shear`` A is the bulge's
+    peak shear, ``width`` ℓ its width and ``wavelength`` Λ the spatial period of the bulge
+    train, both in strip lengths (Λ > 1 leaves a pause between bulges); ``period`` T in s;
+    ``direction`` +1: the bulge travels from the anterior (u = 1) to the posterior pole;
+    ``phase``: fraction of a period; ``compensate``: add the uniform offset β(t) that keeps
+    the pattern volume-neutral. v⁰ = w·∂γ̄/∂t, capped at the cell's v_max.
     """
     kind: str = "euglena"
-    amplitude: float = 0.5
-    period: float = 15.0
-    width: float = 0.12
-    wavelength: float = 1.5
+    shear: float = 3.5
+    period: float = 16.7
+    width: float = 0.15
+    wavelength: float = 1.0
     direction: int = 1
     phase: float = 0.0
+    compensate: bool = True
 
-    def validate(self, prefix: str = "activation", v_max: float | None = None) -> "Activation":
+    def validate(self, prefix: str = "activation") -> "Activation":
         if self.kind not in ACTIVATION_KINDS:
             raise ConfigError(f"{prefix}.kind", self.kind, f"must be one of {ACTIVATION_KINDS}")
-        _check_number(f"{prefix}.amplitude", self.amplitude, 0.0, v_max)
+        _check_number(f"{prefix}.shear", self.shear, 0.0, 10.0)
         _check_number(f"{prefix}.period", self.period, 1e-3, 1e5)
         _check_number(f"{prefix}.width", self.width, 0.01, 1.0)
         _check_number(f"{prefix}.wavelength", self.wavelength, 1.0, 10.0)
         if self.direction not in (1, -1) or isinstance(self.direction, bool):
             raise ConfigError(f"{prefix}.direction", self.direction, "must be +1 or -1")
         _check_number(f"{prefix}.phase", self.phase, 0.0, 1.0)
+        if not isinstance(self.compensate, bool):
+            raise ConfigError(f"{prefix}.compensate", self.compensate, "must be true or false")
         return self
-
-    @property
-    def peak_free_shear(self) -> float:
-        """Peak shear the pattern produces unloaded, √e·v_amp·ℓ·T/(w·Λ) per unit strip width."""
-        return math.sqrt(math.e) * self.amplitude * self.width * self.period / self.wavelength
 
 
 @dataclass(frozen=True)
@@ -107,7 +107,7 @@ class Cell:
     gauge_drag_free: float = 1e-3  # nN·s/µm [D6], while not touching it
     a: float = 25.0             # µm, semi-major axis of the resting cell (SI Note 3)
     b: float = 4.5              # µm, semi-minor axis of the resting cell; d_cell = 2b
-    rest_shear: float = 0.75    # γ₀ of the resting cell [D10]
+    rest_shear: float = 2.0     # γ₀ of the resting cell [D10]
     confinement: float | None = None
     activation: Activation = field(default_factory=Activation)
 
@@ -154,7 +154,7 @@ class Cell:
             if self.delta >= 0.5 * self.capillary_radius:
                 raise ConfigError(f"{prefix}.delta", self.delta,
                                   f"must be < half the capillary radius ({self.capillary_radius:g} µm)")
-        self.activation.validate(f"{prefix}.activation", v_max=self.v_max)
+        self.activation.validate(f"{prefix}.activation")
         return self
 
 

@@ -168,8 +168,11 @@ class ReferenceModel:
         dt = float(dt)
         if not dt > 0.0:
             raise ValueError(f"dt = {dt!r}: must be > 0")
-        v0 = np.asarray(activation_v0(self.sigma, float(t_new), self.cell.activation, ramp),
-                        dtype=float)
+        c = self.cell
+        v0 = np.asarray(activation_v0(self.sigma, float(t_new), c.activation,
+                                      strip_width=c.strip_width, v_max=c.v_max,
+                                      weights=self.ref.volume_weight, rest_shear=c.rest_shear,
+                                      ramp=ramp), dtype=float)
         if kappa is None:
             kappa = self.contact_kappa(x_old, r_wall)
         kappa = np.asarray(kappa, dtype=float).reshape(self.nq)

@@ -205,6 +205,7 @@ class StepSolver:
         if b.features.plug:
             self._launch(K["k_kappa"], C, [nq, b["oldq"], b["refq"], b["cellp"], b["stepv"], b["kappa"]])
         if b.features.activity:
+            self._launch(K["k_beta"], C, [nq, b["cellp"], b["stepv"], b["refq"]])
             self._launch(K["k_v0"], (C, nq), [b["cellp"], b["stepv"], b["refq"], b["v0q"]])
 
     def evaluate(self, x="x", g="g", red="red", mask=None) -> None:
