@@ -28,7 +28,7 @@ def main(out):
     for dev in ("cuda:0", "cpu"):
         t = time.perf_counter()
         fr[dev] = simulate(cfg.cells, cfg.numerics, names=cfg.names, device=dev,
-                           store=os.path.join(out, f"demo_{dev.replace(':', '')}.zarr"),
+                           store=os.path.join("/tmp", f"demo_{dev.replace(':', '')}.zarr"),
                            config_raw=cfg.raw, overwrite=True)
         res[f"demo_wall_s_{dev}"] = time.perf_counter() - t
         res[f"demo_loop_s_{dev}"] = fr[dev].wall_time

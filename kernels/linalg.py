@@ -140,6 +140,13 @@ def project_vec(v: wp.array3d(dtype=f64), c: int, s: int, nc: int):
     v[c, s, a + 4] = m2
 
 
+# per-cell factorization record (pre[c, *]): shift, band scale, coarse matrix, ok flag
+F_MU, F_SCALE, F_A00, F_A01, F_A11, F_DET, F_OK = range(7)
+NF = 7
+# work slots: 0 the result, 1 the residual, 2 the right-hand side, 3–4 rigid modes, 5–6 H·T
+NWORK = 7
+
+
 @functools.cache
 def build(dtype):
     @wp.func
@@ -158,17 +165,14 @@ def build(dtype):
                     out[c, os, i] = out[c, os, i] + sk * dot * U[c, k, i]
 
     @wp.kernel(enable_backward=False, module="unique")
-    def k_newton_dir(mask: wp.array(dtype=wp.int32), n: int, nc: int,
-                     band: wp.array3d(dtype=f64), fact: wp.array3d(dtype=f64),
-                     U: wp.array3d(dtype=f64), S: wp.array2d(dtype=f64),
-                     buf: wp.array3d(dtype=f64), g: wp.array2d(dtype=dtype),
-                     x: wp.array2d(dtype=dtype), xold: wp.array2d(dtype=dtype),
-                     d: wp.array2d(dtype=dtype), info: wp.array2d(dtype=f64),
-                     conv: wp.array(dtype=wp.int32), rigid_scale: wp.array(dtype=wp.vec2d),
-                     xtol: f64, rtol: f64, eps: f64):
-        """Newton direction d = −H⁻¹Pg per cell; flags cells whose correction is below the
-        tolerances (then x + d is the converged state). buf slots: 0 d, 1–4 Z = B̃⁻¹U,
-        5–6 rigid modes T, 7–8 H·T, 9 residual."""
+    def k_factor(mask: wp.array(dtype=wp.int32), n: int, nc: int,
+                 band: wp.array3d(dtype=f64), fact: wp.array3d(dtype=f64),
+                 U: wp.array3d(dtype=f64), S: wp.array2d(dtype=f64), Z: wp.array3d(dtype=f64),
+                 Ainv: wp.array(dtype=wp.mat44d), work: wp.array3d(dtype=f64),
+                 pre: wp.array2d(dtype=f64)):
+        """Project the band on the BC subspace, factorize B̃ = B + µI (Cholesky; µ grows where
+        B is not positive definite), Z = B̃⁻¹U and (I + UᵀZ S)⁻¹ for Woodbury, and the 2×2
+        matrix of H on the rigid modes (translation in z, rotation in ψ)."""
         c = wp.tid()
         if mask[c] == 0:
             return
@@ -176,7 +180,7 @@ def build(dtype):
             project_vec(U, c, k, nc)
         scale = project_band(band, c, n, nc)
         # a tiny shift always: B alone is singular along the rigid modes off the wall (only
-        # the rank-one gauge holds them); the sweeps below use the unshifted H
+        # the rank-one gauge holds them); the sweeps of ``precondition`` use the unshifted H
         mu = f64(1e-9) * scale
         ok = int(0)
         for attempt in range(14):
@@ -188,100 +192,111 @@ def build(dtype):
                 ok = band_cholesky(fact, c, n)
                 if ok == 0:
                     mu = mu * f64(10.0)
-        info[c, I_MU] = mu
-        # y = B⁻¹ b, b = −Pg
-        gn = f64(0.0)
-        for i in range(n):
-            gi = f64(g[c, i])
-            buf[c, 0, i] = -gi
-            gn += gi * gi
-        info[c, I_GNORM] = wp.sqrt(gn)
+        pre[c, F_MU] = mu
+        pre[c, F_SCALE] = scale
+        pre[c, F_OK] = f64(ok)
         if ok == 0:
-            for i in range(n):
-                d[c, i] = dtype(buf[c, 0, i] / scale)
-            info[c, I_DPHI0] = -gn / scale
-            conv[c] = 0
             return
-        # Woodbury with the (shifted) band B̃: (B̃ + USUᵀ)⁻¹r = B̃⁻¹r − Z S (I + M S)⁻¹ Uᵀ B̃⁻¹r
         for k in range(NW):
             for i in range(n):
-                buf[c, 1 + k, i] = U[c, k, i]
+                Z[c, k, i] = U[c, k, i]
             if S[c, k] != f64(0.0):
-                band_solve(fact, c, n, buf, 1 + k)
-        M = wp.mat44d()
+                band_solve(fact, c, n, Z, k)
+        A = wp.identity(n=4, dtype=f64)
         for k in range(NW):
             for l in range(NW):
                 acc = f64(0.0)
                 for i in range(n):
-                    acc += U[c, k, i] * buf[c, 1 + l, i]
-                M[k, l] = acc
-        A = wp.identity(n=4, dtype=f64)
-        for k in range(NW):
-            for l in range(NW):
-                A[k, l] = A[k, l] + M[k, l] * S[c, l]
-        Ainv = wp.inverse(A)
-        # coarse space: the rigid translation (z) and rotation (ψ), true H (no shift)
+                    acc += U[c, k, i] * Z[c, l, i]
+                A[k, l] = A[k, l] + acc * S[c, l]
+        Ainv[c] = wp.inverse(A)
         for m in range(2):
             for i in range(n):
-                buf[c, 1 + NW + m, i] = f64(0.0)
+                work[c, 3 + m, i] = f64(0.0)
                 if i % 4 == 1 + m:
-                    buf[c, 1 + NW + m, i] = f64(1.0)
-            hv(band, c, n, f64(0.0), U, S, buf, 1 + NW + m, buf, 3 + NW + m)
+                    work[c, 3 + m, i] = f64(1.0)
+            hv(band, c, n, f64(0.0), U, S, work, 3 + m, work, 5 + m)
         a00 = f64(0.0)
         a01 = f64(0.0)
         a11 = f64(0.0)
         for i in range(n):
             if i % 4 == 1:
-                a00 += buf[c, 3 + NW, i]
-                a01 += buf[c, 4 + NW, i]
+                a00 += work[c, 5, i]
+                a01 += work[c, 6, i]
             if i % 4 == 2:
-                a11 += buf[c, 4 + NW, i]
-        det = a00 * a11 - a01 * a01
-        # two sweeps of: fine solve of the residual (B̃ + USUᵀ), then exact coarse solve, with
-        # residuals of the true H — the shift only preconditions, the rigid modes are exact
+                a11 += work[c, 6, i]
+        pre[c, F_A00] = a00
+        pre[c, F_A01] = a01
+        pre[c, F_A11] = a11
+        pre[c, F_DET] = a00 * a11 - a01 * a01
+
+    @wp.func
+    def precondition(c: int, n: int, band: wp.array3d(dtype=f64), fact: wp.array3d(dtype=f64),
+                     U: wp.array3d(dtype=f64), S: wp.array2d(dtype=f64),
+                     Z: wp.array3d(dtype=f64), Ainv: wp.array(dtype=wp.mat44d),
+                     pre: wp.array2d(dtype=f64), work: wp.array3d(dtype=f64)):
+        """work[0] ≈ H⁻¹ work[2]: two sweeps of (fine solve of the residual with B̃ + USUᵀ by
+        Woodbury, then an exact coarse solve of the rigid modes), residuals with the true H."""
+        a00 = pre[c, F_A00]
+        a01 = pre[c, F_A01]
+        a11 = pre[c, F_A11]
+        det = pre[c, F_DET]
+        Ai = Ainv[c]
         for i in range(n):
-            buf[c, 0, i] = f64(0.0)
-            buf[c, 5 + NW, i] = -f64(g[c, i])
+            work[c, 0, i] = f64(0.0)
+            work[c, 1, i] = work[c, 2, i]
         for sweep in range(2):
-            band_solve(fact, c, n, buf, 5 + NW)
+            band_solve(fact, c, n, work, 1)
             w = wp.vec4d()
             for k in range(NW):
                 for i in range(n):
-                    w[k] = w[k] + U[c, k, i] * buf[c, 5 + NW, i]
-            tt = Ainv @ w
+                    w[k] = w[k] + U[c, k, i] * work[c, 1, i]
+            tt = Ai @ w
             for i in range(n):
-                acc = buf[c, 5 + NW, i]
+                acc = work[c, 1, i]
                 for l in range(NW):
-                    acc -= buf[c, 1 + l, i] * S[c, l] * tt[l]
-                buf[c, 0, i] = buf[c, 0, i] + acc
+                    acc -= Z[c, l, i] * S[c, l] * tt[l]
+                work[c, 0, i] = work[c, 0, i] + acc
             for pass_ in range(2):
-                hv(band, c, n, f64(0.0), U, S, buf, 0, buf, 5 + NW)
+                hv(band, c, n, f64(0.0), U, S, work, 0, work, 1)
                 for i in range(n):
-                    buf[c, 5 + NW, i] = -f64(g[c, i]) - buf[c, 5 + NW, i]
+                    work[c, 1, i] = work[c, 2, i] - work[c, 1, i]
                 if pass_ == 0 and det > f64(0.0):
                     r0 = f64(0.0)
                     r1 = f64(0.0)
                     for i in range(n):
                         if i % 4 == 1:
-                            r0 += buf[c, 5 + NW, i]
+                            r0 += work[c, 1, i]
                         if i % 4 == 2:
-                            r1 += buf[c, 5 + NW, i]
+                            r1 += work[c, 1, i]
                     cz = (a11 * r0 - a01 * r1) / det
                     cp = (a00 * r1 - a01 * r0) / det
                     for i in range(n):
                         if i % 4 == 1:
-                            buf[c, 0, i] = buf[c, 0, i] + cz
+                            work[c, 0, i] = work[c, 0, i] + cz
                         if i % 4 == 2:
-                            buf[c, 0, i] = buf[c, 0, i] + cp
-        project_vec(buf, c, 0, nc)
+                            work[c, 0, i] = work[c, 0, i] + cp
+
+    @wp.func
+    def finish(c: int, n: int, nc: int, g: wp.array2d(dtype=dtype), x: wp.array2d(dtype=dtype),
+               xold: wp.array2d(dtype=dtype), d: wp.array2d(dtype=dtype),
+               info: wp.array2d(dtype=f64), conv: wp.array(dtype=wp.int32),
+               rigid_scale: wp.array(dtype=wp.vec2d), pre: wp.array2d(dtype=f64),
+               work: wp.array3d(dtype=f64), xtol: f64, rtol: f64, eps: f64):
+        """Write d = work[0] (projected), its descent slope and the convergence flag [D6]."""
+        project_vec(work, c, 0, nc)
+        scale = pre[c, F_SCALE]
+        gn = f64(0.0)
         dtr = f64(0.0)
         dpr = f64(0.0)
         st = f64(0.0)
         sp = f64(0.0)
         dphi = f64(0.0)
         for i in range(n):
-            di = buf[c, 0, i]
-            dphi += f64(g[c, i]) * di
+            di = work[c, 0, i]
+            gi = f64(g[c, i])
+            gn += gi * gi
+            dphi += gi * di
             if i % 4 == 1:
                 dtr += di
                 st += f64(x[c, i] - xold[c, i])
@@ -295,37 +310,149 @@ def build(dtype):
         # the deformation part of the correction: d without its two rigid components
         dmax = f64(0.0)
         for i in range(n):
-            di = buf[c, 0, i]
+            di = work[c, 0, i]
             if i % 4 == 1:
                 di = di - dtr
             if i % 4 == 2:
                 di = di - dpr
             dmax = wp.max(dmax, wp.abs(di))
         if not (dphi < f64(0.0)):
-            # not a descent direction (should not happen with a positive definite H): fall back
+            # not a descent direction (a failed factorization): scaled steepest descent
             for i in range(n):
-                buf[c, 0, i] = -f64(g[c, i]) / scale
+                work[c, 0, i] = -f64(g[c, i]) / scale
             dphi = -gn / scale
+            dmax = wp.max(dmax, f64(1e30))
         for i in range(n):
-            d[c, i] = dtype(buf[c, 0, i])
+            d[c, i] = dtype(work[c, 0, i])
         info[c, I_DMAX] = dmax
         info[c, I_DTRANS] = dtr
         info[c, I_DPHI0] = dphi
         info[c, I_STEPTRANS] = st
-        # [D6] the rigid translation and rotation are tested relative to the step's own, with a
-        # floor of rtol times the motor-limited motion of one step (rigid_scale = v_max·Δt)
-        # Below the rounding floor of the gradient a rigid mode cannot be resolved at all: its
+        info[c, I_GNORM] = wp.sqrt(gn)
+        info[c, I_MU] = pre[c, F_MU]
+        # The rigid translation and rotation are tested relative to the step's own, with a
+        # floor of rtol times the motor-limited motion of one step (rigid_scale = v_max·Δt);
+        # below the rounding floor of the gradient a rigid mode cannot be resolved at all: its
         # correction is noise of size ~ε·|H|·L / (its stiffness a00, a11).
         ts = rigid_scale[c]
         tz = rtol * wp.max(wp.abs(st), ts[0])
         tp = rtol * wp.max(wp.abs(sp), ts[1])
-        if det > f64(0.0):
-            tz = wp.max(tz, f64(10.0) * eps * scale * ts[0] / (ts[1] * a00))
-            tp = wp.max(tp, f64(10.0) * eps * scale / a11)
+        if pre[c, F_DET] > f64(0.0):
+            tz = wp.max(tz, f64(10.0) * eps * scale * ts[0] / (ts[1] * pre[c, F_A00]))
+            tp = wp.max(tp, f64(10.0) * eps * scale / pre[c, F_A11])
         info[c, I_RIGIDTOL] = tz
         cv = int(0)
         if dmax <= xtol and wp.abs(dtr) <= tz and wp.abs(dpr) <= tp:
             cv = 1
         conv[c] = cv
 
-    return dict(k_newton_dir=k_newton_dir)
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_newton_dir(mask: wp.array(dtype=wp.int32), n: int, nc: int,
+                     band: wp.array3d(dtype=f64), fact: wp.array3d(dtype=f64),
+                     U: wp.array3d(dtype=f64), S: wp.array2d(dtype=f64),
+                     Z: wp.array3d(dtype=f64), Ainv: wp.array(dtype=wp.mat44d),
+                     pre: wp.array2d(dtype=f64), work: wp.array3d(dtype=f64),
+                     g: wp.array2d(dtype=dtype), x: wp.array2d(dtype=dtype),
+                     xold: wp.array2d(dtype=dtype), d: wp.array2d(dtype=dtype),
+                     info: wp.array2d(dtype=f64), conv: wp.array(dtype=wp.int32),
+                     rigid_scale: wp.array(dtype=wp.vec2d), xtol: f64, rtol: f64, eps: f64):
+        """Newton direction d = −H⁻¹Pg (after k_factor at the same x)."""
+        c = wp.tid()
+        if mask[c] == 0:
+            return
+        for i in range(n):
+            work[c, 0, i] = f64(0.0)
+            work[c, 2, i] = -f64(g[c, i])
+        if pre[c, F_OK] != f64(0.0):
+            precondition(c, n, band, fact, U, S, Z, Ainv, pre, work)
+        finish(c, n, nc, g, x, xold, d, info, conv, rigid_scale, pre, work, xtol, rtol, eps)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_lbfgs_dir(mask: wp.array(dtype=wp.int32), n: int, nc: int, m: int,
+                    band: wp.array3d(dtype=f64), fact: wp.array3d(dtype=f64),
+                    U: wp.array3d(dtype=f64), S: wp.array2d(dtype=f64),
+                    Z: wp.array3d(dtype=f64), Ainv: wp.array(dtype=wp.mat44d),
+                    pre: wp.array2d(dtype=f64), work: wp.array3d(dtype=f64),
+                    hs: wp.array3d(dtype=f64), hy: wp.array3d(dtype=f64),
+                    hrho: wp.array2d(dtype=f64), hcount: wp.array(dtype=wp.int32),
+                    halpha: wp.array2d(dtype=f64),
+                    g: wp.array2d(dtype=dtype), x: wp.array2d(dtype=dtype),
+                    xold: wp.array2d(dtype=dtype), d: wp.array2d(dtype=dtype),
+                    info: wp.array2d(dtype=f64), conv: wp.array(dtype=wp.int32),
+                    rigid_scale: wp.array(dtype=wp.vec2d), xtol: f64, rtol: f64, eps: f64):
+        """L-BFGS two-loop recursion per cell, its own history of m pairs, with H₀ the
+        Hessian factorized at the start of the step (``precondition``)."""
+        c = wp.tid()
+        if mask[c] == 0:
+            return
+        k = hcount[c]
+        used = wp.min(k, m)
+        for i in range(n):
+            work[c, 2, i] = -f64(g[c, i])
+        for jj in range(used):
+            j = (k - 1 - jj) % m
+            a = f64(0.0)
+            for i in range(n):
+                a += hs[c, j, i] * work[c, 2, i]
+            a = a * hrho[c, j]
+            halpha[c, j] = a
+            for i in range(n):
+                work[c, 2, i] = work[c, 2, i] - a * hy[c, j, i]
+        for i in range(n):
+            work[c, 0, i] = f64(0.0)
+        if pre[c, F_OK] != f64(0.0):
+            precondition(c, n, band, fact, U, S, Z, Ainv, pre, work)
+        for jj in range(used):
+            j = (k - used + jj) % m
+            bta = f64(0.0)
+            for i in range(n):
+                bta += hy[c, j, i] * work[c, 0, i]
+            bta = bta * hrho[c, j]
+            for i in range(n):
+                work[c, 0, i] = work[c, 0, i] + (halpha[c, j] - bta) * hs[c, j, i]
+        finish(c, n, nc, g, x, xold, d, info, conv, rigid_scale, pre, work, xtol, rtol, eps)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_lbfgs_update(mask: wp.array(dtype=wp.int32), n: int, m: int,
+                       x: wp.array2d(dtype=dtype), xprev: wp.array2d(dtype=f64),
+                       g: wp.array2d(dtype=dtype), gprev: wp.array2d(dtype=f64),
+                       hs: wp.array3d(dtype=f64), hy: wp.array3d(dtype=f64),
+                       hrho: wp.array2d(dtype=f64), hcount: wp.array(dtype=wp.int32)):
+        """Store (s, y) = (Δx, Δg) of the accepted step when sᵀy > 0 (curvature); keep x, g."""
+        c = wp.tid()
+        if mask[c] == 0:
+            return
+        k = hcount[c]
+        j = k % m
+        sy = f64(0.0)
+        ss = f64(0.0)
+        for i in range(n):
+            si = f64(x[c, i]) - xprev[c, i]
+            yi = f64(g[c, i]) - gprev[c, i]
+            sy += si * yi
+            ss += si * si
+        # slot j holds the oldest pair in use: overwrite it only with an accepted pair
+        if sy > f64(1e-14) * ss and ss > f64(0.0):
+            for i in range(n):
+                hs[c, j, i] = f64(x[c, i]) - xprev[c, i]
+                hy[c, j, i] = f64(g[c, i]) - gprev[c, i]
+            hrho[c, j] = f64(1.0) / sy
+            hcount[c] = k + 1
+        for i in range(n):
+            xprev[c, i] = f64(x[c, i])
+            gprev[c, i] = f64(g[c, i])
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_lbfgs_reset(mask: wp.array(dtype=wp.int32), n: int, x: wp.array2d(dtype=dtype),
+                      xprev: wp.array2d(dtype=f64), g: wp.array2d(dtype=dtype),
+                      gprev: wp.array2d(dtype=f64), hcount: wp.array(dtype=wp.int32)):
+        c = wp.tid()
+        if mask[c] == 0:
+            return
+        hcount[c] = 0
+        for i in range(n):
+            xprev[c, i] = f64(x[c, i])
+            gprev[c, i] = f64(g[c, i])
+
+    return dict(k_factor=k_factor, k_newton_dir=k_newton_dir, k_lbfgs_dir=k_lbfgs_dir,
+                k_lbfgs_update=k_lbfgs_update, k_lbfgs_reset=k_lbfgs_reset)

@@ -180,7 +180,6 @@ def make_batch(cells: list[Cell], numerics: Numerics, device: str | None = None,
     zeros("fact", (C, n, A.NBAND), wp.float64)
     zeros("U", (C, 4, n), wp.float64)
     zeros("S", (C, 4), wp.float64)
-    zeros("buf", (C, 10, n), wp.float64)
     zeros("gradV", (C, n), wp.float64)
     zeros("gradQ", (C, n), wp.float64)
     b.set_state(b.initial_state(), "x")

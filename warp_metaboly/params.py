@@ -158,7 +158,7 @@ class Cell:
         return self
 
 
-SOLVERS = ("newton",)   # the preconditioned L-BFGS variant is not built yet
+SOLVERS = ("newton", "lbfgs")
 PRECISIONS = ("f64", "f32")
 
 
@@ -179,6 +179,7 @@ class Numerics:
     max_iter: int = 50          # per step
     xtol: float = 1e-10         # µm: bound on the last correction of any control point
     translation_rtol: float = 1e-6  # bound on the error of the step's rigid translation and rotation, relative [D6]
+    lbfgs_history: int = 8      # pairs kept per cell by the L-BFGS variant
 
     def validate(self, prefix: str = "numerics") -> "Numerics":
         _check_int(f"{prefix}.n_el", self.n_el, 4, 512)
@@ -197,6 +198,7 @@ class Numerics:
         _check_int(f"{prefix}.max_iter", self.max_iter, 1, 100_000)
         _check_number(f"{prefix}.xtol", self.xtol, 0.0, 1.0, lo_open=True)
         _check_number(f"{prefix}.translation_rtol", self.translation_rtol, 0.0, 1.0, lo_open=True)
+        _check_int(f"{prefix}.lbfgs_history", self.lbfgs_history, 1, 64)
         return self
 
     @property

@@ -44,8 +44,8 @@ class Frames:
 
 def prep_protocol(numerics: Numerics) -> dict:
     """[D9] The preparation, as recorded in the store."""
-    return {"rest_shape": "Gamma with uniform rest_shear relaxed with K = 0, no wall, motors "
-                          "locked; its volume is the target volume [D10]",
+    return {"rest_shape": "Gamma with uniform rest_shear, 20 Newton steps of the run's dt with "
+                          "K = 0, no wall, no activation; its volume is the target [D10]",
             "squeeze_cycles": numerics.squeeze_cycles, "ramp_cycles": numerics.ramp_cycles,
             "squeeze": "wall radius from max(r, 1.02 max rest radius) to r by smoothstep, "
                        "activation off",
@@ -69,13 +69,17 @@ class Simulation:
         b = self.batch
         self._obs = wp.zeros((b.n_cells, 14), dtype=wp.float64, device=b.device)
 
-    def relax_rest_shape(self, max_steps: int = 20, tol: float = 1e-8) -> int:
+    def relax_rest_shape(self, n_steps: int = 20) -> int:
         """[D10] Preparation stage 0: the resting cell.
 
-        From Γ with the uniform resting shear γ₀, relax ρ, z, ψ with the volume free (K = 0),
-        no wall and the motors locked (activation off), to the compatible rest shape; its
-        volume becomes the target V̄. The squeeze then starts 2 % outside its max radius.
-        Returns the number of relaxation steps.
+        From Γ with the uniform resting shear γ₀: ``n_steps`` steps of the run's Δt with the
+        volume free (K = 0), no wall and no activation (the motors locked up to their creep),
+        always by Newton whatever the run's solver; the volume reached is the target V̄ and
+        the squeeze then starts 2 % outside the max radius reached. The steps are not
+        converged static equilibria (status max_iter is normal here: a uniform γ₀ is not
+        embeddable at the poles, the motors there creep, and with the volume free there is no
+        static limit); they are a fixed, deterministic protocol, recorded in the store.
+        Returns ``n_steps``.
         """
         b, s = self.batch, self.solver
         from .kernels import assemble as A
@@ -84,14 +88,12 @@ class Simulation:
         cp[:, A.P_K] = 0.0
         cp[:, A.P_R] = np.inf
         b["cellp"].assign(cp)
-        before = b.state()
-        steps = 0
-        for steps in range(1, max_steps + 1):
-            s.step(-10**6, max_iter=400)    # a time long before the ramp: activation off
-            now = b.state()
-            if np.max(np.abs(now - before)) < tol:
-                break
-            before = now
+        lbfgs, s.lbfgs = s.lbfgs, False
+        try:
+            for _ in range(n_steps):
+                s.step(-10**6, max_iter=400)    # a time long before the ramp: activation off
+        finally:
+            s.lbfgs = lbfgs
         cp0[:, A.P_VBAR] = b["red"].numpy()[:, A.R_VOL]
         x = b.state().reshape(b.n_cells, b.n_ctrl, geometry.N_FIELDS)
         rmax = np.max(self._Bn @ x[:, :, geometry.RHO].T, axis=0)
@@ -101,8 +103,8 @@ class Simulation:
         b["cellp"].assign(cp0)
         self.rest_volume = cp0[:, A.P_VBAR].copy()
         self.rest_radius = rmax
-        self.relax_steps = steps
-        return steps
+        self.relax_steps = n_steps
+        return n_steps
 
     def observe(self) -> dict:
         """Observables of the current state (and of the step that produced it)."""

@@ -163,6 +163,22 @@ class StepSolver:
         self.alpha = z(wp.float64)
         self.all = wp.ones(C, dtype=wp.int32, device=dev)
         self.info = wp.zeros((C, L.NI), dtype=wp.float64, device=dev)
+        n = batch.n_dof
+        self.Z = wp.zeros((C, 4, n), dtype=wp.float64, device=dev)
+        self.Ainv = wp.zeros(C, dtype=wp.mat44d, device=dev)
+        self.pre = wp.zeros((C, L.NF), dtype=wp.float64, device=dev)
+        self.work = wp.zeros((C, L.NWORK, n), dtype=wp.float64, device=dev)
+        self.lbfgs = batch.numerics.solver == "lbfgs"
+        if self.lbfgs:
+            m = batch.numerics.lbfgs_history
+            self.hs = wp.zeros((C, m, n), dtype=wp.float64, device=dev)
+            self.hy = wp.zeros((C, m, n), dtype=wp.float64, device=dev)
+            self.hrho = wp.zeros((C, m), dtype=wp.float64, device=dev)
+            self.halpha = wp.zeros((C, m), dtype=wp.float64, device=dev)
+            self.hcount = wp.zeros(C, dtype=wp.int32, device=dev)
+            self.verify = wp.zeros(C, dtype=wp.int32, device=dev)
+            self.xprev = wp.zeros((C, n), dtype=wp.float64, device=dev)
+            self.gprev = wp.zeros((C, n), dtype=wp.float64, device=dev)
         eps = float(np.finfo(batch.np_dtype).eps)
         self.eps = eps
         self.eps_f = 50.0 * eps
@@ -238,8 +254,43 @@ class StepSolver:
             self._launch(K["k_gather"], (C, n), [mask, ne, ng, b["Nb"], b["d_flow"], b["gradQ"]])
         self._launch(self.SK["k_fill_U"], (C, n), [mask, b["gradV"], b["gradQ"], b["U"]])
 
+    def factor(self, mask) -> None:
+        b = self.b
+        self._launch(self.LK["k_factor"], b.n_cells, [mask, b.n_dof, b.n_ctrl, b["band"],
+                     b["fact"], b["U"], b["S"], self.Z, self.Ainv, self.work, self.pre])
+
+    def _direction(self) -> None:
+        b = self.b
+        common = [b["band"], b["fact"], b["U"], b["S"], self.Z, self.Ainv, self.pre, self.work]
+        tail = [b["g"], b["x"], b["xold"], b["d"], self.info, self.conv, self.rigid_scale,
+                self.xtol, self.rtol, self.eps]
+        if self.lbfgs:
+            self._launch(self.LK["k_lbfgs_dir"], b.n_cells, [self.mask, b.n_dof, b.n_ctrl,
+                         b.numerics.lbfgs_history] + common + [self.hs, self.hy, self.hrho,
+                         self.hcount, self.halpha] + tail)
+            # The quasi-Newton correction is an error estimate only as good as its Hessian:
+            # a cell that looks converged is checked by a Newton direction at its iterate,
+            # which also refreshes H₀ (and restarts the history) where the check fails.
+            wp.copy(self.verify, self.conv)
+            if int(self.verify.numpy().sum()):
+                self.hessian(self.verify)
+                self.factor(self.verify)
+                self._launch(self.LK["k_newton_dir"], b.n_cells, [self.verify, b.n_dof, b.n_ctrl]
+                             + common + tail)
+                self._launch(self.LK["k_lbfgs_reset"], b.n_cells, [self.verify, b.n_dof, b["x"],
+                             self.xprev, b["g"], self.gprev, self.hcount])
+        else:
+            self.hessian(self.mask)
+            self.factor(self.mask)
+            self._launch(self.LK["k_newton_dir"], b.n_cells, [self.mask, b.n_dof, b.n_ctrl]
+                         + common + tail)
+
     def step(self, step: int, max_iter: int | None = None) -> None:
-        """Solve X^{n+1} = argmin R_Δt(X; Xⁿ) from X = Xⁿ; leaves ``status`` and ``iters``."""
+        """Solve X^{n+1} = argmin R_Δt(X; Xⁿ) from X = Xⁿ; leaves ``status`` and ``iters``.
+
+        Newton: Hessian and factorization at every iterate. L-BFGS: the Hessian factorized
+        at Xⁿ is H₀ of a per-cell two-loop recursion (history ``lbfgs_history``).
+        """
         b, SK = self.b, self.SK
         C, n = b.n_cells, b.n_dof
         wp.copy(b["xold"], b["x"])
@@ -248,18 +299,20 @@ class StepSolver:
         self.iters.zero_()
         self.conv.zero_()
         self.evaluate()
+        masks = [self.status, self.conv, b["red"], self.mask, self.pending, self.alpha]
+        if self.lbfgs:
+            self._launch(SK["k_masks"], C, masks)
+            self.hessian(self.mask)
+            self.factor(self.mask)
+            self._launch(self.LK["k_lbfgs_reset"], C, [self.mask, n, b["x"], self.xprev,
+                                                      b["g"], self.gprev, self.hcount])
         for _ in range(max_iter or b.numerics.max_iter):
-            self._launch(SK["k_masks"], C, [self.status, self.conv, b["red"], self.mask,
-                                            self.pending, self.alpha])
+            self._launch(SK["k_masks"], C, masks)
             if int(self.mask.numpy().sum()) == 0:
                 break
-            self.hessian(self.mask)
-            self._launch(self.LK["k_newton_dir"], C, [self.mask, n, b.n_ctrl, b["band"],
-                         b["fact"], b["U"], b["S"], b["buf"], b["g"], b["x"], b["xold"], b["d"],
-                         self.info, self.conv, self.rigid_scale, self.xtol, self.rtol, self.eps])
+            self._direction()
             self._launch(SK["k_apply_conv"], (C, n), [self.conv, b["x"], b["d"], self.iters])
-            self._launch(SK["k_masks"], C, [self.status, self.conv, b["red"], self.mask,
-                                            self.pending, self.alpha])
+            self._launch(SK["k_masks"], C, masks)
             if int(self.mask.numpy().sum()) == 0:
                 break
             for _ls in range(MAX_LINESEARCH):
@@ -272,6 +325,10 @@ class StepSolver:
                 self._launch(SK["k_take_red"], C, [self.accepted, b["redtrial"], b["red"], self.iters])
                 if int(self.pending.numpy().sum()) == 0:
                     break
+            if self.lbfgs:
+                self._launch(self.LK["k_lbfgs_update"], C, [self.mask, n, b.numerics.lbfgs_history,
+                             b["x"], self.xprev, b["g"], self.gprev, self.hs, self.hy,
+                             self.hrho, self.hcount])
         st = self.status.numpy()
         st[st == RUNNING] = MAX_ITER
         self.status.assign(st)
