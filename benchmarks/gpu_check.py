@@ -44,6 +44,7 @@ def main(out):
             cells = [Cell(confinement=confs[i % 5]) for i in range(n)]
             num = Numerics(n_el=16, steps_per_cycle=100, precision=prec)
             sim = Simulation(cells, num, device="cuda:0")
+            sim.relax_rest_shape()  # from the rest shape, as a run starts
             for k in range(3):
                 sim.solver.step(k)
             wp.synchronize()

@@ -30,15 +30,15 @@ def states(b, rng, amp=1.0):
     return x, xold
 
 
-def fd_projected_gradient(s, x, xold, h=1e-6):
+def fd_projected_gradient(s, x, xold, step=STEP, h=1e-6):
     b = s.b
     P = geometry.constraint_projector(b.n_ctrl)
     g = np.zeros_like(x)
     for i in range(b.n_dof):
         e = np.zeros_like(x)
         e[:, i] = h
-        rp, _ = s.value_and_grad(x + e, xold, STEP)
-        rm, _ = s.value_and_grad(x - e, xold, STEP)
+        rp, _ = s.value_and_grad(x + e, xold, step)
+        rm, _ = s.value_and_grad(x - e, xold, step)
         g[:, i] = (rp - rm) / (2 * h)
     return g @ P
 
@@ -249,3 +249,24 @@ def test_unneeded_terms_are_compiled_out():
     R1, g1 = StepSolver(b1).value_and_grad(x, xold, STEP)
     R2, g2 = StepSolver(b2).value_and_grad(x, xold, STEP)
     assert np.allclose(R1, R2, rtol=1e-13) and np.allclose(g1, g2, rtol=1e-11, atol=1e-12)
+
+
+def test_gradient_matches_finite_differences_on_a_run_state():
+    """FD check at a state the solver produced (rest shape, squeeze, activation on)."""
+    from warp_metaboly.simulate import Simulation
+    num = numerics(n_el=6, squeeze_cycles=0.1, ramp_cycles=0.1)
+    sim = Simulation([Cell(confinement=1.0, zeta=1e-3, mu_bar=1e-3)], num, device="cpu")
+    sim.relax_rest_shape(n_steps=3)
+    for k in range(12):
+        sim.solver.step(k)
+    s, b = sim.solver, sim.batch
+    x = b.state()
+    xold = x.copy()
+    b.set_state(xold, "xold")
+    s.prepare(12)
+    assert b["kappa"].numpy().max() > 0 and np.abs(b["v0q"].numpy()).max() > 0
+    # a trial point of the next step: the state moved by a small random amount
+    y = projected(x + 0.01 * np.stack([perturb(np.zeros((b.n_ctrl, 4)), np.random.default_rng(8)).ravel()]), b.n_ctrl)
+    _, g = s.value_and_grad(y, xold, 12)
+    gfd = fd_projected_gradient(s, y, xold, step=12)
+    assert np.abs(gfd - g).max() <= 1e-6 * np.abs(gfd).max()

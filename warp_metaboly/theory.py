@@ -44,6 +44,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
+from . import units as _units
 from .params import ConfigError
 
 __all__ = [
@@ -72,6 +73,8 @@ class UnitSystem:
 
 
 _KINDS = ("length", "velocity", "force", "pressure", "viscosity", "friction", "resistance")
+_SI_UNIT = dict(length="m", velocity="m/s", force="N", pressure="Pa", viscosity="Pa*s",
+                friction="Pa*s/m", resistance="N*s/m^5")
 
 UNIT_SYSTEMS: dict[str, UnitSystem] = {
     "SI": UnitSystem(
@@ -82,8 +85,8 @@ UNIT_SYSTEMS: dict[str, UnitSystem] = {
     ),
     "um-s-nN": UnitSystem(
         "um-s-nN",
-        dict(length=1e-6, velocity=1e-6, force=1e-9, pressure=1e3, viscosity=1e3,
-             friction=1e9, resistance=1e21),
+        # the kernels' system: factors from the one conversion table, warp_metaboly.units
+        {k: _units.from_kernel(1.0, u) for k, u in _SI_UNIT.items()},
         dict(length="µm", velocity="µm/s", force="nN", pressure="nN/µm²",
              viscosity="nN·s/µm²", friction="nN·s/µm³", resistance="nN·s/µm⁵"),
     ),
