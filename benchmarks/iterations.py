@@ -35,6 +35,8 @@ def main(out):
             sim = Simulation(cfg.cells, num, device="cpu")
             sim.relax_rest_shape()
             refs = [ReferenceModel(c, num) for c in cfg.cells] if solver == "newton" else None
+            for i, ref in enumerate(refs or []):
+                ref.V_bar = float(sim.rest_volume[i])      # the target set by the preparation
             its, errs = [], []
             t0 = time.perf_counter()
             total = sim.n_prep + sim.n_run

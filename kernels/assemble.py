@@ -490,21 +490,6 @@ def build(dtype, features: Features):
         g[c, a + 4] = m2
 
     @wp.kernel(enable_backward=False, module="unique")
-    def k_project64(mask: wp.array(dtype=wp.int32), nc: int, g: wp.array2d(dtype=f64)):
-        c = wp.tid()
-        if mask[c] == 0:
-            return
-        g[c, 0] = f64(0.0)
-        g[c, 4 * (nc - 1)] = f64(0.0)
-        m = f64(0.5) * (g[c, 1] + g[c, 5])
-        g[c, 1] = m
-        g[c, 5] = m
-        a = 4 * (nc - 2) + 1
-        m2 = f64(0.5) * (g[c, a] + g[c, a + 4])
-        g[c, a] = m2
-        g[c, a + 4] = m2
-
-    @wp.kernel(enable_backward=False, module="unique")
     def k_observe(nq: int, x: wp.array2d(dtype=dtype), first: wp.array(dtype=wp.int32),
                   Nb: wp.array3d(dtype=dtype), cellp: wp.array2d(dtype=dtype),
                   stepv: wp.array2d(dtype=dtype), red: wp.array2d(dtype=f64),
@@ -650,6 +635,6 @@ def build(dtype, features: Features):
 
     return dict(k_set_time=k_set_time, k_beta=k_beta, k_v0=k_v0, k_old_values=k_old_values, k_kappa=k_kappa,
                 k_gauge=k_gauge, k_point=k_point, k_observe=k_observe, k_reduce=k_reduce, k_gather_grad=k_gather_grad,
-                k_gather=k_gather, k_project=k_project, k_project64=k_project64,
+                k_gather=k_gather, k_project=k_project,
                 k_point_hess=k_point_hess, k_band=k_band, point_terms=point_terms,
                 local_xi=local_xi, pack=pack, vec9=vec9, vec6=vec6, vec4=vec4, vecT=vecT)
