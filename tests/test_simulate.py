@@ -129,3 +129,38 @@ def test_simulate_validates_before_compute(tmp_path):
     with pytest.raises(ConfigError, match="Y"):
         simulate([Cell(Y=-1.0)], Numerics(), store=str(tmp_path / "x.zarr"))
     assert not (tmp_path / "x.zarr").exists()
+
+
+class _Killed(Exception):
+    pass
+
+
+def test_killed_run_resumes_bit_identical(tmp_path):
+    """A run interrupted mid-way and resumed gives exactly the uninterrupted numbers, and
+    a store of another config is refused untouched."""
+    from warp_metaboly.params import Cell
+    from warp_metaboly.simulate import ResumeError
+    from warp_metaboly.store import last_complete_frame, read_store
+    cells = [Cell(confinement=1.0), Cell()]
+    num = Numerics(n_el=6, steps_per_cycle=20, cycles=1.0, output_every=2,
+                   squeeze_cycles=0.25, ramp_cycles=0.25)
+    full = simulate(cells, num, store=str(tmp_path / "full.zarr"), device="cpu")
+    store = str(tmp_path / "cut.zarr")
+
+    def kill(done, total):
+        if done == 22:
+            raise _Killed
+    with pytest.raises(_Killed):
+        simulate(cells, num, store=store, device="cpu", on_progress=kill)
+    j = last_complete_frame(store)
+    assert 0 <= j < full.t.shape[1] - 1
+    res = simulate(cells, num, store=store, device="cpu", resume=True)
+    a, b = read_store(str(tmp_path / "full.zarr")), read_store(store)
+    for name in ("centroid_z", "rho", "gamma", "status", "iterations", "state", "t"):
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+    np.testing.assert_array_equal(res["centroid_z"], full["centroid_z"])
+    assert b["attrs"]["complete"] is True
+    before = sorted(os.listdir(store))
+    with pytest.raises(ResumeError, match="config"):
+        simulate([Cell(confinement=0.9), Cell()], num, store=store, device="cpu", resume=True)
+    assert sorted(os.listdir(store)) == before

@@ -56,16 +56,22 @@ def cmd_run(args) -> int:
     except (ConfigError, OSError) as e:
         print(f"warp-metaboly run: {e}", file=sys.stderr)
         return 2
-    if os.path.exists(args.out) and not args.overwrite:
-        print(f"warp-metaboly run: {args.out} exists (use --overwrite)", file=sys.stderr)
+    if os.path.exists(args.out) and not (args.overwrite or args.resume):
+        print(f"warp-metaboly run: {args.out} exists (use --resume to complete it, "
+              f"--overwrite to replace it)", file=sys.stderr)
         return 2
     wp = _quiet_warp()
     device = _device(args.device or cfg.device)
-    from .simulate import simulate
+    from .simulate import ResumeError, simulate
     raw = dict(cfg.raw)
     raw["numerics"] = dict(raw.get("numerics", {}), precision=numerics.precision)
-    fr = simulate(cfg.cells, numerics, names=cfg.names, store=args.out, device=device,
-                  config_raw=raw, overwrite=args.overwrite, on_progress=_progress("run"))
+    try:
+        fr = simulate(cfg.cells, numerics, names=cfg.names, store=args.out, device=device,
+                      config_raw=raw, overwrite=args.overwrite, resume=args.resume,
+                      on_progress=_progress("run"))
+    except ResumeError as e:
+        print(f"warp-metaboly run: {e}", file=sys.stderr)
+        return 2
     _summary(fr, cfg.names)
     print(f"store: {args.out} ({fr.wall_time:.1f} s on {device})")
     return 0
@@ -116,6 +122,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--device", help="cpu, cuda or cuda:N (default: cuda:0 when present)")
     r.add_argument("--precision", choices=("f32", "f64"))
     r.add_argument("--overwrite", action="store_true")
+    r.add_argument("--resume", action="store_true",
+                   help="complete an interrupted store of the same config")
     r.set_defaults(func=cmd_run)
     d = sub.add_parser("demo", help="the SI's four confinements and a free cell, 2 cycles")
     d.add_argument("--out", default="warp_metaboly_demo", help="output directory")

@@ -6,6 +6,7 @@ at output times only (and, for now, once per Newton iteration to count active ce
 from __future__ import annotations
 
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
@@ -132,18 +133,42 @@ class Simulation:
         self.solver.evaluate()
         return self.observe()
 
+    def restore(self, frame: int, state: np.ndarray, rest_volume: np.ndarray,
+                squeeze_radius: np.ndarray) -> None:
+        """Continue from stored frame ``frame``: its solver state and the preparation's
+        outputs (V̄ and the squeeze's start radius) — the run then repeats nothing."""
+        from .kernels import assemble as A
+        b = self.batch
+        cp = b["cellp"].numpy().copy()
+        cp[:, A.P_VBAR] = rest_volume
+        r = cp[:, A.P_R]
+        cp[:, A.P_RSTART] = np.where(np.isfinite(r), squeeze_radius, r)
+        b["cellp"].assign(cp)
+        b.set_state(state)
+        self.rest_volume = np.asarray(rest_volume, dtype=float)
+        self.start_frame = frame
+
     def run(self, on_frame: Callable[[int, dict, dict, np.ndarray, np.ndarray], None],
-            on_progress: Callable[[int, int], None] | None = None) -> None:
-        """Advance through preparation and the run; call ``on_frame`` at each output time."""
+            on_progress: Callable[[int, int], None] | None = None,
+            on_prepared: Callable[["Simulation"], None] | None = None) -> None:
+        """Advance through preparation and the run; call ``on_frame`` at each output time
+        (after :meth:`restore`, from the frame after the restored one)."""
         total = self.n_prep + self.n_run
         C = self.batch.n_cells
-        self.relax_rest_shape()
+        start = getattr(self, "start_frame", None)
+        if start is None:
+            self.relax_rest_shape()
+            if on_prepared is not None:
+                on_prepared(self)
+            first = 0
+        else:
+            first = self.n_prep + start * self.numerics.output_every
         worst = np.zeros(C, dtype=np.int32)
         iters = np.zeros(C, dtype=np.int32)
-        if self.n_prep == 0:
+        if self.n_prep == 0 and start is None:
             obs, fields = self.initial_observation()
             on_frame(0, obs, fields, np.full(C, CONVERGED, dtype=np.int32), iters.copy())
-        for k in range(total):
+        for k in range(first, total):
             self.solver.step(k)
             st = self.solver.status.numpy()
             worst = np.maximum(worst, st)
@@ -171,31 +196,61 @@ def run_attrs(config_raw: dict | None, cells, numerics: Numerics, device: str) -
 
 def simulate(cells: Sequence[Cell], numerics: Numerics, *, names: Sequence[str] | None = None,
              store: str | None = None, device: str | None = None, config_raw: dict | None = None,
-             overwrite: bool = False, on_progress=None) -> Frames:
+             overwrite: bool = False, resume: bool = False, on_progress=None) -> Frames:
     """Simulate a batch of cells; returns the frames and, with ``store``, writes a zarr store.
 
-    Inputs are validated before anything is computed or written.
+    Inputs are validated before anything is computed or written. With ``resume`` an
+    unfinished store of the same configuration is completed from its last complete frame
+    (each frame keeps the solver state), giving the numbers of an uninterrupted run; a store
+    of another configuration or package version is refused and left untouched.
     """
-    from .store import StoreWriter, cell_coords
+    from .store import StoreWriter, cell_coords, json_safe, last_complete_frame, open_store
 
     cells = [c.validate(f"cell[{i}]") for i, c in enumerate(cells)]
     numerics = numerics.validate()
     names = list(names) if names is not None else [f"cell{i}" for i in range(len(cells))]
     if len(names) != len(cells):
         raise ValueError(f"names: {len(names)} labels for {len(cells)} cells")
+    attrs = run_attrs(config_raw, cells, numerics, str(wp.get_device(device)))
+    existing = None
+    if resume and store is not None and os.path.exists(os.path.join(store, "zarr.json")):
+        g = open_store(store)
+        for key in ("config", "package_version", "precision"):
+            if json_safe(attrs[key]) != g.attrs.get(key):
+                raise ResumeError(f"store {store!r} was written with a different {key}; "
+                                  f"refusing to resume it (nothing was changed)")
+        existing = g
     sim = Simulation(cells, numerics, device)
     C, T, Nn = len(cells), sim.n_times, numerics.n_nodes
-    attrs = run_attrs(config_raw, cells, numerics, sim.batch.device)
-    writer = None
-    if store is not None:
-        coords = cell_coords(cells, names)
-        writer = StoreWriter(store, n_cells=C, n_times=T, n_nodes=Nn, u_nodes=sim.u,
-                             cell_coords=coords, attrs=attrs, overwrite=overwrite)
     frames = Frames(t=np.full((C, T), np.nan),
                     obs={k: np.full((C, T), np.nan) for k in OBS_NAMES + ("max_radius",)},
                     fields={k: np.full((C, T, Nn), np.nan) for k in ("rho", "z", "psi", "gamma")},
                     status=np.full((C, T), -1, dtype=np.int32),
                     iterations=np.full((C, T), -1, dtype=np.int32), u=sim.u, attrs=attrs)
+    writer = None
+    if existing is not None:
+        j = last_complete_frame(existing)
+        if existing.attrs.get("complete") and j == T - 1:
+            _fill_from_store(frames, existing, T - 1)
+            return frames
+        writer = StoreWriter.reopen(store)
+        if j >= 0 and np.all(np.isfinite(existing["rest_volume"][...])):
+            _fill_from_store(frames, existing, j)
+            sim.restore(j, existing["state"][:, j, :], existing["rest_volume"][...],
+                        existing["squeeze_radius"][...])
+    elif store is not None:
+        writer = StoreWriter(store, n_cells=C, n_times=T, n_nodes=Nn, u_nodes=sim.u,
+                             cell_coords=cell_coords(cells, names), attrs=attrs,
+                             overwrite=overwrite, n_dof=sim.batch.n_dof)
+
+    def on_prepared(s):
+        if writer is not None:
+            from .kernels import assemble as A
+            cp = s.batch["cellp"].numpy()
+            r = cp[:, A.P_R]
+            writer.write_cell_summary("rest_volume", cp[:, A.P_VBAR].astype(np.float64))
+            writer.write_cell_summary("squeeze_radius",
+                                      np.where(np.isfinite(r), cp[:, A.P_RSTART], np.nan))
 
     def on_frame(j, obs, fields, status, iters):
         frames.t[:, j] = obs["t"]
@@ -210,12 +265,13 @@ def simulate(cells: Sequence[Cell], numerics: Numerics, *, names: Sequence[str] 
             frame.update(fields)
             frame["t"] = obs["t"]
             frame["iterations"] = iters
+            frame["state"] = sim.batch.state()
             frame["status"] = status
             writer.write_frame(j, frame)
 
     t0 = time.perf_counter()
     try:
-        sim.run(on_frame, on_progress)
+        sim.run(on_frame, on_progress, on_prepared)
     except BaseException:
         if writer is not None:
             writer.close(complete=False)
@@ -227,3 +283,19 @@ def simulate(cells: Sequence[Cell], numerics: Numerics, *, names: Sequence[str] 
         writer.write_cell_summary("wall_time", np.full(C, frames.wall_time))
         writer.close(complete=True)
     return frames
+
+
+class ResumeError(ValueError):
+    """A store cannot be resumed with this configuration."""
+
+
+def _fill_from_store(frames: Frames, g, j: int) -> None:
+    """Frames 0..j from a store (the part a resumed run does not recompute)."""
+    sl = slice(0, j + 1)
+    frames.t[:, sl] = g["t"][:, sl]
+    for k in frames.obs:
+        frames.obs[k][:, sl] = g[k][:, sl]
+    for k in frames.fields:
+        frames.fields[k][:, sl] = g[k][:, sl, :]
+    frames.status[:, sl] = g["status"][:, sl]
+    frames.iterations[:, sl] = g["iterations"][:, sl]

@@ -96,7 +96,12 @@ VARIABLES: dict[str, tuple[tuple[str, ...], str, str]] = {
     "z": (_CTN, "um", "axial coordinate z(u) of the generating curve"),
     "psi": (_CTN, "rad", "twist angle psi(u)"),
     "gamma": (_CTN, "1", "pellicle shear gamma(u)"),
+    # per (cell, time, dof): the solver state, so that a killed run resumes exactly
+    "state": (("cell", "time", "dof"), "", "control points (rho [um], z [um], psi [rad], gamma) "
+              "interleaved as 4*I + field: the solver state at the frame"),
     # per cell summaries
+    "rest_volume": (_C, "um^3", "target volume set by the rest-shape preparation [D10]"),
+    "squeeze_radius": (_C, "um", "wall radius at the start of the squeeze [D9] (NaN: no wall)"),
     "final_status": (_C, "", "status code of the last step attempted (-1: not computed)"),
     "steps_done": (_C, "1", "time steps completed after preparation (-1: not computed)"),
     "wall_time": (_C, "s", "wall-clock time spent on the cell's batch"),
@@ -106,8 +111,8 @@ CELL_COORDS = ("confinement", "capillary_radius", "mu_bar", "zeta", "activation"
                "period")
 REQUIRED_CELL_COORDS = CELL_COORDS[:6]
 _STRING_VARS = ("activation", "name")
-FRAME_VARIABLES = tuple(k for k, v in VARIABLES.items() if v[0] in (_CT, _CTN))
-SUMMARY_VARIABLES = ("final_status", "steps_done", "wall_time")
+FRAME_VARIABLES = tuple(k for k, v in VARIABLES.items() if v[0] in (_CT, _CTN)) + ("state",)
+SUMMARY_VARIABLES = ("final_status", "steps_done", "wall_time", "rest_volume", "squeeze_radius")
 _COORDS = CELL_COORDS + ("u", "t")
 _INT_DTYPES = {"iterations": np.int32, "status": np.int8, "final_status": np.int8,
                "steps_done": np.int64}
@@ -226,7 +231,7 @@ class StoreWriter:
 
     def __init__(self, path, *, n_cells: int, n_times: int, n_nodes: int,
                  u_nodes: np.ndarray, cell_coords: dict[str, np.ndarray], attrs: dict,
-                 overwrite: bool = False, dtype=np.float64):
+                 overwrite: bool = False, dtype=np.float64, n_dof: int = 0):
         path = os.fspath(path)
         n_cells, n_times, n_nodes = (operator.index(n) for n in (n_cells, n_times, n_nodes))
         if n_cells < 1 or n_times < 1 or n_nodes < 2:
@@ -261,6 +266,7 @@ class StoreWriter:
 
         self.path = path
         self.n_cells, self.n_times, self.n_nodes = n_cells, n_times, n_nodes
+        self.n_dof = operator.index(n_dof)
         self.dtype = dtype
         self._closed = False
         g = zarr.open_group(path, mode="w-", zarr_format=3, attributes=root_attrs)
@@ -271,7 +277,10 @@ class StoreWriter:
             self._create(name, coords[name])
         self._create("u", u)
         for name in FRAME_VARIABLES:
-            self._create(name, None)
+            if name != "state":
+                self._create(name, None)
+        if self.n_dof > 0:
+            self._create("state", None, dtype=np.float64)
 
     # -- creation helpers ---------------------------------------------------------------
     @staticmethod
@@ -325,8 +334,8 @@ class StoreWriter:
             dims, units, long_name = VARIABLES[name]
         else:
             dims = _C
-        shape = tuple({"cell": self.n_cells, "time": self.n_times, "node": self.n_nodes}[d]
-                      for d in dims)
+        shape = tuple({"cell": self.n_cells, "time": self.n_times, "node": self.n_nodes,
+                       "dof": self.n_dof}[d] for d in dims)
         chunks = tuple(1 if d == "time" else s for d, s in zip(dims, shape))
         if dtype is None:
             if name in _STRING_VARS:
@@ -375,15 +384,18 @@ class StoreWriter:
         if "status" not in frame:
             raise KeyError("a frame must contain 'status' (written last, it marks the frame "
                            "complete)")
+        if "state" in frame and self.n_dof == 0:
+            raise KeyError("this store keeps no solver state (created with n_dof = 0)")
         ready = {}
+        sizes = {"cell": self.n_cells, "node": self.n_nodes, "dof": self.n_dof}
         for name, values in frame.items():
             dims = VARIABLES[name][0]
-            shape = (self.n_cells, self.n_nodes) if "node" in dims else (self.n_cells,)
+            shape = tuple(sizes[d] for d in dims if d != "time")
             if name in _INT_DTYPES:
                 ready[name] = _as_int(name, values, _INT_DTYPES[name], shape)
             else:
-                ready[name] = _as_float(name, values, np.float64 if name == "t" else self.dtype,
-                                        shape)
+                wide = name in ("t", "state")
+                ready[name] = _as_float(name, values, np.float64 if wide else self.dtype, shape)
         for name in sorted(ready, key=lambda n: n == "status"):
             arr = self._group[name]
             if arr.ndim == 3:
@@ -462,6 +474,7 @@ class StoreWriter:
         self.n_cells, self.n_times, self.n_nodes = (g["rho"].shape[0], g["rho"].shape[1],
                                                     g["rho"].shape[2])
         self.dtype = np.dtype(g["rho"].dtype)
+        self.n_dof = g["state"].shape[2] if "state" in g else 0
         self._cell_coord_names = [k for k in CELL_COORDS if k in g]
         self._closed = False
         g.attrs["complete"] = False
