@@ -22,14 +22,14 @@ from typing import Any
 import warp as wp
 
 from .terms import (bulge, bend_density, contact_potential, contact_pressure,
-                    flow_density, friction_density, mean_curvature, motor_density,
+                    flow_density, friction_density, mean_curvature, motor_density, pole_envelope,
                     smoothstep, stretch_density, volume_density)
 
 # per-cell parameter columns
 (P_Y, P_D, P_K, P_KC, P_DELTA, P_MU, P_ZETA, P_TAU, P_W, P_VEPS, P_CG, P_DT, P_R, P_VBAR,
  P_SHEAR, P_PERIOD, P_WIDTH, P_WAVE, P_DIR, P_PHASE, P_RSTART, P_TSQ, P_TRAMP, P_CGFREE,
- P_VMAX, P_G0, P_COMP) = range(27)
-NP = 27
+ P_VMAX, P_G0, P_COMP, P_ENV) = range(28)
+NP = 28
 # per-step columns: clock, wall radius, activation ramp, gauge drag in force this step, β̇ [D7]
 S_T, S_RWALL, S_RAMP, S_CG, S_BDOT = range(5)
 NS = 5
@@ -220,30 +220,34 @@ def build(dtype, features: Features):
     @wp.kernel(enable_backward=False, module="unique")
     def k_beta(nq: int, cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype),
                refq: wp.array2d(dtype=vec6)):
-        """[D7] β̇ of the volume-compensating offset: Newton on Σ W √(1+(B+β)²) = Σ W √(1+γ₀²)
-        from β = γ₀/2 (as ``activation.offset``), then β̇ = −Σ W h B_t / Σ W h."""
+        """[D7] β̇ of the volume-compensating offset β·e(σ): Newton on
+        Σ W √(1+(B+βe)²) = Σ W √(1+(γ₀e)²) from β = γ₀/2 (as ``activation.offset``), then
+        β̇ = −Σ W h B_t / Σ W h e."""
         c = wp.tid()
         if cellp[c, P_COMP] == dtype(0.0):
             stepv[c, S_BDOT] = ZERO
             return
         g0 = f64(cellp[c, P_G0])
+        pe = f64(cellp[c, P_ENV])
         t = f64(stepv[c, S_T])
-        wsum = f64(0.0)
+        target = f64(0.0)
         for q in range(nq):
-            wsum += f64(refq[c, q][5])
-        target = wsum * wp.sqrt(f64(1.0) + g0 * g0)
+            gr = g0 * pole_envelope(f64(refq[c, q][4]), pe)
+            target += f64(refq[c, q][5]) * wp.sqrt(f64(1.0) + gr * gr)
         beta = f64(0.5) * g0
         for it in range(60):
             F = -target
             dF = f64(0.0)
             for q in range(nq):
-                bb = bulge(f64(refq[c, q][4]), t, f64(cellp[c, P_SHEAR]), f64(cellp[c, P_PERIOD]),
+                sg = f64(refq[c, q][4])
+                bb = bulge(sg, t, f64(cellp[c, P_SHEAR]), f64(cellp[c, P_PERIOD]),
                            f64(cellp[c, P_WIDTH]), f64(cellp[c, P_WAVE]), f64(cellp[c, P_DIR]),
                            f64(cellp[c, P_PHASE]))
-                g = bb[0] + beta
+                e = pole_envelope(sg, pe)
+                g = bb[0] + beta * e
                 sq = wp.sqrt(f64(1.0) + g * g)
                 F += f64(refq[c, q][5]) * sq
-                dF += f64(refq[c, q][5]) * g / sq
+                dF += f64(refq[c, q][5]) * g / sq * e
             step = F / dF
             beta = beta - step
             if wp.abs(step) <= f64(1e-14) * (f64(1.0) + wp.abs(beta)):
@@ -251,25 +255,29 @@ def build(dtype, features: Features):
         num = f64(0.0)
         den = f64(0.0)
         for q in range(nq):
-            bb = bulge(f64(refq[c, q][4]), t, f64(cellp[c, P_SHEAR]), f64(cellp[c, P_PERIOD]),
+            sg = f64(refq[c, q][4])
+            bb = bulge(sg, t, f64(cellp[c, P_SHEAR]), f64(cellp[c, P_PERIOD]),
                        f64(cellp[c, P_WIDTH]), f64(cellp[c, P_WAVE]), f64(cellp[c, P_DIR]),
                        f64(cellp[c, P_PHASE]))
-            g = bb[0] + beta
+            e = pole_envelope(sg, pe)
+            g = bb[0] + beta * e
             h = g / wp.sqrt(f64(1.0) + g * g)
             num += f64(refq[c, q][5]) * h * bb[1]
-            den += f64(refq[c, q][5]) * h
+            den += f64(refq[c, q][5]) * h * e
         stepv[c, S_BDOT] = dtype(-num / den)
 
     @wp.kernel(enable_backward=False, module="unique")
     def k_v0(cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype),
              refq: wp.array2d(dtype=vec6), v0q: wp.array2d(dtype=dtype)):
-        """[D7] v⁰ = ramp·clip(w(∂B/∂t + β̇), ±v_max) at t^{n+1}."""
+        """[D7] v⁰ = ramp·clip(w(∂B/∂t + β̇e), ±v_max) at t^{n+1}."""
         c, q = wp.tid()
-        bb = bulge(f64(refq[c, q][4]), f64(stepv[c, S_T]), f64(cellp[c, P_SHEAR]),
+        sg = f64(refq[c, q][4])
+        bb = bulge(sg, f64(stepv[c, S_T]), f64(cellp[c, P_SHEAR]),
                    f64(cellp[c, P_PERIOD]), f64(cellp[c, P_WIDTH]), f64(cellp[c, P_WAVE]),
                    f64(cellp[c, P_DIR]), f64(cellp[c, P_PHASE]))
         vmax = f64(cellp[c, P_VMAX])
-        rate = f64(cellp[c, P_W]) * (bb[1] + f64(stepv[c, S_BDOT]))
+        e = pole_envelope(sg, f64(cellp[c, P_ENV]))
+        rate = f64(cellp[c, P_W]) * (bb[1] + f64(stepv[c, S_BDOT]) * e)
         v0q[c, q] = dtype(f64(stepv[c, S_RAMP]) * wp.clamp(rate, -vmax, vmax))
 
     @wp.kernel(enable_backward=False, module="unique")

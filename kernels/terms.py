@@ -123,3 +123,12 @@ def bulge(sigma: Any, t: Any, shear: Any, period: Any, width: Any, wavelength: A
         Bt = Bt + xs * G * (c / width)
     env = shear * wp.sin(type(sigma)(PI) * sigma)
     return wp.vec2d(wp.float64(env * B), wp.float64(env * Bt))
+
+
+@wp.func
+def pole_envelope(sigma: Any, p: Any):
+    """[D7, D10] e(σ) = sin(πσ)^p, 1 for p = 0 (``warp_metaboly.activation.envelope``)."""
+    e = type(sigma)(1.0)
+    if p != type(sigma)(0.0):
+        e = wp.pow(wp.max(wp.sin(type(sigma)(PI) * sigma), type(sigma)(0.0)), p)
+    return e

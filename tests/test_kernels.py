@@ -112,7 +112,8 @@ def test_kernels_match_reference(seed):
     cells = [Cell(rest_shear=0.0, confinement=R_TOUCH, mu_bar=1e-3, zeta=1e-3, activation=act),
              Cell(rest_shear=0.6, confinement=1.0, activation=act, D=2.0),
              Cell(rest_shear=0.3, activation=act),
-             Cell(confinement=1.0, activation=Activation(period=12.0))]   # compensated [D7]
+             Cell(confinement=1.0, activation=Activation(period=12.0)),   # compensated [D7]
+             Cell(confinement=1.0, rest_shear_envelope=0.5, activation=Activation(period=12.0))]
     _reference_compare(cells, numerics(n_el=10, pole_grading=0.3 * (seed - 3)),
                        np.random.default_rng(seed))
 

@@ -334,3 +334,23 @@ def test_observables_reference_state():
     dz = m.N1 @ x0[:, geometry.Z]
     assert obc["contact_length"] == pytest.approx(np.sum((dz * m.w)[rho > R_WALL]))
     assert 0 < obc["contact_length"] < 2 * cell.a
+
+
+def test_enveloped_offset_is_volume_neutral():
+    """[D7, D10] With the pole envelope e: Σ W √(1+(B+βe)²) equals the resting target and β̇
+    is its time derivative (central difference)."""
+    from warp_metaboly import activation as am
+    cell = Cell(rest_shear_envelope=1.0)
+    m = ReferenceModel(cell, Numerics(n_el=12))
+    W, sig, act = m.ref.volume_weight, m.sigma, cell.activation
+    env = am.envelope(sig, 1.0)
+    target = np.sum(W * np.sqrt(1 + (cell.rest_shear * env) ** 2))
+    B, Bt = am.bulge(sig, 3.0, act)
+    beta, bdot = am.offset(B, Bt, W, cell.rest_shear, env=env)
+    assert abs(np.sum(W * np.sqrt(1 + (B + beta * env) ** 2)) - target) <= 1e-12 * target
+    h = 1e-5
+    bp = am.offset(*am.bulge(sig, 3.0 + h, act), W, cell.rest_shear, env=env)[0]
+    bm = am.offset(*am.bulge(sig, 3.0 - h, act), W, cell.rest_shear, env=env)[0]
+    assert abs((bp - bm) / (2 * h) - bdot) <= 1e-6 * (1 + abs(bdot))
+    x0 = m.initial_state()                                   # the compatible image: ~stress-free
+    assert m.energy_terms(x0)["stretch"] < 10.0

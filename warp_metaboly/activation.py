@@ -4,13 +4,14 @@ The SI infers v⁰ from unconfined shape dynamics but does not print it. The fam
 defined through the shear it would produce unloaded, γ̄(σ, t), with v⁰ = w·∂γ̄/∂t capped at
 v_max (MODEL.md §7):
 
-    γ̄(σ, t) = B(σ, t) + β(t),   B = A·sin(πσ)·Σ_k exp(−x_k²/(2ℓ²)),
+    γ̄(σ, t) = B(σ, t) + β(t)·e(σ),   B = A·sin(πσ)·Σ_k exp(−x_k²/(2ℓ²)),
     x_k = ((1 − σ) − c·t − phase·Λ) mod Λ + kΛ,   c = Λ/T,
 
 a bulge of peak shear A and width ℓ (fractions of the strip length) born at the anterior pole
 (σ = 1, u = 1) and travelling to the posterior one in one period T (``direction = −1``
-mirrors it). β(t) is a uniform shear offset that keeps the pattern volume-neutral at every
-instant: Σ_q W_q √(1 + γ̄_q²) = Σ_q W_q √(1 + γ₀²), W_q = πρ₀²z₀′ω_q on the unsheared
+mirrors it). β(t)·e(σ) is a shear offset, shaped by the pole envelope e = sin(πσ)^p of the
+resting shear (p = ``Cell.rest_shear_envelope``; p = 0: uniform), that keeps the pattern
+volume-neutral at every instant: Σ_q W_q √(1 + γ̄_q²) = Σ_q W_q √(1 + (γ₀e_q)²), W_q = πρ₀²z₀′ω_q on the unsheared
 reference Γ — the volume of the shape a shear field γ produces on Γ is, to leading order,
 Σ W √(1+γ²) (radius ×√(1+γ²), axial length ×1/√(1+γ²)). Without it a bulge on a cell of
 fixed volume could only grow against the volume penalty through the locked motors elsewhere,
@@ -52,74 +53,104 @@ def bulge(sigma, t, act: Activation):
     return env * B, env * Bt
 
 
-def offset(B, Bt, weights, rest_shear: float, beta0: float | None = None):
-    """β and β̇ keeping Σ W √(1 + (B + β)²) = Σ W √(1 + γ₀²) (Newton on β)."""
-    target = np.sum(weights) * np.sqrt(1.0 + rest_shear ** 2)
+def envelope(sigma, p: float):
+    """[D7, D10] The pole envelope e(σ) = sin(πσ)^p (p = 0: e ≡ 1, uniform)."""
+    sigma = np.asarray(sigma, dtype=float)
+    if p == 0.0:
+        return np.ones_like(sigma)
+    return np.maximum(np.sin(np.pi * sigma), 0.0) ** p
+
+
+def rest_shear_profile(sigma, rest_shear: float, p: float = 0.0):
+    """[D10] γ_rest(σ) = γ₀·e(σ), the resting shear."""
+    return rest_shear * envelope(sigma, p)
+
+
+def offset(B, Bt, weights, rest_shear: float, beta0: float | None = None, env=None):
+    """β and β̇ keeping Σ W √(1 + (B + βe)²) = Σ W √(1 + (γ₀e)²) (Newton on β).
+
+    ``env`` is e at the points (default 1: the uniform offset);
+    β̇ = −Σ W h B_t / Σ W h e, h = g/√(1+g²), g = B + βe.
+    """
+    env = np.ones_like(B) if env is None else env
+    target = np.sum(weights * np.sqrt(1.0 + (rest_shear * env) ** 2))
     beta = 0.5 * rest_shear if beta0 is None else beta0
     for _ in range(60):
-        g = B + beta
+        g = B + beta * env
         h = g / np.sqrt(1.0 + g * g)
         F = np.sum(weights * np.sqrt(1.0 + g * g)) - target
-        dF = np.sum(weights * h)
+        dF = np.sum(weights * h * env)
         step = F / dF
         beta -= step
         if abs(step) <= 1e-14 * (1.0 + abs(beta)):
             break
-    g = B + beta
+    g = B + beta * env
     h = g / np.sqrt(1.0 + g * g)
-    beta_dot = -np.sum(weights * h * Bt) / np.sum(weights * h)
+    beta_dot = -np.sum(weights * h * Bt) / np.sum(weights * h * env)
     return beta, beta_dot
 
 
 def check_compensable(act: Activation, sigma, weights, rest_shear: float, n_times: int = 64,
-                      prefix: str = "activation") -> None:
-    """Raise ConfigError if no uniform offset β can make the pattern volume-neutral.
+                      prefix: str = "activation", envelope_p: float = 0.0) -> None:
+    """Raise ConfigError if no offset β·e(σ) can make the pattern volume-neutral.
 
-    Σ W √(1 + (B + β)²) is minimal over β at Σ W h = 0; compensation needs that minimum below
-    the resting volume Σ W √(1 + γ₀²) at every time (γ₀ = 0 never allows it).
+    Σ W √(1 + (B + βe)²) is minimal over β at Σ W h e = 0; compensation needs that minimum
+    below the resting volume Σ W √(1 + (γ₀e)²) at every time (γ₀ = 0 never allows it).
     """
     from .params import ConfigError
     if act.kind == "none" or not act.compensate:
         return
-    target = np.sum(weights) * np.sqrt(1.0 + rest_shear ** 2)
+    env = envelope(sigma, envelope_p)
+    target = np.sum(weights * np.sqrt(1.0 + (rest_shear * env) ** 2))
+
+    def slope(beta):
+        g = B + beta * env
+        return np.sum(weights * env * g / np.sqrt(1 + g * g))
+
     for t in np.linspace(0.0, act.period, n_times, endpoint=False):
         B, _ = bulge(sigma, t, act)
-        lo, hi = -B.max() - 1.0, 1.0          # Σ W h is increasing in β: bisect its root
-        for _ in range(80):
+        lo, hi = -B.max() - 1.0, 1.0          # Σ W h e is increasing in β: bisect its root
+        while slope(lo) > 0:
+            lo *= 2.0
+        while slope(hi) < 0:
+            hi *= 2.0
+        for _ in range(100):
             mid = 0.5 * (lo + hi)
-            g = B + mid
-            if np.sum(weights * g / np.sqrt(1 + g * g)) > 0:
+            if slope(mid) > 0:
                 hi = mid
             else:
                 lo = mid
-        g = B + 0.5 * (lo + hi)
+        g = B + 0.5 * (lo + hi) * env
         if np.sum(weights * np.sqrt(1 + g * g)) >= target * (1.0 - 1e-9):
             raise ConfigError(f"{prefix}.shear", act.shear,
-                              f"too large for rest_shear = {rest_shear:g}: no uniform offset keeps "
+                              f"too large for rest_shear = {rest_shear:g}: no offset beta*e keeps "
                               "the pattern volume-neutral (raise rest_shear, lower shear, or set "
                               "compensate = false)")
 
 
-def free_shear(sigma, t, act: Activation, weights=None, rest_shear: float = 0.0):
+def free_shear(sigma, t, act: Activation, weights=None, rest_shear: float = 0.0,
+               envelope_p: float = 0.0):
     """γ̄(σ, t); ``weights`` (W at ``sigma``) are needed when the pattern compensates."""
     B, Bt = bulge(sigma, t, act)
     if act.kind == "none":
         return np.zeros_like(B)
     if act.compensate:
-        beta, _ = offset(B, Bt, weights, rest_shear)
-        return B + beta
+        env = envelope(sigma, envelope_p)
+        beta, _ = offset(B, Bt, weights, rest_shear, env=env)
+        return B + beta * env
     return B
 
 
 def v0(sigma, t, act: Activation, *, strip_width: float, v_max: float, weights=None,
-       rest_shear: float = 0.0, ramp: float = 1.0):
-    """v⁰ = ramp·clip(w·∂γ̄/∂t, ±v_max) in µm/s; ``ramp`` ∈ [0, 1] during preparation [D9]."""
+       rest_shear: float = 0.0, ramp: float = 1.0, envelope_p: float = 0.0):
+    """v⁰ = ramp·clip(w·(B_t + β̇e), ±v_max) in µm/s; ``ramp`` ∈ [0, 1] during preparation [D9]."""
     sigma = np.asarray(sigma, dtype=float)
     if act.kind == "none" or ramp == 0.0:
         return np.zeros_like(sigma)
     B, Bt = bulge(sigma, t, act)
     rate = Bt
     if act.compensate:
-        _, beta_dot = offset(B, Bt, weights, rest_shear)
-        rate = Bt + beta_dot
+        env = envelope(sigma, envelope_p)
+        _, beta_dot = offset(B, Bt, weights, rest_shear, env=env)
+        rate = Bt + beta_dot * env
     return ramp * np.clip(strip_width * rate, -v_max, v_max)

@@ -52,6 +52,53 @@ def run_steps(numerics: Numerics) -> int:
     return int(round(numerics.cycles * numerics.steps_per_cycle))
 
 
+def rest_shear_controls(quad: geometry.Quadrature, ref: geometry.Reference, cell: Cell) -> np.ndarray:
+    """[D10] γ controls of the resting shear γ₀·e(σ): least squares at the quadrature points
+    (γ₀ exactly, by partition of unity, for the uniform p = 0)."""
+    from .activation import rest_shear_profile
+    if cell.rest_shear_envelope == 0.0:
+        return np.full(quad.n_ctrl, cell.rest_shear)
+    N = quad.dense()[0]
+    target = rest_shear_profile(ref.sigma, cell.rest_shear, cell.rest_shear_envelope)
+    return np.linalg.lstsq(N, target, rcond=None)[0]
+
+
+def rest_state_controls(quad: geometry.Quadrature, ref: geometry.Reference, cell: Cell) -> np.ndarray:
+    """[D10] X⁰, the start of the rest-shape relaxation, as (n_ctrl, 4) controls.
+
+    Uniform γ₀ (p = 0): (ρ₀, z₀, 0, γ₀), Γ itself. With the pole envelope (p > 0): Γ mapped to
+    its compatible sheared image, the shape with C = C̄(γ) wherever it exists:
+    ρ = ρ₀√(1+γ²), ρψ′ = γa₀ρ₀/ρ, z′ = √(max(0, a₀²/(1+γ²) − ρ′²)), fitted by least squares
+    (BCs built in) on 40·n_el+1 samples; γ from ``rest_shear_controls``.
+    """
+    x = np.array(ref.ctrl, dtype=float, copy=True)
+    x[:, geometry.GAMMA] = rest_shear_controls(quad, ref, cell)
+    if cell.rest_shear_envelope == 0.0 or cell.rest_shear == 0.0:
+        return x
+    us = np.linspace(0.0, 1.0, 40 * quad.n_el + 1)
+    B0, B1, _ = geometry.basis_matrices(quad.knots, us)
+    rho0 = B0 @ ref.ctrl[:, geometry.RHO]
+    a0 = np.hypot(B1 @ ref.ctrl[:, geometry.RHO], B1 @ ref.ctrl[:, geometry.Z])
+    gam = B0 @ x[:, geometry.GAMMA]
+    f = np.sqrt(1.0 + gam * gam)
+    rho = rho0 * f
+    drho = np.gradient(rho, us, edge_order=2)
+    dz = np.sqrt(np.maximum(a0 * a0 / (f * f) - drho * drho, 0.0))
+    du = np.diff(us)
+    z = np.concatenate([[0.0], np.cumsum(0.5 * (dz[1:] + dz[:-1]) * du)])
+    z -= 0.5 * z[-1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dpsi = np.where(rho > 0, gam * a0 * rho0 / (rho * rho), 0.0)
+    dpsi[0], dpsi[-1] = dpsi[1], dpsi[-2]
+    psi = np.concatenate([[0.0], np.cumsum(0.5 * (dpsi[1:] + dpsi[:-1]) * du)])
+    psi -= psi.mean()
+    fit = geometry.fit_meridian(quad, us, rho, z)
+    x[:, geometry.RHO] = fit[:, geometry.RHO]
+    x[:, geometry.Z] = fit[:, geometry.Z]
+    x[:, geometry.PSI] = np.linalg.lstsq(B0, psi, rcond=None)[0]
+    return x
+
+
 def cell_parameter_row(cell: Cell, numerics: Numerics, ref: geometry.Reference) -> np.ndarray:
     row = np.zeros(A.NP)
     act = cell.activation
@@ -75,6 +122,7 @@ def cell_parameter_row(cell: Cell, numerics: Numerics, ref: geometry.Reference) 
     row[A.P_TSQ] = numerics.squeeze_cycles * act.period
     row[A.P_TRAMP] = numerics.ramp_cycles * act.period
     row[A.P_CGFREE] = cell.gauge_drag_free
+    row[A.P_ENV] = cell.rest_shear_envelope
     return row
 
 
@@ -117,9 +165,8 @@ class Batch:
         return self.arrays[name]
 
     def initial_state(self) -> np.ndarray:
-        """X⁰: each cell's reference controls with its resting shear γ₀ [D10]."""
-        x = np.stack([r.ctrl for r in self.refs])
-        x[:, :, geometry.GAMMA] = np.array([c.rest_shear for c in self.cells])[:, None]
+        """X⁰: each cell's start of the rest-shape relaxation [D10] (``rest_state_controls``)."""
+        x = np.stack([rest_state_controls(self.quad, r, c) for c, r in zip(self.cells, self.refs)])
         return x.reshape(len(self.cells), -1).astype(self.np_dtype)
 
     def set_state(self, x: np.ndarray, name: str = "x") -> None:
@@ -145,7 +192,7 @@ def make_batch(cells: list[Cell], numerics: Numerics, device: str | None = None,
     from .activation import check_compensable
     for i, (c, r) in enumerate(zip(cells, refs)):
         check_compensable(c.activation, r.sigma, r.volume_weight, c.rest_shear,
-                          prefix=f"cell[{i}].activation")
+                          prefix=f"cell[{i}].activation", envelope_p=c.rest_shear_envelope)
     b = Batch(cells, numerics, device, features, quad, refs)
     C, nq, n = len(cells), quad.nq, b.n_dof
     dt, npdt = b.dtype, b.np_dtype

@@ -134,19 +134,24 @@ class Reference:
 
 def prolate_controls(quad: Quadrature, a: float, b: float) -> np.ndarray:
     """Constrained least-squares fit of (b sin πu, −a cos πu) with the BCs built in."""
-    n = quad.n_ctrl
     us = np.linspace(0.0, 1.0, 40 * quad.n_el + 1)
+    return fit_meridian(quad, us, b * np.sin(np.pi * us), -a * np.cos(np.pi * us))
+
+
+def fit_meridian(quad: Quadrature, us: np.ndarray, rho_s: np.ndarray, z_s: np.ndarray) -> np.ndarray:
+    """Constrained least-squares fit of samples (ρ, z) at ``us``, the BCs built in (ψ, γ = 0)."""
+    n = quad.n_ctrl
     B = basis_matrices(quad.knots, us)[0]
     ctrl = np.zeros((n, N_FIELDS))
     # ρ: free controls 1..n-2 (ends fixed at zero)
-    c_rho, *_ = np.linalg.lstsq(B[:, 1:-1], b * np.sin(np.pi * us), rcond=None)
+    c_rho, *_ = np.linalg.lstsq(B[:, 1:-1], rho_s, rcond=None)
     ctrl[1:-1, RHO] = c_rho
     # z: tied pairs merge their basis functions
     T = np.zeros((n, n - 2))
     T[0, 0] = T[1, 0] = 1.0
     T[2:n - 2, 1:n - 3] = np.eye(n - 4)
     T[n - 2, n - 3] = T[n - 1, n - 3] = 1.0
-    c_z, *_ = np.linalg.lstsq(B @ T, -a * np.cos(np.pi * us), rcond=None)
+    c_z, *_ = np.linalg.lstsq(B @ T, z_s, rcond=None)
     ctrl[:, Z] = T @ c_z
     return ctrl
 

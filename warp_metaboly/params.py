@@ -7,6 +7,7 @@ the value and the allowed range, before any compute.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass, field, fields
 from typing import Any, Mapping
@@ -58,7 +59,7 @@ class Activation:
     peak shear, ``width`` ℓ its width and ``wavelength`` Λ the spatial period of the bulge
     train, both in strip lengths (Λ > 1 leaves a pause between bulges); ``period`` T in s;
     ``direction`` +1: the bulge travels from the anterior (u = 1) to the posterior pole;
-    ``phase``: fraction of a period; ``compensate``: add the uniform offset β(t) that keeps
+    ``phase``: fraction of a period; ``compensate``: add the offset β(t)·e(σ) that keeps
     the pattern volume-neutral. v⁰ = w·∂γ̄/∂t, capped at the cell's v_max.
     """
     kind: str = "euglena"
@@ -108,6 +109,7 @@ class Cell:
     a: float = 25.0             # µm, semi-major axis of the resting cell (SI Note 3)
     b: float = 4.5              # µm, semi-minor axis of the resting cell; d_cell = 2b
     rest_shear: float = 2.0     # γ₀ of the resting cell [D10]
+    rest_shear_envelope: float = 0.0  # p of the pole envelope e = sin(πσ)^p of γ₀ and β [D7, D10]
     confinement: float | None = None
     activation: Activation = field(default_factory=Activation)
 
@@ -120,11 +122,16 @@ class Cell:
     def reference_axes(self) -> tuple[float, float]:
         """[D10] Semi-axes of the unsheared reference prolate Γ (meridian strips).
 
-        The resting cell is Γ with a uniform shear γ₀, which makes it √(1+γ₀²) fatter and
-        shorter, so Γ is the prolate (a·√(1+γ₀²), b/√(1+γ₀²)).
+        The resting cell is Γ with the shear γ_rest = γ₀·e(σ), e = sin(πσ)^p. Uniform
+        (p = 0): it makes Γ √(1+γ₀²) fatter and shorter, so Γ is the prolate
+        (a·√(1+γ₀²), b/√(1+γ₀²)). With an envelope (p > 0): b_Γ = b/√(1+γ₀²) (e = 1 at the
+        equator) and a_Γ such that the compatible sheared meridian, ρ = ρ_Γ√(1+γ²),
+        z′ = √(max(0, a_Γ′²/(1+γ²) − ρ′²)) (a_Γ′ = |x_Γ′|), is 2a long.
         """
         f = math.sqrt(1.0 + self.rest_shear ** 2)
-        return self.a * f, self.b / f
+        if self.rest_shear_envelope == 0.0 or self.rest_shear == 0.0:
+            return self.a * f, self.b / f
+        return _enveloped_axes(self.a, self.b, self.rest_shear, self.rest_shear_envelope)
 
     @property
     def v_eps(self) -> float:
@@ -148,6 +155,7 @@ class Cell:
         _check_number(f"{prefix}.a", self.a, 0.0, None, lo_open=True)
         _check_number(f"{prefix}.b", self.b, 0.0, self.a, lo_open=True)
         _check_number(f"{prefix}.rest_shear", self.rest_shear, 0.0, 3.0)
+        _check_number(f"{prefix}.rest_shear_envelope", self.rest_shear_envelope, 0.0, 8.0)
         if self.confinement is not None:
             # Narrower than ~0.3 the cell's volume needs a body longer than ~10 a: no gait.
             _check_number(f"{prefix}.confinement", self.confinement, 0.3, 10.0)
@@ -156,6 +164,29 @@ class Cell:
                                   f"must be < half the capillary radius ({self.capillary_radius:g} µm)")
         self.activation.validate(f"{prefix}.activation")
         return self
+
+
+@functools.lru_cache(maxsize=256)
+def _enveloped_axes(a: float, b: float, g0: float, p: float) -> tuple[float, float]:
+    """[D10] Semi-axes of Γ whose sheared image under γ₀·sin(πσ)^p is 2a long, 2b wide."""
+    import numpy as np
+    u = np.linspace(0.0, 1.0, 4001)
+    bG = b / math.sqrt(1.0 + g0 * g0)
+    aG = a * math.sqrt(1.0 + g0 * g0)
+    for _ in range(100):
+        rho0 = bG * np.sin(np.pi * u)
+        a0 = np.pi * np.hypot(bG * np.cos(np.pi * u), aG * np.sin(np.pi * u))
+        s = np.concatenate([[0.0], np.cumsum(0.5 * (a0[1:] + a0[:-1]) * np.diff(u))])
+        gam = g0 * np.maximum(np.sin(np.pi * s / s[-1]), 0.0) ** p
+        rho = rho0 * np.sqrt(1.0 + gam * gam)
+        drho = np.gradient(rho, u)
+        dz = np.sqrt(np.maximum(a0 * a0 / (1.0 + gam * gam) - drho * drho, 0.0))
+        length = float(np.sum(0.5 * (dz[1:] + dz[:-1]) * np.diff(u)))
+        new = aG * 2.0 * a / length
+        if abs(new - aG) <= 1e-12 * aG:
+            break
+        aG = new
+    return float(aG), float(bG)
 
 
 SOLVERS = ("newton", "lbfgs")

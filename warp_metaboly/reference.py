@@ -172,7 +172,7 @@ class ReferenceModel:
         v0 = np.asarray(activation_v0(self.sigma, float(t_new), c.activation,
                                       strip_width=c.strip_width, v_max=c.v_max,
                                       weights=self.ref.volume_weight, rest_shear=c.rest_shear,
-                                      ramp=ramp), dtype=float)
+                                      ramp=ramp, envelope_p=c.rest_shear_envelope), dtype=float)
         if kappa is None:
             kappa = self.contact_kappa(x_old, r_wall)
         kappa = np.asarray(kappa, dtype=float).reshape(self.nq)
@@ -351,10 +351,10 @@ class ReferenceModel:
 
     # ------------------------------------------------------------------ public API
     def initial_state(self) -> np.ndarray:
-        """X⁰ = (ρ₀, z₀, 0, γ₀): the fitted reference controls with the resting shear [D10]."""
-        x = np.array(self.ref.ctrl, dtype=float, copy=True)
-        x[:, geometry.GAMMA] = self.cell.rest_shear
-        return x
+        """X⁰: (ρ₀, z₀, 0, γ₀) for a uniform resting shear, else Γ's compatible image under
+        γ₀·e(σ) (``batch.rest_state_controls``) [D10]."""
+        from .batch import rest_state_controls
+        return rest_state_controls(self.quad, self.ref, self.cell)
 
     def energy_terms(self, x, r_wall=None) -> dict:
         vals, *_ = self._evaluate(self._single(x), self._ctx(r_wall), grad=False)

@@ -44,7 +44,7 @@ class Frames:
 
 def prep_protocol(numerics: Numerics) -> dict:
     """[D9] The preparation, as recorded in the store."""
-    return {"rest_shape": "Gamma with uniform rest_shear, 20 Newton steps of the run's dt with "
+    return {"rest_shape": "Gamma with rest_shear*sin(pi sigma)^rest_shear_envelope (its compatible image for an envelope > 0), 20 Newton steps of the run's dt with "
                           "K = 0, no wall, no activation; its volume is the target [D10]",
             "squeeze_cycles": numerics.squeeze_cycles, "ramp_cycles": numerics.ramp_cycles,
             "squeeze": "wall radius from max(r, 1.02 max rest radius) to r by smoothstep, "
@@ -72,7 +72,7 @@ class Simulation:
     def relax_rest_shape(self, n_steps: int = 20) -> int:
         """[D10] Preparation stage 0: the resting cell.
 
-        From Γ with the uniform resting shear γ₀: ``n_steps`` steps of the run's Δt with the
+        From X⁰ (Γ with the resting shear γ₀·e(σ), ``batch.rest_state_controls``): ``n_steps`` steps of the run's Δt with the
         volume free (K = 0), no wall and no activation (the motors locked up to their creep),
         always by Newton whatever the run's solver; the volume reached is the target V̄ and
         the squeeze then starts 2 % outside the max radius reached. The steps are not
