@@ -123,3 +123,53 @@ def test_float32_tracks_float64():
         res[prec] = b.state()
     # float32 rounding of a 25 µm body over 10 implicit steps: ~1e-3 relative
     assert np.abs(res["f32"] - res["f64"]).max() < 2e-2
+
+
+def test_a_failing_cell_is_isolated_and_frozen():
+    """A cell whose step goes non-finite is retried, then frozen with status FAILED; the other
+    cell of its batch follows bit for bit the trajectory it has alone. No NaN in the state."""
+    from warp_metaboly.kernels.assemble import P_Y
+    from warp_metaboly.params import Numerics
+    from warp_metaboly.simulate import Simulation
+    from warp_metaboly.solver import FAILED
+    num = Numerics(n_el=6, steps_per_cycle=20, cycles=0.5, squeeze_cycles=0.1, ramp_cycles=0.1)
+    a, bad = Cell(confinement=1.0), Cell(confinement=0.9)
+    alone, mixed = Simulation([a], num, device="cpu"), Simulation([a, bad], num, device="cpu")
+    for sim in (alone, mixed):
+        sim.relax_rest_shape()
+    total = alone.n_prep + alone.n_run
+    for k in range(total):
+        if k == 5:                                  # the bad cell's physics blows up
+            cp = mixed.batch["cellp"].numpy().copy()
+            cp[1, P_Y] = np.nan
+            mixed.batch["cellp"].assign(cp)
+        alone.solver.step(k)
+        mixed.solver.step(k)
+        assert np.array_equal(alone.batch.state()[0], mixed.batch.state()[0]), k
+        st = mixed.solver.status.numpy()
+        assert st[0] == CONVERGED
+        if k >= 5:
+            assert st[1] == FAILED
+        assert np.isfinite(mixed.batch.state()).all()
+
+
+def test_failed_steps_recover_by_substepping():
+    """With an iteration cap too small for the full step, the cells recover by sub-steps
+    (status RECOVERED), and with sub-stepping off they report the failure instead."""
+    from warp_metaboly.params import Numerics
+    from warp_metaboly.simulate import Simulation
+    from warp_metaboly.solver import MAX_ITER, RECOVERED
+    seen = {}
+    for substeps in (3, 0):
+        num = Numerics(n_el=8, steps_per_cycle=20, cycles=0.5, squeeze_cycles=0.1,
+                       ramp_cycles=0.1, max_iter=6, substeps=substeps)
+        sim = Simulation([Cell(confinement=0.7)], num, device="cpu")
+        sim.relax_rest_shape()
+        codes = []
+        for k in range(sim.n_prep + sim.n_run):
+            sim.solver.step(k)
+            codes.append(int(sim.solver.status.numpy()[0]))
+        seen[substeps] = set(codes)
+        assert np.isfinite(sim.batch.state()).all()
+    assert RECOVERED in seen[3] and seen[3] <= {CONVERGED, RECOVERED}
+    assert MAX_ITER in seen[0] and RECOVERED not in seen[0]

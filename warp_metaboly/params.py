@@ -211,6 +211,7 @@ class Numerics:
     xtol: float = 1e-10         # µm: bound on the last correction of any control point
     translation_rtol: float = 1e-6  # bound on the error of the step's rigid translation and rotation, relative [D6]
     lbfgs_history: int = 8      # pairs kept per cell by the L-BFGS variant
+    substeps: int = 3           # levels of sub-stepping (2, 4, 8 sub-steps) for a failed step
 
     def validate(self, prefix: str = "numerics") -> "Numerics":
         _check_int(f"{prefix}.n_el", self.n_el, 4, 512)
@@ -230,6 +231,7 @@ class Numerics:
         _check_number(f"{prefix}.xtol", self.xtol, 0.0, 1.0, lo_open=True)
         _check_number(f"{prefix}.translation_rtol", self.translation_rtol, 0.0, 1.0, lo_open=True)
         _check_int(f"{prefix}.lbfgs_history", self.lbfgs_history, 1, 64)
+        _check_int(f"{prefix}.substeps", self.substeps, 0, 8)
         return self
 
     @property

@@ -89,12 +89,13 @@ class Simulation:
         cp[:, A.P_K] = 0.0
         cp[:, A.P_R] = np.inf
         b["cellp"].assign(cp)
-        lbfgs, s.lbfgs = s.lbfgs, False
+        # a protocol of unconverged steps by design: no L-BFGS, no sub-step recovery
+        (lbfgs, recover), s.lbfgs, s.recover = (s.lbfgs, s.recover), False, False
         try:
             for _ in range(n_steps):
                 s.step(-10**6, max_iter=400)    # a time long before the ramp: activation off
         finally:
-            s.lbfgs = lbfgs
+            s.lbfgs, s.recover = lbfgs, recover
         cp0[:, A.P_VBAR] = b["red"].numpy()[:, A.R_VOL]
         x = b.state().reshape(b.n_cells, b.n_ctrl, geometry.N_FIELDS)
         rmax = np.max(self._Bn @ x[:, :, geometry.RHO].T, axis=0)

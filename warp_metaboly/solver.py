@@ -23,10 +23,14 @@ from .batch import Batch
 from .kernels import assemble as A
 from .kernels import linalg as L
 
-RUNNING, CONVERGED, MAX_ITER, LINESEARCH_FAILED, NONFINITE = 0, 1, 2, 3, 4
+RUNNING, CONVERGED, MAX_ITER, LINESEARCH_FAILED, NONFINITE, RECOVERED, FAILED = range(7)
 STATUS_NAMES = {-1: "not computed", RUNNING: "running", CONVERGED: "converged",
                 MAX_ITER: "max_iter", LINESEARCH_FAILED: "linesearch_failed",
-                NONFINITE: "nonfinite"}
+                NONFINITE: "nonfinite", RECOVERED: "recovered", FAILED: "failed"}
+# Recovery of a cell whose step fails: the step is redone from Xⁿ as 2, 4, … sub-steps
+# (``Numerics.substeps`` levels); a cell that fails them all is frozen at its last good
+# state with status FAILED and costs no more work. The other cells are untouched.
+_STEP_ARRAYS = ("x", "xold", "stepv", "red", "oldq", "kappa", "v0q", "g")
 MAX_LINESEARCH = 40
 ARMIJO_C1 = 1e-4
 f64 = wp.float64
@@ -169,6 +173,8 @@ class StepSolver:
         self.pre = wp.zeros((C, L.NF), dtype=wp.float64, device=dev)
         self.work = wp.zeros((C, L.NWORK, n), dtype=wp.float64, device=dev)
         self.lbfgs = batch.numerics.solver == "lbfgs"
+        self.recover = batch.numerics.substeps > 0
+        self.failed = np.zeros(C, dtype=bool)
         if self.lbfgs:
             m = batch.numerics.lbfgs_history
             self.hs = wp.zeros((C, m, n), dtype=wp.float64, device=dev)
@@ -289,13 +295,76 @@ class StepSolver:
         """Solve X^{n+1} = argmin R_Δt(X; Xⁿ) from X = Xⁿ; leaves ``status`` and ``iters``.
 
         Newton: Hessian and factorization at every iterate. L-BFGS: the Hessian factorized
-        at Xⁿ is H₀ of a per-cell two-loop recursion (history ``lbfgs_history``).
+        at Xⁿ is H₀ of a per-cell two-loop recursion (history ``lbfgs_history``). Cells whose
+        step fails are retried with sub-steps (see RECOVERED, FAILED).
         """
+        active = None if not self.failed.any() else ~self.failed
+        self._solve(step, max_iter, active)
+        if self.recover:
+            st = self.status.numpy()
+            bad = (st != CONVERGED) & ~self.failed
+            if bad.any():
+                self._recover(step, bad, max_iter)
+        if self.failed.any():
+            st = self.status.numpy()
+            st[self.failed] = FAILED
+            self.status.assign(st)
+
+    def _recover(self, step: int, bad: np.ndarray, max_iter) -> None:
+        from .kernels.assemble import P_DT
+        b = self.b
+        snap = {k: b[k].numpy().copy() for k in _STEP_ARRAYS + ("cellp", "S")}
+        first_status = self.status.numpy().copy()
+        iters = self.iters.numpy().copy()
+        xn = snap["xold"]
+        remaining, recovered = bad.copy(), np.zeros_like(bad)
+        for level in range(1, b.numerics.substeps + 1):
+            m = 2 ** level
+            x = b["x"].numpy().copy()
+            x[remaining] = xn[remaining]
+            b["x"].assign(x)
+            cp = snap["cellp"].copy()
+            cp[remaining, P_DT] /= m
+            b["cellp"].assign(cp)
+            S = snap["S"].copy()
+            S[remaining, 1] /= m                    # ζΔt/π of the plug's rank-one term
+            b["S"].assign(S)
+            ok = remaining.copy()
+            for j in range(m):
+                self._solve(step * m + j, max_iter, ok)   # τ = (step·m + j + 1)·Δt/m
+                ok &= self.status.numpy() == CONVERGED
+                iters[ok] += self.iters.numpy()[ok]
+            recovered |= ok
+            remaining &= ~ok
+            if not remaining.any():
+                break
+        b["cellp"].assign(snap["cellp"])
+        b["S"].assign(snap["S"])
+        keep = ~(recovered | remaining)            # cells that had converged: their numbers
+        frozen = remaining                         # failed every level: back to Xⁿ
+        for k in _STEP_ARRAYS:
+            now = b[k].numpy().copy()
+            now[keep] = snap[k][keep]
+            if k in ("x", "xold"):
+                now[frozen] = xn[frozen]
+            b[k].assign(now)
+        st = first_status
+        st[recovered] = RECOVERED
+        st[frozen] = FAILED
+        self.status.assign(st)
+        self.iters.assign(iters.astype(np.int32))
+        self.failed |= frozen
+
+    def _solve(self, step: int, max_iter: int | None = None, active=None) -> None:
+        """One backward-Euler step for the ``active`` cells (all by default)."""
         b, SK = self.b, self.SK
         C, n = b.n_cells, b.n_dof
         wp.copy(b["xold"], b["x"])
         self.prepare(step)
-        self.status.zero_()
+        if active is None:
+            self.status.zero_()
+        else:
+            self.status.assign(np.where(active, RUNNING, CONVERGED).astype(np.int32))
         self.iters.zero_()
         self.conv.zero_()
         self.evaluate()
