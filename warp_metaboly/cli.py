@@ -80,12 +80,13 @@ def cmd_run(args) -> int:
 def _summary(fr, names) -> None:
     import numpy as np
     from .solver import STATUS_NAMES
-    print(f"{'cell':>12} {'net dz [µm]':>12} {'vol var':>8} {'max ρ':>7} {'status':>10} {'max it':>6}")
+    w = max(12, max(len(n) for n in names))
+    print(f"{'cell':>{w}} {'net dz [µm]':>12} {'vol var':>8} {'max ρ':>7} {'status':>10} {'max it':>6}")
     for c, name in enumerate(names):
         zc = fr["centroid_z"][c]
         V = fr["volume"][c]
         worst = int(np.max(fr.status[c]))
-        print(f"{name:>12} {zc[-1] - zc[0]:12.3f} {(V.max() - V.min()) / V[0]:8.1e} "
+        print(f"{name:>{w}} {zc[-1] - zc[0]:12.3f} {(V.max() - V.min()) / V[0]:8.1e} "
               f"{np.nanmax(fr['max_radius'][c]):7.3f} {STATUS_NAMES.get(worst, worst):>10} "
               f"{int(fr.iterations[c].max()):6d}")
 
