@@ -1,0 +1,87 @@
+"""``warp-metaboly plot STORE --out DIR [--cell N] [--kind ...]``: the figures of a store.
+
+``add_parser(subparsers)`` adds the ``plot`` command (``set_defaults(func=run)``); ``main(argv)``
+is a stand-alone entry point (used by the tests). Kinds: ``shapes`` (``plot.plot_shapes``,
+all cells), ``kymograph``, ``activation``, ``animation`` (one file per cell: ``--cell N``, or
+every cell when omitted), ``speed`` (``figures.speed_vs_confinement``, all cells); ``all``
+(default) makes every kind. Prints each path written; returns 0, or 2 with a one-line
+message on stderr when the store does not exist or ``--cell`` is out of range. The store is
+only read.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from typing import Sequence
+
+KINDS = ("shapes", "kymograph", "activation", "speed", "animation")
+PER_CELL = ("kymograph", "activation", "animation")
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser("plot", help="figures of a store: shapes, kymograph, activation "
+                                           "map, speed vs confinement, animation")
+    p.add_argument("store", help="a store written by warp-metaboly run/demo (.zarr)")
+    p.add_argument("--out", required=True, help="output directory (created if needed)")
+    p.add_argument("--cell", type=int, default=None,
+                   help="cell index for the per-cell figures (default: every cell)")
+    p.add_argument("--kind", choices=("all",) + KINDS, default="all")
+    p.set_defaults(func=run)
+    return p
+
+
+def _fail(msg: str) -> int:
+    print(f"warp-metaboly plot: {msg}", file=sys.stderr)
+    return 2
+
+
+def run(args) -> int:
+    store = args.store
+    if not os.path.isfile(os.path.join(store, "zarr.json")):
+        return _fail(f"no store at {store!r} (expected a zarr store written by "
+                     f"warp-metaboly run or demo)")
+    from . import figures as F
+    from .plot import plot_shapes
+    try:
+        d = F.load(store)
+    except (ValueError, OSError) as e:
+        return _fail(f"cannot read {store!r}: {e}")
+    n_cells = d["t"].shape[0]
+    if args.cell is not None and not 0 <= args.cell < n_cells:
+        return _fail(f"--cell {args.cell} outside [0, {n_cells - 1}] ({n_cells} cells in "
+                     f"{store!r})")
+    cells = range(n_cells) if args.cell is None else [args.cell]
+    kinds = KINDS if args.kind == "all" else (args.kind,)
+    os.makedirs(args.out, exist_ok=True)
+    stem = os.path.splitext(os.path.basename(os.path.normpath(store)))[0]
+    out = lambda name: os.path.join(args.out, f"{stem}_{name}")  # noqa: E731
+    written = []
+    for kind in kinds:
+        if kind == "shapes":
+            written.append(plot_shapes(store, out("shapes.png")))
+        elif kind == "speed":
+            written.append(F.speed_vs_confinement(d, out("speed_vs_confinement.png")))
+        else:
+            for c in cells:
+                if kind == "kymograph":
+                    written.append(F.kymograph(d, out(f"kymograph_cell{c}.png"), c))
+                elif kind == "activation":
+                    written.append(F.activation_map(d, out(f"activation_cell{c}.png"), c))
+                elif kind == "animation":
+                    written.append(F.animation(d, out(f"animation_cell{c}.gif"), c))
+    for w in written:
+        print(w)
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="warp-metaboly")
+    sub = p.add_subparsers(dest="command", required=True)
+    add_parser(sub)
+    args = p.parse_args(["plot", *(argv or [])] if not argv or argv[0] != "plot" else argv)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

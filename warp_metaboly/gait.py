@@ -1,0 +1,326 @@
+"""Gait analysis of a store: periodicity, speed and wall mechanics per cell and per cycle.
+
+:func:`analyze` reads a store (``warp_metaboly.store``) and computes, per cell, the
+quantities below; with ``write=True`` it writes them back into the store (per-cell
+summaries through :meth:`StoreWriter.write_cell_summary`, the per-cycle arrays with dims
+(cell, cycle)). Units are the store's: µm, s, nN.
+
+Cycles. The store's clock has t = 0 at the end of the preparation [D9], frames every
+``output_every`` steps, ``steps_per_cycle`` steps per period T, so a cycle is
+F = ``frames_per_cycle`` = T / Δt_frame frames (an integer for the stored runs; it is
+rounded, with a warning if T is not a whole number of frames). Cycle k spans frames
+kF … (k+1)F, i.e. t ∈ [kT, (k+1)T]; a store of n_frames frames has
+n_cycles = (n_frames − 1) // F full cycles; "the last cycle" is k = n_cycles − 1.
+Averages over a cycle use its F frames kF … (k+1)F − 1 (uniform samples of one period,
+its end point counted once); max/min use kF … (k+1)F.
+
+Quantities (the keys of the returned dict):
+
+``period`` [s]
+    activation period T of the cell (the store's ``period`` coordinate).
+``frames_per_cycle`` [1]
+    F, stored frames per period.
+``cycles_to_limit`` [cycles]
+    first cycle k whose shape at t = kT and at t = (k+1)T agree: the shape is
+    (ρ(u), z(u) − centroid_z) on the stored node grid, and they agree when
+    max over nodes of max(|Δρ|, |Δ(z − centroid_z)|) ≤ ``tol`` · L (L the body length, below;
+    ``tol`` = 1e-2 by default). NaN if no cycle of the run agrees. 0 means the cell was
+    already on its limit cycle in the first cycle after preparation.
+``shape_error`` (cell, cycle) [1]
+    that max difference / L for each cycle k (its first frame against its last).
+``speed`` (cell, cycle) [µm/s]
+    (centroid_z((k+1)T) − centroid_z(kT)) / T, the mean axial speed of cycle k (positive
+    towards +z, the anterior pole's side at rest).
+``speed_last`` [µm/s]
+    ``speed`` of the last cycle.
+``body_length`` [µm]
+    L = max z − min z over the node grid at t = 0.
+``body_lengths_per_cycle`` [1]
+    displacement of the centroid over the last cycle / L (= speed_last · T / L).
+``contact_length_mean`` [µm]
+    mean of the stored ``contact_length`` over the last cycle (0 without a wall).
+``wall_sliding_velocity`` [µm/s]
+    mean axial velocity, in the lab (wall) frame, of the surface in contact over the last
+    cycle: for each pair of consecutive frames j, j+1 of the cycle and each node with
+    ρ > 0.995·r at both frames (r the capillary radius), (z_{j+1} − z_j)/(t_{j+1} − t_j) at
+    that node (nodes are material points, fixed u); the mean over all those samples.
+    ≈ 0 for a cell that crawls without slipping on the wall. NaN without contact (and
+    for unconfined cells).
+``contact_fraction`` [1]
+    fraction of (node, frame-pair) samples of the last cycle in contact (as above).
+``flow_rate_mean`` [µm³/s]
+    mean of the stored plug ``flow_rate`` over the last cycle.
+``direction`` [1]
+    sign (+1/−1) of the net displacement over the last cycle; 0 if |speed_last| < 1e-3 µm/s.
+``volume_variation``, ``area_variation`` [1]
+    (max − min) / mean of ``volume`` and ``area`` over the last cycle.
+``gait_valid`` (bool)
+    False for a cell with a solver failure in any stored frame (a status code other than
+    1 = converged and 5 = recovered, see ``solver.STATUS_NAMES``; −1 = not computed counts
+    as a failure), or with fewer frames than one cycle. Such a cell gets NaN in every
+    measured quantity (``period`` and ``frames_per_cycle`` stay, they are settings).
+``worst_status`` [code]
+    the largest status code in the cell's frames (or −1 if any frame is not computed).
+
+Array-level helpers (no store needed): :func:`shape_errors`, :func:`cycles_to_limit`,
+:func:`cycle_speeds`, :func:`wall_sliding`.
+"""
+from __future__ import annotations
+
+import math
+import os
+import warnings
+from typing import Any, Mapping
+
+import numpy as np
+
+__all__ = ["OK_STATUS", "CONTACT_FACTOR", "SPEED_ZERO", "DEFAULT_TOL", "analyze", "measure",
+           "shape_errors", "cycles_to_limit", "cycle_speeds", "wall_sliding",
+           "frames_per_cycle", "SUMMARY_META", "CYCLE_META"]
+
+#: solver status codes that are not failures: converged, recovered
+OK_STATUS = (1, 5)
+#: a node is in contact when ρ > CONTACT_FACTOR · r
+CONTACT_FACTOR = 0.995
+#: |speed| below this (µm/s) has direction 0
+SPEED_ZERO = 1e-3
+#: default shape tolerance of cycles_to_limit, relative to the body length
+DEFAULT_TOL = 1e-2
+
+#: name → (units, long_name) of the per-cell scalars written to the store
+SUMMARY_META: dict[str, tuple[str, str]] = {
+    "frames_per_cycle": ("1", "stored frames per activation period"),
+    "cycles_to_limit": ("1", "first cycle k whose shape at kT and (k+1)T agree within "
+                             "gait_tol * body length (NaN: never)"),
+    "speed_last": ("um/s", "mean axial centroid speed over the last full cycle"),
+    "body_length": ("um", "body length max z - min z at t = 0"),
+    "body_lengths_per_cycle": ("1", "centroid displacement over the last cycle / body length"),
+    "contact_length_mean": ("um", "mean wall contact length over the last cycle"),
+    "wall_sliding_velocity": ("um/s", "mean lab-frame axial velocity of nodes in wall contact "
+                                      "(rho > 0.995 r) over the last cycle (NaN: no contact)"),
+    "contact_fraction": ("1", "fraction of node samples in wall contact over the last cycle"),
+    "flow_rate_mean": ("um^3/s", "mean plug flow rate over the last cycle"),
+    "direction": ("1", "sign of the net displacement over the last cycle (0: |speed| < 1e-3 um/s)"),
+    "volume_variation": ("1", "(max - min) / mean of the volume over the last cycle"),
+    "area_variation": ("1", "(max - min) / mean of the area over the last cycle"),
+    "gait_valid": ("", "no solver failure in any frame and at least one full cycle stored"),
+    "worst_status": ("", "largest solver status code over the frames (-1: a frame not computed)"),
+}
+#: name → (units, long_name) of the per-(cell, cycle) arrays written to the store
+CYCLE_META: dict[str, tuple[str, str]] = {
+    "speed": ("um/s", "mean axial centroid speed over cycle k: (z_c((k+1)T) - z_c(kT)) / T"),
+    "shape_error": ("1", "max node difference of (rho, z - centroid_z) between t = kT and "
+                         "(k+1)T, over the body length"),
+}
+
+
+# ---------------------------------------------------------------------------------------
+# array-level pieces
+
+def frames_per_cycle(t: np.ndarray, period: float) -> int:
+    """F = T / Δt_frame for one cell's frame times ``t`` (rounded; warns if not whole)."""
+    t = np.asarray(t, dtype=float)
+    dt = np.diff(t[np.isfinite(t)])
+    if dt.size == 0 or not np.all(dt > 0):
+        raise ValueError("need at least two increasing frame times")
+    step = float(np.median(dt))
+    f = period / step
+    F = max(int(round(f)), 1)
+    if abs(f - F) > 1e-6 * max(f, 1.0):
+        warnings.warn(f"period {period:g} s is {f:.4f} frames of {step:g} s; using {F}",
+                      stacklevel=2)
+    return F
+
+
+def shape_errors(rho: np.ndarray, z: np.ndarray, centroid: np.ndarray, F: int,
+                 body_length: float | None = None) -> np.ndarray:
+    """Per cycle k = 0 … n_cycles−1: max over nodes of max(|Δρ|, |Δ(z − centroid)|) between
+    frames kF and (k+1)F, divided by ``body_length`` (default: max z − min z of frame 0).
+
+    ``rho``, ``z``: (time, node); ``centroid``: (time,) (any translation reference, e.g. the
+    volume centroid, or z.mean(axis=1)).
+    """
+    rho, z = np.asarray(rho, dtype=float), np.asarray(z, dtype=float)
+    zc = np.asarray(centroid, dtype=float)
+    if rho.shape != z.shape or rho.ndim != 2 or zc.shape != rho.shape[:1]:
+        raise ValueError(f"rho {rho.shape}, z {z.shape} must be (time, node) and centroid "
+                         f"{zc.shape} (time,)")
+    L = float(np.ptp(z[0])) if body_length is None else float(body_length)
+    n_cycles = (rho.shape[0] - 1) // F
+    rel = z - zc[:, None]
+    err = np.empty(n_cycles)
+    for k in range(n_cycles):
+        a, b = k * F, (k + 1) * F
+        d = np.maximum(np.abs(rho[b] - rho[a]), np.abs(rel[b] - rel[a]))
+        err[k] = np.max(d) / L
+    return err
+
+
+def cycles_to_limit(rho: np.ndarray, z: np.ndarray, centroid: np.ndarray, F: int,
+                    tol: float = DEFAULT_TOL, body_length: float | None = None) -> float:
+    """The first cycle k with :func:`shape_errors` ≤ ``tol`` (float; NaN if none)."""
+    err = shape_errors(rho, z, centroid, F, body_length)
+    hit = np.nonzero(err <= tol)[0]
+    return float(hit[0]) if hit.size else math.nan
+
+
+def cycle_speeds(t: np.ndarray, centroid: np.ndarray, F: int) -> np.ndarray:
+    """(centroid((k+1)F) − centroid(kF)) / (t((k+1)F) − t(kF)) for each full cycle k."""
+    t, zc = np.asarray(t, dtype=float), np.asarray(centroid, dtype=float)
+    n_cycles = (t.shape[0] - 1) // F
+    a = np.arange(n_cycles) * F
+    return (zc[a + F] - zc[a]) / (t[a + F] - t[a])
+
+
+def wall_sliding(t: np.ndarray, rho: np.ndarray, z: np.ndarray, radius: float,
+                 factor: float = CONTACT_FACTOR) -> tuple[float, float]:
+    """(mean lab-frame axial velocity of the nodes in contact, fraction in contact) over the
+    frames given: nodes with ρ > factor·radius at frames j and j+1 give
+    (z_{j+1} − z_j)/(t_{j+1} − t_j). NaN velocity without contact (or radius NaN/inf)."""
+    t, rho, z = (np.asarray(a, dtype=float) for a in (t, rho, z))
+    if not np.isfinite(radius) or t.shape[0] < 2:
+        return math.nan, 0.0
+    touch = rho > factor * radius
+    both = touch[1:] & touch[:-1]
+    v = np.diff(z, axis=0) / np.diff(t)[:, None]
+    n = int(both.sum())
+    frac = n / both.size
+    return (float(v[both].mean()) if n else math.nan), frac
+
+
+# ---------------------------------------------------------------------------------------
+# store level
+
+def _load(store) -> dict:
+    if isinstance(store, Mapping):
+        return store
+    from .store import read_store
+    return read_store(store)
+
+
+def _worst_status(status: np.ndarray) -> np.ndarray:
+    st = np.asarray(status).astype(np.int64)
+    worst = st.max(axis=1)
+    return np.where((st < 0).any(axis=1), -1, worst)
+
+
+def measure(store, tol: float = DEFAULT_TOL) -> dict[str, np.ndarray]:
+    """The quantities of the module doc for every cell, *without* masking failed cells
+    (``gait_valid`` says which are valid); :func:`analyze` masks them with NaN. ``store``:
+    a path or the dict :func:`warp_metaboly.store.read_store` gives."""
+    d = _load(store)
+    t, rho, z = (np.asarray(d[k], dtype=float) for k in ("t", "rho", "z"))
+    zc = np.asarray(d["centroid_z"], dtype=float)
+    C, NT = t.shape
+    period = np.asarray(d["period"], dtype=float) if "period" in d else np.full(C, np.nan)
+    radius = np.asarray(d["capillary_radius"], dtype=float)
+    status = np.asarray(d["status"])
+    worst = _worst_status(status)
+    ok_status = np.all(np.isin(status, OK_STATUS), axis=1)
+
+    F = np.zeros(C, dtype=np.int64)
+    for c in range(C):
+        if not np.isfinite(period[c]):        # no period coordinate: from the config attrs
+            period[c] = float(d["attrs"]["config"]["cell"][c].get("activation", {})
+                              .get("period", 16.7))
+        F[c] = frames_per_cycle(t[c], period[c])
+    n_cyc = int(max(((NT - 1) // F).max(), 0))
+
+    names_scalar = [k for k in SUMMARY_META if k not in ("frames_per_cycle", "gait_valid",
+                                                         "worst_status")]
+    out: dict[str, np.ndarray] = {k: np.full(C, np.nan) for k in names_scalar}
+    out["speed"] = np.full((C, n_cyc), np.nan)
+    out["shape_error"] = np.full((C, n_cyc), np.nan)
+    valid = ok_status & np.all(np.isfinite(t), axis=1)
+    for c in range(C):
+        Fc = int(F[c])
+        nc = (NT - 1) // Fc
+        L = float(np.ptp(z[c, 0]))
+        out["body_length"][c] = L
+        if nc < 1 or not np.all(np.isfinite(t[c])):
+            valid[c] = False
+            continue
+        out["speed"][c, :nc] = cycle_speeds(t[c], zc[c], Fc)
+        out["shape_error"][c, :nc] = shape_errors(rho[c], z[c], zc[c], Fc, L)
+        hit = np.nonzero(out["shape_error"][c, :nc] <= tol)[0]
+        out["cycles_to_limit"][c] = float(hit[0]) if hit.size else math.nan
+        a = (nc - 1) * Fc
+        b = a + Fc
+        win = slice(a, b)            # F frames: one period, end point once
+        full = slice(a, b + 1)       # both ends, for max - min
+        v = out["speed"][c, nc - 1]
+        out["speed_last"][c] = v
+        out["body_lengths_per_cycle"][c] = (zc[c, b] - zc[c, a]) / L
+        out["direction"][c] = 0.0 if abs(v) < SPEED_ZERO else float(np.sign(v))
+        out["contact_length_mean"][c] = float(np.mean(d["contact_length"][c, win]))
+        out["flow_rate_mean"][c] = float(np.mean(d["flow_rate"][c, win]))
+        vw, frac = wall_sliding(t[c, full], rho[c, full], z[c, full], radius[c])
+        out["wall_sliding_velocity"][c] = vw
+        out["contact_fraction"][c] = frac
+        for q in ("volume", "area"):
+            x = np.asarray(d[q][c, full], dtype=float)
+            out[f"{q}_variation"][c] = float((x.max() - x.min()) / x.mean())
+    out["period"] = period
+    out["frames_per_cycle"] = F
+    out["gait_valid"] = valid
+    out["worst_status"] = worst
+    out["gait_tol"] = np.full(C, float(tol))
+    return out
+
+
+def analyze(store_path, write: bool = True, tol: float = DEFAULT_TOL) -> dict[str, np.ndarray]:
+    """Gait quantities per cell (see the module doc for each definition and unit).
+
+    Returns a dict of arrays (cell,) — ``period``, ``frames_per_cycle``, ``cycles_to_limit``,
+    ``speed_last``, ``body_length``, ``body_lengths_per_cycle``, ``contact_length_mean``,
+    ``wall_sliding_velocity``, ``contact_fraction``, ``flow_rate_mean``, ``direction``,
+    ``volume_variation``, ``area_variation``, ``gait_valid`` (bool), ``worst_status``,
+    ``gait_tol`` — and (cell, cycle): ``speed``, ``shape_error``. Cells with
+    ``gait_valid`` False have NaN in every measured quantity.
+
+    With ``write`` the per-cell arrays (all but ``period``, already a coordinate) are
+    written into the store as per-cell summaries with units and long_name, and
+    ``speed`` / ``shape_error`` as arrays of dims (cell, cycle) (with a ``cycle``
+    coordinate, the cycle index k); the store's ``complete`` flag is kept as it was.
+    """
+    from .store import StoreWriter, open_store
+    path = os.fspath(store_path)
+    out = measure(path, tol=tol)
+    bad = ~out["gait_valid"]
+    for k, v in out.items():
+        if k in ("period", "frames_per_cycle", "gait_valid", "worst_status", "gait_tol",
+                 "body_length"):
+            continue
+        v[bad, ...] = np.nan
+    if write:
+        complete = bool(open_store(path).attrs.get("complete", False))
+        w = StoreWriter.reopen(path)
+        try:
+            for name, (units, long_name) in SUMMARY_META.items():
+                w.write_cell_summary(name, out[name], units=units, long_name=long_name)
+            w.write_cell_summary("gait_tol", out["gait_tol"], units="1",
+                                 long_name="relative shape tolerance of cycles_to_limit")
+            _write_cycle_arrays(w, out)
+        finally:
+            w.close(complete=complete)
+    return out
+
+
+def _write_cycle_arrays(writer, out: Mapping[str, Any]) -> None:
+    g = writer._group
+    n_cyc = out["speed"].shape[1]
+    cyc = g.create_array("cycle", shape=(n_cyc,), dtype=np.int64, chunks=(max(n_cyc, 1),),
+                   fill_value=-1, dimension_names=["cycle"], overwrite=True,
+                   attributes={"units": "1", "long_name": "cycle index k: t in [kT, (k+1)T]"})
+    if n_cyc:
+        cyc[...] = np.arange(n_cyc)
+    coords = " ".join(writer._cell_coord_names + ["cycle"])
+    for name, (units, long_name) in CYCLE_META.items():
+        data = np.asarray(out[name], dtype=np.float64)
+        arr = g.create_array(name, shape=data.shape, dtype=np.float64,
+                             chunks=tuple(max(s, 1) for s in data.shape), fill_value=np.nan,
+                             dimension_names=["cell", "cycle"], overwrite=True,
+                             attributes={"units": units, "long_name": long_name,
+                                         "coordinates": coords})
+        if data.size:
+            arr[...] = data
