@@ -72,6 +72,16 @@ def _save(fig: Figure, path, dpi: int = 130) -> str:
 
 # ---------------------------------------------------------------------------------------
 
+
+def _frames_of(d, c):
+    """Cell ``c``'s finite frames: t, ρ and z on the node grid, centroid, wall radius."""
+    t = np.asarray(d["t"][c], float)
+    rho, z = np.asarray(d["rho"][c], float), np.asarray(d["z"][c], float)
+    ok = np.isfinite(t) & np.all(np.isfinite(z), axis=1)
+    zc = np.asarray(d["centroid_z"][c], float)[ok]
+    r = float(np.asarray(d["capillary_radius"], float)[c])
+    return t[ok], rho[ok], z[ok], zc, r
+
 def kymograph(store, path, cell: int = 0, n_bins: int = 400) -> str:
     """Radius ρ(z, t) of cell ``cell`` in the lab frame: an image on a (time, z-bin) grid
     (z across, t up; NaN — outside the body — white), the centroid's path dashed, and
@@ -79,12 +89,7 @@ def kymograph(store, path, cell: int = 0, n_bins: int = 400) -> str:
     radius r is marked on the colour bar."""
     d = load(store)
     c = _check_cell(d, cell)
-    t = np.asarray(d["t"][c], float)
-    rho, z = np.asarray(d["rho"][c], float), np.asarray(d["z"][c], float)
-    ok = np.isfinite(t) & np.all(np.isfinite(z), axis=1)
-    t, rho, z = t[ok], rho[ok], z[ok]
-    zc = np.asarray(d["centroid_z"][c], float)[ok]
-    r = float(np.asarray(d["capillary_radius"], float)[c])
+    t, rho, z, zc, r = _frames_of(d, c)
     pad = 2.0
     edges = np.linspace(z.min() - pad, z.max() + pad, n_bins + 1)
     mids = 0.5 * (edges[1:] + edges[:-1])
@@ -263,12 +268,7 @@ def animation(store, path, cell: int = 0, fps: int = 8, dpi: int = 100) -> str:
     from matplotlib.animation import PillowWriter
     d = load(store)
     c = _check_cell(d, cell)
-    t = np.asarray(d["t"][c], float)
-    rho, z = np.asarray(d["rho"][c], float), np.asarray(d["z"][c], float)
-    ok = np.isfinite(t) & np.all(np.isfinite(z), axis=1)
-    t, rho, z = t[ok], rho[ok], z[ok]
-    zc = np.asarray(d["centroid_z"][c], float)[ok]
-    r = float(np.asarray(d["capillary_radius"], float)[c])
+    t, rho, z, zc, r = _frames_of(d, c)
     lo, hi = z.min() - 3.0, z.max() + 3.0
     ymax = max(np.nanmax(rho), r if np.isfinite(r) else 0.0) + 1.5
     fig = Figure(figsize=(8, 8 * 2 * ymax / (hi - lo) + 0.9))
