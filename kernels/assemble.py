@@ -21,15 +21,15 @@ from typing import Any
 
 import warp as wp
 
-from .terms import (bulge, bend_density, contact_potential, contact_pressure,
+from .terms import (bulge, wall_radius, bend_density, contact_potential, contact_pressure,
                     flow_density, friction_density, mean_curvature, motor_density, pole_envelope,
                     smoothstep, stretch_density, volume_density)
 
 # per-cell parameter columns
 (P_Y, P_D, P_K, P_KC, P_DELTA, P_MU, P_ZETA, P_TAU, P_W, P_VEPS, P_CG, P_DT, P_R, P_VBAR,
  P_SHEAR, P_PERIOD, P_WIDTH, P_WAVE, P_DIR, P_PHASE, P_RSTART, P_TSQ, P_TRAMP, P_CGFREE,
- P_VMAX, P_G0, P_COMP, P_ENV) = range(28)
-NP = 28
+ P_VMAX, P_G0, P_COMP, P_ENV, P_TAPER) = range(29)
+NP = 29
 # per-step columns: clock, wall radius, activation ramp, gauge drag in force this step, β̇ [D7]
 S_T, S_RWALL, S_RAMP, S_CG, S_BDOT = range(5)
 NS = 5
@@ -75,7 +75,7 @@ def build(dtype, features: Features):
     vec9 = wp.types.vector(length=NXI, dtype=dtype)
     vec6 = wp.types.vector(length=6, dtype=dtype)
     vec4 = wp.types.vector(length=4, dtype=dtype)
-    NPC = 22
+    NPC = 23
     vecP = wp.types.vector(length=NPC, dtype=dtype)
     vecT = wp.types.vector(length=8, dtype=dtype)
     f64 = wp.float64
@@ -83,7 +83,7 @@ def build(dtype, features: Features):
 
     # --- point functions -------------------------------------------------------------
     # pc layout: 0 ρ0, 1 a0, 2 dS0, 3 ω, 4 ρⁿ, 5 zⁿ, 6 ψⁿ, 7 γⁿ, 8 κ, 9 v0, 10 Y, 11 D,
-    # 12 k, 13 δ, 14 r, 15 µ̄, 16 τ, 17 w, 18 v_ε, 19 Δt, 20 λ_V, 21 λ_Q
+    # 12 k, 13 δ, 14 r (at z = 0), 15 µ̄, 16 τ, 17 w, 18 v_ε, 19 Δt, 20 λ_V, 21 λ_Q, 22 dr/dz
     @wp.func
     def point_terms(xi: vec9, pc: vecP):
         """Local densities at one point: stretch, bend, contact, friction, motor (× dS₀),
@@ -99,8 +99,9 @@ def build(dtype, features: Features):
         e_q = ZERO
         cw = ZERO
         if wp.static(WALL):
-            e_c = contact_potential(rho, pc[14], pc[12], pc[13])
-            p = contact_pressure(rho, pc[14], pc[12], pc[13])
+            rw = wall_radius(pc[14], pc[22], xi[3])
+            e_c = contact_potential(rho, rw, pc[12], pc[13])
+            p = contact_pressure(rho, rw, pc[12], pc[13])
             cw = p * pc[2]
             if wp.static(FRICTION):
                 e_f = friction_density(p, xi[3] - pc[5], rho, xi[6] - pc[6], pc[15], pc[19])
@@ -192,6 +193,7 @@ def build(dtype, features: Features):
         pc[19] = cellp[c, P_DT]
         pc[20] = dtype(red[c, R_LAMV])
         pc[21] = dtype(red[c, R_LAMQ])
+        pc[22] = cellp[c, P_TAPER]
         return pc
 
     # --- per-step preparation ------------------------------------------------------------
@@ -295,13 +297,13 @@ def build(dtype, features: Features):
         c = wp.tid()
         total = f64(0.0)
         for q in range(nq):
-            p = contact_pressure(oldq[c, q][0], stepv[c, S_RWALL], cellp[c, P_KC], cellp[c, P_DELTA])
+            p = contact_pressure(oldq[c, q][0], wall_radius(stepv[c, S_RWALL], cellp[c, P_TAPER], oldq[c, q][1]), cellp[c, P_KC], cellp[c, P_DELTA])
             total += f64(p * refq[c, q][2])
         acc = f64(0.0)
         for q in range(nq):
             cq = f64(0.0)
             if total > f64(0.0):
-                p = contact_pressure(oldq[c, q][0], stepv[c, S_RWALL], cellp[c, P_KC], cellp[c, P_DELTA])
+                p = contact_pressure(oldq[c, q][0], wall_radius(stepv[c, S_RWALL], cellp[c, P_TAPER], oldq[c, q][1]), cellp[c, P_KC], cellp[c, P_DELTA])
                 cq = f64(p * refq[c, q][2])
                 kappa[c, q] = dtype((acc + f64(0.5) * cq) / total)
             else:
@@ -319,7 +321,7 @@ def build(dtype, features: Features):
         total = f64(0.0)
         if wp.static(WALL):
             for q in range(nq):
-                p = contact_pressure(oldq[c, q][0], stepv[c, S_RWALL], cellp[c, P_KC], cellp[c, P_DELTA])
+                p = contact_pressure(oldq[c, q][0], wall_radius(stepv[c, S_RWALL], cellp[c, P_TAPER], oldq[c, q][1]), cellp[c, P_KC], cellp[c, P_DELTA])
                 total += f64(p * refq[c, q][2])
         cg = cellp[c, P_CGFREE]
         if total > f64(0.0):
@@ -539,10 +541,10 @@ def build(dtype, features: Features):
             vol += f64(t[5])
             zc += f64(t[5]) * f64(xi[3])
             area += TWO_PI * rho * wp.sqrt(f64(xi[1] * xi[1] + xi[4] * xi[4])) * w
-            if rho > r:
+            if rho > f64(wall_radius(pc[14], pc[22], xi[3])):
                 lc += f64(xi[4]) * w
             if wp.static(WALL):
-                p = contact_pressure(xi[0], pc[14], pc[12], pc[13])
+                p = contact_pressure(xi[0], wall_radius(pc[14], pc[22], xi[3]), pc[12], pc[13])
                 ff += f64(cellp[c, P_MU]) * f64(p) * f64(xi[3] - pc[5]) / dt * f64(pc[2])
             aeff -= f64(kappa[c, q]) * f64(2.0) * rho * f64(xi[1]) * w
         dv = vol - f64(cellp[c, P_VBAR])

@@ -46,6 +46,13 @@ def bend_density(H: Any, D: Any):
 
 
 @wp.func
+def wall_radius(r0: Any, taper: Any, z: Any):
+    """[D8] Capillary radius at axial position z: r(z) = r₀ + (dr/dz)·z (uniform: dr/dz = 0;
+    the experiments' pulled capillaries are tapered, SI Supp. Fig. 2b)."""
+    return r0 + taper * z
+
+
+@wp.func
 def contact_potential(rho: Any, r: Any, k: Any, delta: Any):
     """[D8] 𝒱(ρ) = (k/3)((ρ − r)/δ)³ for ρ ≥ r (p = 3), else 0."""
     d = (rho - r) / delta

@@ -68,6 +68,34 @@ TERMS = {
 }
 
 
+def test_tapered_wall_gradient_and_contact():
+    """[D8] r(z) = r₀ + taper·z: the gradient still matches finite differences, and the
+    same cell touches more where the capillary is narrower."""
+    cells = [Cell(rest_shear=0.0, activation=NOCOMP, confinement=R_TOUCH, taper=0.01,
+                  mu_bar=1e-3, zeta=1e-3),
+             Cell(rest_shear=0.0, activation=NOCOMP, confinement=R_TOUCH, taper=-0.01,
+                  mu_bar=1e-3, zeta=1e-3)]
+    from warp_metaboly.batch import make_batch
+    from warp_metaboly.solver import StepSolver
+    b = make_batch(cells, numerics(n_el=6), device="cpu")       # the reference has no taper
+    s = StepSolver(b)
+    x, xold = states(b, np.random.default_rng(9), amp=0.5)
+    _, g = s.value_and_grad(x, xold, STEP)
+    gfd = fd_projected_gradient(s, x, xold)
+    for c in range(2):
+        assert np.abs(gfd[c] - g[c]).max() <= 1e-6 * np.abs(gfd[c]).max()
+    x0 = b.initial_state()
+    s.value_and_grad(x0, x0, STEP)
+    old, r0 = b["oldq"].numpy(), b["stepv"].numpy()[:, 1]
+    zc = []
+    for c, cell in enumerate(cells):      # contact-pressure-weighted axial position
+        rho, z = old[c, :, 0], old[c, :, 1]
+        p = np.maximum(rho - (r0[c] + cell.taper * z), 0.0) ** 2
+        zc.append((p * z).sum() / p.sum())
+    # taper > 0 widens the tube towards +z: the contact sits towards −z
+    assert zc[0] < 0 < zc[1]
+
+
 @pytest.mark.parametrize("term", sorted(TERMS))
 def test_every_term_gradient_matches_finite_differences(term):
     """Each density alone (the others scaled to 1e-12, compiled out where they can be)."""

@@ -90,6 +90,7 @@ FIELD_QUANTITIES: dict[tuple[str, str], str] = {
     ("Cell", "gauge_drag"): "drag_coefficient",
     ("Cell", "gauge_drag_free"): "drag_coefficient",
     ("Cell", "rest_shear"): "dimensionless",
+    ("Cell", "taper"): "dimensionless",
     ("Cell", "rest_shear_envelope"): "dimensionless",
     ("Cell", "a"): "length",
     ("Cell", "b"): "length",

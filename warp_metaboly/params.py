@@ -111,6 +111,7 @@ class Cell:
     rest_shear: float = 2.0     # γ₀ of the resting cell [D10]
     rest_shear_envelope: float = 0.0  # p of the pole envelope e = sin(πσ)^p of γ₀ and β [D7, D10]
     confinement: float | None = None
+    taper: float = 0.0          # dr/dz of the wall: r(z) = confinement·b + taper·z [D8]
     activation: Activation = field(default_factory=Activation)
 
     @property
@@ -156,6 +157,13 @@ class Cell:
         _check_number(f"{prefix}.b", self.b, 0.0, self.a, lo_open=True)
         _check_number(f"{prefix}.rest_shear", self.rest_shear, 0.0, 3.0)
         _check_number(f"{prefix}.rest_shear_envelope", self.rest_shear_envelope, 0.0, 8.0)
+        _check_number(f"{prefix}.taper", self.taper, -0.2, 0.2)
+        if self.taper != 0.0 and self.confinement is not None:
+            reach = 4.0 * self.a          # the wall must stay open over ±4a around z = 0
+            if self.capillary_radius - abs(self.taper) * reach <= 2.0 * self.delta:
+                raise ConfigError(f"{prefix}.taper", self.taper,
+                                  f"closes the capillary within ±{reach:g} µm of z = 0 "
+                                  f"(need |taper| < {(self.capillary_radius - 2 * self.delta) / reach:.3g})")
         if self.confinement is not None:
             # Narrower than ~0.3 the cell's volume needs a body longer than ~10 a: no gait.
             _check_number(f"{prefix}.confinement", self.confinement, 0.3, 10.0)

@@ -73,6 +73,9 @@ class ReferenceModel:
     """
 
     def __init__(self, cell: Cell, numerics: Numerics):
+        if cell.taper != 0.0:
+            raise ValueError("cell.taper: the reference implements uniform capillaries only; "
+                             "tapered walls are in the kernels (checked by finite differences)")
         self.cell = cell
         self.numerics = numerics
         self.quad = geometry.quadrature(numerics.n_el, numerics.n_gauss, numerics.pole_grading)
