@@ -28,8 +28,8 @@ from .terms import (bulge, wall_radius, bend_density, contact_potential, contact
 # per-cell parameter columns
 (P_Y, P_D, P_K, P_KC, P_DELTA, P_MU, P_ZETA, P_TAU, P_W, P_VEPS, P_CG, P_DT, P_R, P_VBAR,
  P_SHEAR, P_PERIOD, P_WIDTH, P_WAVE, P_DIR, P_PHASE, P_RSTART, P_TSQ, P_TRAMP, P_CGFREE,
- P_VMAX, P_G0, P_COMP, P_ENV, P_TAPER) = range(29)
-NP = 29
+ P_VMAX, P_G0, P_COMP, P_ENV, P_TAPER, P_KIND) = range(30)
+NP = 30
 # per-step columns: clock, wall radius, activation ramp, gauge drag in force this step, β̇ [D7]
 S_T, S_RWALL, S_RAMP, S_CG, S_BDOT = range(5)
 NS = 5
@@ -244,7 +244,7 @@ def build(dtype, features: Features):
                 sg = f64(refq[c, q][4])
                 bb = bulge(sg, t, f64(cellp[c, P_SHEAR]), f64(cellp[c, P_PERIOD]),
                            f64(cellp[c, P_WIDTH]), f64(cellp[c, P_WAVE]), f64(cellp[c, P_DIR]),
-                           f64(cellp[c, P_PHASE]))
+                           f64(cellp[c, P_PHASE]), f64(cellp[c, P_KIND]))
                 e = pole_envelope(sg, pe)
                 g = bb[0] + beta * e
                 sq = wp.sqrt(f64(1.0) + g * g)
@@ -260,7 +260,7 @@ def build(dtype, features: Features):
             sg = f64(refq[c, q][4])
             bb = bulge(sg, t, f64(cellp[c, P_SHEAR]), f64(cellp[c, P_PERIOD]),
                        f64(cellp[c, P_WIDTH]), f64(cellp[c, P_WAVE]), f64(cellp[c, P_DIR]),
-                       f64(cellp[c, P_PHASE]))
+                       f64(cellp[c, P_PHASE]), f64(cellp[c, P_KIND]))
             e = pole_envelope(sg, pe)
             g = bb[0] + beta * e
             h = g / wp.sqrt(f64(1.0) + g * g)
@@ -276,7 +276,7 @@ def build(dtype, features: Features):
         sg = f64(refq[c, q][4])
         bb = bulge(sg, f64(stepv[c, S_T]), f64(cellp[c, P_SHEAR]),
                    f64(cellp[c, P_PERIOD]), f64(cellp[c, P_WIDTH]), f64(cellp[c, P_WAVE]),
-                   f64(cellp[c, P_DIR]), f64(cellp[c, P_PHASE]))
+                   f64(cellp[c, P_DIR]), f64(cellp[c, P_PHASE]), f64(cellp[c, P_KIND]))
         vmax = f64(cellp[c, P_VMAX])
         e = pole_envelope(sg, f64(cellp[c, P_ENV]))
         rate = f64(cellp[c, P_W]) * (bb[1] + f64(stepv[c, S_BDOT]) * e)

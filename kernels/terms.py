@@ -113,22 +113,31 @@ def smoothstep(x: Any):
 
 @wp.func
 def bulge(sigma: Any, t: Any, shear: Any, period: Any, width: Any, wavelength: Any,
-          direction: Any, phase: Any):
-    """[D7] B(σ, t) and ∂B/∂t of the travelling bulge (``warp_metaboly.activation.bulge``)."""
-    y = type(sigma)(1.0) - sigma
-    if direction < type(sigma)(0.0):
-        y = sigma
-    c = wavelength / period
-    arg = y - c * t - phase * wavelength
-    xm = arg - wavelength * wp.floor(arg / wavelength)
+          direction: Any, phase: Any, kind: Any):
+    """[D7] B(σ, t) and ∂B/∂t (``warp_metaboly.activation.bulge``): kind 1 the travelling
+    bulge (Euglena-like), kind 2 a standing bulge at mid-body that swells and subsides
+    (Peranema-like, reciprocal)."""
+    env = shear * wp.sin(type(sigma)(PI) * sigma)
     B = type(sigma)(0.0)
     Bt = type(sigma)(0.0)
-    for k in range(-2, 2):
-        xs = (xm + type(sigma)(float(k)) * wavelength) / width
+    if kind > type(sigma)(1.5):
+        xs = (sigma - type(sigma)(0.5)) / width
         G = wp.exp(type(sigma)(-0.5) * xs * xs)
-        B = B + G
-        Bt = Bt + xs * G * (c / width)
-    env = shear * wp.sin(type(sigma)(PI) * sigma)
+        w = type(sigma)(2.0) * type(sigma)(PI) * (t / period + phase)
+        B = G * type(sigma)(0.5) * (type(sigma)(1.0) - wp.cos(w))
+        Bt = G * type(sigma)(PI) / period * wp.sin(w)
+    else:
+        y = type(sigma)(1.0) - sigma
+        if direction < type(sigma)(0.0):
+            y = sigma
+        c = wavelength / period
+        arg = y - c * t - phase * wavelength
+        xm = arg - wavelength * wp.floor(arg / wavelength)
+        for k in range(-2, 2):
+            xs = (xm + type(sigma)(float(k)) * wavelength) / width
+            G = wp.exp(type(sigma)(-0.5) * xs * xs)
+            B = B + G
+            Bt = Bt + xs * G * (c / width)
     return wp.vec2d(wp.float64(env * B), wp.float64(env * Bt))
 
 

@@ -164,3 +164,18 @@ def test_killed_run_resumes_bit_identical(tmp_path):
     with pytest.raises(ResumeError, match="config"):
         simulate([Cell(confinement=0.9), Cell()], num, store=store, device="cpu", resume=True)
     assert sorted(os.listdir(store)) == before
+
+
+def test_reciprocal_pattern_barely_moves():
+    """SI Note 6: a Peranema-like standing (reciprocal) bulge gives a net speed far below the
+    Euglena-like travelling one in the same tube (measured at the demo's resolution: 0.04
+    against 10.8 µm per cycle at d = 1.0)."""
+    from warp_metaboly.params import Activation, Cell
+    cells = [Cell(confinement=1.0), Cell(confinement=1.0, activation=Activation(kind="peranema"))]
+    num = Numerics(n_el=10, steps_per_cycle=50, cycles=2.0, output_every=5)
+    fr = simulate(cells, num, device="cpu")
+    F = num.steps_per_cycle // num.output_every
+    last = fr["centroid_z"][:, 2 * F] - fr["centroid_z"][:, F]
+    assert np.all(fr.status == CONVERGED)
+    assert last[0] > 1.0                                   # the travelling bulge crawls
+    assert abs(last[1]) < 0.05 * abs(last[0]), last

@@ -37,12 +37,20 @@ def smoothstep(x):
 
 
 def bulge(sigma, t, act: Activation):
-    """B(σ, t) and ∂B/∂t (1/s) at reference arc-length fractions ``sigma``."""
+    """B(σ, t) and ∂B/∂t (1/s) at reference arc-length fractions ``sigma``.
+
+    kind "euglena": the travelling bulge of the module doc. kind "peranema": a standing bulge
+    at mid-body, B = A·sin(πσ)·exp(−(σ − ½)²/(2ℓ²))·(1 − cos 2π(t/T + phase))/2, which swells
+    and subsides in place — a reciprocal shape sequence (SI Note 6)."""
     sigma = np.asarray(sigma, dtype=float)
+    env = act.shear * np.sin(np.pi * sigma)
+    if act.kind == "peranema":
+        G = np.exp(-0.5 * ((sigma - 0.5) / act.width) ** 2)
+        w = 2.0 * np.pi * (t / act.period + act.phase)
+        return env * G * 0.5 * (1.0 - np.cos(w)), env * G * np.pi / act.period * np.sin(w)
     y = 1.0 - sigma if act.direction > 0 else sigma
     c = act.wavelength / act.period
     xm = np.mod(y - c * t - act.phase * act.wavelength, act.wavelength)
-    env = act.shear * np.sin(np.pi * sigma)
     B = np.zeros_like(sigma)
     Bt = np.zeros_like(sigma)
     for k in IMAGES:

@@ -48,7 +48,7 @@ def _check_int(name: str, value: Any, lo: int, hi: int) -> int:
     return value
 
 
-ACTIVATION_KINDS = ("euglena", "none")
+ACTIVATION_KINDS = ("euglena", "peranema", "none")
 
 
 @dataclass(frozen=True)
