@@ -1,4 +1,4 @@
-"""Command line: ``warp-metaboly run | demo | theory``."""
+"""Command line: ``warp-metaboly run | demo | sweep | plot | theory``."""
 from __future__ import annotations
 
 import argparse
@@ -130,7 +130,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", default="warp_metaboly_demo", help="output directory")
     d.add_argument("--device")
     d.set_defaults(func=cmd_demo)
-    from . import cli_plot, cli_theory
+    from . import cli_plot, cli_sweep, cli_theory
+    cli_sweep.add_parser(sub)
     cli_plot.add_parser(sub)
     cli_theory.add_parser(sub)
     return p

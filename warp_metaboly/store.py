@@ -55,7 +55,7 @@ import zarr
 __all__ = ["VARIABLES", "CELL_COORDS", "REQUIRED_CELL_COORDS", "FRAME_VARIABLES",
            "SUMMARY_VARIABLES", "NOT_COMPUTED", "STORE_FORMAT", "StoreExistsError",
            "StoreWriter", "open_store", "read_store", "last_complete_frame", "cell_coords",
-           "json_safe"]
+           "json_safe", "store_lock", "StoreLockedError"]
 
 STORE_FORMAT = "warp_metaboly.store/1"
 NOT_COMPUTED = -1
@@ -491,6 +491,9 @@ def _open(path, mode: str) -> zarr.Group:
     if g.attrs.get("store_format") != STORE_FORMAT:
         raise ValueError(f"{p!r} is not a {STORE_FORMAT} store "
                          f"(store_format = {g.attrs.get('store_format')!r})")
+    if g.attrs.get("layout", "run") != "run":
+        raise ValueError(f"{p!r} is a {g.attrs.get('layout')} store, not a run store "
+                         f"(read it with xarray.open_zarr or warp_metaboly.sweep)")
     return g
 
 
@@ -523,3 +526,66 @@ def last_complete_frame(store) -> int:
     status = np.asarray(g["status"][...])
     done = np.all(status != NOT_COMPUTED, axis=0)
     return int(np.argmin(done)) - 1 if not done.all() else len(done) - 1
+
+
+# ---------------------------------------------------------------------------------------
+# one writer at a time
+
+class StoreLockedError(RuntimeError):
+    """Another live process holds the store's lock."""
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+class store_lock:
+    """``with store_lock(path):`` — the writer's claim on a store, a file ``<path>.lock``
+    beside it (beside, so that replacing the store never removes its own lock) holding the
+    owner's host and pid, created with O_EXCL. A lock left by a killed process on this host
+    (its pid is gone) is taken over; a live owner, or one on another host, is refused with
+    :class:`StoreLockedError` naming it (delete the file by hand if that host is gone)."""
+
+    def __init__(self, path):
+        self.path = os.fspath(path).rstrip("/\\") + ".lock"
+
+    def __enter__(self) -> "store_lock":
+        import socket
+        me = {"host": socket.gethostname(), "pid": os.getpid()}
+        for _ in range(2):
+            try:
+                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            except FileExistsError:
+                try:
+                    with open(self.path, encoding="utf-8") as f:
+                        owner = json.load(f)
+                except (OSError, ValueError):
+                    owner = {}
+                stale = (owner.get("host") == me["host"]
+                         and not _pid_alive(int(owner.get("pid", -1))))
+                if stale or not owner:
+                    try:
+                        os.remove(self.path)
+                    except FileNotFoundError:
+                        pass
+                    continue
+                raise StoreLockedError(
+                    f"{self.path[:-5]!r} is being written by pid {owner.get('pid')} on "
+                    f"{owner.get('host')} (lock file {self.path}); refusing to write it at the "
+                    f"same time") from None
+            with os.fdopen(fd, "w", encoding="utf-8") as f:
+                json.dump(me, f)
+            return self
+        raise StoreLockedError(f"could not take the lock {self.path}")
+
+    def __exit__(self, *exc) -> None:
+        try:
+            os.remove(self.path)
+        except FileNotFoundError:
+            pass

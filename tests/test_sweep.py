@@ -1,0 +1,273 @@
+"""Sweeps: spec validation, the point layout, in-process vs Dask, kill and resume, locks."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from warp_metaboly.params import ConfigError
+from warp_metaboly.sweep import load_sweep, plan_batches, point_coords, run_sweep
+
+TINY = """
+description = "tiny sweep for the tests"
+[numerics]
+n_el = 6
+steps_per_cycle = 20
+cycles = 1.0
+output_every = 2
+squeeze_cycles = 0.25
+ramp_cycles = 0.25
+[sweep]
+batch_size = 1
+trajectories = "centroid"
+[grid]
+confinement = [0.875, 1.0]
+mu_bar = [1e-5, 1e-4]
+"""
+# wall_time, session and device say how and when a point was computed, not what it is
+BOOKKEEPING = ("wall_time", "session", "device")
+
+
+def _arrays(path):
+    import zarr
+    g = zarr.open_group(path, mode="r", zarr_format=3)
+    return {k: a[...] for k, a in g.arrays()}
+
+
+def assert_same_points(a_path, b_path, skip=BOOKKEEPING):
+    a, b = _arrays(a_path), _arrays(b_path)
+    assert sorted(a) == sorted(b)
+    for k in a:
+        if k in skip:
+            continue
+        if a[k].dtype.kind == "f":
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+        else:
+            assert np.array_equal(a[k], b[k]), k
+
+
+@pytest.fixture(scope="module")
+def spec_file(tmp_path_factory):
+    p = tmp_path_factory.mktemp("spec") / "tiny.toml"
+    p.write_text(TINY)
+    return str(p)
+
+
+@pytest.fixture(scope="module")
+def reference_store(spec_file, tmp_path_factory):
+    """The uninterrupted, in-process run every other run is compared with."""
+    out = str(tmp_path_factory.mktemp("ref") / "ref.zarr")
+    res = run_sweep(load_sweep(spec_file), out, device="cpu")
+    assert res.computed == 4 and res.skipped == 0
+    return out
+
+
+# ---------------------------------------------------------------------------------------
+# spec and layout
+
+@pytest.mark.parametrize("table, field", [
+    ("[sweep]\nbatch_size = 0\n", "sweep.batch_size"),
+    ("[sweep]\nbatch_size = \"big\"\n", "sweep.batch_size"),
+    ("[sweep]\ntrajectories = \"all\"\n", "sweep.trajectories"),
+    ("[sweep]\ngait_tol = 2.0\n", "sweep.gait_tol"),
+    ("[sweep]\nworkers = 2\n", "sweep.workers"),
+    ("sweep = 3\n", "sweep"),
+])
+def test_bad_sweep_options_name_the_field(table, field):
+    with pytest.raises(ConfigError) as e:
+        load_sweep(table + "[grid]\nconfinement = [1.0]\n")
+    assert e.value.field == field
+
+
+def test_points_coordinates_and_batches():
+    spec = load_sweep("[grid]\nconfinement = [0.875, \"none\"]\nmu_bar = [1e-5, 1e-4]\n"
+                      "[grid.activation]\nshear = [2.0, 3.5]\n")
+    c = point_coords(spec)
+    assert spec.n_points == 8
+    # swept keys first, then the phase-diagram axes that are always there
+    assert list(c)[:5] == ["point", "name", "mu_bar", "confinement", "activation_shear"]
+    assert set(c) >= {"zeta", "activation_period"}
+    assert c["confinement"][1] == "1" and c["mu_bar"][1] == "s/um"
+    assert c["activation_period"][1] == "s"
+    np.testing.assert_array_equal(c["confinement"][0], [0.875] * 4 + [np.inf] * 4)
+    np.testing.assert_array_equal(c["activation_shear"][0], [2.0, 3.5] * 4)
+    assert plan_batches(8, 3) == [(0, 3), (3, 6), (6, 8)]
+    rep = load_sweep("[[cell]]\nconfinement = 1.0\nreplicates = 3\n")
+    np.testing.assert_array_equal(point_coords(rep)["replicate"][0], [0, 1, 2])
+
+
+def test_store_opens_in_xarray_and_unstacks(reference_store):
+    xr = pytest.importorskip("xarray")
+    ds = xr.open_zarr(reference_store).load()
+    assert ds.sizes["point"] == 4 and ds.speed.dims == ("point",)
+    assert ds.confinement.attrs["units"] == "1" and ds.mu_bar.attrs["units"] == "s/um"
+    assert ds.speed.attrs["units"] == "um/s"
+    assert {"confinement", "mu_bar", "name", "zeta"} <= set(ds.coords)
+    grid = ds.set_index(point=["confinement", "mu_bar"]).unstack("point")
+    assert grid.speed.shape == (2, 2)
+    assert grid.speed.sel(confinement=1.0, mu_bar=1e-4).item() == \
+        ds.speed.values[3]
+    assert (ds.status.values >= 1).all() and ds.attrs["complete"] is True
+    assert ds.attrs["layout"] == "sweep" and ds.attrs["spec_digest"]
+    assert ds.centroid_z.dims == ("point", "time")
+
+
+# ---------------------------------------------------------------------------------------
+# execution paths
+
+def test_dask_local_cluster_gives_identical_points(spec_file, reference_store, tmp_path):
+    pytest.importorskip("distributed")
+    out = str(tmp_path / "dask.zarr")
+    res = run_sweep(load_sweep(spec_file), out, device="cpu", workers=2)
+    assert res.computed == 4
+    assert_same_points(reference_store, out)
+
+
+def _sweep_cmd(spec, out, *extra):
+    return [sys.executable, "-m", "warp_metaboly.cli", "sweep", spec, "--out", out,
+            "--device", "cpu", *extra]
+
+
+def _done_points(out):
+    import zarr
+    try:
+        g = zarr.open_group(out, mode="r", zarr_format=3)
+        return int(np.sum(g["status"][...] >= 0))
+    except Exception:   # noqa: BLE001 - not created yet
+        return 0
+
+
+def _wait_for(cond, proc, timeout=300.0):
+    t0 = time.time()
+    while not cond():
+        if proc.poll() is not None:
+            raise AssertionError(f"sweep ended (rc {proc.returncode}) before the kill")
+        if time.time() - t0 > timeout:
+            raise AssertionError("timed out waiting for the sweep")
+        time.sleep(0.05)
+
+
+def test_sigkill_driver_then_resume_completes_without_recomputing(spec_file, reference_store,
+                                                                  tmp_path):
+    out = str(tmp_path / "killed.zarr")
+    proc = subprocess.Popen(_sweep_cmd(spec_file, out), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+    _wait_for(lambda: _done_points(out) >= 1, proc)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    before = _arrays(out)
+    done_before = before["status"] >= 0
+    assert 1 <= done_before.sum() < 4, "the kill must land partway"
+    assert os.path.exists(out + ".lock"), "a killed driver leaves its (stale) lock"
+
+    res = run_sweep(load_sweep(spec_file), out, device="cpu", resume=True)
+    assert res.skipped == int(done_before.sum()) and res.computed == 4 - res.skipped
+    after = _arrays(out)
+    # the points finished before the kill were not computed again: same session, same
+    # wall time; the others were computed once, by the resumed session
+    np.testing.assert_array_equal(after["session"][done_before], 0)
+    np.testing.assert_array_equal(after["session"][~done_before], 1)
+    np.testing.assert_array_equal(after["wall_time"][done_before],
+                                  before["wall_time"][done_before])
+    assert_same_points(reference_store, out)
+    assert not os.path.exists(out + ".lock")
+
+
+def test_sigkill_one_worker_the_sweep_still_completes(spec_file, reference_store, tmp_path):
+    psutil = pytest.importorskip("psutil")
+    pytest.importorskip("distributed")
+    out = str(tmp_path / "worker.zarr")
+    proc = subprocess.Popen(_sweep_cmd(spec_file, out, "--workers", "2"),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    try:
+        def workers():
+            return [p for p in psutil.Process(proc.pid).children(recursive=True)
+                    if "spawn_main" in " ".join(p.cmdline())]
+        _wait_for(lambda: len(workers()) >= 2 and _done_points(out) >= 1, proc)
+        victim = workers()[0]
+        victim.send_signal(signal.SIGKILL)
+        rc = proc.wait(timeout=600)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    if rc != 0:     # Dask gave up on the lost task: the resume path completes it
+        run_sweep(load_sweep(spec_file), out, device="cpu", resume=True)
+    assert _arrays(out)["status"].min() >= 0
+    assert_same_points(reference_store, out)
+
+
+# ---------------------------------------------------------------------------------------
+# refusals: other spec, other version, a second writer
+
+def _snapshot(path):
+    out = {}
+    for root, _, files in os.walk(path):
+        for f in files:
+            p = os.path.join(root, f)
+            with open(p, "rb") as fh:
+                out[os.path.relpath(p, path)] = fh.read()
+    return out
+
+
+def test_resume_refuses_another_spec_and_version(spec_file, reference_store, tmp_path):
+    import shutil
+    from warp_metaboly.sweep import SweepSpecError
+    out = str(tmp_path / "copy.zarr")
+    shutil.copytree(reference_store, out)
+    snap = _snapshot(out)
+    other = load_sweep(TINY.replace("mu_bar = [1e-5, 1e-4]", "mu_bar = [1e-5, 2e-4]"))
+    with pytest.raises(SweepSpecError, match="different spec"):
+        run_sweep(other, out, device="cpu", resume=True)
+    assert _snapshot(out) == snap
+    meta = os.path.join(out, "zarr.json")
+    doc = json.loads(open(meta).read())
+    doc["attributes"]["package_version"] = "0.0.0-other"
+    open(meta, "w").write(json.dumps(doc))
+    snap = _snapshot(out)
+    with pytest.raises(SweepSpecError, match="0.0.0-other"):
+        run_sweep(load_sweep(spec_file), out, device="cpu", resume=True)
+    assert _snapshot(out) == snap
+    # the CLI says the same on stderr with exit code 2
+    from warp_metaboly.cli import main
+    assert main(["sweep", spec_file, "--out", out, "--resume", "--device", "cpu"]) == 2
+
+
+def test_a_second_writer_is_refused_and_a_stale_lock_is_taken_over(spec_file, reference_store,
+                                                                   tmp_path):
+    import socket
+    import shutil
+    from warp_metaboly.store import StoreLockedError, store_lock
+    out = str(tmp_path / "locked.zarr")
+    shutil.copytree(reference_store, out)
+    with store_lock(out):
+        with pytest.raises(StoreLockedError, match=str(os.getpid())):
+            run_sweep(load_sweep(spec_file), out, device="cpu", resume=True)
+        with pytest.raises(StoreLockedError):
+            with store_lock(out):
+                pass
+    assert not os.path.exists(out + ".lock")
+    # a lock left by a process that no longer exists
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    with open(out + ".lock", "w") as f:
+        json.dump({"host": socket.gethostname(), "pid": dead.pid}, f)
+    res = run_sweep(load_sweep(spec_file), out, device="cpu", resume=True)
+    assert res.computed == 0 and res.skipped == 4
+
+
+def test_cli_refuses_bad_spec_and_existing_store_before_compute(spec_file, tmp_path, capsys):
+    from warp_metaboly.cli import main
+    bad = tmp_path / "bad.toml"
+    bad.write_text(TINY.replace("batch_size = 1", "batch_size = -3"))
+    out = str(tmp_path / "never.zarr")
+    assert main(["sweep", str(bad), "--out", out]) == 2
+    assert "sweep.batch_size" in capsys.readouterr().err
+    assert not os.path.exists(out)
+    os.makedirs(out)
+    assert main(["sweep", spec_file, "--out", out]) == 2
+    assert "exists" in capsys.readouterr().err

@@ -1,0 +1,92 @@
+"""``warp-metaboly sweep SPEC --out STORE [--resume] [--workers N | --scheduler ADDRESS]``.
+
+Validates the spec before anything is computed or written (exit 2 with the field named),
+refuses an existing store without ``--resume``/``--overwrite``, and prints a progress line
+per batch: points done, points/s, ETA and points without a valid gait so far.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser("sweep", help="a parameter sweep (TOML spec) into a resumable "
+                                            "zarr store, here or on a Dask cluster")
+    p.add_argument("spec", help="sweep spec (TOML: a run config plus an optional [sweep] table)")
+    p.add_argument("--out", required=True, help="output store (.zarr)")
+    p.add_argument("--resume", action="store_true",
+                   help="complete an interrupted store of the same spec")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing store")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--workers", type=int, default=None,
+                   help="Dask LocalCluster of N worker processes (default: this process)")
+    g.add_argument("--scheduler", default=None, help="address of a running Dask scheduler")
+    p.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: the spec's, "
+                                                  "else cuda when present)")
+    p.add_argument("--batch-size", type=int, default=None,
+                   help="points per batch (new stores only; default: the spec's or auto)")
+    p.set_defaults(func=run)
+    return p
+
+
+def _progress():
+    """One line per batch at most every 5 s (0.5 s, updating in place, on a terminal)."""
+    tty = sys.stdout.isatty()
+    state = {"last": -1e9, "first": None}
+
+    def report(done: int, total: int, failed: int, elapsed: float) -> None:
+        if state["first"] is None:
+            state["first"] = done          # points already done when this call began
+        now = time.perf_counter()
+        if done < total and now - state["last"] < (0.5 if tty else 5.0):
+            return
+        state["last"] = now
+        new = done - state["first"]
+        rate = new / elapsed if elapsed > 0 else float("nan")
+        eta = (total - done) / rate if rate > 0 else float("nan")
+        line = (f"sweep: {done}/{total} points ({100 * done / max(total, 1):3.0f} %), "
+                f"{rate:6.2f} points/s, ETA {eta:7.1f} s, {failed} failed")
+        print(("\r" + line) if tty else line, end="\n" if (done == total or not tty) else "",
+              flush=True)
+    return report
+
+
+def run(args) -> int:
+    from .params import ConfigError
+    from .sweep import SweepSpecError, load_sweep, run_sweep
+    from .store import StoreLockedError
+    try:
+        spec = load_sweep(args.spec)
+    except (ConfigError, OSError) as e:
+        print(f"warp-metaboly sweep: {e}", file=sys.stderr)
+        return 2
+    if args.workers is not None and args.workers < 1:
+        print(f"warp-metaboly sweep: --workers = {args.workers}: must be >= 1", file=sys.stderr)
+        return 2
+    if args.batch_size is not None and args.batch_size < 1:
+        print(f"warp-metaboly sweep: --batch-size = {args.batch_size}: must be >= 1",
+              file=sys.stderr)
+        return 2
+    import os
+    if os.path.exists(args.out) and not (args.resume or args.overwrite):
+        print(f"warp-metaboly sweep: {args.out} exists (use --resume to complete it, "
+              f"--overwrite to replace it)", file=sys.stderr)
+        return 2
+    from .cli import _quiet_warp
+    _quiet_warp()
+    print(f"warp-metaboly sweep: {spec.n_points} points from {args.spec}"
+          + (f", {args.workers} workers" if args.workers else "")
+          + (f", scheduler {args.scheduler}" if args.scheduler else ""), flush=True)
+    try:
+        res = run_sweep(spec, args.out, resume=args.resume, overwrite=args.overwrite,
+                        workers=args.workers, scheduler=args.scheduler, device=args.device,
+                        batch_size=args.batch_size, progress=_progress())
+    except (SweepSpecError, StoreLockedError, ValueError) as e:
+        print(f"warp-metaboly sweep: {e}", file=sys.stderr)
+        return 2
+    print(f"store: {res.store}: {res.computed} points computed, {res.skipped} already done, "
+          f"{res.failed} without a valid gait; batch size {res.batch_size}; "
+          f"{res.wall_time:.1f} s on {res.device}")
+    return 0

@@ -1,0 +1,492 @@
+"""Parameter sweeps: a spec → points → batches → a resumable sweep store, here or on Dask.
+
+A **sweep spec** is a run config (:mod:`warp_metaboly.config`: ``[numerics]``,
+``[defaults]``, ``[[cell]]`` entries, a ``[grid]``, ``replicates``) plus an optional
+``[sweep]`` table::
+
+    [sweep]
+    batch_size = "auto"          # points per batch (= per store chunk); "auto": see below
+    trajectories = "none"        # "none" | "centroid" (t, centroid_z) | "frames" (+ rho, z)
+    gait_tol = 1e-2              # shape tolerance of cycles_to_limit (gait module)
+
+Every point is one cell; the points are the config's cells in its expansion order.
+**Batches** are contiguous runs of ``batch_size`` points (the last one shorter), and each is
+exactly one chunk of the store's ``point`` axis, so a task writes only its own chunks.
+``"auto"`` takes, on CUDA, as many points as half the device's free memory holds (measured
+bytes of one cell's arrays × 4 for the solver's workspace), at most 4096, and on the CPU 16
+(a CPU batch gains little beyond that and small batches lose less to a kill); either way no
+more than needed to give every worker a batch. A cell's result does not depend on its batch
+(``batch.py``), so the batch size changes timings, not numbers.
+
+Resume: the store keeps per point a ``status`` written last (``sweep_store``). A resumed
+sweep recomputes the batches that hold a point not done, and nothing else; a store made from
+another spec (its digest, over the expanded configuration and the sweep options) or by
+another package version is refused with a message and left untouched. One driver at a time
+holds the store's lock (``store.store_lock``).
+
+Execution: in this process (``workers=None``), on a Dask ``LocalCluster`` of ``workers``
+single-threaded processes, or on an existing scheduler (``scheduler="tcp://…"``). With
+``device="cuda"`` and several GPUs each worker takes its own GPU (``dask_cuda`` when
+installed, else worker k takes ``cuda:k mod n_gpus``).
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import json
+import math
+import os
+import time
+import tomllib
+from dataclasses import dataclass
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from . import __version__
+from .config import (FIELD_QUANTITIES, RunConfig, config_from_dict, dump_toml)
+from .params import ConfigError, to_dict
+from .units import QUANTITIES
+
+__all__ = ["SweepSpec", "load_sweep", "sweep_from_dict", "point_coords", "plan_batches",
+           "auto_batch_size", "run_sweep", "run_batch", "SweepResult", "SweepSpecError",
+           "TRAJECTORIES", "ALWAYS_COORDS"]
+
+TRAJECTORIES = ("none", "centroid", "frames")
+SWEEP_KEYS = ("batch_size", "trajectories", "gait_tol")
+MAX_AUTO_BATCH_GPU = 4096
+AUTO_BATCH_CPU = 16
+#: coordinates every sweep store has, varied or not (the phase diagrams' axes)
+ALWAYS_COORDS = ("confinement", "mu_bar", "zeta", "activation_shear", "activation_period")
+
+
+class SweepSpecError(ValueError):
+    """A store cannot be resumed with this spec (or by this version)."""
+
+
+@dataclass(frozen=True)
+class SweepSpec:
+    """A validated sweep: the run config of its points and the sweep options."""
+    config: RunConfig
+    batch_size: int | None = None        # None: "auto"
+    trajectories: str = "none"
+    gait_tol: float = 1e-2
+    document: dict = dataclasses.field(default_factory=dict)   # the spec as written
+
+    @property
+    def n_points(self) -> int:
+        return self.config.n_cells
+
+    @property
+    def text(self) -> str:
+        """TOML of the spec as written (what a task re-reads)."""
+        return dump_toml(self.document)
+
+    def digest(self) -> str:
+        """sha256 over the expanded configuration and the options that change numbers."""
+        from .store import json_safe
+        payload = {"config": self.config.raw, "trajectories": self.trajectories,
+                   "gait_tol": self.gait_tol}
+        blob = json.dumps(json_safe(payload), sort_keys=True).encode()
+        return hashlib.sha256(blob).hexdigest()
+
+
+def sweep_from_dict(doc: Mapping[str, Any]) -> SweepSpec:
+    """A :class:`SweepSpec` from a parsed TOML document; every problem raises
+    :class:`~warp_metaboly.params.ConfigError` naming the field, before any compute."""
+    if not isinstance(doc, Mapping):
+        raise ConfigError("(spec)", doc, "must be a table")
+    doc = dict(doc)
+    opts = doc.pop("sweep", {})
+    if not isinstance(opts, Mapping):
+        raise ConfigError("sweep", opts, "must be a table")
+    for k in opts:
+        if k not in SWEEP_KEYS:
+            raise ConfigError(f"sweep.{k}", opts[k], f"unknown key; allowed keys: "
+                              f"{', '.join(SWEEP_KEYS)}")
+    bs = opts.get("batch_size", "auto")
+    if bs == "auto":
+        bs = None
+    elif isinstance(bs, bool) or not isinstance(bs, int) or not 1 <= bs <= 1_000_000:
+        raise ConfigError("sweep.batch_size", bs, "must be \"auto\" or an integer in "
+                          "[1, 1000000]")
+    traj = opts.get("trajectories", "none")
+    if traj not in TRAJECTORIES:
+        raise ConfigError("sweep.trajectories", traj, f"must be one of {TRAJECTORIES}")
+    tol = opts.get("gait_tol", 1e-2)
+    if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not 0 < tol < 1:
+        raise ConfigError("sweep.gait_tol", tol, "must be a number in (0, 1)")
+    cfg = config_from_dict(doc)
+    document = dict(doc)
+    if opts:
+        document["sweep"] = dict(opts)
+    return SweepSpec(cfg, bs, traj, float(tol), document)
+
+
+def load_sweep(source) -> SweepSpec:
+    """A sweep spec from a TOML path or TOML text (as :func:`config.load_config`)."""
+    if isinstance(source, os.PathLike) or (isinstance(source, str) and "\n" not in source
+                                           and (source.endswith(".toml")
+                                                or os.path.isfile(source))):
+        where = os.fspath(source)
+        with open(where, encoding="utf-8") as f:
+            text = f.read()
+    else:
+        text, where = source, "<text>"
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError("(toml)", where, f"invalid TOML: {e}") from None
+    return sweep_from_dict(doc)
+
+
+@functools.lru_cache(maxsize=8)
+def _spec_from_text(text: str) -> SweepSpec:
+    return sweep_from_dict(tomllib.loads(text))
+
+
+# ---------------------------------------------------------------------------------------
+# points
+
+def _flat(cell) -> dict:
+    d = to_dict(cell)
+    act = d.pop("activation")
+    d.update({f"activation_{k}": v for k, v in act.items()})
+    return d
+
+
+def _units_of(key: str) -> str:
+    if key.startswith("activation_"):
+        q = FIELD_QUANTITIES.get(("Activation", key[11:]))
+    else:
+        q = FIELD_QUANTITIES.get(("Cell", key))
+    return QUANTITIES.get(q, "") if q else ""
+
+
+def point_coords(spec: SweepSpec) -> dict[str, tuple[np.ndarray, str, str]]:
+    """name → (values (n_points,), units, long_name): ``point``, ``name``, every swept cell
+    parameter (flattened: ``activation_<key>``), :data:`ALWAYS_COORDS`, ``replicate`` when
+    the spec has replicates. "none" (no wall) is +inf."""
+    cfg = spec.config
+    flat = [_flat(c) for c in cfg.cells]
+    n = len(flat)
+    keys = [k for k in flat[0] if any(f[k] != flat[0][k] for f in flat)]
+    for k in ALWAYS_COORDS:
+        if k not in keys:
+            keys.append(k)
+    out: dict[str, tuple[np.ndarray, str, str]] = {
+        "point": (np.arange(n, dtype=np.int64), "1", "index of the point in the spec's "
+                                                      "expansion order"),
+        "name": (np.array(cfg.names, dtype=str), "", "label of the point"),
+    }
+    for k in keys:
+        vals = [f[k] for f in flat]
+        if all(isinstance(v, bool) for v in vals):
+            arr = np.array(vals, dtype=np.bool_)
+        elif all(isinstance(v, int) and not isinstance(v, bool) for v in vals):
+            arr = np.array(vals, dtype=np.int64)
+        elif all(isinstance(v, str) and v not in ("none", "inf") for v in vals):
+            arr = np.array(vals, dtype=str)
+        else:
+            # no wall is +inf here (d_cap/d_cell → ∞), not the run store's NaN: NaN labels
+            # are dropped when xarray unstacks the point index into a grid
+            arr = np.array([math.inf if v in ("none", "inf") else float(v) for v in vals])
+        desc = f"cell parameter {k.replace('activation_', 'activation.')}"
+        if k == "confinement":
+            desc += " d_cap/d_cell (inf: no wall)"
+        out[k] = (arr, _units_of(k), desc)
+    reps = [int(nm.rsplit(" #", 1)[1]) if " #" in nm and nm.rsplit(" #", 1)[1].isdigit()
+            else 0 for nm in cfg.names]
+    if any(reps):
+        out["replicate"] = (np.array(reps, dtype=np.int64), "1", "replicate index")
+    return out
+
+
+def plan_batches(n_points: int, batch_size: int) -> list[tuple[int, int]]:
+    """[(lo, hi)] of the contiguous batches (= store chunks)."""
+    return [(lo, min(lo + batch_size, n_points)) for lo in range(0, n_points, batch_size)]
+
+
+def _bytes_per_cell(spec: SweepSpec) -> int:
+    from .batch import make_batch
+    b = make_batch([spec.config.cells[0]], spec.config.numerics, device="cpu")
+    return int(sum(a.capacity for a in b.arrays.values())) * 4
+
+
+def auto_batch_size(spec: SweepSpec, device: str, n_workers: int = 1) -> int:
+    """The ``"auto"`` batch size of the module doc for ``device``."""
+    n = spec.n_points
+    per_worker = max(1, math.ceil(n / max(1, n_workers)))
+    if device.startswith("cuda"):
+        import warp as wp
+        free = wp.get_device(device).free_memory
+        cap = max(1, min(MAX_AUTO_BATCH_GPU, int(0.5 * free // _bytes_per_cell(spec))))
+    else:
+        cap = AUTO_BATCH_CPU
+    return int(max(1, min(cap, per_worker)))
+
+
+# ---------------------------------------------------------------------------------------
+# one batch (a Dask task, or a call in this process)
+
+def _xi(rho, z, radius, cell, r_frames) -> float:
+    """Eq. (33) with µ_wall ℓ_c = µ̄ ∫ V'(ρ) dz on the node grid, mean over frames."""
+    from .reference import contact_potential
+    if not math.isfinite(radius) or cell.zeta <= 0:
+        return math.nan
+    vals = []
+    for j in r_frames:
+        _, V1, _ = contact_potential(rho[j], radius, cell.k_contact, cell.delta)
+        dz = np.abs(np.diff(z[j]))
+        vals.append(float(np.sum(0.5 * (V1[1:] + V1[:-1]) * dz)))
+    return 2.0 * cell.mu_bar * float(np.mean(vals)) / (cell.zeta * radius ** 3)
+
+
+def summarize(frames, cells, gait_tol: float) -> dict[str, np.ndarray]:
+    """(values, status): the per-point summaries (:data:`sweep_store.SUMMARIES`) and
+    ``speed_cycle`` of a batch's frames, through the gait module (cells without a valid
+    gait get NaN), and the worst status per point."""
+    from . import gait
+    C = len(cells)
+    radius = np.array([c.capillary_radius if c.confinement is not None else math.nan
+                       for c in cells])
+    d = {"t": frames.t, "rho": frames.fields["rho"], "z": frames.fields["z"],
+         "centroid_z": frames.obs["centroid_z"], "contact_length": frames.obs["contact_length"],
+         "flow_rate": frames.obs["flow_rate"], "volume": frames.obs["volume"],
+         "area": frames.obs["area"], "status": frames.status,
+         "period": np.array([c.activation.period for c in cells]), "capillary_radius": radius,
+         "attrs": {}}
+    m = gait.measure(d, tol=gait_tol)
+    valid = m["gait_valid"]
+    F = m["frames_per_cycle"]
+    NT = frames.t.shape[1]
+    xi = np.full(C, math.nan)
+    for c in range(C):
+        nc = (NT - 1) // int(F[c])
+        if valid[c] and nc >= 1:
+            a = (nc - 1) * int(F[c])
+            xi[c] = _xi(d["rho"][c], d["z"][c], radius[c], cells[c], range(a, a + int(F[c])))
+    out = {"speed": m["speed_last"], "body_lengths_per_cycle": m["body_lengths_per_cycle"],
+           "body_length": m["body_length"], "cycles_to_limit": m["cycles_to_limit"],
+           "contact_length": m["contact_length_mean"], "contact_fraction": m["contact_fraction"],
+           "wall_sliding_velocity": m["wall_sliding_velocity"], "flow_rate": m["flow_rate_mean"],
+           "xi": xi, "volume_variation": m["volume_variation"],
+           "area_variation": m["area_variation"], "speed_cycle": m["speed"]}
+    for k, v in out.items():
+        if k != "body_length":
+            v = np.array(v, dtype=np.float64)
+            v[~valid, ...] = np.nan
+            out[k] = v
+    out["direction"] = np.nan_to_num(m["direction"]).astype(np.int8)
+    out["gait_valid"] = valid.astype(np.bool_)
+    it = np.asarray(frames.iterations)
+    out["iterations_max"] = it.max(axis=1).astype(np.int32)
+    out["iterations_mean"] = it.mean(axis=1).astype(np.float64)
+    return out, m["worst_status"].astype(np.int8)
+
+
+def _task_device(device: str) -> str:
+    """Worker k of a LocalCluster takes GPU k mod n (dask_cuda workers see one GPU)."""
+    if device != "cuda":
+        return device
+    import warp as wp
+    n = wp.get_cuda_device_count()
+    if n <= 1 or "CUDA_VISIBLE_DEVICES" in os.environ and "," not in \
+            os.environ["CUDA_VISIBLE_DEVICES"]:
+        return "cuda:0"
+    try:
+        from distributed import get_worker
+        name = get_worker().name
+        k = int(name) if str(name).isdigit() else abs(hash(name))
+    except (ImportError, ValueError):
+        k = 0
+    return f"cuda:{k % n}"
+
+
+def run_batch(store: str, spec_text: str, lo: int, hi: int, device: str,
+              session: int, batch: int = 0) -> dict:
+    """Simulate points lo..hi−1 of the spec and write them (status last). Returns
+    ``{"lo", "hi", "failed", "wall_time", "device"}``. Runs in any process."""
+    import logging
+    import warp as wp
+    wp.config.quiet = True
+    wp.config.log_level = logging.WARNING
+    from .simulate import simulate
+    from .sweep_store import write_batch
+    spec = _spec_from_text(spec_text)
+    cfg = spec.config
+    dev = _task_device(device)
+    cells = cfg.cells[lo:hi]
+    t0 = time.perf_counter()
+    fr = simulate(cells, cfg.numerics, names=cfg.names[lo:hi], device=dev)
+    wall = time.perf_counter() - t0
+    values, status = summarize(fr, cells, spec.gait_tol)
+    n = hi - lo
+    values.update(wall_time=np.full(n, wall / n), batch=np.full(n, batch),
+                  session=np.full(n, session), device=np.array([dev] * n, dtype=str),
+                  t=fr.t, centroid_z=fr.obs["centroid_z"], rho=fr.fields["rho"],
+                  z=fr.fields["z"])
+    write_batch(store, lo, hi, values, status)
+    return {"lo": lo, "hi": hi, "failed": int(np.sum(~values["gait_valid"])),
+            "wall_time": wall, "device": dev}
+
+
+# ---------------------------------------------------------------------------------------
+# the driver
+
+@dataclass
+class SweepResult:
+    store: str
+    n_points: int
+    computed: int            # points computed by this call
+    skipped: int             # points already done (resume)
+    failed: int              # points of this call without a valid gait
+    wall_time: float
+    batch_size: int
+    device: str
+
+
+def _default_device(device: str | None) -> str:
+    import warp as wp
+    if device in (None, "auto"):
+        return "cuda" if wp.is_cuda_available() else "cpu"
+    return device
+
+
+def _store_attrs(spec: SweepSpec, device: str, batch_size: int) -> dict:
+    import warp as wp
+    from .simulate import prep_protocol
+    from .solver import STATUS_NAMES
+    return {"kind": "sweep", "spec": spec.document, "spec_toml": spec.text,
+            "spec_digest": spec.digest(), "description": spec.config.raw.get("description", ""),
+            "numerics": to_dict(spec.config.numerics), "package_version": __version__,
+            "warp_version": wp.config.version, "device": device,
+            "precision": spec.config.numerics.precision,
+            "preparation": prep_protocol(spec.config.numerics),
+            "status_codes": {str(k): v for k, v in STATUS_NAMES.items()},
+            "swept": [k for k in point_coords(spec) if k not in ("point", "name")],
+            "sessions": []}
+
+
+def _check_resumable(g, spec: SweepSpec, store: str) -> None:
+    a = g.attrs
+    if a.get("spec_digest") != spec.digest():
+        raise SweepSpecError(f"store {store!r} was made from a different spec (digest "
+                             f"{str(a.get('spec_digest'))[:12]}…, this spec "
+                             f"{spec.digest()[:12]}…); refusing to resume it (nothing was "
+                             f"changed). Use another --out, or --overwrite to replace it.")
+    if a.get("package_version") != __version__:
+        raise SweepSpecError(f"store {store!r} was written by warp_metaboly "
+                             f"{a.get('package_version')}, this is {__version__}; refusing to "
+                             f"mix results of two versions (nothing was changed)")
+
+
+def run_sweep(spec: SweepSpec, store: str, *, resume: bool = False, overwrite: bool = False,
+              workers: int | None = None, scheduler: str | None = None,
+              device: str | None = None, batch_size: int | None = None,
+              progress: Callable[[int, int, int, float], None] | None = None,
+              on_batch: Callable[[dict], None] | None = None) -> SweepResult:
+    """Run (or, with ``resume``, complete) a sweep into ``store``; see the module doc.
+
+    ``progress(done, total, failed, elapsed)`` after every batch; ``on_batch(info)`` with
+    :func:`run_batch`'s return. ``batch_size`` overrides the spec's (new stores only)."""
+    import shutil
+    from .store import store_lock
+    from .sweep_store import (create_sweep_store, finalize, open_sweep, point_status)
+    from . import geometry
+    from .batch import run_steps
+    store = os.fspath(store)
+    device = _default_device(device or spec.config.device)
+    n = spec.n_points
+    exists = os.path.exists(store)
+    if exists and not (resume or overwrite):
+        raise FileExistsError(f"{store!r} exists (use resume to complete it, overwrite to "
+                              f"replace it)")
+    with store_lock(store):
+        if exists and resume and not overwrite:
+            g = open_sweep(store, "r+")
+            _check_resumable(g, spec, store)
+            bs = int(g.attrs["batch_size"])
+        else:
+            if exists:
+                shutil.rmtree(store)
+            bs = batch_size or spec.batch_size or auto_batch_size(
+                spec, device, workers or 1)
+            num = spec.config.numerics
+            n_times = run_steps(num) // num.output_every + 1
+            F = num.steps_per_cycle // num.output_every
+            g = create_sweep_store(
+                store, coords=point_coords(spec), batch_size=bs,
+                n_cycles=max((n_times - 1) // max(F, 1), 0), n_times=n_times,
+                n_nodes=num.n_nodes, u_nodes=geometry.node_grid(num.n_nodes),
+                trajectories=spec.trajectories, attrs=_store_attrs(spec, device, bs))
+        status = point_status(g, bs)
+        todo = [(lo, hi) for lo, hi in plan_batches(n, bs) if np.any(status[lo:hi] < 0)]
+        skipped = n - sum(hi - lo for lo, hi in todo)
+        sessions = list(g.attrs.get("sessions", []))
+        session = len(sessions)
+        sessions.append({"session": session, "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
+                         "device": device, "workers": workers or 0,
+                         "scheduler": scheduler or "", "batches": len(todo)})
+        g.attrs["sessions"] = sessions
+        g.attrs["complete"] = False
+        t0 = time.perf_counter()
+        done, failed = skipped, 0
+        if progress:
+            progress(done, n, failed, 0.0)
+        text = spec.text
+        for info in _execute(todo, bs, store, text, device, session, workers, scheduler):
+            done += info["hi"] - info["lo"]
+            failed += info["failed"]
+            if on_batch:
+                on_batch(info)
+            if progress:
+                progress(done, n, failed, time.perf_counter() - t0)
+        finalize(store)
+    return SweepResult(store, n, n - skipped, skipped, failed, time.perf_counter() - t0, bs,
+                       device)
+
+
+def _execute(todo, bs, store, text, device, session, workers, scheduler):
+    """Yield run_batch's results as batches finish."""
+    if not todo:
+        return
+    if workers is None and scheduler is None:
+        for lo, hi in todo:
+            yield run_batch(store, text, lo, hi, device, session, lo // bs)
+        return
+    try:
+        from distributed import Client, LocalCluster, as_completed
+    except ImportError:
+        raise RuntimeError("--workers/--scheduler need Dask: pip install "
+                           "'warp_metaboly[dask]' (dask[distributed])") from None
+    cluster = None
+    if scheduler is not None:
+        client = Client(scheduler)
+    else:
+        cluster = _local_cluster(workers, device)
+        client = Client(cluster)
+    try:
+        futures = [client.submit(run_batch, store, text, lo, hi, device, session, lo // bs,
+                                 key=f"wm-batch-{session}-{lo}", pure=False)
+                   for lo, hi in todo]
+        for fut in as_completed(futures):
+            yield fut.result()
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def _local_cluster(workers: int, device: str):
+    from distributed import LocalCluster
+    if device == "cuda":
+        try:
+            from dask_cuda import LocalCUDACluster
+            return LocalCUDACluster(n_workers=workers, threads_per_worker=1,
+                                    dashboard_address=None)
+        except ImportError:
+            pass
+    return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                        dashboard_address=None, silence_logs=50)

@@ -1,0 +1,212 @@
+"""The sweep layout of the store: one flat ``point`` dimension, written batch by batch.
+
+Same conventions as :mod:`warp_metaboly.store` (zarr v3, ``dimension_names``, ``units`` and
+``long_name`` on every array, CF ``coordinates`` attributes, NaN / −1 for "not computed",
+consolidated metadata once complete); root attrs ``store_format`` (the same
+:data:`~warp_metaboly.store.STORE_FORMAT`) and ``layout = "sweep"`` tell it from a run store.
+
+Arrays::
+
+    point              (point,)        index of the point in the spec's expansion order
+    name               (point,)        the point's label (config labels)
+    <swept parameters> (point,)        one coordinate per parameter the spec varies, with
+                                       units (plus confinement, mu_bar, zeta, shear and
+                                       period of the activation, always: the phase diagrams')
+    replicate          (point,)        replicate index (only when the spec has replicates)
+    <summaries>        (point,)        :data:`SUMMARIES` (speed, body lengths per cycle, …)
+    speed_cycle        (point, cycle)  mean speed of each cycle
+    t, centroid_z      (point, time)   with ``trajectories = "centroid"`` or ``"frames"``
+    rho, z             (point, time, node)   with ``trajectories = "frames"``
+    status             (point,)        worst solver status over the point's steps; −1: not
+                                       computed. **Written last**: a point whose status is
+                                       ≥ 0 is complete, everything else of it is written.
+
+Chunks: the ``point`` axis is chunked by the sweep's batch size, and a batch is always the
+points of one chunk, so each task writes whole chunks of its own and no two tasks touch the
+same chunk file; the small 1-D arrays of the driver (coordinates) are written once at
+creation. Root attrs are written by the driver only.
+"""
+from __future__ import annotations
+
+import json
+import os
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import zarr
+
+from .store import NOT_COMPUTED, STORE_FORMAT, _quiet_consolidate, json_safe
+
+__all__ = ["LAYOUT", "SUMMARIES", "create_sweep_store", "open_sweep", "write_batch",
+           "point_status", "finalize", "is_sweep_store"]
+
+LAYOUT = "sweep"
+
+#: name → (dtype, units, long_name) of the per-point summaries (status excluded: written last)
+SUMMARIES: dict[str, tuple[Any, str, str]] = {
+    "speed": (np.float64, "um/s", "mean axial centroid speed over the last full cycle"),
+    "body_lengths_per_cycle": (np.float64, "1", "centroid displacement over the last cycle / "
+                                                "body length"),
+    "body_length": (np.float64, "um", "body length max z - min z at t = 0"),
+    "cycles_to_limit": (np.float64, "1", "first cycle k whose shape at kT and (k+1)T agree "
+                                         "within gait_tol * body length (NaN: never)"),
+    "contact_length": (np.float64, "um", "mean wall contact length over the last cycle"),
+    "contact_fraction": (np.float64, "1", "fraction of node samples in wall contact over the "
+                                          "last cycle"),
+    "wall_sliding_velocity": (np.float64, "um/s", "mean lab-frame axial velocity of the nodes "
+                                                  "in wall contact over the last cycle"),
+    "flow_rate": (np.float64, "um^3/s", "mean plug flow rate over the last cycle"),
+    "xi": (np.float64, "1", "friction over hydraulic resistance of the simulated contact, "
+                            "xi = 2 mu_bar int V'(rho) dz / (zeta r^3) averaged over the last "
+                            "cycle (SI Eq. 33 with mu_wall l_c = mu_bar int V' dz); NaN: no "
+                            "wall or no plug"),
+    "direction": (np.int8, "1", "sign of the net displacement over the last cycle (0: |speed| "
+                                "< 1e-3 um/s)"),
+    "volume_variation": (np.float64, "1", "(max - min) / mean of the volume over the last "
+                                          "cycle"),
+    "area_variation": (np.float64, "1", "(max - min) / mean of the area over the last cycle"),
+    "gait_valid": (np.bool_, "", "no solver failure and at least one full cycle"),
+    "iterations_max": (np.int32, "1", "max solver iterations of a step"),
+    "iterations_mean": (np.float64, "1", "mean over stored frames of the max iterations of "
+                                         "a step since the previous frame"),
+    "wall_time": (np.float64, "s", "wall-clock time of the point's batch / points in it"),
+    "batch": (np.int64, "1", "index of the batch (chunk) that computed the point"),
+    "session": (np.int64, "1", "index of the sweep invocation that computed the point "
+                               "(root attr 'sessions')"),
+    "device": (str, "", "device that computed the point"),
+}
+_TRAJ = {"t": ("s", "time of the frame; t = 0 at the end of the preparation"),
+         "centroid_z": ("um", "axial centroid of the enclosed volume"),
+         "rho": ("um", "radius rho(u) of the generating curve"),
+         "z": ("um", "axial coordinate z(u) of the generating curve")}
+
+
+def _fill(dtype) -> Any:
+    if dtype is str:
+        return ""
+    k = np.dtype(dtype).kind
+    return NOT_COMPUTED if k == "i" else (False if k == "b" else np.nan)
+
+
+def _attrs(units: str, long_name: str, coords: Sequence[str]) -> dict:
+    a: dict[str, Any] = {"long_name": long_name}
+    if units:
+        a["units"] = units
+    if coords:
+        a["coordinates"] = " ".join(coords)
+    return a
+
+
+def is_sweep_store(path) -> bool:
+    p = os.path.join(os.fspath(path), "zarr.json")
+    if not os.path.isfile(p):
+        return False
+    with open(p, encoding="utf-8") as f:
+        attrs = json.load(f).get("attributes", {})
+    return attrs.get("store_format") == STORE_FORMAT and attrs.get("layout") == LAYOUT
+
+
+def create_sweep_store(path, *, coords: Mapping[str, tuple[np.ndarray, str, str]],
+                       batch_size: int, n_cycles: int, n_times: int, n_nodes: int,
+                       u_nodes: np.ndarray, trajectories: str, attrs: Mapping) -> zarr.Group:
+    """A new sweep store at ``path`` (which must not exist). ``coords``: name → (values,
+    units, long_name), each of shape (n_points,)."""
+    p = os.fspath(path)
+    if os.path.exists(p):
+        raise FileExistsError(f"{p!r} exists")
+    n = len(coords["point"][0])
+    g = zarr.open_group(p, mode="w-", zarr_format=3)
+    root = dict(json_safe(dict(attrs)))
+    root.update(store_format=STORE_FORMAT, layout=LAYOUT, complete=False,
+                status_not_computed=NOT_COMPUTED, units_system="um, s, nN",
+                batch_size=int(batch_size), n_points=int(n), trajectories=trajectories)
+    g.attrs.update(root)
+    names = list(coords)
+    pc = (min(batch_size, max(n, 1)),)
+    for name, (values, units, long_name) in coords.items():
+        values = np.asarray(values)
+        dtype = str if values.dtype.kind in "UO" else values.dtype
+        arr = g.create_array(name, shape=(n,), dtype=dtype, chunks=pc, fill_value=_fill(dtype),
+                             dimension_names=["point"], attributes=_attrs(units, long_name, []))
+        arr[...] = values.astype(object) if dtype is str else values
+    pcoords = names
+    for name, (dtype, units, long_name) in SUMMARIES.items():
+        g.create_array(name, shape=(n,), dtype=dtype, chunks=pc, fill_value=_fill(dtype),
+                       dimension_names=["point"], attributes=_attrs(units, long_name, pcoords))
+    cyc = g.create_array("cycle", shape=(n_cycles,), dtype=np.int64,
+                         chunks=(max(n_cycles, 1),), fill_value=-1, dimension_names=["cycle"],
+                         attributes=_attrs("1", "cycle index k: t in [kT, (k+1)T]", []))
+    if n_cycles:
+        cyc[...] = np.arange(n_cycles)
+    g.create_array("speed_cycle", shape=(n, n_cycles), dtype=np.float64,
+                   chunks=(pc[0], max(n_cycles, 1)), fill_value=np.nan,
+                   dimension_names=["point", "cycle"],
+                   attributes=_attrs("um/s", "mean axial centroid speed over cycle k",
+                                     pcoords + ["cycle"]))
+    if trajectories in ("centroid", "frames"):
+        for name in ("t", "centroid_z"):
+            g.create_array(name, shape=(n, n_times), dtype=np.float64,
+                           chunks=(pc[0], n_times), fill_value=np.nan,
+                           dimension_names=["point", "time"],
+                           attributes=_attrs(*_TRAJ[name], pcoords + ([] if name == "t"
+                                                                      else ["t"])))
+    if trajectories == "frames":
+        u = g.create_array("u", shape=(n_nodes,), dtype=np.float64, chunks=(n_nodes,),
+                           fill_value=np.nan, dimension_names=["node"],
+                           attributes=_attrs("1", "spline parameter u of the node grid", []))
+        u[...] = u_nodes
+        for name in ("rho", "z"):
+            g.create_array(name, shape=(n, n_times, n_nodes), dtype=np.float64,
+                           chunks=(pc[0], n_times, n_nodes), fill_value=np.nan,
+                           dimension_names=["point", "time", "node"],
+                           attributes=_attrs(*_TRAJ[name], pcoords + ["t", "u"]))
+    g.create_array("status", shape=(n,), dtype=np.int8, chunks=pc, fill_value=NOT_COMPUTED,
+                   dimension_names=["point"],
+                   attributes=dict(_attrs("", "worst solver status code over the point's "
+                                              "steps (root attr status_codes; -1: not "
+                                              "computed); written last", pcoords),
+                                   not_computed=NOT_COMPUTED))
+    return g
+
+
+def open_sweep(path, mode: str = "r") -> zarr.Group:
+    p = os.fspath(path)
+    if not is_sweep_store(p):
+        raise ValueError(f"{p!r} is not a sweep store ({STORE_FORMAT}, layout {LAYOUT!r})")
+    return zarr.open_group(p, mode=mode, zarr_format=3)
+
+
+def write_batch(path, lo: int, hi: int, values: Mapping[str, np.ndarray],
+                status: np.ndarray) -> None:
+    """Points lo..hi−1 (one chunk): every array in ``values``, then ``status`` last."""
+    g = zarr.open_group(os.fspath(path), mode="r+", zarr_format=3)
+    for name, v in values.items():
+        if name not in g:
+            continue            # trajectories the store does not keep
+        arr = g[name]
+        v = np.asarray(v)
+        if arr.dtype.kind in "OT" or str(arr.dtype).startswith("<U") or v.dtype.kind == "U":
+            v = v.astype(object)
+        arr[lo:hi, ...] = v
+    g["status"][lo:hi] = np.asarray(status, dtype=np.int8)
+
+
+def point_status(g: zarr.Group, batch_size: int) -> np.ndarray:
+    """Status per point; a chunk that cannot be read (a write cut by a kill) counts as not
+    computed."""
+    arr = g["status"]
+    n = arr.shape[0]
+    out = np.full(n, NOT_COMPUTED, dtype=np.int8)
+    for lo in range(0, n, batch_size):
+        hi = min(lo + batch_size, n)
+        try:
+            out[lo:hi] = arr[lo:hi]
+        except Exception:           # noqa: BLE001 - a truncated chunk file: recompute it
+            pass
+    return out
+
+
+def finalize(path) -> None:
+    g = zarr.open_group(os.fspath(path), mode="r+", zarr_format=3)
+    g.attrs["complete"] = True
+    _quiet_consolidate(os.fspath(path))
