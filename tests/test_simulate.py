@@ -179,3 +179,23 @@ def test_reciprocal_pattern_barely_moves():
     assert np.all(fr.status == CONVERGED)
     assert last[0] > 1.0                                   # the travelling bulge crawls
     assert abs(last[1]) < 0.05 * abs(last[0]), last
+
+
+def test_two_writers_of_one_store_are_refused(tmp_path):
+    """A second process (here: a second writer) on a store being written is refused with
+    the owner named, and the first run completes unaffected."""
+    from warp_metaboly.params import Cell
+    from warp_metaboly.store import StoreLockedError, read_store, store_lock
+    num = Numerics(n_el=6, steps_per_cycle=10, cycles=0.4, output_every=2,
+                   squeeze_cycles=0.0, ramp_cycles=0.0)
+    store = str(tmp_path / "s.zarr")
+    seen = []
+
+    def second_writer(done, total):
+        if done == 2 and not seen:
+            with pytest.raises(StoreLockedError, match="being written by pid"):
+                simulate([Cell()], num, store=store, device="cpu", resume=True)
+            seen.append(True)
+    simulate([Cell()], num, store=store, device="cpu", on_progress=second_writer)
+    assert seen and read_store(store)["attrs"]["complete"] is True
+    assert not os.path.exists(store + ".lock")

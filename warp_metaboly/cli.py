@@ -63,13 +63,14 @@ def cmd_run(args) -> int:
     wp = _quiet_warp()
     device = _device(args.device or cfg.device)
     from .simulate import ResumeError, simulate
+    from .store import StoreLockedError
     raw = dict(cfg.raw)
     raw["numerics"] = dict(raw.get("numerics", {}), precision=numerics.precision)
     try:
         fr = simulate(cfg.cells, numerics, names=cfg.names, store=args.out, device=device,
                       config_raw=raw, overwrite=args.overwrite, resume=args.resume,
                       on_progress=_progress("run"))
-    except ResumeError as e:
+    except (ResumeError, StoreLockedError) as e:
         print(f"warp-metaboly run: {e}", file=sys.stderr)
         return 2
     _summary(fr, cfg.names)

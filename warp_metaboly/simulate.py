@@ -212,6 +212,18 @@ def simulate(cells: Sequence[Cell], numerics: Numerics, *, names: Sequence[str] 
     names = list(names) if names is not None else [f"cell{i}" for i in range(len(cells))]
     if len(names) != len(cells):
         raise ValueError(f"names: {len(names)} labels for {len(cells)} cells")
+    if store is None:
+        return _simulate(cells, numerics, names, None, device, config_raw, overwrite, resume,
+                         on_progress)
+    from .store import store_lock
+    with store_lock(store):     # one writer per store: a second one is refused, not mixed in
+        return _simulate(cells, numerics, names, store, device, config_raw, overwrite, resume,
+                         on_progress)
+
+
+def _simulate(cells, numerics, names, store, device, config_raw, overwrite, resume,
+              on_progress) -> Frames:
+    from .store import StoreWriter, cell_coords, json_safe, last_complete_frame, open_store
     attrs = run_attrs(config_raw, cells, numerics, str(wp.get_device(device)))
     existing = None
     if resume and store is not None and os.path.exists(os.path.join(store, "zarr.json")):
