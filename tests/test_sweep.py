@@ -271,3 +271,13 @@ def test_cli_refuses_bad_spec_and_existing_store_before_compute(spec_file, tmp_p
     os.makedirs(out)
     assert main(["sweep", spec_file, "--out", out]) == 2
     assert "exists" in capsys.readouterr().err
+
+
+def test_phase_diagram_from_a_sweep_store(reference_store, tmp_path, capsys):
+    from warp_metaboly.cli import main
+    out = tmp_path / "figs"
+    assert main(["plot", reference_store, "--out", str(out), "--kind", "phase"]) == 0
+    png = out / "ref_phase.png"
+    assert png.stat().st_size > 10_000
+    assert main(["plot", reference_store, "--out", str(out), "--kind", "kymograph"]) == 2
+    assert "sweep store" in capsys.readouterr().err

@@ -4,7 +4,8 @@
 is a stand-alone entry point (used by the tests). Kinds: ``shapes`` (``plot.plot_shapes``,
 all cells), ``kymograph``, ``activation``, ``animation`` (one file per cell: ``--cell N``, or
 every cell when omitted), ``speed`` (``figures.speed_vs_confinement``, all cells); ``all``
-(default) makes every kind. Prints each path written; returns 0, or 2 with a one-line
+(default) makes every kind. A sweep store (``warp-metaboly sweep``) has one kind, ``phase``
+(``phase.phase_diagram``). Prints each path written; returns 0, or 2 with a one-line
 message on stderr when the store does not exist or ``--cell`` is out of range. The store is
 only read.
 """
@@ -16,17 +17,20 @@ import sys
 from typing import Sequence
 
 KINDS = ("shapes", "kymograph", "activation", "speed", "animation")
+SWEEP_KINDS = ("phase",)
 PER_CELL = ("kymograph", "activation", "animation")
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser("plot", help="figures of a store: shapes, kymograph, activation "
                                            "map, speed vs confinement, animation")
-    p.add_argument("store", help="a store written by warp-metaboly run/demo (.zarr)")
+    p.add_argument("store", help="a store written by warp-metaboly run, demo or sweep (.zarr)")
     p.add_argument("--out", required=True, help="output directory (created if needed)")
     p.add_argument("--cell", type=int, default=None,
                    help="cell index for the per-cell figures (default: every cell)")
-    p.add_argument("--kind", choices=("all",) + KINDS, default="all")
+    p.add_argument("--kind", choices=("all",) + KINDS + SWEEP_KINDS, default="all",
+                   help="figure kind (a sweep store has 'phase' only; 'all': every kind the "
+                        "store has)")
     p.set_defaults(func=run)
     return p
 
@@ -41,6 +45,19 @@ def run(args) -> int:
     if not os.path.isfile(os.path.join(store, "zarr.json")):
         return _fail(f"no store at {store!r} (expected a zarr store written by "
                      f"warp-metaboly run or demo)")
+    from .sweep_store import is_sweep_store
+    stem = os.path.splitext(os.path.basename(os.path.normpath(store)))[0]
+    if is_sweep_store(store):
+        if args.kind not in ("all", "phase"):
+            return _fail(f"--kind {args.kind} needs a run store; {store!r} is a sweep store "
+                         f"(kinds: phase)")
+        from .phase import phase_diagram
+        os.makedirs(args.out, exist_ok=True)
+        print(phase_diagram(store, os.path.join(args.out, f"{stem}_phase.png")))
+        return 0
+    if args.kind in SWEEP_KINDS:
+        return _fail(f"--kind {args.kind} needs a sweep store (warp-metaboly sweep); "
+                     f"{store!r} is a run store")
     from . import figures as F
     from .plot import plot_shapes
     try:

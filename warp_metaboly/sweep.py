@@ -240,7 +240,10 @@ def _xi(rho, z, radius, cell, r_frames) -> float:
         _, V1, _ = contact_potential(rho[j], radius, cell.k_contact, cell.delta)
         dz = np.abs(np.diff(z[j]))
         vals.append(float(np.sum(0.5 * (V1[1:] + V1[:-1]) * dz)))
-    return 2.0 * cell.mu_bar * float(np.mean(vals)) / (cell.zeta * radius ** 3)
+    m = float(np.mean(vals))
+    if m <= 0.0:
+        return math.nan         # never in contact over the cycle: no friction to compare
+    return 2.0 * cell.mu_bar * m / (cell.zeta * radius ** 3)
 
 
 def summarize(frames, cells, gait_tol: float) -> dict[str, np.ndarray]:

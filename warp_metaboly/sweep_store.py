@@ -59,7 +59,7 @@ SUMMARIES: dict[str, tuple[Any, str, str]] = {
     "xi": (np.float64, "1", "friction over hydraulic resistance of the simulated contact, "
                             "xi = 2 mu_bar int V'(rho) dz / (zeta r^3) averaged over the last "
                             "cycle (SI Eq. 33 with mu_wall l_c = mu_bar int V' dz); NaN: no "
-                            "wall or no plug"),
+                            "wall, no plug or no contact"),
     "direction": (np.int8, "1", "sign of the net displacement over the last cycle (0: |speed| "
                                 "< 1e-3 um/s)"),
     "volume_variation": (np.float64, "1", "(max - min) / mean of the volume over the last "

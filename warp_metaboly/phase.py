@@ -1,0 +1,139 @@
+"""Phase diagrams of a sweep store: body lengths per cycle over confinement × ξ and
+confinement × activation amplitude (``warp-metaboly plot STORE --kind phase``).
+
+Both panels colour each point by ``body_lengths_per_cycle`` (diverging map centred at 0:
+red forwards, blue backwards). Left: x = d_cap/d_cell, y = the point's measured ξ
+(``sweep_store.SUMMARIES["xi"]``, log axis) — ξ is an outcome, not a grid axis, so the
+points are drawn as squares where they fall. Right: x = d_cap/d_cell, y = the activation
+shear amplitude; cells of the (confinement, amplitude) grid show the median over the other
+swept parameters, with the number of points aggregated in the title. Points without a valid
+gait (failed, unconverged, or no full cycle) are red crosses; free cells (no wall) are
+counted in the title, not drawn; the SI's Movie S13 confinements 0.875, 1.0, 1.375, 1.8 are
+ringed in black where the sweep has them.
+"""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+from matplotlib.colors import TwoSlopeNorm
+from matplotlib.figure import Figure
+
+__all__ = ["MOVIE_S13_CONFINEMENTS", "phase_diagram"]
+
+MOVIE_S13_CONFINEMENTS = (0.875, 1.0, 1.375, 1.8)
+
+
+def _load(store) -> dict:
+    from .sweep_store import open_sweep
+    g = open_sweep(store)
+    out = {k: np.asarray(a[...]) for k, a in g.arrays()
+           if a.ndim == 1 and a.shape[0] == g.attrs["n_points"]}
+    out["attrs"] = dict(g.attrs)
+    return out
+
+
+def _norm(v: np.ndarray) -> TwoSlopeNorm:
+    fin = v[np.isfinite(v)]
+    m = float(np.max(np.abs(fin))) if fin.size else 1.0
+    m = m or 1.0
+    return TwoSlopeNorm(vmin=-m, vcenter=0.0, vmax=m)
+
+
+def _ring_s13(ax, x, y, keep):
+    hit = keep & np.isin(np.round(x, 6), np.round(MOVIE_S13_CONFINEMENTS, 6))
+    if hit.any():
+        ax.plot(x[hit], y[hit], "o", mfc="none", mec="k", ms=5, mew=0.8,
+                label="Movie S13 confinement")
+    return hit.any()
+
+
+def phase_diagram(store, path) -> str:
+    """The two-panel phase diagram of a sweep store as a PNG at ``path``; returns the path."""
+    d = _load(store)
+    conf = d["confinement"].astype(float)
+    bl = d["body_lengths_per_cycle"].astype(float)
+    xi = d["xi"].astype(float)
+    shear = d["activation_shear"].astype(float)
+    status = d["status"]
+    valid = d["gait_valid"].astype(bool) & (status >= 0)
+    done = status >= 0
+    walled = np.isfinite(conf) & done
+    n_free = int(np.sum(~np.isfinite(conf)))
+    norm = _norm(bl[valid & walled])
+    fig = Figure(figsize=(11, 4.6))
+    ax1, ax2 = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
+
+    ok = valid & walled & np.isfinite(xi) & (xi > 0)
+    sc = ax1.scatter(conf[ok], xi[ok], c=bl[ok], cmap="RdBu_r", norm=norm, marker="s", s=70,
+                     edgecolors="0.3", linewidths=0.3)
+    bad = walled & ~valid
+    if bad.any():
+        ybad = np.where(np.isfinite(xi[bad]) & (xi[bad] > 0), xi[bad],
+                        np.nanmin(xi[ok]) if ok.any() else 1.0)
+        ax1.plot(conf[bad], ybad, "x", color="red", ms=9, mew=2, label="failed / unconverged")
+    _ring_s13(ax1, conf, xi, ok)
+    nox = valid & walled & ~(np.isfinite(xi) & (xi > 0))
+    no_xi = int(np.sum(nox))
+    if ok.any():
+        ax1.set_yscale("log")
+    if no_xi:       # on the bottom edge: ξ is undefined without contact
+        ax1.scatter(conf[nox], np.full(no_xi, 0.0), c=bl[nox], cmap="RdBu_r", norm=norm,
+                    marker="v", s=50, edgecolors="0.3", linewidths=0.3, clip_on=False,
+                    transform=ax1.get_xaxis_transform(), label="no contact (ξ undefined)")
+    if walled.any():
+        lo, hi = float(conf[walled].min()), float(conf[walled].max())
+        pad = 0.06 * (hi - lo or 1.0)
+        ax1.set_xlim(lo - pad, hi + pad)
+    ax1.set_xlabel("confinement d_cap / d_cell")
+    ax1.set_ylabel("ξ (friction / hydraulic resistance, measured)")
+    ax1.set_title(f"confinement × ξ ({int(ok.sum())} points"
+                  + (f", {no_xi} without ξ (no contact or ζ = 0)" if no_xi else "") + ")",
+                  fontsize=9)
+
+    xs, ys = np.unique(conf[walled]), np.unique(shear[walled])
+    grid = np.full((len(ys), len(xs)), np.nan)
+    counts = np.zeros_like(grid, dtype=int)
+    failed = np.zeros_like(grid, dtype=bool)
+    for i, y in enumerate(ys):
+        for j, x in enumerate(xs):
+            sel = walled & (conf == x) & (shear == y)
+            counts[i, j] = int(sel.sum())
+            good = sel & valid
+            if good.any():
+                grid[i, j] = float(np.median(bl[good]))
+            failed[i, j] = bool((sel & ~valid).any())
+    if xs.size and ys.size:
+        def edges(v):
+            if v.size == 1:
+                return np.array([v[0] - 0.5 * max(abs(v[0]), 1) * 0.1,
+                                 v[0] + 0.5 * max(abs(v[0]), 1) * 0.1])
+            mid = 0.5 * (v[1:] + v[:-1])
+            return np.concatenate([[2 * v[0] - mid[0]], mid, [2 * v[-1] - mid[-1]]])
+        ax2.pcolormesh(edges(xs), edges(ys), np.ma.masked_invalid(grid), cmap="RdBu_r",
+                       norm=norm, shading="flat", edgecolors="0.6", linewidth=0.3)
+        fi, fj = np.nonzero(failed)
+        if fi.size:
+            ax2.plot(xs[fj], ys[fi], "x", color="red", ms=9, mew=2,
+                     label="has failed / unconverged points")
+        X, Y = np.meshgrid(xs, ys)
+        _ring_s13(ax2, X.ravel(), Y.ravel(), np.isfinite(grid.ravel()))
+    agg = int(counts.max()) if counts.size else 0
+    ax2.set_xlabel("confinement d_cap / d_cell")
+    ax2.set_ylabel("activation shear amplitude A")
+    ax2.set_title(f"confinement × amplitude (median of {agg} points per cell"
+                  + ("; one amplitude in this sweep" if ys.size == 1 else "") + ")", fontsize=9)
+    for ax in (ax1, ax2):
+        ax.grid(alpha=0.3)
+        handles, labels = ax.get_legend_handles_labels()
+        if handles:
+            ax.legend(fontsize=7, loc="best", framealpha=0.7)
+    fig.subplots_adjust(left=0.07, right=0.89, bottom=0.12, top=0.86, wspace=0.25)
+    cb = fig.colorbar(sc, cax=fig.add_axes([0.91, 0.12, 0.015, 0.74]))
+    cb.set_label("body lengths per cycle")
+    desc = d["attrs"].get("description") or os.path.basename(os.path.normpath(str(store)))
+    fig.suptitle(f"{desc}: {int(done.sum())}/{len(conf)} points done"
+                 + (f", {n_free} unconfined not drawn" if n_free else ""), fontsize=10)
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fig.savefig(path, dpi=130)
+    return os.fspath(path)
