@@ -281,3 +281,31 @@ def test_phase_diagram_from_a_sweep_store(reference_store, tmp_path, capsys):
     assert png.stat().st_size > 10_000
     assert main(["plot", reference_store, "--out", str(out), "--kind", "kymograph"]) == 2
     assert "sweep store" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name", sorted(os.listdir(os.path.join(os.path.dirname(__file__),
+                                                                "..", "sweeps"))))
+def test_shipped_sweep_specs_are_valid(name):
+    if not name.endswith(".toml"):
+        pytest.skip("not a spec")
+    spec = load_sweep(os.path.join(os.path.dirname(__file__), "..", "sweeps", name))
+    assert spec.n_points >= 1
+    if name == "phase_confinement_friction.toml":
+        c = point_coords(spec)
+        assert spec.n_points >= 1000
+        assert c["confinement"][0].min() == 0.6 and c["confinement"][0].max() == 2.0
+        mu = c["mu_bar"][0]
+        assert mu.max() / mu.min() >= 1e4 - 1e-6 and len(np.unique(c["zeta"][0])) == 3
+
+
+def test_readme_xarray_snippet_runs_on_a_sweep_store(reference_store, tmp_path, monkeypatch):
+    pytest.importorskip("xarray")
+    import matplotlib
+    matplotlib.use("Agg")
+    readme = open(os.path.join(os.path.dirname(__file__), "..", "README.md")).read()
+    block = readme.split("Five lines to a slice of the grid:")[1].split("```python")[1]
+    block = block.split("```")[0]
+    assert len([ln for ln in block.strip().splitlines() if ln.strip()]) == 5
+    monkeypatch.chdir(tmp_path)
+    exec(compile(block.replace('"quick.zarr"', repr(reference_store)), "README", "exec"), {})
+    assert (tmp_path / "slice.png").stat().st_size > 5_000
