@@ -44,10 +44,10 @@ def _quiet_warp():
 
 
 def cmd_run(args) -> int:
-    from .config import load_config
     from .params import ConfigError
+    from .sweep import load_sweep
     try:
-        cfg = load_config(args.config)
+        cfg = load_sweep(args.config).config   # a sweep spec runs as one batch too
         numerics = cfg.numerics
         if args.precision:
             from .params import Numerics
