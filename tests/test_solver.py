@@ -151,6 +151,11 @@ def test_a_failing_cell_is_isolated_and_frozen():
         if k >= 5:
             assert st[1] == FAILED
         assert np.isfinite(mixed.batch.state()).all()
+    # why and when: the first attempt at step 5 went non-finite (or stopped at once)
+    from warp_metaboly.solver import LINESEARCH_FAILED, MAX_ITER, NONFINITE
+    assert mixed.solver.fail_step.tolist() == [-1, 5]
+    assert mixed.solver.fail_reason[0] == 0
+    assert mixed.solver.fail_reason[1] in (NONFINITE, LINESEARCH_FAILED, MAX_ITER)
 
 
 def test_failed_steps_recover_by_substepping():

@@ -131,8 +131,9 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", default="warp_metaboly_demo", help="output directory")
     d.add_argument("--device")
     d.set_defaults(func=cmd_demo)
-    from . import cli_plot, cli_sweep, cli_theory
+    from . import cli_bench, cli_plot, cli_sweep, cli_theory
     cli_sweep.add_parser(sub)
+    cli_bench.add_parser(sub)
     cli_plot.add_parser(sub)
     cli_theory.add_parser(sub)
     return p

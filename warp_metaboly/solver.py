@@ -175,6 +175,10 @@ class StepSolver:
         self.lbfgs = batch.numerics.solver == "lbfgs"
         self.recover = batch.numerics.substeps > 0
         self.failed = np.zeros(C, dtype=bool)
+        # why and when a FAILED cell failed: the status of its first failed attempt at the
+        # step (MAX_ITER, LINESEARCH_FAILED, NONFINITE) and the step index; 0 / -1 if never
+        self.fail_reason = np.zeros(C, dtype=np.int32)
+        self.fail_step = np.full(C, -1, dtype=np.int64)
         if self.lbfgs:
             m = batch.numerics.lbfgs_history
             self.hs = wp.zeros((C, m, n), dtype=wp.float64, device=dev)
@@ -348,6 +352,8 @@ class StepSolver:
             if k in ("x", "xold"):
                 now[frozen] = xn[frozen]
             b[k].assign(now)
+        self.fail_reason[frozen] = first_status[frozen]
+        self.fail_step[frozen] = step
         st = first_status
         st[recovered] = RECOVERED
         st[frozen] = FAILED

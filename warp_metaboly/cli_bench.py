@@ -1,0 +1,41 @@
+"""``warp-metaboly bench stress [--subset full|ci] [--out DIR] [--device D]``.
+
+Benchmarks are commands, not timed tests: each prints its table and writes JSON (and a
+Markdown table or PNG) into ``--out``.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    p = subparsers.add_parser("bench", help="benchmarks: stress (numerical stability matrix)")
+    sub = p.add_subparsers(dest="bench", required=True)
+    s = sub.add_parser("stress", help="hard scenes: finished / recovered / failed, worst "
+                                      "volume, area, penetration and force-balance errors")
+    s.add_argument("--subset", choices=("full", "ci"), default="full",
+                   help="full: 245 scenes (default); ci: 8 small scenes")
+    s.add_argument("--out", default="bench_stress", help="output directory")
+    s.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda:0 "
+                                                  "when present)")
+    s.set_defaults(func=run_stress_cmd)
+    return p
+
+
+def run_stress_cmd(args) -> int:
+    from .cli import _device, _quiet_warp
+    _quiet_warp()
+    from .stress import run_stress
+    device = _device(args.device)
+    rep = run_stress(args.subset, args.out, device)
+    s = rep["summary"]
+    print(f"stress ({args.subset}, {rep['device']}, {rep['wall_time']:.1f} s): "
+          f"{s['scenes']} scenes: {s['finished']} finished, {s['recovered']} recovered, "
+          f"{s['failed']} failed, {s['refused']} refused; silent NaN: {s['silent_nan']}; "
+          f"finished or recovered: {100 * s['finished_or_recovered_fraction']:.1f} %")
+    if s["failure_reasons"]:
+        print("failure reasons: " + ", ".join(f"{k}: {v}" for k, v in
+                                              s["failure_reasons"].items()))
+    print(f"written: {args.out}/stress.json, {args.out}/stress.md")
+    return 1 if s["silent_nan"] else 0
