@@ -199,3 +199,25 @@ def test_two_writers_of_one_store_are_refused(tmp_path):
     simulate([Cell()], num, store=store, device="cpu", on_progress=second_writer)
     assert seen and read_store(store)["attrs"]["complete"] is True
     assert not os.path.exists(store + ".lock")
+
+
+def test_rest_shape_does_not_depend_on_the_run_time_step():
+    """[D10] The rest-shape relaxation uses Δt = T/100 whatever the run's Δt: runs at T/20
+    and T/100 start from the same rest cell, and the T/20 run (n_el = 12, which failed every
+    step when the relaxation used the run's Δt) steps from it."""
+    from warp_metaboly.params import Cell
+    from warp_metaboly.simulate import Simulation
+    from warp_metaboly.solver import CONVERGED
+    sims = {}
+    for spc in (20, 100):
+        num = Numerics(n_el=12, steps_per_cycle=spc, cycles=0.2, output_every=1, squeeze_cycles=0.0,
+                       ramp_cycles=0.0, substeps=0)
+        sims[spc] = Simulation([Cell()], num, device="cpu")
+        sims[spc].relax_rest_shape()
+    a, b = sims[20].batch.state(), sims[100].batch.state()
+    np.testing.assert_allclose(a, b, rtol=0, atol=1e-8)
+    np.testing.assert_allclose(sims[20].rest_volume, sims[100].rest_volume, rtol=1e-12)
+    s = sims[20]
+    for k in range(3):
+        s.solver.step(k)
+        assert s.solver.status.numpy()[0] == CONVERGED, k

@@ -19,6 +19,9 @@ from .batch import Batch, make_batch, prep_steps, run_steps
 from .params import Cell, Numerics, to_dict
 from .solver import StepSolver, STATUS_NAMES, CONVERGED
 
+#: [D10] the rest-shape relaxation takes steps of T / REST_STEPS_PER_CYCLE, whatever the run's Δt
+REST_STEPS_PER_CYCLE = 100
+
 OBS_NAMES = ("energy", "volume", "area", "centroid_z", "contact_length", "flow_rate",
              "friction_force", "hydraulic_force")
 
@@ -45,7 +48,7 @@ class Frames:
 
 def prep_protocol(numerics: Numerics) -> dict:
     """[D9] The preparation, as recorded in the store."""
-    return {"rest_shape": "Gamma with rest_shear*sin(pi sigma)^rest_shear_envelope (its compatible image for an envelope > 0), 20 Newton steps of the run's dt with "
+    return {"rest_shape": "Gamma with rest_shear*sin(pi sigma)^rest_shear_envelope (its compatible image for an envelope > 0), 20 Newton steps of dt = T/100 (whatever the run's dt) with "
                           "K = 0, no wall, no activation; its volume is the target [D10]",
             "squeeze_cycles": numerics.squeeze_cycles, "ramp_cycles": numerics.ramp_cycles,
             "squeeze": "wall radius from max(r, 1.02 max rest radius) to r by smoothstep, "
@@ -73,7 +76,8 @@ class Simulation:
     def relax_rest_shape(self, n_steps: int = 20) -> int:
         """[D10] Preparation stage 0: the resting cell.
 
-        From X⁰ (Γ with the resting shear γ₀·e(σ), ``batch.rest_state_controls``): ``n_steps`` steps of the run's Δt with the
+        From X⁰ (Γ with the resting shear γ₀·e(σ), ``batch.rest_state_controls``): ``n_steps`` steps of
+        Δt_rest = T / :data:`REST_STEPS_PER_CYCLE` (fixed, whatever the run's Δt) with the
         volume free (K = 0), no wall and no activation (the motors locked up to their creep),
         always by Newton whatever the run's solver; the volume reached is the target V̄ and
         the squeeze then starts 2 % outside the max radius reached. The steps are not
@@ -88,6 +92,16 @@ class Simulation:
         cp = cp0.copy()
         cp[:, A.P_K] = 0.0
         cp[:, A.P_R] = np.inf
+        # a fixed Δt (T / REST_STEPS_PER_CYCLE), not the run's: the rest cell is then one
+        # cell whatever steps_per_cycle a run uses (measured: 20 steps of T/20 drive γ at the
+        # poles to -0.4 and leave a state Newton cannot step from at n_el = 12)
+        dt_rest = np.array([c.activation.period / REST_STEPS_PER_CYCLE for c in self.cells])
+        scale = dt_rest / cp0[:, A.P_DT]
+        cp[:, A.P_DT] = dt_rest
+        S0 = b["S"].numpy().copy()
+        S = S0.copy()
+        S[:, 1] *= scale                         # ζΔt/π of the plug's rank-one term
+        b["S"].assign(S)
         b["cellp"].assign(cp)
         # a protocol of unconverged steps by design: no L-BFGS, no sub-step recovery
         (lbfgs, recover), s.lbfgs, s.recover = (s.lbfgs, s.recover), False, False
@@ -96,6 +110,7 @@ class Simulation:
                 s.step(-10**6, max_iter=400)    # a time long before the ramp: activation off
         finally:
             s.lbfgs, s.recover = lbfgs, recover
+            b["S"].assign(S0)
         cp0[:, A.P_VBAR] = b["red"].numpy()[:, A.R_VOL]
         x = b.state().reshape(b.n_cells, b.n_ctrl, geometry.N_FIELDS)
         rmax = np.max(self._Bn @ x[:, :, geometry.RHO].T, axis=0)
