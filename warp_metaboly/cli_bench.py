@@ -1,4 +1,4 @@
-"""``warp-metaboly bench stress [--subset full|ci] [--out DIR] [--device D]``.
+"""``warp-metaboly bench stress | work-precision [--subset full|ci] [--out DIR] [--device D]``.
 
 Benchmarks are commands, not timed tests: each prints its table and writes JSON (and a
 Markdown table or PNG) into ``--out``.
@@ -10,7 +10,8 @@ import sys
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
-    p = subparsers.add_parser("bench", help="benchmarks: stress (numerical stability matrix)")
+    p = subparsers.add_parser("bench", help="benchmarks: stress (numerical stability matrix), "
+                                            "work-precision")
     sub = p.add_subparsers(dest="bench", required=True)
     s = sub.add_parser("stress", help="hard scenes: finished / recovered / failed, worst "
                                       "volume, area, penetration and force-balance errors")
@@ -20,7 +21,34 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     s.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda:0 "
                                                   "when present)")
     s.set_defaults(func=run_stress_cmd)
+    w = sub.add_parser("work-precision", help="error of the gait (speed per cycle, final "
+                                              "shape) against wall time per knob")
+    w.add_argument("--subset", choices=("full", "ci"), default="full",
+                   help="full: n_el, dt, tolerance, solver and precision at the default "
+                        "scene (default); ci: a few coarse runs")
+    w.add_argument("--out", default="bench_work_precision", help="output directory")
+    w.add_argument("--device", default=None)
+    w.set_defaults(func=run_wp_cmd)
     return p
+
+
+def run_wp_cmd(args) -> int:
+    from .cli import _device, _quiet_warp
+    _quiet_warp()
+    from .workprecision import run_work_precision
+    rep = run_work_precision(args.subset, args.out, _device(args.device))
+    o = rep["observed_order"]
+    print(f"observed order: in h {o['h']:.2f}, in dt {o['dt']:.2f}")
+    c = rep["default_choice"]
+    if c:
+        print(f"cheapest run with speed error <= 1 %: {c['knob']} = {c['value']} (n_el "
+              f"{c['n_el']}, T/{c['steps_per_cycle']}, {c['solver']}, {c['precision']}, rtol "
+              f"{c['translation_rtol']:g}): {c['speed_error']:.2e}, {c['wall_time']:.2f} s")
+    else:
+        print("no run reached a speed error <= 1 %")
+    print(f"written: {args.out}/work_precision.json, {args.out}/work_precision.png "
+          f"({rep['wall_time']:.0f} s on {rep['device']})")
+    return 0
 
 
 def run_stress_cmd(args) -> int:

@@ -1,0 +1,215 @@
+"""``warp-metaboly bench work-precision``: error of the gait against wall time, per knob.
+
+The standard scene: one cell at d_cap/d_cell = 1.0, the default activation, ``cycles``
+cycles after the preparation. The reference run is float64 with 4× the default elements,
+Δt/8 and a tight solver tolerance (``reference_numerics``). Each knob is varied alone from
+the default ``Numerics`` (n_el, steps_per_cycle, the solver tolerance for Newton and
+L-BFGS, the precision) and every run is compared with the reference:
+
+``speed_error``
+    max over cycles k of |v_k − v_k,ref| / |v_k,ref| (v_k the mean centroid speed of cycle
+    k, ``gait.cycle_speeds``), relative.
+``shape_error``
+    max over the node grid of |ρ − ρ_ref| and |(z − z_c) − (z − z_c)_ref| at the final frame,
+    over the body length L (nodes are material points at fixed u, so the grids match).
+
+Wall time is that of ``Simulation.run`` (preparation included, kernels compiled beforehand
+by a warm-up run of the same variant). The observed orders in h = 1/n_el and in Δt are the
+least-squares slopes of log(speed error) against log(h) and log(Δt) over the points of each
+knob whose error is above 10× the reference's own tolerance. ``default_choice`` is the
+cheapest run with speed error ≤ 1 %.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from typing import Any
+
+import numpy as np
+
+from .params import Cell, Numerics
+
+__all__ = ["reference_numerics", "knob_points", "run_work_precision", "observed_order"]
+
+PLAN = {
+    "full": {"n_el": (8, 10, 12, 16, 24, 32), "steps_per_cycle": (25, 50, 100, 200, 400),
+             "tol": (1e-3, 1e-4, 1e-6, 1e-8), "precision": ("f32", "f64"),
+             "ref_factor": (4, 8), "cycles": 2.0},
+    "ci": {"n_el": (6,), "steps_per_cycle": (40,), "tol": (1e-4,), "precision": ("f64",),
+           "ref_factor": (2, 2), "cycles": 1.0},
+}
+
+
+def base_numerics(subset: str) -> Numerics:
+    if subset == "full":
+        return Numerics(cycles=PLAN["full"]["cycles"])
+    return Numerics(n_el=6, steps_per_cycle=20, output_every=1, cycles=1.0,
+                    squeeze_cycles=0.25, ramp_cycles=0.25, n_nodes=33)
+
+
+def reference_numerics(base: Numerics, subset: str = "full") -> Numerics:
+    fe, ft = PLAN[subset]["ref_factor"]
+    return dataclasses.replace(base, n_el=base.n_el * fe, steps_per_cycle=base.steps_per_cycle * ft,
+                               output_every=base.output_every * ft, xtol=1e-12,
+                               translation_rtol=1e-10, max_iter=200)
+
+
+def _tol(base: Numerics, rtol: float) -> dict:
+    # xtol follows the translation tolerance: the bound on a control point's last correction
+    # (µm) ~ rtol × the step's translation scale v_max·Δt (≈ 0.08 µm at the defaults)
+    return {"translation_rtol": rtol, "xtol": max(1e-12, rtol * 1e-4)}
+
+
+def knob_points(subset: str = "full") -> list[tuple[str, Any, Numerics]]:
+    """[(knob, value, numerics)] of the plan, each knob varied alone from the base."""
+    p = PLAN[subset]
+    base = base_numerics(subset)
+    pts = []
+    for n in p["n_el"]:
+        pts.append(("n_el", n, dataclasses.replace(base, n_el=n)))
+    for s in p["steps_per_cycle"]:
+        oe = max(1, s // (base.steps_per_cycle // base.output_every))
+        pts.append(("steps_per_cycle", s, dataclasses.replace(base, steps_per_cycle=s,
+                                                              output_every=oe)))
+    for t in p["tol"]:
+        pts.append(("tol newton", t, dataclasses.replace(base, **_tol(base, t))))
+        pts.append(("tol lbfgs", t, dataclasses.replace(base, solver="lbfgs", max_iter=300,
+                                                        **_tol(base, t))))
+    for pr in p["precision"]:
+        pts.append(("precision", pr, dataclasses.replace(base, precision=pr)))
+    return [(k, v, n.validate()) for k, v, n in pts]
+
+
+def _run(cell: Cell, num: Numerics, device: str, warm: set) -> dict:
+    from .simulate import Simulation
+    from .batch import features_for
+    key = (num.precision, num.solver, features_for([cell]))
+    if key not in warm:       # compile this variant outside the timing
+        w = dataclasses.replace(num, n_el=6, steps_per_cycle=20, output_every=1, cycles=0.05,
+                                squeeze_cycles=0.0, ramp_cycles=0.0)
+        Simulation([cell], w, device).run(lambda *a: None)
+        warm.add(key)
+    sim = Simulation([cell], num, device)
+    t, zc, rho, z, st = [], [], [], [], []
+
+    def on_frame(j, obs, fields, status, iters):
+        t.append(float(obs["t"][0]))
+        zc.append(float(obs["centroid_z"][0]))
+        rho.append(fields["rho"][0].copy())
+        z.append(fields["z"][0].copy())
+        st.append(int(status[0]))
+    t0 = time.perf_counter()
+    sim.run(on_frame)
+    wall = time.perf_counter() - t0
+    return {"t": np.array(t), "zc": np.array(zc), "rho": np.array(rho), "z": np.array(z),
+            "status": np.array(st), "wall_time": wall}
+
+
+def _cycle_speeds(r: dict, period: float) -> np.ndarray:
+    from .gait import cycle_speeds, frames_per_cycle
+    F = frames_per_cycle(r["t"], period)
+    return cycle_speeds(r["t"], r["zc"], F)
+
+
+def _errors(r: dict, ref: dict, period: float) -> dict:
+    v, vr = _cycle_speeds(r, period), _cycle_speeds(ref, period)
+    n = min(len(v), len(vr))
+    speed_err = float(np.max(np.abs(v[:n] - vr[:n]) / np.maximum(np.abs(vr[:n]), 1e-12)))
+    L = float(np.ptp(ref["z"][0]))
+    zr = ref["z"][-1] - ref["zc"][-1]
+    zz = r["z"][-1] - r["zc"][-1]
+    shape_err = float(max(np.max(np.abs(r["rho"][-1] - ref["rho"][-1])),
+                          np.max(np.abs(zz - zr))) / L)
+    return {"speed_error": speed_err, "shape_error": shape_err,
+            "speeds": v.tolist(), "speeds_ref": vr.tolist()}
+
+
+def observed_order(x: np.ndarray, err: np.ndarray, floor: float = 0.0) -> float:
+    """Least-squares slope of log err against log x over the points with err > floor."""
+    x, err = np.asarray(x, float), np.asarray(err, float)
+    m = np.isfinite(err) & (err > floor) & (x > 0)
+    if m.sum() < 2:
+        return math.nan
+    return float(np.polyfit(np.log(x[m]), np.log(err[m]), 1)[0])
+
+
+def run_work_precision(subset: str = "full", out_dir: str | None = None, device: str = "cpu",
+                       log=print) -> dict:
+    """Run the plan; returns the report (and writes work_precision.json / .png)."""
+    import warp as wp
+    from . import __version__
+    cell = Cell(confinement=1.0).validate()
+    base = base_numerics(subset)
+    ref_num = reference_numerics(base, subset).validate()
+    warm: set = set()
+    t0 = time.perf_counter()
+    ref = _run(cell, ref_num, device, warm)
+    log(f"work-precision: reference (n_el {ref_num.n_el}, T/{ref_num.steps_per_cycle}, "
+        f"f64, rtol {ref_num.translation_rtol:g}) {ref['wall_time']:.1f} s")
+    period = cell.activation.period
+    rows = []
+    done: dict = {}        # a knob value equal to the base is run once
+    for knob, value, num in knob_points(subset):
+        if num not in done:
+            done[num] = _run(cell, num, device, warm)
+        r = done[num]
+        e = _errors(r, ref, period)
+        ok = bool(np.all(np.isin(r["status"], (1, 5))))
+        rows.append({"knob": knob, "value": value, "n_el": num.n_el,
+                     "steps_per_cycle": num.steps_per_cycle, "solver": num.solver,
+                     "precision": num.precision, "translation_rtol": num.translation_rtol,
+                     "xtol": num.xtol, "wall_time": r["wall_time"], "all_converged": ok, **e})
+        log(f"  {knob:>16} = {value!s:>6}: speed err {e['speed_error']:.2e}, shape err "
+            f"{e['shape_error']:.2e}, {r['wall_time']:6.2f} s" + ("" if ok else " (failures)"))
+    orders = {}
+    for knob, xkey in (("n_el", "h"), ("steps_per_cycle", "dt")):
+        sel = [r for r in rows if r["knob"] == knob]
+        x = np.array([1.0 / r["value"] for r in sel])
+        orders[xkey] = observed_order(x, np.array([r["speed_error"] for r in sel]),
+                                      floor=1e-6)
+    good = [r for r in rows if r["speed_error"] <= 1e-2 and r["all_converged"]]
+    choice = min(good, key=lambda r: r["wall_time"]) if good else None
+    report = {"device": str(wp.get_device(device)), "subset": subset,
+              "package_version": __version__, "warp_version": wp.config.version,
+              "scene": {"confinement": 1.0, "activation": "default", "cycles": base.cycles},
+              "base": dataclasses.asdict(base), "reference": dataclasses.asdict(ref_num),
+              "reference_wall_time": ref["wall_time"],
+              "reference_speeds": _cycle_speeds(ref, period).tolist(),
+              "observed_order": orders, "default_choice": choice, "runs": rows,
+              "wall_time": time.perf_counter() - t0}
+    if out_dir is not None:
+        os.makedirs(out_dir, exist_ok=True)
+        with open(os.path.join(out_dir, "work_precision.json"), "w", encoding="utf-8") as f:
+            json.dump(report, f, indent=1)
+        _figure(report, os.path.join(out_dir, "work_precision.png"))
+    return report
+
+
+def _figure(report: dict, path: str) -> str:
+    from matplotlib.figure import Figure
+    fig = Figure(figsize=(10, 4.2))
+    for i, metric in enumerate(("speed_error", "shape_error")):
+        ax = fig.add_subplot(1, 2, i + 1)
+        for j, knob in enumerate(dict.fromkeys(r["knob"] for r in report["runs"])):
+            sel = [r for r in report["runs"] if r["knob"] == knob]
+            e = np.array([max(r[metric], 1e-16) for r in sel])
+            w = np.array([r["wall_time"] for r in sel])
+            ax.loglog(e, w, "o-", color=f"C{j}", label=knob)
+            for r, x, y in zip(sel, e, w):
+                ax.annotate(str(r["value"]), (x, y), fontsize=6, xytext=(3, 3),
+                            textcoords="offset points")
+        if metric == "speed_error":
+            ax.axvline(1e-2, color="k", lw=0.6, ls="--")
+        ax.set_xlabel(metric.replace("_", " ") + " (relative)")
+        ax.set_ylabel("wall time [s]")
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=7)
+    o = report["observed_order"]
+    fig.suptitle(f"work-precision, d = 1.0, {report['device']}: order in h {o['h']:.2f}, "
+                 f"in Δt {o['dt']:.2f}", fontsize=9)
+    fig.subplots_adjust(left=0.08, right=0.98, bottom=0.13, top=0.88, wspace=0.25)
+    fig.savefig(path, dpi=120)
+    return path
