@@ -178,3 +178,25 @@ def test_failed_steps_recover_by_substepping():
         assert np.isfinite(sim.batch.state()).all()
     assert RECOVERED in seen[3] and seen[3] <= {CONVERGED, RECOVERED}
     assert MAX_ITER in seen[0] and RECOVERED not in seen[0]
+
+
+def test_a_cell_through_the_wall_is_retried_then_failed_with_the_reason():
+    """A step that converges with the cell beyond the wall by more than the bound
+    (solver.PENETRATION_*) is a failed step: retried with sub-steps, then frozen with
+    fail_reason PENETRATED. A normal contact never trips it (the demo's stays within 2 %)."""
+    from warp_metaboly.params import Numerics
+    from warp_metaboly.simulate import Simulation
+    from warp_metaboly.solver import FAILED, PENETRATED, STATUS_NAMES
+    num = Numerics(n_el=6, steps_per_cycle=20, cycles=0.25, output_every=1,
+                   squeeze_cycles=0.25, ramp_cycles=0.0)
+    soft = Cell(confinement=0.7, k_contact=1e-6)      # a wall that hardly pushes back
+    normal = Cell(confinement=0.875)
+    sim = Simulation([normal, soft], num, device="cpu")
+    sim.relax_rest_shape()
+    for k in range(sim.n_prep + sim.n_run):
+        sim.solver.step(k)
+    st = sim.solver.status.numpy()
+    assert st[0] == CONVERGED and not sim.solver.failed[0]
+    assert st[1] == FAILED and sim.solver.fail_reason[1] == PENETRATED
+    assert STATUS_NAMES[PENETRATED] == "penetrated"
+    assert not sim.solver.penetration_exceeded()[0]

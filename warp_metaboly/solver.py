@@ -23,10 +23,19 @@ from .batch import Batch
 from .kernels import assemble as A
 from .kernels import linalg as L
 
-RUNNING, CONVERGED, MAX_ITER, LINESEARCH_FAILED, NONFINITE, RECOVERED, FAILED = range(7)
+RUNNING, CONVERGED, MAX_ITER, LINESEARCH_FAILED, NONFINITE, RECOVERED, FAILED, PENETRATED = \
+    range(8)
 STATUS_NAMES = {-1: "not computed", RUNNING: "running", CONVERGED: "converged",
                 MAX_ITER: "max_iter", LINESEARCH_FAILED: "linesearch_failed",
-                NONFINITE: "nonfinite", RECOVERED: "recovered", FAILED: "failed"}
+                NONFINITE: "nonfinite", RECOVERED: "recovered", FAILED: "failed",
+                PENETRATED: "penetrated"}
+# A converged step whose cell crosses the wall by more than max(PENETRATION_DELTAS·δ,
+# PENETRATION_REL·r) is a failed step (PENETRATED) and is retried like the others. Checked
+# on the control points: a B-spline lies in the convex hull of its controls, so the curve's
+# penetration is at most theirs (conservative). Normal contact stays within ~1 δ (demo:
+# max ρ ≤ 1.016 r, 0.07 µm at δ = 0.1 µm).
+PENETRATION_DELTAS = 10.0
+PENETRATION_REL = 0.1
 # Recovery of a cell whose step fails: the step is redone from Xⁿ as 2, 4, … sub-steps
 # (``Numerics.substeps`` levels); a cell that fails them all is frozen at its last good
 # state with status FAILED and costs no more work. The other cells are untouched.
@@ -177,6 +186,8 @@ class StepSolver:
         self.failed = np.zeros(C, dtype=bool)
         # why and when a FAILED cell failed: the status of its first failed attempt at the
         # step (MAX_ITER, LINESEARCH_FAILED, NONFINITE) and the step index; 0 / -1 if never
+        self._taper = np.array([c.taper for c in batch.cells], dtype=np.float64)
+        self._delta = np.array([c.delta for c in batch.cells], dtype=np.float64)
         self.fail_reason = np.zeros(C, dtype=np.int32)
         self.fail_step = np.full(C, -1, dtype=np.int64)
         if self.lbfgs:
@@ -406,8 +417,22 @@ class StepSolver:
                              self.hrho, self.hcount])
         st = self.status.numpy()
         st[st == RUNNING] = MAX_ITER
+        if b.features.wall:
+            st[(st == CONVERGED) & self.penetration_exceeded()] = PENETRATED
         self.status.assign(st)
         self.evaluate()
+
+    def penetration_exceeded(self) -> np.ndarray:
+        """(cells,) bool: a control point beyond the wall by more than the bound (above)."""
+        b = self.b
+        x = b["x"].numpy().reshape(b.n_cells, b.n_ctrl, 4)
+        r0 = b["stepv"].numpy()[:, 1].astype(np.float64)
+        taper = self._taper
+        r = r0[:, None] + taper[:, None] * x[:, :, 1]
+        bound = np.maximum(PENETRATION_DELTAS * self._delta, PENETRATION_REL * r0)
+        with np.errstate(invalid="ignore"):
+            pen = np.max(x[:, :, 0] - r, axis=1)
+        return np.isfinite(r0) & (pen > bound)
 
     # -- inspection (tests, reference comparison) -------------------------------------------
     def value_and_grad(self, x: np.ndarray, xold: np.ndarray, step: int):
