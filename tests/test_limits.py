@@ -1,0 +1,45 @@
+"""The SI's limits (Note 5), at coarse resolution on the CPU (n_el = 10, Δt = T/50, 2 cycles,
+d_cap/d_cell = 1.0): with friction high against hydraulics the speed does not depend on µ̄;
+with hydraulic resistance high, Q → 0 and the speed does not depend on ζ.
+
+Measured (this resolution, CPU): µ̄ = 1 → 10 s/µm: 0.2545 → 0.2524 µm/s (0.8 %); the decade
+below, 0.1 → 1, still moves it by 2.4 % (the contact's edges, where V'(ρ) and so µ_wall are
+small, keep a low local ξ): "high friction" here means µ̄ ≥ 1. ζ = 5e-3 → 5e-2: 0.57578 →
+0.57589 µm/s (0.02 %), |Q| = 2.5e-4 and 2.5e-5 of πr²|v|.
+"""
+import numpy as np
+import pytest
+
+from warp_metaboly.gait import cycle_speeds
+from warp_metaboly.params import Cell, Numerics
+from warp_metaboly.simulate import simulate
+
+PAIRS = {"friction lo": (1.0, 5e-5), "friction hi": (10.0, 5e-5),
+         "hydraulic lo": (1e-5, 5e-3), "hydraulic hi": (1e-5, 5e-2)}
+
+
+@pytest.fixture(scope="module")
+def runs():
+    num = Numerics(n_el=10, steps_per_cycle=50, cycles=2.0, output_every=5)
+    cells = [Cell(confinement=1.0, mu_bar=m, zeta=z) for m, z in PAIRS.values()]
+    fr = simulate(cells, num, device="cpu")
+    out = {}
+    for c, name in enumerate(PAIRS):
+        assert fr.status[c].max() in (1, 5), name
+        v = cycle_speeds(fr.t[c], fr["centroid_z"][c], 10)[-1]
+        q = np.mean(np.abs(fr["flow_rate"][c][-10:]))
+        out[name] = (v, q, cells[c].capillary_radius)
+    return out
+
+
+def test_high_friction_speed_does_not_depend_on_mu_bar(runs):
+    (v1, _, _), (v2, _, _) = runs["friction lo"], runs["friction hi"]
+    assert v1 > 0.1 and v2 > 0.1            # it crawls
+    assert abs(v2 - v1) / abs(v1) <= 0.02
+
+
+def test_high_hydraulic_resistance_stops_the_flow_and_zeta_drops_out(runs):
+    (v1, q1, r), (v2, q2, _) = runs["hydraulic lo"], runs["hydraulic hi"]
+    assert v1 > 0.1 and abs(v2 - v1) / abs(v1) <= 0.02
+    for v, q in ((v1, q1), (v2, q2)):
+        assert q <= 0.01 * np.pi * r * r * abs(v)
