@@ -146,7 +146,7 @@ def test_xarray_reads_dims_coords_units(store):
     assert "units" not in ds.status.attrs and "long_name" in ds.status.attrs
     assert ds.attrs["complete"] is True
     np.testing.assert_array_equal(ds.rho.isel(time=1).values, frame(1)["rho"])
-    sel = ds.rho.where(ds.confinement.isnull(), drop=True)
+    sel = ds.rho.where(ds.confinement.isnull().compute(), drop=True)   # dask-backed if installed
     assert list(sel["name"].values) == ["free"]
 
 

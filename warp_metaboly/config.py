@@ -53,6 +53,7 @@ and every Cell key (None as "none"). ``load_config(dump_toml(cfg.raw)) == cfg``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import importlib.resources
 import itertools
 import math
@@ -309,6 +310,7 @@ def config_from_dict(d: Mapping[str, Any]) -> RunConfig:
             label = ", ".join(parts)
             try:
                 cell = cell_from_dict(merged, prefix="cell")
+                _check_compensable(cell, numerics, "cell")
             except ConfigError as e:
                 key = e.field[5:] if e.field.startswith("cell.") else e.field
                 src = merged_prov.get(key, f"{epath}.{key}")
@@ -334,6 +336,50 @@ def config_from_dict(d: Mapping[str, Any]) -> RunConfig:
     raw["numerics"] = to_dict(numerics)
     raw["cell"] = [{"name": n, **to_dict(c)} for n, c in zip(names, cells)]
     return RunConfig(numerics=numerics, cells=cells, names=names, device=device, raw=raw)
+
+
+def _check_compensable(cell: Cell, numerics: Numerics, prefix: str) -> None:
+    """[D7] The check ``batch.make_batch`` makes before compute, made at load time too, so
+    that a config whose pattern no offset β·e(σ) can keep volume-neutral is refused with
+    its ConfigError by ``load_config`` (and ``warp-metaboly run`` exits 2 having written
+    nothing) rather than when the batch is built. Evaluated on the run's quadrature; cached
+    per (pattern, shape, resolution)."""
+    a = cell.activation
+    if a.kind == "none" or not a.compensate:
+        return
+    key = (cell.reference_axes, cell.rest_shear, cell.rest_shear_envelope, numerics.n_el,
+           numerics.n_gauss, numerics.pole_grading)
+    err = _compensable(a, *key)
+    if err is None:
+        return
+    # the largest compensable shear of this pattern (bisection; only on the failing path)
+    lo, hi = 0.0, float(a.shear)
+    if _compensable(dataclasses.replace(a, shear=0.0), *key) is not None:
+        allowed = "allowed: rest_shear > 0, or compensate = false, or kind = 'none'"
+    else:
+        for _ in range(14):
+            mid = 0.5 * (lo + hi)
+            if _compensable(dataclasses.replace(a, shear=mid), *key) is None:
+                lo = mid
+            else:
+                hi = mid
+        allowed = (f"must be >= 0 and <= {lo:.3g} at rest_shear = {cell.rest_shear:g} "
+                   f"(or compensate = false)")
+    raise ConfigError(f"{prefix}.activation.{err[0]}", err[1], f"{allowed}: {err[2]}")
+
+
+@functools.lru_cache(maxsize=1024)
+def _compensable(act: Activation, axes: tuple, rest_shear: float, envelope_p: float,
+                 n_el: int, n_gauss: int, grading: float):
+    from . import geometry
+    from .activation import check_compensable
+    ref = geometry.reference(n_el, n_gauss, grading, *axes)
+    try:
+        check_compensable(act, ref.sigma, ref.volume_weight, rest_shear, prefix="",
+                          envelope_p=envelope_p)
+    except ConfigError as e:
+        return e.field.lstrip("."), e.value, e.allowed
+    return None
 
 
 def _lookup_dotted(values: Mapping, key: str) -> Any:

@@ -28,11 +28,11 @@ def _check_number(name: str, value: Any, lo: float | None = None, hi: float | No
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ConfigError(name, value, "must be a number")
     v = float(value)
-    if math.isnan(v) or (math.isinf(v) and not allow_inf):
-        raise ConfigError(name, value, "must be finite")
     lo_s = "" if lo is None else (f"> {lo:g}" if lo_open else f">= {lo:g}")
     hi_s = "" if hi is None else (f"< {hi:g}" if hi_open else f"<= {hi:g}")
     rng = " and ".join(s for s in (lo_s, hi_s) if s)
+    if math.isnan(v) or (math.isinf(v) and not allow_inf):
+        raise ConfigError(name, value, "must be finite" + (f" and {rng}" if rng else ""))
     if lo is not None and (v < lo or (lo_open and v == lo)):
         raise ConfigError(name, value, f"must be {rng}")
     if hi is not None and (v > hi or (hi_open and v == hi)):
@@ -50,6 +50,13 @@ def _check_int(name: str, value: Any, lo: int, hi: int) -> int:
 
 ACTIVATION_KINDS = ("euglena", "peranema", "none")
 
+#: [D7] Widest travelling bulge, in wavelengths, that the 4-image sum represents smoothly.
+MAX_WIDTH_PER_WAVELENGTH = 1.0 / 3.0
+
+#: Longest plug, in resting cell lengths 2a, into which a capillary may squeeze the cell's
+#: resting volume (``Cell.min_confinement``).
+MAX_PLUG_LENGTH = 2.0
+
 
 @dataclass(frozen=True)
 class Activation:
@@ -61,6 +68,26 @@ class Activation:
     ``direction`` +1: the bulge travels from the anterior (u = 1) to the posterior pole;
     ``phase``: fraction of a period; ``compensate``: add the offset β(t)·e(σ) that keeps
     the pattern volume-neutral. v⁰ = w·∂γ̄/∂t, capped at the cell's v_max.
+
+    Validation, beyond the ranges of :meth:`validate`:
+
+    - *Periodic.* ``period`` must be finite and in [1e-3, 1e5] s (T ≤ 0, nan, inf refused):
+      v⁰ is T-periodic only for a finite positive T.
+    - *Smooth.* For ``kind = "euglena"``, ``width ≤ wavelength / 3``
+      (:data:`MAX_WIDTH_PER_WAVELENGTH`). The bulge train Σ_k exp(−x_k²/(2ℓ²)) is summed
+      over the four images of ``activation.IMAGES``; the two images it leaves out differ at
+      the wrap of x mod Λ, so the rate ∂B/∂t (and v⁰) jumps there once a period. Measured
+      at σ = ½ (jump / peak rate): 4.4e-7 at ℓ = Λ/3, 1.7e-4 at 0.4Λ, 4.8 % at 0.5Λ,
+      200 % (sign flip) at ℓ = Λ. (``"peranema"`` uses no images: any width in range.)
+    - *No motor bound on the pattern.* A pattern that asks for more than v_max is not an
+      error in this model: [D7] defines v⁰ = ramp·clip(w·γ̄_t, ±v_max), so motors faster
+      than allowed saturate by design, and the default pattern already asks for
+      max w·|B_t + β̇e| ≈ 0.55 µm/s > v_max = 0.5 µm/s (n_el 16). Even the weaker bound of
+      the total sliding per period (the bulge's shear rises by A and falls back,
+      2·A·w ≤ v_max·T) is not a validity condition: the T = 9 s pattern of
+      ``tests/test_solver.py`` asks for 4.9 µm against 4.5 µm and is simulated
+      (saturated). What is guaranteed, and tested (``tests/test_properties.py``), is
+      |v⁰| ≤ ramp·v_max at every point and time, and that v⁰ is T-periodic.
     """
     kind: str = "euglena"
     shear: float = 3.5
@@ -78,6 +105,13 @@ class Activation:
         _check_number(f"{prefix}.period", self.period, 1e-3, 1e5)
         _check_number(f"{prefix}.width", self.width, 0.01, 1.0)
         _check_number(f"{prefix}.wavelength", self.wavelength, 1.0, 10.0)
+        if self.kind == "euglena" and self.width > MAX_WIDTH_PER_WAVELENGTH * self.wavelength:
+            raise ConfigError(f"{prefix}.width", self.width,
+                              f"must be >= 0.01 and <= wavelength/3 = "
+                              f"{MAX_WIDTH_PER_WAVELENGTH * self.wavelength:.4g} for kind "
+                              f"'euglena' (wavelength = {self.wavelength:g}): a wider bulge "
+                              f"train is not smooth with the 4 images of activation.IMAGES "
+                              f"(its rate jumps once a period)")
         if self.direction not in (1, -1) or isinstance(self.direction, bool):
             raise ConfigError(f"{prefix}.direction", self.direction, "must be +1 or -1")
         _check_number(f"{prefix}.phase", self.phase, 0.0, 1.0)
@@ -92,6 +126,22 @@ class Cell:
 
     ``confinement`` is d_cap/d_cell (capillary diameter over the reference cell diameter 2b);
     ``None`` means no wall. Units: µm, s, nN (docs/model.md, "Units").
+
+    Validation (:meth:`validate`), beyond the ranges written there:
+
+    - *The cell must fit.* A capillary of radius r = confinement·b holds the cell's resting
+      volume V_rest (:attr:`rest_volume`) only as a plug of length L = V_rest/(π r²). The
+      wall is refused where L > :data:`MAX_PLUG_LENGTH` (2) resting lengths 2a, i.e. below
+      :attr:`min_confinement` = sqrt(V_rest / (2π·MAX_PLUG_LENGTH·a·b²)). With the uniform
+      resting shear (p = 0) V_rest = (4/3)π a b² and the bound is sqrt(1/3) = 0.577 for any
+      a, b; a pole envelope (p > 0) makes V_rest smaller (thin tips) and the bound lower
+      (p = 0.5: 0.49). Why 2: the target metric C̄ has det C̄ = 1 for every γ, so the pellicle
+      keeps its area A₀ and a plug needs the area 2V/r; already below d ≈ 0.85 the cell must
+      stretch (computed, elastic), at the bound by ≈ 47 % (L = 4a), far outside the
+      small-strain calibration of Y. The range [0.3, 10] is checked first.
+    - *A taper needs a wall*: ``taper`` ≠ 0 with ``confinement = None`` is refused (there
+      is no wall to taper); with a wall, the tube must stay open over ±4a around z = 0.
+    - ``delta`` < r/2; ``motor_v_eps`` ≤ ``v_max``; ``b`` ≤ ``a``; every float finite.
     """
     Y: float = 400.0            # nN/µm, stretching modulus
     D: float = 5.0              # nN·µm, bending modulus [D1: H = κ1 + κ2]
@@ -135,6 +185,17 @@ class Cell:
         return _enveloped_axes(self.a, self.b, self.rest_shear, self.rest_shear_envelope)
 
     @property
+    def rest_volume(self) -> float:
+        """[D10] Leading-order volume of the resting cell, µm³ (:func:`rest_volume_estimate`)."""
+        return rest_volume_estimate(self.a, self.b, self.rest_shear, self.rest_shear_envelope)
+
+    @property
+    def min_confinement(self) -> float:
+        """Narrowest d_cap/d_cell whose plug V_rest/(π r²) is ≤ MAX_PLUG_LENGTH · 2a long."""
+        return math.sqrt(self.rest_volume
+                         / (2.0 * math.pi * MAX_PLUG_LENGTH * self.a * self.b ** 2))
+
+    @property
     def v_eps(self) -> float:
         return 1e-3 * self.v_max if self.motor_v_eps is None else self.motor_v_eps
 
@@ -158,20 +219,57 @@ class Cell:
         _check_number(f"{prefix}.rest_shear", self.rest_shear, 0.0, 3.0)
         _check_number(f"{prefix}.rest_shear_envelope", self.rest_shear_envelope, 0.0, 8.0)
         _check_number(f"{prefix}.taper", self.taper, -0.2, 0.2)
-        if self.taper != 0.0 and self.confinement is not None:
-            reach = 4.0 * self.a          # the wall must stay open over ±4a around z = 0
-            if self.capillary_radius - abs(self.taper) * reach <= 2.0 * self.delta:
-                raise ConfigError(f"{prefix}.taper", self.taper,
-                                  f"closes the capillary within ±{reach:g} µm of z = 0 "
-                                  f"(need |taper| < {(self.capillary_radius - 2 * self.delta) / reach:.3g})")
         if self.confinement is not None:
-            # Narrower than ~0.3 the cell's volume needs a body longer than ~10 a: no gait.
             _check_number(f"{prefix}.confinement", self.confinement, 0.3, 10.0)
+            c_min = self.min_confinement
+            if self.confinement < c_min:
+                plug = self.rest_volume / (math.pi * self.capillary_radius ** 2)
+                raise ConfigError(f"{prefix}.confinement", self.confinement,
+                                  f"must be >= {c_min:.4g} and <= 10: the cell's resting volume "
+                                  f"{self.rest_volume:.4g} µm³ would fill a plug {plug:.4g} µm "
+                                  f"long in this capillary (radius {self.capillary_radius:.4g} µm), "
+                                  f"more than {MAX_PLUG_LENGTH:g} cell lengths 2a = "
+                                  f"{MAX_PLUG_LENGTH * 2 * self.a:.4g} µm")
             if self.delta >= 0.5 * self.capillary_radius:
                 raise ConfigError(f"{prefix}.delta", self.delta,
-                                  f"must be < half the capillary radius ({self.capillary_radius:g} µm)")
+                                  f"must be > 0 and < half the capillary radius "
+                                  f"({0.5 * self.capillary_radius:g} µm)")
+        if self.taper != 0.0:
+            if self.confinement is None:
+                raise ConfigError(f"{prefix}.taper", self.taper,
+                                  "must be 0 without a wall (confinement = none): a taper "
+                                  "shapes the capillary wall")
+            reach = 4.0 * self.a          # the wall must stay open over ±4a around z = 0
+            if self.capillary_radius - abs(self.taper) * reach <= 2.0 * self.delta:
+                lim = (self.capillary_radius - 2 * self.delta) / reach
+                raise ConfigError(f"{prefix}.taper", self.taper,
+                                  f"closes the capillary within ±{reach:g} µm of z = 0: "
+                                  f"must be > {-lim:.3g} and < {lim:.3g}")
         self.activation.validate(f"{prefix}.activation")
         return self
+
+
+@functools.lru_cache(maxsize=256)
+def rest_volume_estimate(a: float, b: float, rest_shear: float, envelope_p: float) -> float:
+    """[D7, D10] Leading-order volume of the resting cell (Γ with the shear γ₀·e(σ)), µm³.
+
+    V = ∫ π ρ_Γ² z_Γ′ √(1 + (γ₀ e(σ))²) du on the reference prolate Γ (a shear γ makes the
+    radius √(1+γ²) times larger and the axial length √(1+γ²) times shorter; the same
+    leading order as the compensation of D7). Uniform (p = 0 or γ₀ = 0): exactly
+    (4/3)π a b², the SI's prolate. Enveloped: a fine-grid quadrature (p = 0.5, a = 25,
+    b = 4.5, γ₀ = 2: 1531 µm³; the relaxed rest state measures 1517 µm³, docs/model.md D10).
+    Needs no discretization, so it can be checked before any compute."""
+    if envelope_p == 0.0 or rest_shear == 0.0:
+        return 4.0 / 3.0 * math.pi * a * b * b
+    import numpy as np
+    aG, bG = _enveloped_axes(a, b, rest_shear, envelope_p)
+    u = np.linspace(0.0, 1.0, 4001)
+    su, cu = np.sin(np.pi * u), np.cos(np.pi * u)
+    a0 = np.pi * np.hypot(bG * cu, aG * su)
+    s = np.concatenate([[0.0], np.cumsum(0.5 * (a0[1:] + a0[:-1]) * np.diff(u))])
+    e = np.maximum(np.sin(np.pi * s / s[-1]), 0.0) ** envelope_p
+    f = np.pi * (bG * su) ** 2 * (np.pi * aG * su) * np.sqrt(1.0 + (rest_shear * e) ** 2)
+    return float(np.sum(0.5 * (f[1:] + f[:-1]) * np.diff(u)))
 
 
 @functools.lru_cache(maxsize=256)
@@ -201,9 +299,30 @@ SOLVERS = ("newton", "lbfgs")
 PRECISIONS = ("f64", "f32")
 
 
+def _divisors(n: int, limit: int = 24) -> str:
+    ds = [d for d in range(1, math.isqrt(n) + 1) if n % d == 0]
+    ds = sorted(set(ds + [n // d for d in ds]))
+    return ", ".join(map(str, ds[:limit])) + (", ..." if len(ds) > limit else "")
+
+
 @dataclass(frozen=True)
 class Numerics:
-    """Resolution, time stepping and solver settings shared by a batch."""
+    """Resolution, time stepping and solver settings shared by a batch.
+
+    Validation (:meth:`validate`), beyond the ranges written there — the stored frames must
+    sample the run as documented (``simulate``: a frame every ``output_every`` steps from
+    t = 0 to the end; ``gait``: F = steps_per_cycle/output_every frames per period):
+
+    - ``cycles`` · ``steps_per_cycle`` is a whole number of steps (to 1e-9 relative): the run
+      is ``round(cycles·steps_per_cycle)`` steps, so another value would not simulate
+      ``cycles`` periods.
+    - ``output_every`` divides ``steps_per_cycle`` (a frame at every t = kT, whole periods
+      for the gait analysis) and the run's step count (the last frame is the end of the run;
+      steps after it would be computed and never stored).
+    - Solver options: ``lbfgs_history`` and ``solver`` do not conflict (the history is used
+      only by ``"lbfgs"``); the solver floors ``xtol`` at 10·eps·max(a) of the precision,
+      so an ``xtol`` below f32 resolution with ``precision = "f32"`` is not an error.
+    """
     n_el: int = 16              # knot spans per field
     n_gauss: int = 4            # Gauss points per span
     pole_grading: float = 0.0   # 0: uniform knots; → 1: spans concentrated at the poles [D2]
@@ -240,6 +359,20 @@ class Numerics:
         _check_number(f"{prefix}.translation_rtol", self.translation_rtol, 0.0, 1.0, lo_open=True)
         _check_int(f"{prefix}.lbfgs_history", self.lbfgs_history, 1, 64)
         _check_int(f"{prefix}.substeps", self.substeps, 0, 8)
+        spc = self.steps_per_cycle
+        steps = self.cycles * spc
+        n_run = round(steps)
+        if n_run < 1 or abs(steps - n_run) > 1e-9 * max(1.0, steps):
+            raise ConfigError(f"{prefix}.cycles", self.cycles,
+                              f"must be a multiple of 1/steps_per_cycle = {1.0 / spc:.6g} "
+                              f"(> 0 and <= 10000): cycles·steps_per_cycle = {steps:.6g} "
+                              f"is not a whole number of steps")
+        if spc % self.output_every or n_run % self.output_every:
+            raise ConfigError(f"{prefix}.output_every", self.output_every,
+                              f"must divide steps_per_cycle = {spc} and the run's "
+                              f"cycles·steps_per_cycle = {n_run} steps (a frame at every "
+                              f"whole period and at the end of the run); allowed: "
+                              f"{_divisors(math.gcd(spc, n_run))}")
         return self
 
     @property
