@@ -283,11 +283,9 @@ def test_phase_diagram_from_a_sweep_store(reference_store, tmp_path, capsys):
     assert "sweep store" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("name", sorted(os.listdir(os.path.join(os.path.dirname(__file__),
-                                                                "..", "sweeps"))))
+@pytest.mark.parametrize("name", sorted(n for n in os.listdir(
+    os.path.join(os.path.dirname(__file__), "..", "sweeps")) if n.endswith(".toml")))
 def test_shipped_sweep_specs_are_valid(name):
-    if not name.endswith(".toml"):
-        pytest.skip("not a spec")
     spec = load_sweep(os.path.join(os.path.dirname(__file__), "..", "sweeps", name))
     assert spec.n_points >= 1
     if name == "phase_confinement_friction.toml":
