@@ -167,7 +167,7 @@ def test_failed_steps_recover_by_substepping():
     seen = {}
     for substeps in (3, 0):
         num = Numerics(n_el=8, steps_per_cycle=20, cycles=0.5, squeeze_cycles=0.1,
-                       ramp_cycles=0.1, max_iter=16, substeps=substeps)
+                       ramp_cycles=0.1, max_iter=6, substeps=substeps)
         sim = Simulation([Cell(confinement=0.7)], num, device="cpu")
         sim.relax_rest_shape()
         codes = []

@@ -80,10 +80,12 @@ class Simulation:
         Δt_rest = T / :data:`REST_STEPS_PER_CYCLE` (fixed, whatever the run's Δt) with the
         volume free (K = 0), no wall and no activation (the motors locked up to their creep),
         always by Newton whatever the run's solver; the volume reached is the target V̄ and
-        the squeeze then starts 2 % outside the max radius reached. The steps are not
-        converged static equilibria (status max_iter is normal here: a uniform γ₀ is not
-        embeddable at the poles, the motors there creep, and with the volume free there is no
-        static limit); they are a fixed, deterministic protocol, recorded in the store.
+        the squeeze then starts 2 % outside the max radius reached. Each step converges;
+        together they are a fixed stretch of creep (a uniform γ₀ is not embeddable at the
+        poles, the motors there creep, and with the volume free there is no static limit), a
+        deterministic protocol recorded in the store. K = 0 goes into the Newton model's
+        rank-one volume term too (``S[:, 0]``): with the cell's K there, the model did not match
+        the functional, no step converged and V̄ depended on K.
         Returns ``n_steps``.
         """
         b, s = self.batch, self.solver
@@ -100,6 +102,7 @@ class Simulation:
         cp[:, A.P_DT] = dt_rest
         S0 = b["S"].numpy().copy()
         S = S0.copy()
+        S[:, 0] = 0.0                            # the volume's rank-one K∇V∇Vᵀ: K = 0 here too
         S[:, 1] *= scale                         # ζΔt/π of the plug's rank-one term
         b["S"].assign(S)
         b["cellp"].assign(cp)
