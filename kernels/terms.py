@@ -116,11 +116,12 @@ def bulge(sigma: Any, t: Any, shear: Any, period: Any, width: Any, wavelength: A
           direction: Any, phase: Any, kind: Any):
     """[D7] B(σ, t) and ∂B/∂t (``warp_metaboly.activation.bulge``): kind 1 the travelling
     bulge (Euglena-like), kind 2 a standing bulge at mid-body that swells and subsides
-    (Peranema-like, reciprocal)."""
+    (Peranema-like, reciprocal), kind 3 two travelling bulges in flight, born every T/2
+    (Distigma-like)."""
     env = shear * wp.sin(type(sigma)(PI) * sigma)
     B = type(sigma)(0.0)
     Bt = type(sigma)(0.0)
-    if kind > type(sigma)(1.5):
+    if kind > type(sigma)(1.5) and kind < type(sigma)(2.5):
         xs = (sigma - type(sigma)(0.5)) / width
         G = wp.exp(type(sigma)(-0.5) * xs * xs)
         w = type(sigma)(2.0) * type(sigma)(PI) * (t / period + phase)
@@ -131,10 +132,13 @@ def bulge(sigma: Any, t: Any, shear: Any, period: Any, width: Any, wavelength: A
         if direction < type(sigma)(0.0):
             y = sigma
         c = wavelength / period
+        lam = wavelength
+        if kind > type(sigma)(2.5):
+            lam = type(sigma)(0.5) * wavelength     # bulges half a train apart, same speed
         arg = y - c * t - phase * wavelength
-        xm = arg - wavelength * wp.floor(arg / wavelength)
+        xm = arg - lam * wp.floor(arg / lam)
         for k in range(-2, 2):
-            xs = (xm + type(sigma)(float(k)) * wavelength) / width
+            xs = (xm + type(sigma)(float(k)) * lam) / width
             G = wp.exp(type(sigma)(-0.5) * xs * xs)
             B = B + G
             Bt = Bt + xs * G * (c / width)

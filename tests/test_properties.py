@@ -58,9 +58,12 @@ def logs(lo, hi):
 
 @st.composite
 def activations(draw):
-    return Activation(kind=draw(st.sampled_from(["euglena", "euglena", "peranema", "none"])),
+    kind = draw(st.sampled_from(["euglena", "euglena", "peranema", "distigma", "none"]))
+    wavelength = draw(st.floats(1.0, 2.0))
+    top = wavelength / 6.0 if kind == "distigma" else 0.3     # params: width ≤ spacing / 3
+    return Activation(kind=kind,
                       shear=draw(st.floats(0.0, 5.0)), period=draw(st.floats(5.0, 30.0)),
-                      width=draw(st.floats(0.08, 0.3)), wavelength=draw(st.floats(1.0, 2.0)),
+                      width=draw(st.floats(0.08, top)), wavelength=wavelength,
                       direction=draw(st.sampled_from([1, -1])), phase=draw(st.floats(0.0, 1.0)),
                       compensate=draw(st.booleans()))
 

@@ -251,3 +251,31 @@ def test_rest_shape_steps_converge_and_do_not_depend_on_K():
         assert sim.solver.status.numpy()[0] == CONVERGED
     np.testing.assert_allclose(out[10.0][1], out[1000.0][1], rtol=1e-10)
     np.testing.assert_allclose(out[10.0][0], out[1000.0][0], rtol=0, atol=1e-9)
+
+
+def test_distigma_like_pattern_has_two_bulges_in_flight_and_crawls():
+    """SI Note 6: a Distigma-like variant (ours: bulges Λ/2 apart, each crossing the cell in
+    T) — two bulges at once, a pattern of period T/2 — is non-reciprocal and crawls forward,
+    in the Euglena-like direction (slower: the volume compensation shares the shear between
+    two bulges)."""
+    from warp_metaboly.activation import bulge
+    from warp_metaboly.params import Activation, Cell
+    act = Activation(kind="distigma")
+    sig = np.linspace(0.0, 1.0, 401)
+    for frac in (0.25, 0.3, 0.4):       # both bulges away from the poles (sin πσ envelope)
+        t = frac * act.period
+        B, Bt = bulge(sig, t, act)
+        peaks = np.nonzero((B[1:-1] > B[:-2]) & (B[1:-1] > B[2:]) & (B[1:-1] > 0.3 * B.max()))[0]
+        assert len(peaks) == 2, (t, peaks)
+        np.testing.assert_allclose(bulge(sig, t + act.period / 2, act)[0], B, atol=1e-12)
+        h = 1e-6
+        np.testing.assert_allclose(Bt, (bulge(sig, t + h, act)[0] - bulge(sig, t - h, act)[0])
+                                   / (2 * h), atol=1e-5)
+    cells = [Cell(confinement=1.0), Cell(confinement=1.0, activation=act)]
+    num = Numerics(n_el=10, steps_per_cycle=50, cycles=2.0, output_every=5)
+    fr = simulate(cells, num, device="cpu")
+    F = num.steps_per_cycle // num.output_every
+    last = fr["centroid_z"][:, 2 * F] - fr["centroid_z"][:, F]
+    assert np.all(np.isin(fr.status, (CONVERGED, 5)))
+    # measured (n_el 10, T/50, d = 1.0): 1.57 against 9.49 µm per cycle for the Euglena-like
+    assert last[1] > 1.0 and last[0] > 1.0, last

@@ -36,12 +36,22 @@ def smoothstep(x):
     return x * x * (3.0 - 2.0 * x)
 
 
+def train_spacing(act: Activation) -> float:
+    """Distance between bulges of the train, in strip lengths: Λ (euglena), Λ/2 (distigma:
+    two bulges in flight, each still crossing the cell in one period T)."""
+    return 0.5 * act.wavelength if act.kind == "distigma" else act.wavelength
+
+
 def bulge(sigma, t, act: Activation):
     """B(σ, t) and ∂B/∂t (1/s) at reference arc-length fractions ``sigma``.
 
     kind "euglena": the travelling bulge of the module doc. kind "peranema": a standing bulge
     at mid-body, B = A·sin(πσ)·exp(−(σ − ½)²/(2ℓ²))·(1 − cos 2π(t/T + phase))/2, which swells
-    and subsides in place — a reciprocal shape sequence (SI Note 6)."""
+    and subsides in place — a reciprocal shape sequence (SI Note 6). kind "distigma": the
+    travelling train with bulges Λ/2 apart, so two are in flight and one is born every T/2,
+    each crossing the cell in T like Euglena's — a non-reciprocal pattern of more pronounced
+    metaboly (SI Note 6: Distigma crawls at 0.41 body lengths per cycle; the SI gives no
+    pattern, this variant is ours)."""
     sigma = np.asarray(sigma, dtype=float)
     env = act.shear * np.sin(np.pi * sigma)
     if act.kind == "peranema":
@@ -50,11 +60,12 @@ def bulge(sigma, t, act: Activation):
         return env * G * 0.5 * (1.0 - np.cos(w)), env * G * np.pi / act.period * np.sin(w)
     y = 1.0 - sigma if act.direction > 0 else sigma
     c = act.wavelength / act.period
-    xm = np.mod(y - c * t - act.phase * act.wavelength, act.wavelength)
+    lam = train_spacing(act)
+    xm = np.mod(y - c * t - act.phase * act.wavelength, lam)
     B = np.zeros_like(sigma)
     Bt = np.zeros_like(sigma)
     for k in IMAGES:
-        xs = (xm + k * act.wavelength) / act.width
+        xs = (xm + k * lam) / act.width
         G = np.exp(-0.5 * xs * xs)
         B += G
         Bt += xs * G * (c / act.width)

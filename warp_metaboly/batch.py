@@ -123,7 +123,7 @@ def cell_parameter_row(cell: Cell, numerics: Numerics, ref: geometry.Reference) 
     row[A.P_TRAMP] = numerics.ramp_cycles * act.period
     row[A.P_CGFREE] = cell.gauge_drag_free
     row[A.P_TAPER] = cell.taper if cell.confinement is not None else 0.0
-    row[A.P_KIND] = {"euglena": 1.0, "peranema": 2.0}.get(act.kind, 0.0)
+    row[A.P_KIND] = {"euglena": 1.0, "peranema": 2.0, "distigma": 3.0}.get(act.kind, 0.0)
     row[A.P_ENV] = cell.rest_shear_envelope
     return row
 

@@ -48,7 +48,7 @@ def _check_int(name: str, value: Any, lo: int, hi: int) -> int:
     return value
 
 
-ACTIVATION_KINDS = ("euglena", "peranema", "none")
+ACTIVATION_KINDS = ("euglena", "peranema", "distigma", "none")
 
 #: [D7] Widest travelling bulge, in wavelengths, that the 4-image sum represents smoothly.
 MAX_WIDTH_PER_WAVELENGTH = 1.0 / 3.0
@@ -105,13 +105,16 @@ class Activation:
         _check_number(f"{prefix}.period", self.period, 1e-3, 1e5)
         _check_number(f"{prefix}.width", self.width, 0.01, 1.0)
         _check_number(f"{prefix}.wavelength", self.wavelength, 1.0, 10.0)
-        if self.kind == "euglena" and self.width > MAX_WIDTH_PER_WAVELENGTH * self.wavelength:
+        spacing = {"euglena": 1.0, "distigma": 0.5}.get(self.kind)   # bulge spacing / Λ
+        if spacing is not None and \
+                self.width > MAX_WIDTH_PER_WAVELENGTH * spacing * self.wavelength:
+            what = "wavelength/3" if spacing == 1.0 else "wavelength/6 (bulges Λ/2 apart)"
             raise ConfigError(f"{prefix}.width", self.width,
-                              f"must be >= 0.01 and <= wavelength/3 = "
-                              f"{MAX_WIDTH_PER_WAVELENGTH * self.wavelength:.4g} for kind "
-                              f"'euglena' (wavelength = {self.wavelength:g}): a wider bulge "
-                              f"train is not smooth with the 4 images of activation.IMAGES "
-                              f"(its rate jumps once a period)")
+                              f"must be >= 0.01 and <= {what} = "
+                              f"{MAX_WIDTH_PER_WAVELENGTH * spacing * self.wavelength:.4g} "
+                              f"for kind '{self.kind}' (wavelength = {self.wavelength:g}): a "
+                              f"wider bulge train is not smooth with the 4 images of "
+                              f"activation.IMAGES (its rate jumps once a period)")
         if self.direction not in (1, -1) or isinstance(self.direction, bool):
             raise ConfigError(f"{prefix}.direction", self.direction, "must be +1 or -1")
         _check_number(f"{prefix}.phase", self.phase, 0.0, 1.0)
