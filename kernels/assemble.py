@@ -314,9 +314,9 @@ def build(dtype, features: Features):
     def k_gauge(nq: int, oldq: wp.array2d(dtype=vec4), refq: wp.array2d(dtype=vec6),
                 cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype),
                 S: wp.array2d(dtype=f64)):
-        """[D6] Gauge drag of the step: the tiny c_g while the previous state touches the wall
-        (friction holds the rigid modes), the free-cell c_g,free otherwise (nothing else
-        holds them; any value pins exactly, a larger one keeps them above rounding)."""
+        """[D6] Gauge drag of the step: the tiny c_g while friction holds the rigid modes (the
+        previous state touches the wall and µ̄ > 0), the free-cell c_g,free otherwise (nothing
+        else holds them; any value pins exactly, a larger one keeps them above rounding)."""
         c = wp.tid()
         total = f64(0.0)
         if wp.static(WALL):
@@ -324,7 +324,7 @@ def build(dtype, features: Features):
                 p = contact_pressure(oldq[c, q][0], wall_radius(stepv[c, S_RWALL], cellp[c, P_TAPER], oldq[c, q][1]), cellp[c, P_KC], cellp[c, P_DELTA])
                 total += f64(p * refq[c, q][2])
         cg = cellp[c, P_CGFREE]
-        if total > f64(0.0):
+        if total > f64(0.0) and f64(cellp[c, P_MU]) > f64(0.0):
             cg = cellp[c, P_CG]
         stepv[c, S_CG] = cg
         S[c, 2] = f64(cg) / f64(cellp[c, P_DT])

@@ -17,6 +17,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                                       "volume, area, penetration and force-balance errors")
     s.add_argument("--subset", choices=("full", "ci"), default="full",
                    help="full: 245 scenes (default); ci: 8 small scenes")
+    s.add_argument("--numerics", nargs="+", default=None,
+                   help="only these numerics groups (dt=T/20 dt=T/100 dt=T/2000 graded f32)")
     s.add_argument("--out", default="bench_stress", help="output directory")
     s.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda:0 "
                                                   "when present)")
@@ -56,7 +58,11 @@ def run_stress_cmd(args) -> int:
     _quiet_warp()
     from .stress import run_stress
     device = _device(args.device)
-    rep = run_stress(args.subset, args.out, device)
+    try:
+        rep = run_stress(args.subset, args.out, device, groups=args.numerics)
+    except ValueError as e:
+        print(f"warp-metaboly bench stress: {e}", file=sys.stderr)
+        return 2
     s = rep["summary"]
     print(f"stress ({args.subset}, {rep['device']}, {rep['wall_time']:.1f} s): "
           f"{s['scenes']} scenes: {s['finished']} finished, {s['recovered']} recovered, "

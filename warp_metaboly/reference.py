@@ -179,9 +179,11 @@ class ReferenceModel:
         if kappa is None:
             kappa = self.contact_kappa(x_old, r_wall)
         kappa = np.asarray(kappa, dtype=float).reshape(self.nq)
-        # [D6] the gauge drag of the step: tiny while Xⁿ touches the wall, c_g,free otherwise
+        # [D6] the gauge drag of the step: tiny while friction holds the rigid modes (Xⁿ
+        # touches the wall and µ̄ > 0), c_g,free otherwise
         touching = bool(np.any(self.contact_kappa(x_old, r_wall) > 0.0))
-        cg = self.cell.gauge_drag if touching else self.cell.gauge_drag_free
+        held = touching and self.cell.mu_bar > 0.0
+        cg = self.cell.gauge_drag if held else self.cell.gauge_drag_free
         return _Ctx(r=r, step=True, x_old=x_old, dt=dt, v0=v0, kappa=kappa, cg=cg)
 
     # ------------------------------------------------------------------ the evaluator

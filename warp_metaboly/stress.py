@@ -190,13 +190,18 @@ def _fmt(x) -> str:
 
 
 def run_stress(subset: str = "full", out_dir: str | None = None, device: str = "cpu",
-               log=print) -> dict:
+               log=print, groups=None) -> dict:
     """Run the matrix; returns ``{"device", "subset", "summary", "scenes": [...]}`` and, with
     ``out_dir``, writes ``stress.json`` and ``stress.md`` there."""
     import warp as wp
     from . import __version__
     nums = _numerics(subset)
-    all_scenes = scenes(subset)
+    if groups:
+        unknown = [g for g in groups if g not in nums]
+        if unknown:
+            raise ValueError(f"numerics groups {unknown}: must be among {list(nums)}")
+        nums = {k: v for k, v in nums.items() if k in groups}
+    all_scenes = [s for s in scenes(subset) if s.numerics_name in nums]
     results: list[dict] = []
     t0 = time.perf_counter()
     for nn, num in nums.items():
