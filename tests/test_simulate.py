@@ -46,7 +46,11 @@ def test_demo_axial_force_balance(demo):
     big = np.maximum(np.abs(ff), np.abs(fh))
     plug = np.abs(fr["flow_rate"]) > 0
     assert plug[:2].mean() > 0.8      # the two narrowest tubes are plugged nearly throughout
-    rel = np.abs(ff + fh)[plug] / big[plug]
+    # where the forces are above the gauge drag's own scale, c_g·v ≈ 1e-9 nN (at a contact's
+    # first touch both are ~1e-9 nN and the gauge drag is the balance: n_el 20, d = 1.375)
+    held = plug & (big > 1e-6)
+    assert held[:2].mean() > 0.8
+    rel = np.abs(ff + fh)[held] / big[held]
     assert np.all(rel < 1e-3), rel.max()
 
 

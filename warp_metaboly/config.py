@@ -415,7 +415,7 @@ def load_config(source: str | bytes | os.PathLike) -> RunConfig:
 def demo_config() -> RunConfig:
     """The packaged demo (``warp_metaboly/data/demo.toml``): the SI's confinements
     d_cap/d_cell = 0.875, 1.0, 1.375, 1.8 and one unconfined cell, default activation,
-    n_el = 16, steps_per_cycle = 100, cycles = 2."""
+    n_el = 20, steps_per_cycle = 100, cycles = 2."""
     text = (importlib.resources.files("warp_metaboly") / "data" / "demo.toml").read_text(
         encoding="utf-8")
     return load_config(text)

@@ -35,7 +35,7 @@ from .params import Cell, Numerics
 __all__ = ["reference_numerics", "knob_points", "run_work_precision", "observed_order"]
 
 PLAN = {
-    "full": {"n_el": (8, 10, 12, 16, 24, 32), "steps_per_cycle": (25, 50, 100, 200, 400),
+    "full": {"n_el": (8, 10, 12, 16, 20, 24, 32), "steps_per_cycle": (25, 50, 100, 200, 400),
              "tol": (1e-3, 1e-4, 1e-6, 1e-8), "precision": ("f32", "f64"),
              "ref_factor": (4, 8), "cycles": 2.0},
     "ci": {"n_el": (6,), "steps_per_cycle": (40,), "tol": (1e-4,), "precision": ("f64",),
