@@ -128,6 +128,8 @@ def test_dask_local_cluster_gives_identical_points(spec_file, reference_store, t
 
 
 def _sweep_cmd(spec, out, *extra):
+    # run from a scratch cwd (the caller's cwd=tmp_path): from a source checkout, python -m
+    # would import the unbuilt package (kernels/ is mapped into it only when installed)
     return [sys.executable, "-m", "warp_metaboly.cli", "sweep", spec, "--out", out,
             "--device", "cpu", *extra]
 
@@ -155,7 +157,7 @@ def test_sigkill_driver_then_resume_completes_without_recomputing(spec_file, ref
                                                                   tmp_path):
     out = str(tmp_path / "killed.zarr")
     proc = subprocess.Popen(_sweep_cmd(spec_file, out), stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, start_new_session=True)
+                            stderr=subprocess.DEVNULL, start_new_session=True, cwd=tmp_path)
     _wait_for(lambda: _done_points(out) >= 1, proc)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
@@ -183,7 +185,7 @@ def test_sigkill_one_worker_the_sweep_still_completes(spec_file, reference_store
     out = str(tmp_path / "worker.zarr")
     proc = subprocess.Popen(_sweep_cmd(spec_file, out, "--workers", "2"),
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            start_new_session=True)
+                            start_new_session=True, cwd=tmp_path)
     try:
         def workers():
             return [p for p in psutil.Process(proc.pid).children(recursive=True)
