@@ -1,4 +1,4 @@
-"""``warp-metaboly bench stress | work-precision [--subset full|ci] [--out DIR] [--device D]``.
+"""``warp-metaboly bench stress | work-precision | throughput [options] [--out DIR] [--device D]``.
 
 Benchmarks are commands, not timed tests: each prints its table and writes JSON (and a
 Markdown table or PNG) into ``--out``.
@@ -11,7 +11,7 @@ import sys
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser("bench", help="benchmarks: stress (numerical stability matrix), "
-                                            "work-precision")
+                                            "work-precision, throughput")
     sub = p.add_subparsers(dest="bench", required=True)
     s = sub.add_parser("stress", help="hard scenes: finished / recovered / failed, worst "
                                       "volume, area, penetration and force-balance errors")
@@ -31,7 +31,36 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     w.add_argument("--out", default="bench_work_precision", help="output directory")
     w.add_argument("--device", default=None)
     w.set_defaults(func=run_wp_cmd)
+    t = sub.add_parser("throughput", help="cell-steps per second against batch size, with the "
+                                          "NumPy reference one cell at a time")
+    t.add_argument("--sizes", type=int, nargs="+", default=None,
+                   help="batch sizes (default: 1 … 64 on a CPU, 1 … 1e5 on a GPU)")
+    t.add_argument("--precision", nargs="+", choices=("f32", "f64"), default=["f64", "f32"])
+    t.add_argument("--steps", type=int, default=10, help="timed steps per batch")
+    t.add_argument("--out", default="bench_throughput", help="output directory")
+    t.add_argument("--device", default=None)
+    t.set_defaults(func=run_tp_cmd)
     return p
+
+
+def run_tp_cmd(args) -> int:
+    from .cli import _device, _quiet_warp
+    _quiet_warp()
+    from .throughput import CPU_SIZES, GPU_SIZES, run_throughput
+    device = _device(args.device)
+    sizes = args.sizes or (GPU_SIZES if device.startswith("cuda") else CPU_SIZES)
+    if min(sizes) < 1 or args.steps < 1:
+        print("warp-metaboly bench throughput: --sizes and --steps must be >= 1",
+              file=sys.stderr)
+        return 2
+    rep = run_throughput(sizes, tuple(args.precision), device, args.steps, out_dir=args.out)
+    ref = rep["reference"]
+    for r in rep["rows"]:
+        sp = f", {r['speedup_vs_reference']:.0f}x the reference" if ref else ""
+        print(f"{r['precision']} batch {r['batch']:>6}: {r['cell_steps_per_s']:10.1f} "
+              f"cell-steps/s{sp}")
+    print(f"written: {args.out}/throughput.json, {args.out}/throughput.png ({rep['device']})")
+    return 0
 
 
 def run_wp_cmd(args) -> int:

@@ -1,0 +1,132 @@
+"""``warp-metaboly bench throughput``: cell-steps per second against batch size.
+
+The scene: cells cycling through d_cap/d_cell = 0.875, 1.0, 1.375 and a free cell, default
+activation and resolution; each batch is prepared (rest shape, then ``warm`` steps into the
+squeeze, untimed) and then ``steps`` backward-Euler steps are timed (Newton, per-cell
+stopping test, the default tolerance). Beside it, in the same run, the baseline a user would
+write: the NumPy/SciPy reference (``reference.ReferenceModel.solve_step``, dense
+finite-difference Newton) stepping one cell at a time from the same states, driven to the
+same per-step stopping test family (relative gradient 1e-10, the xtol of the numerics). Both
+solve the same problems: the reference's states after the timed steps are compared with the
+kernels' for the first four cells (``max_state_difference``, µm). JAX, when installed, is not
+yet a baseline here (the Speed issue's vmap + L-BFGS implementation is still to be written).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+
+import numpy as np
+
+from .params import Cell, Numerics
+
+__all__ = ["scene_cells", "run_throughput"]
+
+CONFINEMENTS = (0.875, 1.0, 1.375, None)
+CPU_SIZES = (1, 2, 4, 8, 16, 32, 64)
+GPU_SIZES = (1, 10, 100, 1000, 10_000, 100_000)
+
+
+def scene_cells(n: int) -> list[Cell]:
+    return [Cell(confinement=CONFINEMENTS[i % len(CONFINEMENTS)]) for i in range(n)]
+
+
+def _warp_rate(n: int, num: Numerics, device: str, warm: int, steps: int):
+    from .simulate import Simulation
+    sim = Simulation(scene_cells(n), num, device)
+    sim.relax_rest_shape()
+    for k in range(warm):
+        sim.solver.step(k)
+    x0 = sim.batch.state()
+    stepv = []
+    t0 = time.perf_counter()
+    for k in range(warm, warm + steps):
+        sim.solver.step(k)
+        stepv.append(sim.batch["stepv"].numpy()[:min(n, 4)].copy())
+    wall = time.perf_counter() - t0
+    return n * steps / wall, wall, x0, sim.batch.state(), stepv, sim.rest_volume
+
+
+def _reference_rate(cells, num, x0, stepv, rest_volume, steps):
+    from .kernels.assemble import S_RAMP, S_RWALL, S_T
+    from .reference import ReferenceModel
+    out, t0 = [], time.perf_counter()
+    for c, cell in enumerate(cells):
+        ref = ReferenceModel(cell, num)
+        ref.V_bar = float(rest_volume[c])
+        x = x0[c].reshape(-1, 4)
+        dt = cell.activation.period / num.steps_per_cycle
+        for s in range(steps):
+            sv = stepv[s][c]
+            x, _ = ref.solve_step(x, float(sv[S_T]), dt, r_wall=float(sv[S_RWALL]),
+                                  ramp=float(sv[S_RAMP]), gtol=1e-10)
+        out.append(x.reshape(-1))
+    wall = time.perf_counter() - t0
+    return len(cells) * steps / wall, wall, np.array(out)
+
+
+def run_throughput(sizes=CPU_SIZES, precisions=("f64", "f32"), device: str = "cpu",
+                   steps: int = 10, warm: int = 5, out_dir: str | None = None,
+                   ref_cells: int = 4, log=print) -> dict:
+    import warp as wp
+    from . import __version__
+    base = Numerics()
+    rows = []
+    ref = None
+    for prec in precisions:
+        num = dataclasses.replace(base, precision=prec)
+        _warp_rate(1, num, device, 1, 1)              # compile outside the timing
+        for n in sizes:
+            rate, wall, x0, x1, stepv, vbar = _warp_rate(n, num, device, warm, steps)
+            row = {"precision": prec, "batch": n, "cell_steps_per_s": rate, "wall_time": wall,
+                   "steps": steps}
+            if prec == "f64" and ref is None and ref_cells:
+                m = min(ref_cells, n, 4)
+                if n >= m:
+                    r_rate, r_wall, xr = _reference_rate(scene_cells(m), num, x0, stepv, vbar,
+                                                         steps)
+                    ref = {"cells": m, "cell_steps_per_s": r_rate, "wall_time": r_wall,
+                           "max_state_difference": float(np.max(np.abs(xr - x1[:m]))),
+                           "compared_with_batch": n}
+                    log(f"throughput: reference (NumPy, one cell at a time): {r_rate:.2f} "
+                        f"cell-steps/s; states differ by {ref['max_state_difference']:.1e} "
+                        f"µm from the kernels'")
+            rows.append(row)
+            log(f"throughput: {prec} batch {n:>6}: {rate:10.1f} cell-steps/s")
+    for r in rows:
+        r["speedup_vs_reference"] = r["cell_steps_per_s"] / ref["cell_steps_per_s"] \
+            if ref else None
+    report = {"device": str(wp.get_device(device)), "package_version": __version__,
+              "warp_version": wp.config.version, "numerics": dataclasses.asdict(base),
+              "scene": "confinement 0.875, 1.0, 1.375, none, cycling", "rows": rows,
+              "reference": ref, "jax": None}
+    if out_dir is not None:
+        os.makedirs(out_dir, exist_ok=True)
+        with open(os.path.join(out_dir, "throughput.json"), "w", encoding="utf-8") as f:
+            json.dump(report, f, indent=1)
+        _figure(report, os.path.join(out_dir, "throughput.png"))
+    return report
+
+
+def _figure(report: dict, path: str) -> str:
+    from matplotlib.figure import Figure
+    fig = Figure(figsize=(6, 4))
+    ax = fig.add_subplot(1, 1, 1)
+    for j, prec in enumerate(dict.fromkeys(r["precision"] for r in report["rows"])):
+        sel = [r for r in report["rows"] if r["precision"] == prec]
+        ax.loglog([r["batch"] for r in sel], [r["cell_steps_per_s"] for r in sel], "o-",
+                  color=f"C{j}", label=f"warp_metaboly {prec}")
+    if report["reference"]:
+        ax.axhline(report["reference"]["cell_steps_per_s"], color="k", ls="--",
+                   label="NumPy reference, one cell at a time")
+    ax.set_xlabel("batch size (cells)")
+    ax.set_ylabel("cell-steps per second")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    ax.set_title(f"throughput, {report['device']}, n_el {report['numerics']['n_el']}, "
+                 f"T/{report['numerics']['steps_per_cycle']}", fontsize=9)
+    fig.subplots_adjust(left=0.14, right=0.97, bottom=0.13, top=0.9)
+    fig.savefig(path, dpi=120)
+    return path
