@@ -23,13 +23,13 @@ import warp as wp
 
 from .terms import (bulge, wall_radius, bend_density, contact_potential, contact_pressure,
                     flow_density, friction_density, mean_curvature, motor_density, pole_envelope,
-                    smoothstep, stretch_density, volume_density)
+                    smoothstep, stretch_density, table_pattern, volume_density)
 
 # per-cell parameter columns
 (P_Y, P_D, P_K, P_KC, P_DELTA, P_MU, P_ZETA, P_TAU, P_W, P_VEPS, P_CG, P_DT, P_R, P_VBAR,
  P_SHEAR, P_PERIOD, P_WIDTH, P_WAVE, P_DIR, P_PHASE, P_RSTART, P_TSQ, P_TRAMP, P_CGFREE,
- P_VMAX, P_G0, P_COMP, P_ENV, P_TAPER, P_KIND) = range(30)
-NP = 30
+ P_VMAX, P_G0, P_COMP, P_ENV, P_TAPER, P_KIND, P_TABNT) = range(31)
+NP = 31
 # per-step columns: clock, wall radius, activation ramp, gauge drag in force this step, β̇ [D7]
 S_T, S_RWALL, S_RAMP, S_CG, S_BDOT = range(5)
 NS = 5
@@ -219,9 +219,22 @@ def build(dtype, features: Features):
             ramp = f64(0.0)
         stepv[c, S_RAMP] = dtype(ramp)
 
+    @wp.func
+    def pattern_at(c: int, q: int, sg: f64, t: f64, cellp: wp.array2d(dtype=dtype),
+                   tab: wp.array3d(dtype=f64)):
+        """[D7] (B, ∂B/∂t) of cell c at its quadrature point q: the formula kinds, or a user
+        table (kind 4) already sampled at σ_q (batch.pattern_table), periodic in t."""
+        if f64(cellp[c, P_KIND]) > f64(3.5):
+            return table_pattern(tab, c, q, int(cellp[c, P_TABNT]), t,
+                                 f64(cellp[c, P_PERIOD]), f64(cellp[c, P_PHASE]),
+                                 f64(cellp[c, P_SHEAR]))
+        return bulge(sg, t, f64(cellp[c, P_SHEAR]), f64(cellp[c, P_PERIOD]),
+                     f64(cellp[c, P_WIDTH]), f64(cellp[c, P_WAVE]), f64(cellp[c, P_DIR]),
+                     f64(cellp[c, P_PHASE]), f64(cellp[c, P_KIND]))
+
     @wp.kernel(enable_backward=False, module="unique")
     def k_beta(nq: int, cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype),
-               refq: wp.array2d(dtype=vec6)):
+               refq: wp.array2d(dtype=vec6), tab: wp.array3d(dtype=f64)):
         """[D7] β̇ of the volume-compensating offset β·e(σ): Newton on
         Σ W √(1+(B+βe)²) = Σ W √(1+(γ₀e)²) from β = γ₀/2 (as ``activation.offset``), then
         β̇ = −Σ W h B_t / Σ W h e."""
@@ -242,9 +255,7 @@ def build(dtype, features: Features):
             dF = f64(0.0)
             for q in range(nq):
                 sg = f64(refq[c, q][4])
-                bb = bulge(sg, t, f64(cellp[c, P_SHEAR]), f64(cellp[c, P_PERIOD]),
-                           f64(cellp[c, P_WIDTH]), f64(cellp[c, P_WAVE]), f64(cellp[c, P_DIR]),
-                           f64(cellp[c, P_PHASE]), f64(cellp[c, P_KIND]))
+                bb = pattern_at(c, q, sg, t, cellp, tab)
                 e = pole_envelope(sg, pe)
                 g = bb[0] + beta * e
                 sq = wp.sqrt(f64(1.0) + g * g)
@@ -258,9 +269,7 @@ def build(dtype, features: Features):
         den = f64(0.0)
         for q in range(nq):
             sg = f64(refq[c, q][4])
-            bb = bulge(sg, t, f64(cellp[c, P_SHEAR]), f64(cellp[c, P_PERIOD]),
-                       f64(cellp[c, P_WIDTH]), f64(cellp[c, P_WAVE]), f64(cellp[c, P_DIR]),
-                       f64(cellp[c, P_PHASE]), f64(cellp[c, P_KIND]))
+            bb = pattern_at(c, q, sg, t, cellp, tab)
             e = pole_envelope(sg, pe)
             g = bb[0] + beta * e
             h = g / wp.sqrt(f64(1.0) + g * g)
@@ -270,13 +279,12 @@ def build(dtype, features: Features):
 
     @wp.kernel(enable_backward=False, module="unique")
     def k_v0(cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype),
-             refq: wp.array2d(dtype=vec6), v0q: wp.array2d(dtype=dtype)):
+             refq: wp.array2d(dtype=vec6), v0q: wp.array2d(dtype=dtype),
+             tab: wp.array3d(dtype=f64)):
         """[D7] v⁰ = ramp·clip(w(∂B/∂t + β̇e), ±v_max) at t^{n+1}."""
         c, q = wp.tid()
         sg = f64(refq[c, q][4])
-        bb = bulge(sg, f64(stepv[c, S_T]), f64(cellp[c, P_SHEAR]),
-                   f64(cellp[c, P_PERIOD]), f64(cellp[c, P_WIDTH]), f64(cellp[c, P_WAVE]),
-                   f64(cellp[c, P_DIR]), f64(cellp[c, P_PHASE]), f64(cellp[c, P_KIND]))
+        bb = pattern_at(c, q, sg, f64(stepv[c, S_T]), cellp, tab)
         vmax = f64(cellp[c, P_VMAX])
         e = pole_envelope(sg, f64(cellp[c, P_ENV]))
         rate = f64(cellp[c, P_W]) * (bb[1] + f64(stepv[c, S_BDOT]) * e)

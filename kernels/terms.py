@@ -146,6 +146,29 @@ def bulge(sigma: Any, t: Any, shear: Any, period: Any, width: Any, wavelength: A
 
 
 @wp.func
+def table_pattern(tab: wp.array3d(dtype=wp.float64), c: int, q: int, nt: int, t: wp.float64,
+                  period: wp.float64, phase: wp.float64, shear: wp.float64):
+    """[D7] kind "table": A·P(σ_q, t) and its ∂/∂t from the row tab[c, q, :] (P sampled at
+    σ_q, nt times of one period), periodic Catmull-Rom in t (``activation.table_in_time``)."""
+    u = t / period + phase
+    u = (u - wp.floor(u)) * wp.float64(nt)
+    fi = wp.floor(u)
+    f = u - fi
+    i = int(fi) % nt
+    p0 = tab[c, q, (i + nt - 1) % nt]
+    p1 = tab[c, q, i]
+    p2 = tab[c, q, (i + 1) % nt]
+    p3 = tab[c, q, (i + 2) % nt]
+    a = p2 - p0
+    b = wp.float64(2.0) * p0 - wp.float64(5.0) * p1 + wp.float64(4.0) * p2 - p3
+    cc = -p0 + wp.float64(3.0) * p1 - wp.float64(3.0) * p2 + p3
+    half = wp.float64(0.5)
+    v = half * (wp.float64(2.0) * p1 + a * f + b * f * f + cc * f * f * f)
+    dv = half * (a + wp.float64(2.0) * b * f + wp.float64(3.0) * cc * f * f)
+    return wp.vec2d(shear * v, shear * dv * wp.float64(nt) / period)
+
+
+@wp.func
 def pole_envelope(sigma: Any, p: Any):
     """[D7, D10] e(σ) = sin(πσ)^p, 1 for p = 0 (``warp_metaboly.activation.envelope``)."""
     e = type(sigma)(1.0)

@@ -91,7 +91,7 @@ TOML_CASES = [
     ("[[cell]]\n[cell.activation]\nphase = 1.5\n", "cell[0].activation.phase", 1.5,
      ">= 0 and <= 1"),
     ("[[cell]]\n[cell.activation]\nkind = \"wave\"\n", "cell[0].activation.kind", "wave",
-     "one of ('euglena', 'peranema', 'distigma', 'none')"),
+     "one of ('euglena', 'peranema', 'distigma', 'table', 'none')"),
     ("[[cell]]\nrest_shear = 0.0\n", "cell[0].activation.shear", 3.5,
      "allowed: rest_shear > 0, or compensate = false"),
     ("[[cell]]\nrest_shear = 0.3\n", "cell[0].activation.shear", 3.5,

@@ -23,6 +23,8 @@ the device.
 """
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 from .params import Activation
@@ -34,6 +36,67 @@ def smoothstep(x):
     """C¹ ramp 0 → 1 on [0, 1] (3x² − 2x³), clamped outside."""
     x = np.clip(x, 0.0, 1.0)
     return x * x * (3.0 - 2.0 * x)
+
+
+# ---------------------------------------------------------------------------------------
+# user patterns: kind "table"
+
+def catmull_rom(p0, p1, p2, p3, f):
+    """Value and d/df of the Catmull-Rom cubic through p1 (f = 0) and p2 (f = 1)."""
+    a = -p0 + p2
+    b = 2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3
+    c = -p0 + 3.0 * p1 - 3.0 * p2 + p3
+    return 0.5 * (2.0 * p1 + a * f + b * f * f + c * f * f * f), 0.5 * (a + 2.0 * b * f + 3.0 * c * f * f)
+
+
+_TABLES: dict = {}
+
+
+def load_pattern(path: str) -> np.ndarray:
+    """The pattern P (n_t, n_s) of a ``kind = "table"`` activation: a ``.npy`` array or the
+    ``pattern`` array of a ``.npz`` (``write_pattern``). Rows are times t_i = i·T/n_t of one
+    period (periodic: no repeated end row), columns σ_j = j/(n_s − 1) from the posterior
+    (σ = 0) to the anterior pole. Cached per (path, mtime)."""
+    key = (os.path.abspath(path), os.path.getmtime(path))
+    if key not in _TABLES:
+        data = np.load(path, allow_pickle=False)
+        P = data["pattern"] if isinstance(data, np.lib.npyio.NpzFile) else data
+        _TABLES[key] = np.array(P, dtype=np.float64)
+    return _TABLES[key]
+
+
+def write_pattern(path: str, f, n_s: int = 65, n_t: int = 64) -> str:
+    """Sample a Python function ``f(sigma, t_frac) -> P`` (vectorized; t_frac = t/T in
+    [0, 1), periodic) onto the (n_t, n_s) grid of :func:`load_pattern` and save it as
+    ``.npz``; returns the path. Use it with ``Activation(kind="table", table=path)``."""
+    sig = np.linspace(0.0, 1.0, n_s)
+    tf = np.arange(n_t) / n_t
+    P = np.asarray(f(sig[None, :], tf[:, None]), dtype=np.float64) * np.ones((n_t, n_s))
+    np.savez(path, pattern=P, sigma=sig, t_frac=tf)
+    return path if path.endswith(".npz") else path + ".npz"
+
+
+def table_in_sigma(P: np.ndarray, sigma) -> np.ndarray:
+    """P at arc-length fractions ``sigma`` for every time row: (n_t, len(sigma)), Catmull-Rom
+    in σ with linearly extrapolated end points."""
+    n_s = P.shape[1]
+    Pe = np.concatenate([2 * P[:, :1] - P[:, 1:2], P, 2 * P[:, -1:] - P[:, -2:-1]], axis=1)
+    u = np.clip(np.asarray(sigma, dtype=float), 0.0, 1.0) * (n_s - 1)
+    j = np.minimum(np.floor(u).astype(int), n_s - 2)
+    f = u - j
+    v, _ = catmull_rom(Pe[:, j], Pe[:, j + 1], Pe[:, j + 2], Pe[:, j + 3], f)
+    return v
+
+
+def table_in_time(Pq: np.ndarray, t, period: float, phase: float):
+    """Periodic Catmull-Rom in t of the rows of Pq (n_t, m): value and ∂/∂t (1/s), (m,)."""
+    n_t = Pq.shape[0]
+    u = ((t / period + phase) % 1.0) * n_t
+    i = int(np.floor(u)) % n_t
+    f = u - np.floor(u)
+    rows = [Pq[(i + k) % n_t] for k in (-1, 0, 1, 2)]
+    v, dv = catmull_rom(*rows, f)
+    return v, dv * n_t / period
 
 
 def train_spacing(act: Activation) -> float:
@@ -51,8 +114,17 @@ def bulge(sigma, t, act: Activation):
     travelling train with bulges Λ/2 apart, so two are in flight and one is born every T/2,
     each crossing the cell in T like Euglena's — a non-reciprocal pattern of more pronounced
     metaboly (SI Note 6: Distigma crawls at 0.41 body lengths per cycle; the SI gives no
-    pattern, this variant is ours)."""
+    pattern, this variant is ours). kind "table": a user pattern P(σ, t) sampled on a grid
+    (``load_pattern``; ``write_pattern`` samples a Python function), B = A·P with A =
+    ``shear``, Catmull-Rom in σ and periodic Catmull-Rom in t (C¹, so v⁰ is continuous),
+    ``phase`` shifting it in time and ``direction = −1`` mirroring it (σ → 1 − σ); width and
+    wavelength are not used."""
     sigma = np.asarray(sigma, dtype=float)
+    if act.kind == "table":
+        s = sigma if act.direction > 0 else 1.0 - sigma
+        v, dv = table_in_time(table_in_sigma(load_pattern(act.table), s.ravel()), t,
+                              act.period, act.phase)
+        return act.shear * v.reshape(sigma.shape), act.shear * dv.reshape(sigma.shape)
     env = act.shear * np.sin(np.pi * sigma)
     if act.kind == "peranema":
         G = np.exp(-0.5 * ((sigma - 0.5) / act.width) ** 2)

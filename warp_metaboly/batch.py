@@ -123,7 +123,11 @@ def cell_parameter_row(cell: Cell, numerics: Numerics, ref: geometry.Reference) 
     row[A.P_TRAMP] = numerics.ramp_cycles * act.period
     row[A.P_CGFREE] = cell.gauge_drag_free
     row[A.P_TAPER] = cell.taper if cell.confinement is not None else 0.0
-    row[A.P_KIND] = {"euglena": 1.0, "peranema": 2.0, "distigma": 3.0}.get(act.kind, 0.0)
+    row[A.P_KIND] = {"euglena": 1.0, "peranema": 2.0, "distigma": 3.0,
+                     "table": 4.0}.get(act.kind, 0.0)
+    if act.kind == "table":
+        from .activation import load_pattern
+        row[A.P_TABNT] = load_pattern(act.table).shape[0]
     row[A.P_ENV] = cell.rest_shear_envelope
     return row
 
@@ -178,6 +182,25 @@ class Batch:
         return self.arrays[name].numpy().astype(np.float64)
 
 
+def pattern_table(cells: list[Cell], refs) -> np.ndarray:
+    """[D7] (C, nq, n_t) user patterns (kind "table") sampled in σ at each cell's quadrature
+    points (mirrored for direction = −1), so the kernels interpolate only in t; zeros (and
+    n_t = 1) for the other kinds."""
+    from .activation import load_pattern, table_in_sigma
+    rows = []
+    for c, r in zip(cells, refs):
+        if c.activation.kind == "table":
+            s = r.sigma if c.activation.direction > 0 else 1.0 - r.sigma
+            rows.append(table_in_sigma(load_pattern(c.activation.table), s).T)   # (nq, n_t)
+        else:
+            rows.append(np.zeros((len(r.sigma), 1)))
+    nt = max(x.shape[1] for x in rows)
+    out = np.zeros((len(cells), rows[0].shape[0], nt))
+    for i, x in enumerate(rows):
+        out[i, :, :x.shape[1]] = x
+    return out
+
+
 def make_batch(cells: list[Cell], numerics: Numerics, device: str | None = None,
                features: Features | None = None) -> Batch:
     """Validate the cells and lay out their arrays on ``device`` (default: Warp's default)."""
@@ -212,6 +235,7 @@ def make_batch(cells: list[Cell], numerics: Numerics, device: str | None = None,
     refq = np.stack([np.stack([r.rho0, r.a0, r.dS0, quad.weight, r.sigma, r.volume_weight], axis=1)
                      for r in refs])
     put("refq", refq.astype(npdt), vec6)
+    put("tab", pattern_table(cells, refs), wp.float64)
     put("first", quad.first.astype(np.int32), wp.int32)
     put("Nb", quad.N.astype(npdt), dt)
     for name in ("x", "xold", "xtrial", "g", "gtrial", "d"):

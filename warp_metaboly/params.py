@@ -12,6 +12,8 @@ import math
 from dataclasses import dataclass, field, fields
 from typing import Any, Mapping
 
+import numpy as np
+
 
 class ConfigError(ValueError):
     """A configuration value is missing, of the wrong type, or out of range."""
@@ -48,7 +50,36 @@ def _check_int(name: str, value: Any, lo: int, hi: int) -> int:
     return value
 
 
-ACTIVATION_KINDS = ("euglena", "peranema", "distigma", "none")
+MAX_PATTERN_SIZE = 4096     # rows (times) and columns (σ) of a user pattern, each
+
+
+def _check_pattern(name: str, path: Any, shear: float) -> None:
+    """A ``kind = "table"`` pattern: a readable .npy/.npz of shape (n_t ≥ 4, n_s ≥ 4), finite,
+    with |shear·P| ≤ 10 (the range of Activation.shear)."""
+    import os
+    if not isinstance(path, str) or not path:
+        raise ConfigError(name, path, "kind 'table' needs the path of a pattern file (.npy, "
+                          "or .npz with an array 'pattern'; activation.write_pattern)")
+    if not os.path.isfile(path):
+        raise ConfigError(name, path, "must be an existing .npy/.npz file")
+    from .activation import load_pattern
+    try:
+        P = load_pattern(path)
+    except (OSError, ValueError, KeyError) as e:
+        raise ConfigError(name, path, f"cannot be read as a pattern ({e})") from None
+    if P.ndim != 2 or not 4 <= P.shape[0] <= MAX_PATTERN_SIZE \
+            or not 4 <= P.shape[1] <= MAX_PATTERN_SIZE:
+        raise ConfigError(name, path, f"pattern shape {P.shape}: must be (n_t, n_s) with 4 <= "
+                          f"n_t, n_s <= {MAX_PATTERN_SIZE} (rows: times of one period, "
+                          f"columns: sigma from 0 to 1)")
+    if not np.all(np.isfinite(P)):
+        raise ConfigError(name, path, "pattern values must be finite")
+    if shear * float(np.max(np.abs(P))) > 10.0:
+        raise ConfigError(name, path, f"shear * max|P| = {shear * np.max(np.abs(P)):.3g}: "
+                          "must be <= 10 (the range of activation.shear)")
+
+
+ACTIVATION_KINDS = ("euglena", "peranema", "distigma", "table", "none")
 
 #: [D7] Widest travelling bulge, in wavelengths, that the 4-image sum represents smoothly.
 MAX_WIDTH_PER_WAVELENGTH = 1.0 / 3.0
@@ -97,6 +128,7 @@ class Activation:
     direction: int = 1
     phase: float = 0.0
     compensate: bool = True
+    table: str | None = None    # kind "table": path of the pattern P(σ, t) (activation.load_pattern)
 
     def validate(self, prefix: str = "activation") -> "Activation":
         if self.kind not in ACTIVATION_KINDS:
@@ -120,6 +152,11 @@ class Activation:
         _check_number(f"{prefix}.phase", self.phase, 0.0, 1.0)
         if not isinstance(self.compensate, bool):
             raise ConfigError(f"{prefix}.compensate", self.compensate, "must be true or false")
+        if self.kind == "table":
+            _check_pattern(f"{prefix}.table", self.table, self.shear)
+        elif self.table is not None:
+            raise ConfigError(f"{prefix}.table", self.table, "is only used with kind = "
+                              "'table'; leave it out (none) for kind " + repr(self.kind))
         return self
 
 

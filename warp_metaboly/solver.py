@@ -242,8 +242,9 @@ class StepSolver:
         if b.features.plug:
             self._launch(K["k_kappa"], C, [nq, b["oldq"], b["refq"], b["cellp"], b["stepv"], b["kappa"]])
         if b.features.activity:
-            self._launch(K["k_beta"], C, [nq, b["cellp"], b["stepv"], b["refq"]])
-            self._launch(K["k_v0"], (C, nq), [b["cellp"], b["stepv"], b["refq"], b["v0q"]])
+            self._launch(K["k_beta"], C, [nq, b["cellp"], b["stepv"], b["refq"], b["tab"]])
+            self._launch(K["k_v0"], (C, nq), [b["cellp"], b["stepv"], b["refq"], b["v0q"],
+                                              b["tab"]])
 
     def evaluate(self, x="x", g="g", red="red", mask=None) -> None:
         """R_Δt and its projected gradient for the masked cells."""
