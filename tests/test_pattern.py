@@ -97,3 +97,15 @@ def test_config_takes_a_table_pattern(eug_table):
                       f'table = "{eug_table}"\nshear = 2.0\n')
     assert cfg.cells[0].activation.table == eug_table
     assert cfg.raw["cell"][0]["activation"]["table"] == eug_table
+
+
+def test_stores_and_sweeps_record_the_pattern_file(tmp_path):
+    from warp_metaboly.sweep import load_sweep
+    path = write_pattern(str(tmp_path / "p.npz"), lambda s, tf: np.sin(np.pi * s) * 0 + 0.1,
+                         n_s=9, n_t=8)
+    text = f'[grid]\nconfinement = [1.0]\n[defaults.activation]\nkind = "table"\ntable = "{path}"\n'
+    d1 = load_sweep(text).digest()
+    write_pattern(path, lambda s, tf: np.sin(np.pi * s) * 0 + 0.2, n_s=9, n_t=8)
+    import os
+    os.utime(path, (1, 1))                       # a new mtime: the cache reloads it
+    assert load_sweep(text).digest() != d1       # same spec text, other pattern: other digest

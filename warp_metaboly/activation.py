@@ -65,6 +65,20 @@ def load_pattern(path: str) -> np.ndarray:
     return _TABLES[key]
 
 
+def pattern_digests(cells) -> dict[str, str]:
+    """{path: sha256 of its bytes} of the user patterns (kind "table") of ``cells``: stores
+    record them, and a sweep's spec digest includes them, so that a changed file is not
+    mistaken for the one a store was made from."""
+    import hashlib
+    out = {}
+    for c in cells:
+        p = c.activation.table if c.activation.kind == "table" else None
+        if p and p not in out:
+            with open(p, "rb") as f:
+                out[p] = hashlib.sha256(f.read()).hexdigest()
+    return out
+
+
 def write_pattern(path: str, f, n_s: int = 65, n_t: int = 64) -> str:
     """Sample a Python function ``f(sigma, t_frac) -> P`` (vectorized; t_frac = t/T in
     [0, 1), periodic) onto the (n_t, n_s) grid of :func:`load_pattern` and save it as

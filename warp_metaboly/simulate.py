@@ -205,7 +205,10 @@ class Simulation:
 
 
 def run_attrs(config_raw: dict | None, cells, numerics: Numerics, device: str) -> dict:
-    return {"config": config_raw if config_raw is not None else
+    from .activation import pattern_digests
+    tables = pattern_digests(cells)
+    extra = {"pattern_sha256": tables} if tables else {}
+    return {**extra, "config": config_raw if config_raw is not None else
             {"numerics": to_dict(numerics), "cell": [to_dict(c) for c in cells]},
             "package_version": __version__, "warp_version": wp.config.version,
             "device": device, "precision": numerics.precision,

@@ -86,8 +86,12 @@ class SweepSpec:
     def digest(self) -> str:
         """sha256 over the expanded configuration and the options that change numbers."""
         from .store import json_safe
+        from .activation import pattern_digests
         payload = {"config": self.config.raw, "trajectories": self.trajectories,
                    "gait_tol": self.gait_tol}
+        tables = pattern_digests(self.config.cells)
+        if tables:
+            payload["pattern_sha256"] = tables
         blob = json.dumps(json_safe(payload), sort_keys=True).encode()
         return hashlib.sha256(blob).hexdigest()
 
