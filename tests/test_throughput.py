@@ -16,3 +16,5 @@ def test_small_throughput_run_matches_the_reference(tmp_path):
     assert json.loads((tmp_path / "throughput.json").read_text())["device"] == "cpu"
     assert (tmp_path / "throughput.png").stat().st_size > 5_000
     assert [c.confinement for c in scene_cells(5)] == [0.875, 1.0, 1.375, None, 0.875]
+    f = rep["features"]
+    assert f["batch"] == 2 and f["unconfined"] > 0 and f["confined d=1.0"] > 0

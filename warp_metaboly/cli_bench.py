@@ -59,6 +59,10 @@ def run_tp_cmd(args) -> int:
         sp = f", {r['speedup_vs_reference']:.0f}x the reference" if ref else ""
         print(f"{r['precision']} batch {r['batch']:>6}: {r['cell_steps_per_s']:10.1f} "
               f"cell-steps/s{sp}")
+    f = rep["features"]
+    print(f"batch {f['batch']} {f['precision']}: unconfined {f['unconfined']:.1f}, confined "
+          f"{f['confined d=1.0']:.1f} cell-steps/s "
+          f"({f['unconfined'] / f['confined d=1.0']:.2f}x)")
     print(f"written: {args.out}/throughput.json, {args.out}/throughput.png ({rep['device']})")
     return 0
 

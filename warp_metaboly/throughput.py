@@ -8,7 +8,9 @@ write: the NumPy/SciPy reference (``reference.ReferenceModel.solve_step``, dense
 finite-difference Newton) stepping one cell at a time from the same states, driven to the
 same per-step stopping test family (relative gradient 1e-10, the xtol of the numerics). Both
 solve the same problems: the reference's states after the timed steps are compared with the
-kernels' for the first four cells (``max_state_difference``, µm). JAX, when installed, is not
+kernels' for the first four cells (``max_state_difference``, µm). Last, an unconfined batch
+and a confined one (d = 1.0) of the largest size are timed side by side (``features``): the
+first runs kernels compiled without wall, friction and plug. JAX, when installed, is not
 yet a baseline here (the Speed issue's vmap + L-BFGS implementation is still to be written).
 """
 from __future__ import annotations
@@ -29,13 +31,14 @@ CPU_SIZES = (1, 2, 4, 8, 16, 32, 64)
 GPU_SIZES = (1, 10, 100, 1000, 10_000, 100_000)
 
 
-def scene_cells(n: int) -> list[Cell]:
-    return [Cell(confinement=CONFINEMENTS[i % len(CONFINEMENTS)]) for i in range(n)]
+def scene_cells(n: int, confinements=CONFINEMENTS) -> list[Cell]:
+    return [Cell(confinement=confinements[i % len(confinements)]) for i in range(n)]
 
 
-def _warp_rate(n: int, num: Numerics, device: str, warm: int, steps: int):
+def _warp_rate(n: int, num: Numerics, device: str, warm: int, steps: int,
+               confinements=CONFINEMENTS):
     from .simulate import Simulation
-    sim = Simulation(scene_cells(n), num, device)
+    sim = Simulation(scene_cells(n, confinements), num, device)
     sim.relax_rest_shape()
     for k in range(warm):
         sim.solver.step(k)
@@ -98,10 +101,22 @@ def run_throughput(sizes=CPU_SIZES, precisions=("f64", "f32"), device: str = "cp
     for r in rows:
         r["speedup_vs_reference"] = r["cell_steps_per_s"] / ref["cell_steps_per_s"] \
             if ref else None
+    # what a scene does not need is compiled out: an unconfined batch (no wall, friction,
+    # plug kernels) against a confined one (d = 1.0) of the same size, side by side
+    n_cmp = max(sizes)
+    num = dataclasses.replace(base, precision=precisions[0])
+    _warp_rate(1, num, device, 1, 1, confinements=(None,))
+    _warp_rate(1, num, device, 1, 1, confinements=(1.0,))
+    features = {}
+    for name, conf in (("unconfined", (None,)), ("confined d=1.0", (1.0,))):
+        rate = _warp_rate(n_cmp, num, device, warm, steps, confinements=conf)[0]
+        features[name] = rate
+        log(f"throughput: {precisions[0]} batch {n_cmp} {name}: {rate:10.1f} cell-steps/s")
     report = {"device": str(wp.get_device(device)), "package_version": __version__,
               "warp_version": wp.config.version, "numerics": dataclasses.asdict(base),
               "scene": "confinement 0.875, 1.0, 1.375, none, cycling", "rows": rows,
-              "reference": ref, "jax": None}
+              "reference": ref, "jax": None,
+              "features": {"batch": n_cmp, "precision": precisions[0], **features}}
     if out_dir is not None:
         os.makedirs(out_dir, exist_ok=True)
         with open(os.path.join(out_dir, "throughput.json"), "w", encoding="utf-8") as f:
