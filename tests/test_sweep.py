@@ -127,6 +127,19 @@ def test_dask_local_cluster_gives_identical_points(spec_file, reference_store, t
     assert_same_points(reference_store, out)
 
 
+def test_an_existing_scheduler_gives_identical_points(spec_file, reference_store, tmp_path):
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
+                                  dashboard_address=None, silence_logs=50) as cluster:
+        out = str(tmp_path / "sched.zarr")
+        res = run_sweep(load_sweep(spec_file), out, device="cpu",
+                        scheduler=cluster.scheduler_address)
+        assert res.computed == 4
+    import zarr
+    assert zarr.open_group(out, mode="r").attrs["sessions"][0]["scheduler"].startswith("tcp://")
+    assert_same_points(reference_store, out)
+
+
 def _sweep_cmd(spec, out, *extra):
     # run from a scratch cwd (the caller's cwd=tmp_path): from a source checkout, python -m
     # would import the unbuilt package (kernels/ is mapped into it only when installed)
