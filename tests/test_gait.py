@@ -209,3 +209,21 @@ def test_cli_plot_errors(tmp_path, capsys):
 def test_cli_plot_bad_cell(store, tmp_path, capsys):
     assert cli_plot.main([store, "--out", str(tmp_path), "--cell", "7"]) == 2
     assert "--cell 7" in capsys.readouterr().err
+
+
+def test_a_tapered_capillary_run_end_to_end(tmp_path):
+    """r(z) = r0 + τz: run → store → gait (contact against r(z) at the nodes) → every figure."""
+    from warp_metaboly.cli import main
+    from warp_metaboly.gait import analyze
+    cfg = tmp_path / "taper.toml"
+    cfg.write_text("[numerics]\nn_el = 8\nsteps_per_cycle = 40\ncycles = 1.0\n"
+                   "squeeze_cycles = 0.25\nramp_cycles = 0.25\n"
+                   "[defaults]\nconfinement = 1.0\n[grid]\ntaper = [-2e-4, 2e-4]\n")
+    store = str(tmp_path / "t.zarr")
+    assert main(["run", str(cfg), "--out", store, "--device", "cpu"]) == 0
+    g = analyze(store)
+    assert np.all(g["gait_valid"]) and np.all(g["contact_fraction"] > 0)
+    assert g["speed_last"][1] > g["speed_last"][0]          # the drift towards the wide end
+    out = tmp_path / "figs"
+    assert main(["plot", store, "--out", str(out)]) == 0
+    assert len(list(out.glob("*.png"))) >= 5 and len(list(out.glob("*.gif"))) == 2

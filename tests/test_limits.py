@@ -43,3 +43,17 @@ def test_high_hydraulic_resistance_stops_the_flow_and_zeta_drops_out(runs):
     assert v1 > 0.1 and abs(v2 - v1) / abs(v1) <= 0.02
     for v, q in ((v1, q1), (v2, q2)):
         assert q <= 0.01 * np.pi * r * r * abs(v)
+
+
+def test_a_taper_adds_a_drift_towards_the_wide_end():
+    """Tapered tube r(z) = r0 + τz: the wall's axial reaction pushes the squeezed cell
+    towards the wide end, against viscous friction (drift ∝ τ/µ̄); for a small τ the speed is
+    the uniform tube's plus that drift, v(±τ) ≈ v(0) ± v_drift. Measured (n_el 20, T/100,
+    d = 1.0, τ = ±2e-4): 24.1 and −3.3 µm/cycle against 10.44, whose mean 10.39 is the
+    uniform speed to 0.5 %."""
+    num = Numerics(n_el=10, steps_per_cycle=50, cycles=2.0, output_every=5)
+    cells = [Cell(confinement=1.0, taper=t) for t in (-2e-4, 0.0, 2e-4)]
+    fr = simulate(cells, num, device="cpu")
+    v = [cycle_speeds(fr.t[c], fr["centroid_z"][c], 10)[-1] for c in range(3)]
+    assert v[2] > v[1] > v[0]                       # the wide end is +z for τ > 0
+    assert abs(v[0] + v[2] - 2 * v[1]) <= 0.05 * abs(v[1]), v

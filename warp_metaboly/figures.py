@@ -275,8 +275,11 @@ def animation(store, path, cell: int = 0, fps: int = 8, dpi: int = 100) -> str:
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
     if np.isfinite(r):
-        ax.fill_between([lo, hi], r, ymax, color=WALL_COLOR)
-        ax.fill_between([lo, hi], -ymax, -r, color=WALL_COLOR)
+        from .plot import _taper
+        zz = np.array([lo, hi])
+        rz = r + _taper(d, c) * zz                        # r(z) = r0 + τz
+        ax.fill_between(zz, rz, ymax, color=WALL_COLOR)
+        ax.fill_between(zz, -ymax, -rz, color=WALL_COLOR)
     (up,) = ax.plot([], [], "C0-", lw=1.5)
     (dn,) = ax.plot([], [], "C0-", lw=1.5)
     (cen,) = ax.plot([], [], "r|", ms=12, mew=2)

@@ -43,7 +43,8 @@ Quantities (the keys of the returned dict):
     mean axial velocity, in the lab (wall) frame, of the surface in contact over the last
     cycle: for each pair of consecutive frames j, j+1 of the cycle and each node with
     ρ > 0.995·r at both frames (r the capillary radius), (z_{j+1} − z_j)/(t_{j+1} − t_j) at
-    that node (nodes are material points, fixed u); the mean over all those samples.
+    that node (nodes are material points, fixed u); the mean over all those samples. In a
+    tapered tube r is r(z) = r0 + τz at the node (τ = ``Cell.taper``).
     ≈ 0 for a cell that crawls without slipping on the wall. NaN without contact (and
     for unconfined cells).
 ``contact_fraction`` [1]
@@ -178,7 +179,8 @@ def wall_sliding(t: np.ndarray, rho: np.ndarray, z: np.ndarray, radius: float,
     frames given: nodes with ρ > factor·radius at frames j and j+1 give
     (z_{j+1} − z_j)/(t_{j+1} − t_j). NaN velocity without contact (or radius NaN/inf)."""
     t, rho, z = (np.asarray(a, dtype=float) for a in (t, rho, z))
-    if not np.isfinite(radius) or t.shape[0] < 2:
+    radius = np.asarray(radius, dtype=float)       # a scalar, or r(z) at every node (taper)
+    if not np.all(np.isfinite(radius)) or t.shape[0] < 2:
         return math.nan, 0.0
     touch = rho > factor * radius
     both = touch[1:] & touch[:-1]
@@ -198,6 +200,20 @@ def _load(store) -> dict:
     return read_store(store)
 
 
+def _tapers(d: Mapping, C: int) -> np.ndarray:
+    """τ of r(z) = r0 + τz per cell: the dict's ``taper`` array, else the store's config."""
+    if "taper" in d:
+        return np.asarray(d["taper"], dtype=float)
+    cells = d.get("attrs", {}).get("config", {}).get("cell", [])
+    out = np.zeros(C)
+    for c, raw in enumerate(cells[:C]):
+        try:
+            out[c] = float(raw.get("taper", 0.0))
+        except (TypeError, ValueError):
+            pass
+    return out
+
+
 def _worst_status(status: np.ndarray) -> np.ndarray:
     st = np.asarray(status).astype(np.int64)
     worst = st.max(axis=1)
@@ -214,6 +230,7 @@ def measure(store, tol: float = DEFAULT_TOL) -> dict[str, np.ndarray]:
     C, NT = t.shape
     period = np.asarray(d["period"], dtype=float) if "period" in d else np.full(C, np.nan)
     radius = np.asarray(d["capillary_radius"], dtype=float)
+    taper = _tapers(d, C)
     status = np.asarray(d["status"])
     worst = _worst_status(status)
     ok_status = np.all(np.isin(status, OK_STATUS), axis=1)
@@ -254,7 +271,8 @@ def measure(store, tol: float = DEFAULT_TOL) -> dict[str, np.ndarray]:
         out["direction"][c] = 0.0 if abs(v) < SPEED_ZERO else float(np.sign(v))
         out["contact_length_mean"][c] = float(np.mean(d["contact_length"][c, win]))
         out["flow_rate_mean"][c] = float(np.mean(d["flow_rate"][c, win]))
-        vw, frac = wall_sliding(t[c, full], rho[c, full], z[c, full], radius[c])
+        r_nodes = radius[c] + taper[c] * z[c, full]      # r(z) = r0 + τz at the nodes
+        vw, frac = wall_sliding(t[c, full], rho[c, full], z[c, full], r_nodes)
         out["wall_sliding_velocity"][c] = vw
         out["contact_fraction"][c] = frac
         for q in ("volume", "area"):

@@ -17,6 +17,13 @@ def _load(source):
     return d
 
 
+def _taper(d, c: int) -> float:
+    try:
+        return float(d["attrs"]["config"]["cell"][c].get("taper", 0.0))
+    except (KeyError, IndexError, TypeError, ValueError, AttributeError):
+        return 0.0
+
+
 def plot_shapes(source, path, n_shapes: int = 8, cycle: int = -1) -> str:
     """Generating curves ±ρ(z) over one activation cycle, one panel per cell, inside their
     capillaries (walls in grey). ``source``: a store path or the dict ``read_store`` gives."""
@@ -47,8 +54,10 @@ def plot_shapes(source, path, n_shapes: int = 8, cycle: int = -1) -> str:
         r = radius[c] if c < len(radius) else np.nan
         lo, hi = np.nanmin(z[c, sel]) - 3, np.nanmax(z[c, sel]) + 3
         if np.isfinite(r):
-            ax.fill_between([lo, hi], r, r + 1.0, color="0.7")
-            ax.fill_between([lo, hi], -r - 1.0, -r, color="0.7")
+            zz = np.array([lo, hi])
+            rz = r + _taper(d, c) * zz                    # r(z) = r0 + τz
+            ax.fill_between(zz, rz, rz + 1.0, color="0.7")
+            ax.fill_between(zz, -rz - 1.0, -rz, color="0.7")
         ax.set_xlim(lo, hi)
         ax.set_aspect("equal")
         label = names[c] if names is not None else f"cell {c}"

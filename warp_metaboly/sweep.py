@@ -263,7 +263,7 @@ def summarize(frames, cells, gait_tol: float) -> dict[str, np.ndarray]:
          "flow_rate": frames.obs["flow_rate"], "volume": frames.obs["volume"],
          "area": frames.obs["area"], "status": frames.status,
          "period": np.array([c.activation.period for c in cells]), "capillary_radius": radius,
-         "attrs": {}}
+         "taper": np.array([c.taper for c in cells]), "attrs": {}}
     m = gait.measure(d, tol=gait_tol)
     valid = m["gait_valid"]
     F = m["frames_per_cycle"]
