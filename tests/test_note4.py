@@ -24,3 +24,18 @@ def test_note4_quantities_of_a_crawling_cell(tmp_path):
     assert all(math.isnan(m[k][1]) for k in ("c", "theta_star", "v_note4"))
     table = note4_table(store)
     assert table.count("\n") == 2 and "cell0" in table
+
+
+def test_gait_analysis_writes_the_note4_quantities(tmp_path):
+    from warp_metaboly.gait import analyze
+    from warp_metaboly.store import read_store
+    store = str(tmp_path / "g.zarr")
+    num = Numerics(n_el=8, steps_per_cycle=40, cycles=1.0, output_every=4,
+                   squeeze_cycles=0.25, ramp_cycles=0.25)
+    simulate([Cell(confinement=1.0), Cell()], num, store=store, device="cpu")
+    g = analyze(store)
+    d = read_store(store)
+    for k, unit in (("theta_star", "rad"), ("bulge_speed", "um/s"), ("xi", "1")):
+        assert d["var_attrs"][k]["units"] == unit
+        np.testing.assert_array_equal(d[k], g[k])
+    assert g["bulge_speed"][0] < 0 and np.isnan(g["xi"][1])

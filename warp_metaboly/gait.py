@@ -104,9 +104,15 @@ SUMMARY_META: dict[str, tuple[str, str]] = {
     "direction": ("1", "sign of the net displacement over the last cycle (0: |speed| < 1e-3 um/s)"),
     "volume_variation": ("1", "(max - min) / mean of the volume over the last cycle"),
     "area_variation": ("1", "(max - min) / mean of the area over the last cycle"),
+    "theta_star": ("rad", "strip angle in the bulge, cos(theta*) = r0/r (SI Eq. 29; note4 module)"),
+    "bulge_speed": ("um/s", "axial velocity of the bulge relative to the leading edge while in "
+                            "contact over the last cycle (SI Note 4's c; note4 module)"),
+    "xi": ("1", "friction over hydraulic resistance of the simulated contact, SI Eq. 33 "
+                "(note4 module; NaN: no wall, plug or contact)"),
     "gait_valid": ("", "no solver failure in any frame and at least one full cycle stored"),
     "worst_status": ("", "largest solver status code over the frames (-1: a frame not computed)"),
 }
+_NOTE4 = ("theta_star", "bulge_speed", "xi")     # from note4.measure_note4, in analyze only
 #: name → (units, long_name) of the per-(cell, cycle) arrays written to the store
 CYCLE_META: dict[str, tuple[str, str]] = {
     "speed": ("um/s", "mean axial centroid speed over cycle k: (z_c((k+1)T) - z_c(kT)) / T"),
@@ -244,7 +250,7 @@ def measure(store, tol: float = DEFAULT_TOL) -> dict[str, np.ndarray]:
     n_cyc = int(max(((NT - 1) // F).max(), 0))
 
     names_scalar = [k for k in SUMMARY_META if k not in ("frames_per_cycle", "gait_valid",
-                                                         "worst_status")]
+                                                         "worst_status", *_NOTE4)]
     out: dict[str, np.ndarray] = {k: np.full(C, np.nan) for k in names_scalar}
     out["speed"] = np.full((C, n_cyc), np.nan)
     out["shape_error"] = np.full((C, n_cyc), np.nan)
@@ -292,8 +298,9 @@ def analyze(store_path, write: bool = True, tol: float = DEFAULT_TOL) -> dict[st
     Returns a dict of arrays (cell,) — ``period``, ``frames_per_cycle``, ``cycles_to_limit``,
     ``speed_last``, ``body_length``, ``body_lengths_per_cycle``, ``contact_length_mean``,
     ``wall_sliding_velocity``, ``contact_fraction``, ``flow_rate_mean``, ``direction``,
-    ``volume_variation``, ``area_variation``, ``gait_valid`` (bool), ``worst_status``,
-    ``gait_tol`` — and (cell, cycle): ``speed``, ``shape_error``. Cells with
+    ``volume_variation``, ``area_variation``, ``theta_star``, ``bulge_speed``, ``xi`` (SI
+    Note 4's θ*, c and ξ measured as in :mod:`warp_metaboly.note4`), ``gait_valid`` (bool),
+    ``worst_status``, ``gait_tol`` — and (cell, cycle): ``speed``, ``shape_error``. Cells with
     ``gait_valid`` False have NaN in every measured quantity.
 
     With ``write`` the per-cell arrays (all but ``period``, already a coordinate) are
@@ -302,8 +309,13 @@ def analyze(store_path, write: bool = True, tol: float = DEFAULT_TOL) -> dict[st
     coordinate, the cycle index k); the store's ``complete`` flag is kept as it was.
     """
     from .store import StoreWriter, open_store
+    from .note4 import measure_note4
+    from .store import read_store
     path = os.fspath(store_path)
-    out = measure(path, tol=tol)
+    d = read_store(path)
+    out = measure(d, tol=tol)
+    n4 = measure_note4(d)
+    out.update(theta_star=n4["theta_star"], bulge_speed=n4["c"], xi=n4["xi"])
     bad = ~out["gait_valid"]
     for k, v in out.items():
         if k in ("period", "frames_per_cycle", "gait_valid", "worst_status", "gait_tol",

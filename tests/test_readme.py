@@ -1,0 +1,15 @@
+"""The README's Python example runs as written (from a scratch directory)."""
+import os
+
+import pytest
+
+
+def test_readme_python_example_runs(tmp_path, monkeypatch, capsys):
+    pytest.importorskip("xarray")
+    readme = open(os.path.join(os.path.dirname(__file__), "..", "README.md")).read()
+    block = readme.split("## Python")[1].split("```python")[1].split("```")[0]
+    monkeypatch.chdir(tmp_path)
+    exec(compile(block, "README.md", "exec"), {})
+    out = capsys.readouterr().out
+    assert "µm/s; worst status: 1" in out and "cpu" in out
+    assert (tmp_path / "run.zarr" / "zarr.json").exists()
