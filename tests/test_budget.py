@@ -1,0 +1,26 @@
+"""The per-cycle power budget closes to the backward-Euler error, first order in Δt."""
+import numpy as np
+
+from warp_metaboly.budget import TERMS, power_budget
+from warp_metaboly.params import Cell, Numerics
+
+
+def test_power_budget_closes_first_order_in_dt():
+    """Measured (n_el 10, d = 1.0 and free, 1 cycle): closure 16 %, 9.0 %, 4.9 % (confined)
+    and 7.9 %, 4.6 %, 2.4 % (free) at T/25, T/50, T/100; the motors dissipate nearly all the
+    active work (1549 nN·µm per cycle, friction 0.011, plug 0.001 at T/100)."""
+    out = {}
+    for spc in (25, 50):
+        out[spc] = power_budget([Cell(confinement=1.0), Cell()],
+                                Numerics(n_el=10, steps_per_cycle=spc, cycles=1.0,
+                                         output_every=spc // 5))
+    b = out[50]
+    assert np.all(b["work"] > 0)
+    for t in TERMS:
+        assert np.all(b[f"D_{t}"] >= 0), t                 # every dissipation is one
+    assert b["D_friction"][0, 0] > 0 and b["D_fluid"][0, 0] > 0
+    assert b["D_friction"][1, 0] == 0 and b["D_fluid"][1, 0] == 0   # no wall: none
+    assert np.all(out[50]["closure"] < 0.12)
+    # halving Δt roughly halves the error (first order), for both cells
+    assert np.all(out[50]["closure"] < 0.7 * out[25]["closure"]), (out[25]["closure"],
+                                                                    out[50]["closure"])
