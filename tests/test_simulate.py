@@ -283,3 +283,17 @@ def test_distigma_like_pattern_has_two_bulges_in_flight_and_crawls():
     assert np.all(np.isin(fr.status, (CONVERGED, 5)))
     # measured (n_el 10, T/50, d = 1.0): 1.57 against 9.49 µm per cycle for the Euglena-like
     assert last[1] > 1.0 and last[0] > 1.0, last
+
+
+def test_reversing_the_pattern_reverses_the_crawl():
+    """direction = −1 crawls the other way at the same speed to resolution (the difference
+    is discretization error: 4.5 % at n_el 10, T/50, falling to 0.87 % at n_el 64, T/400,
+    docs/status.md)."""
+    from warp_metaboly.gait import cycle_speeds
+    from warp_metaboly.params import Activation, Cell
+    num = Numerics(n_el=10, steps_per_cycle=50, cycles=2.0, output_every=5)
+    cells = [Cell(confinement=1.0, activation=Activation(direction=s)) for s in (1, -1)]
+    fr = simulate(cells, num, device="cpu")
+    v = [cycle_speeds(fr.t[c], fr["centroid_z"][c], 10)[-1] for c in range(2)]
+    assert v[0] > 0.1 and v[1] < -0.1
+    assert abs(v[0] + v[1]) <= 0.06 * abs(v[0]), v
