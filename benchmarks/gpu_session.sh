@@ -22,15 +22,15 @@ case "$stage" in
   smoke)
     python benchmarks/gpu_smoke.py "$OUT/smoke.json" ;;
   demo)
-    /usr/bin/time -f "%e s" warp-metaboly demo --out /tmp/demo_gpu --device cuda:0 2>&1 | tail -12 | tee "$OUT/demo_gpu.txt"
-    /usr/bin/time -f "%e s" warp-metaboly demo --out /tmp/demo_cpu --device cpu 2>&1 | tail -12 | tee "$OUT/demo_cpu.txt" ;;
+    { time warp-metaboly demo --out /tmp/demo_gpu --device cuda:0; } 2>&1 | tail -14 | tee "$OUT/demo_gpu.txt"
+    { time warp-metaboly demo --out /tmp/demo_cpu --device cpu; } 2>&1 | tail -14 | tee "$OUT/demo_cpu.txt" ;;
   stress)
     warp-metaboly bench stress --out "$OUT" --device cuda:0 | tee "$OUT/stress.txt" ;;
   throughput)
     warp-metaboly bench throughput --out "$OUT" --device cuda:0 --sizes 1 10 100 1000 10000 100000 | tee "$OUT/throughput.txt" ;;
   sweep)
-    /usr/bin/time -f "%e s wall" warp-metaboly sweep sweeps/phase_confinement_friction.toml \
-        --out /tmp/phase.zarr --overwrite --device cuda 2>&1 | tail -5 | tee "$OUT/sweep.txt"
+    { time warp-metaboly sweep sweeps/phase_confinement_friction.toml \
+        --out /tmp/phase.zarr --overwrite --device cuda; } 2>&1 | tail -8 | tee "$OUT/sweep.txt"
     warp-metaboly plot /tmp/phase.zarr --out "$OUT" | tee -a "$OUT/sweep.txt" ;;
   wp)
     warp-metaboly bench work-precision --out "$OUT" --device cuda:0 | tee "$OUT/wp.txt" ;;
