@@ -228,3 +228,39 @@ def test_gauge_drag_is_tiny_only_where_friction_holds_the_cell():
         ref = ReferenceModel(cell, num)
         ctx = ref._ctx(r, x_old=x[c].reshape(-1, 4), t_new=1.0, dt=0.3)
         assert ctx.cg == (cell.gauge_drag if cell.mu_bar > 0 else cell.gauge_drag_free)
+
+
+@pytest.mark.parametrize("solver", ["newton", "lbfgs"])
+def test_device_loop_equals_the_host_loop(solver):
+    """The device-resident iteration loop (wp.capture_while over on-device conditions, what a
+    CUDA graph captures) gives bit for bit the host loop's states, statuses and iteration
+    counts — with contact, a recovering cell (tight iteration cap) and a failing one."""
+    from warp_metaboly.kernels.assemble import P_Y
+    from warp_metaboly.params import Numerics
+    from warp_metaboly.simulate import Simulation
+    num = Numerics(n_el=8, steps_per_cycle=20, cycles=0.5, squeeze_cycles=0.1, ramp_cycles=0.1,
+                   solver=solver, max_iter=6 if solver == "newton" else 40)
+    cells = [Cell(confinement=0.7), Cell(confinement=1.0), Cell(), Cell(confinement=0.9)]
+    sims = {}
+    for loop in ("host", "device"):
+        sim = Simulation(cells, num, device="cpu")
+        sim.solver.loop = loop
+        sim.relax_rest_shape()
+        sims[loop] = sim
+    h, d = sims["host"], sims["device"]
+    codes = set()
+    for k in range(h.n_prep + h.n_run):
+        if k == 4:                                  # cell 3 blows up: retried, then frozen
+            for sim in (h, d):
+                cp = sim.batch["cellp"].numpy().copy()
+                cp[3, P_Y] = np.nan
+                sim.batch["cellp"].assign(cp)
+        h.solver.step(k)
+        d.solver.step(k)
+        assert np.array_equal(h.batch.state(), d.batch.state()), k
+        assert np.array_equal(h.solver.status.numpy(), d.solver.status.numpy()), k
+        assert np.array_equal(h.solver.iters.numpy(), d.solver.iters.numpy()), k
+        codes |= set(h.solver.status.numpy().tolist())
+    assert {CONVERGED, 6} <= codes                     # converged and failed cells were seen
+    if solver == "newton":
+        assert 5 in codes                              # and recovered ones (iteration cap 6)

@@ -144,6 +144,38 @@ def _step_kernels(dtype):
         alpha[c] = f64(1.0)
 
     @wp.kernel(enable_backward=False, module="unique")
+    def k_flag(mask: wp.array(dtype=wp.int32), flag: wp.array(dtype=wp.int32)):
+        # any(mask) into flag[0] (zeroed before): every set cell stores the same 1
+        c = wp.tid()
+        if mask[c] != 0:
+            flag[0] = 1
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_loop(flag: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int32), cap: int,
+               cond: wp.array(dtype=wp.int32)):
+        # the loop goes on while some cell is active and the cap is not reached
+        count[0] = count[0] + 1
+        go = int(0)
+        if flag[0] != 0 and count[0] < cap:
+            go = 1
+        cond[0] = go
+        flag[0] = 0
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_start(active: wp.array(dtype=wp.int32), status: wp.array(dtype=wp.int32)):
+        c = wp.tid()
+        st = int(1)
+        if active[c] != 0:
+            st = 0
+        status[c] = st
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_finish(status: wp.array(dtype=wp.int32)):
+        c = wp.tid()
+        if status[c] == 0:
+            status[c] = 2                   # still running at the cap: MAX_ITER
+
+    @wp.kernel(enable_backward=False, module="unique")
     def k_fill_U(mask: wp.array(dtype=wp.int32), gv: wp.array2d(dtype=f64),
                  gq: wp.array2d(dtype=f64), U: wp.array3d(dtype=f64)):
         c, i = wp.tid()
@@ -153,7 +185,8 @@ def _step_kernels(dtype):
         U[c, 1, i] = gq[c, i]
 
     return dict(k_trial=k_trial, k_ls_test=k_ls_test, k_take=k_take, k_take_red=k_take_red,
-                k_apply_conv=k_apply_conv, k_masks=k_masks, k_fill_U=k_fill_U)
+                k_apply_conv=k_apply_conv, k_masks=k_masks, k_fill_U=k_fill_U, k_flag=k_flag,
+                k_loop=k_loop, k_start=k_start, k_finish=k_finish)
 
 
 class StepSolver:
@@ -175,6 +208,15 @@ class StepSolver:
         self.accepted = z(wp.int32)
         self.alpha = z(wp.float64)
         self.all = wp.ones(C, dtype=wp.int32, device=dev)
+        # device-resident iteration loop (``loop = "device"``): flags, counters, conditions
+        self.loop = "host"
+        self.active = wp.ones(C, dtype=wp.int32, device=dev)
+        self._flag = wp.zeros(1, dtype=wp.int32, device=dev)
+        self._it = wp.zeros(1, dtype=wp.int32, device=dev)
+        self._cond = wp.zeros(1, dtype=wp.int32, device=dev)
+        self._lsflag = wp.zeros(1, dtype=wp.int32, device=dev)
+        self._lsit = wp.zeros(1, dtype=wp.int32, device=dev)
+        self._lscond = wp.zeros(1, dtype=wp.int32, device=dev)
         self.info = wp.zeros((C, L.NI), dtype=wp.float64, device=dev)
         n = batch.n_dof
         self.Z = wp.zeros((C, 4, n), dtype=wp.float64, device=dev)
@@ -281,7 +323,7 @@ class StepSolver:
         self._launch(self.LK["k_factor"], b.n_cells, [mask, b.n_dof, b.n_ctrl, b["band"],
                      b["fact"], b["U"], b["S"], self.Z, self.Ainv, self.work, self.pre])
 
-    def _direction(self) -> None:
+    def _direction(self, host_test: bool = True) -> None:
         b = self.b
         common = [b["band"], b["fact"], b["U"], b["S"], self.Z, self.Ainv, self.pre, self.work]
         tail = [b["g"], b["x"], b["xold"], b["d"], self.info, self.conv, self.rigid_scale,
@@ -294,7 +336,7 @@ class StepSolver:
             # a cell that looks converged is checked by a Newton direction at its iterate,
             # which also refreshes H₀ (and restarts the history) where the check fails.
             wp.copy(self.verify, self.conv)
-            if int(self.verify.numpy().sum()):
+            if not host_test or int(self.verify.numpy().sum()):   # masked: no-ops if none
                 self.hessian(self.verify)
                 self.factor(self.verify)
                 self._launch(self.LK["k_newton_dir"], b.n_cells, [self.verify, b.n_dof, b.n_ctrl]
@@ -375,6 +417,9 @@ class StepSolver:
 
     def _solve(self, step: int, max_iter: int | None = None, active=None) -> None:
         """One backward-Euler step for the ``active`` cells (all by default)."""
+        if self.loop == "device":
+            self._solve_device(step, max_iter, active)
+            return
         b, SK = self.b, self.SK
         C, n = b.n_cells, b.n_dof
         wp.copy(b["xold"], b["x"])
@@ -421,6 +466,76 @@ class StepSolver:
         if b.features.wall:
             st[(st == CONVERGED) & self.penetration_exceeded()] = PENETRATED
         self.status.assign(st)
+        self.evaluate()
+
+    def _solve_device(self, step: int, max_iter: int | None = None, active=None) -> None:
+        """The same iterations as the host loop of :meth:`_solve`, with every loop test on the
+        device: ``wp.capture_while`` over a 1-element condition (any cell still iterating and
+        the cap not reached; the line search likewise), so that under CUDA graph capture no
+        iteration reads back to the host. Uncaptured — on the CPU, or on CUDA outside a
+        capture — capture_while reads the condition each turn, as the host loop does. The
+        kernels launched are the host loop's in the same order, and the ones the host loop
+        skips by a host test run with all-zero masks (no-ops), so the numbers are the same
+        bit for bit (tests/test_solver.py)."""
+        b, SK = self.b, self.SK
+        C, n = b.n_cells, b.n_dof
+        cap = int(max_iter or b.numerics.max_iter)
+        wp.copy(b["xold"], b["x"])
+        self.prepare(step)
+        if active is None:
+            self.status.zero_()
+        else:
+            self.active.assign(np.asarray(active, dtype=np.int32))
+            self._launch(SK["k_start"], C, [self.active, self.status])
+        self.iters.zero_()
+        self.conv.zero_()
+        self.evaluate()
+        masks = [self.status, self.conv, b["red"], self.mask, self.pending, self.alpha]
+        self._launch(SK["k_masks"], C, masks)
+        if self.lbfgs:
+            self.hessian(self.mask)
+            self.factor(self.mask)
+            self._launch(self.LK["k_lbfgs_reset"], C, [self.mask, n, b["x"], self.xprev,
+                                                      b["g"], self.gprev, self.hcount])
+            self._launch(SK["k_masks"], C, masks)
+
+        def test(mask, flag, count, cond, limit):
+            flag.zero_()
+            self._launch(SK["k_flag"], C, [mask, flag])
+            self._launch(SK["k_loop"], 1, [flag, count, limit, cond])
+
+        def line_search():
+            self._launch(SK["k_trial"], (C, n), [self.pending, b["x"], b["d"], self.alpha, b["xtrial"]])
+            self.evaluate("xtrial", "gtrial", "redtrial", mask=self.pending)
+            self._launch(SK["k_ls_test"], C, [self.pending, n, b["red"], b["redtrial"],
+                         b["gtrial"], b["d"], self.info, self.alpha, self.accepted,
+                         self.status, self.eps_f, self.xtol])
+            self._launch(SK["k_take"], (C, n), [self.accepted, b["xtrial"], b["gtrial"], b["x"], b["g"]])
+            self._launch(SK["k_take_red"], C, [self.accepted, b["redtrial"], b["red"], self.iters])
+            test(self.pending, self._lsflag, self._lsit, self._lscond, MAX_LINESEARCH)
+
+        def iteration():
+            self._direction(host_test=False)
+            self._launch(SK["k_apply_conv"], (C, n), [self.conv, b["x"], b["d"], self.iters])
+            self._launch(SK["k_masks"], C, masks)
+            self._lsit.fill_(-1)            # k_loop counts this first test as turn 0
+            test(self.pending, self._lsflag, self._lsit, self._lscond, MAX_LINESEARCH)
+            wp.capture_while(self._lscond, line_search)
+            if self.lbfgs:
+                self._launch(self.LK["k_lbfgs_update"], C, [self.mask, n, b.numerics.lbfgs_history,
+                             b["x"], self.xprev, b["g"], self.gprev, self.hs, self.hy,
+                             self.hrho, self.hcount])
+            self._launch(SK["k_masks"], C, masks)
+            test(self.mask, self._flag, self._it, self._cond, cap)
+
+        self._it.fill_(-1)
+        test(self.mask, self._flag, self._it, self._cond, cap)
+        wp.capture_while(self._cond, iteration)
+        self._launch(SK["k_finish"], C, [self.status])
+        if b.features.wall:
+            st = self.status.numpy()
+            st[(st == CONVERGED) & self.penetration_exceeded()] = PENETRATED
+            self.status.assign(st)
         self.evaluate()
 
     def penetration_exceeded(self) -> np.ndarray:
