@@ -197,10 +197,8 @@ def build(dtype, features: Features):
         return pc
 
     # --- per-step preparation ------------------------------------------------------------
-    @wp.kernel(enable_backward=False, module="unique")
-    def k_set_time(step: int, cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype)):
-        """[D9] Clock, wall radius (squeeze) and activation ramp at t^{n+1} of step ``step``."""
-        c = wp.tid()
+    @wp.func
+    def set_time(c: int, step: int, cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype)):
         dt = f64(cellp[c, P_DT])
         tau = f64(step + 1) * dt
         tsq = f64(cellp[c, P_TSQ])
@@ -218,6 +216,17 @@ def build(dtype, features: Features):
         elif tau <= tsq:
             ramp = f64(0.0)
         stepv[c, S_RAMP] = dtype(ramp)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_set_time(step: int, cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype)):
+        """[D9] Clock, wall radius (squeeze) and activation ramp at t^{n+1} of step ``step``."""
+        set_time(wp.tid(), step, cellp, stepv)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_set_time_arr(step: wp.array(dtype=wp.int32), cellp: wp.array2d(dtype=dtype),
+                       stepv: wp.array2d(dtype=dtype)):
+        """k_set_time with the step index read on the device (what a CUDA graph replays)."""
+        set_time(wp.tid(), step[0], cellp, stepv)
 
     @wp.func
     def pattern_at(c: int, q: int, sg: f64, t: f64, cellp: wp.array2d(dtype=dtype),
@@ -651,7 +660,7 @@ def build(dtype, features: Features):
                                             acc += na * hxi[c, q, kk] * nb
                     band[c, i, k] = acc
 
-    return dict(k_set_time=k_set_time, k_beta=k_beta, k_v0=k_v0, k_old_values=k_old_values, k_kappa=k_kappa,
+    return dict(k_set_time=k_set_time, k_set_time_arr=k_set_time_arr, k_beta=k_beta, k_v0=k_v0, k_old_values=k_old_values, k_kappa=k_kappa,
                 k_gauge=k_gauge, k_point=k_point, k_observe=k_observe, k_reduce=k_reduce, k_gather_grad=k_gather_grad,
                 k_gather=k_gather, k_project=k_project,
                 k_point_hess=k_point_hess, k_band=k_band, point_terms=point_terms,

@@ -232,8 +232,9 @@ def test_gauge_drag_is_tiny_only_where_friction_holds_the_cell():
 
 @pytest.mark.parametrize("solver", ["newton", "lbfgs"])
 def test_device_loop_equals_the_host_loop(solver):
-    """The device-resident iteration loop (wp.capture_while over on-device conditions, what a
-    CUDA graph captures) gives bit for bit the host loop's states, statuses and iteration
+    """The device-resident iteration loop (wp.capture_while over on-device conditions), run
+    eagerly and as a captured graph replayed every step (Warp's CPU recorder here, a CUDA
+    graph on a GPU), gives bit for bit the host loop's states, statuses and iteration
     counts — with contact, a recovering cell (tight iteration cap) and a failing one."""
     from warp_metaboly.kernels.assemble import P_Y
     from warp_metaboly.params import Numerics
@@ -242,25 +243,29 @@ def test_device_loop_equals_the_host_loop(solver):
                    solver=solver, max_iter=6 if solver == "newton" else 40)
     cells = [Cell(confinement=0.7), Cell(confinement=1.0), Cell(), Cell(confinement=0.9)]
     sims = {}
-    for loop in ("host", "device"):
+    for loop in ("host", "device", "graph"):
         sim = Simulation(cells, num, device="cpu")
         sim.solver.loop = loop
         sim.relax_rest_shape()
         sims[loop] = sim
-    h, d = sims["host"], sims["device"]
+    h = sims["host"]
     codes = set()
     for k in range(h.n_prep + h.n_run):
         if k == 4:                                  # cell 3 blows up: retried, then frozen
-            for sim in (h, d):
+            for sim in sims.values():
                 cp = sim.batch["cellp"].numpy().copy()
                 cp[3, P_Y] = np.nan
                 sim.batch["cellp"].assign(cp)
-        h.solver.step(k)
-        d.solver.step(k)
-        assert np.array_equal(h.batch.state(), d.batch.state()), k
-        assert np.array_equal(h.solver.status.numpy(), d.solver.status.numpy()), k
-        assert np.array_equal(h.solver.iters.numpy(), d.solver.iters.numpy()), k
+        for sim in sims.values():
+            sim.solver.step(k)
+        for name in ("device", "graph"):
+            d = sims[name]
+            assert np.array_equal(h.batch.state(), d.batch.state()), (name, k)
+            assert np.array_equal(h.solver.status.numpy(), d.solver.status.numpy()), (name, k)
+            assert np.array_equal(h.solver.iters.numpy(), d.solver.iters.numpy()), (name, k)
         codes |= set(h.solver.status.numpy().tolist())
+    # the graph path did replay captured graphs (the relaxation's and the run's)
+    assert len(sims["graph"].solver._graphs) == 2
     assert {CONVERGED, 6} <= codes                     # converged and failed cells were seen
     if solver == "newton":
         assert 5 in codes                              # and recovered ones (iteration cap 6)

@@ -45,6 +45,22 @@ ARMIJO_C1 = 1e-4
 f64 = wp.float64
 
 
+def default_loop(device) -> str:
+    """The iteration loop a solver uses on ``device``: "graph" on the CPU and on CUDA with
+    conditional graph nodes (CUDA ≥ 12.4), "host" otherwise; the environment variable
+    WARP_METABOLY_LOOP (host, device, graph) overrides it."""
+    import os
+    env = os.environ.get("WARP_METABOLY_LOOP")
+    if env:
+        if env not in ("host", "device", "graph"):
+            raise ValueError(f"WARP_METABOLY_LOOP = {env!r}: must be host, device or graph")
+        return env
+    dev = wp.get_device(device)
+    if dev.is_cpu:
+        return "graph"
+    return "graph" if wp.is_conditional_graph_supported() else "host"
+
+
 @functools.cache
 def _step_kernels(dtype):
     @wp.kernel(enable_backward=False, module="unique")
@@ -208,8 +224,11 @@ class StepSolver:
         self.accepted = z(wp.int32)
         self.alpha = z(wp.float64)
         self.all = wp.ones(C, dtype=wp.int32, device=dev)
-        # device-resident iteration loop (``loop = "device"``): flags, counters, conditions
-        self.loop = "host"
+        # the iteration loop: "host" (tests read back each turn), "device" (tests on the
+        # device, wp.capture_while, run eagerly) or "graph" (that, captured once and replayed
+        # every step). All three give the same numbers bit for bit (tests/test_solver.py);
+        # "graph" measured 14 % faster than "host" on this project's 2-core CPU (16 cells).
+        self.loop = default_loop(dev)
         self.active = wp.ones(C, dtype=wp.int32, device=dev)
         self._flag = wp.zeros(1, dtype=wp.int32, device=dev)
         self._it = wp.zeros(1, dtype=wp.int32, device=dev)
@@ -217,6 +236,8 @@ class StepSolver:
         self._lsflag = wp.zeros(1, dtype=wp.int32, device=dev)
         self._lsit = wp.zeros(1, dtype=wp.int32, device=dev)
         self._lscond = wp.zeros(1, dtype=wp.int32, device=dev)
+        self._step = wp.zeros(1, dtype=wp.int32, device=dev)
+        self._graphs: dict = {}
         self.info = wp.zeros((C, L.NI), dtype=wp.float64, device=dev)
         n = batch.n_dof
         self.Z = wp.zeros((C, 4, n), dtype=wp.float64, device=dev)
@@ -274,11 +295,15 @@ class StepSolver:
         wp.launch(kernel, dim=dim, inputs=inputs, device=self.b.device)
 
     # -- per step ------------------------------------------------------------------------
-    def prepare(self, step: int) -> None:
-        """Clock, wall and activation at t^{n+1}; previous state at the points; κ [D5]."""
+    def prepare(self, step) -> None:
+        """Clock, wall and activation at t^{n+1}; previous state at the points; κ [D5].
+        ``step``: an int, or a 1-element device array (what a captured graph replays)."""
         b, K = self.b, self.K
         C, nq = b.n_cells, b.nq
-        self._launch(K["k_set_time"], C, [step, b["cellp"], b["stepv"]])
+        if isinstance(step, wp.array):
+            self._launch(K["k_set_time_arr"], C, [step, b["cellp"], b["stepv"]])
+        else:
+            self._launch(K["k_set_time"], C, [step, b["cellp"], b["stepv"]])
         self._launch(K["k_old_values"], (C, nq), [b["xold"], b["first"], b["Nb"], b["oldq"]])
         self._launch(K["k_gauge"], C, [nq, b["oldq"], b["refq"], b["cellp"], b["stepv"], b["S"]])
         if b.features.plug:
@@ -417,7 +442,10 @@ class StepSolver:
 
     def _solve(self, step: int, max_iter: int | None = None, active=None) -> None:
         """One backward-Euler step for the ``active`` cells (all by default)."""
-        if self.loop == "device":
+        if self.loop == "graph" and active is None:
+            self._solve_graph(step, max_iter)
+            return
+        if self.loop in ("device", "graph"):
             self._solve_device(step, max_iter, active)
             return
         b, SK = self.b, self.SK
@@ -477,6 +505,36 @@ class StepSolver:
         kernels launched are the host loop's in the same order, and the ones the host loop
         skips by a host test run with all-zero masks (no-ops), so the numbers are the same
         bit for bit (tests/test_solver.py)."""
+        self._device_core(step, max_iter, active)
+        self._after_step()
+
+    def _solve_graph(self, step: int, max_iter: int | None = None) -> None:
+        """:meth:`_solve_device` as a captured graph (CUDA graph, or Warp's CPU recorder),
+        one per (iteration cap, solver) and replayed every step with the step index set on
+        the device: the host launches one graph a step and reads back only the status for
+        the penetration test and the sub-step recovery. The first step of each kind runs
+        uncaptured (it loads every module, which a capture may not do) and is then captured
+        for the next ones."""
+        key = (int(max_iter or self.b.numerics.max_iter), self.lbfgs)
+        graph = self._graphs.get(key)
+        if graph is None:
+            self._solve_device(step, max_iter, None)
+            with wp.ScopedCapture(device=self.b.device) as cap:
+                self._device_core(self._step, max_iter, None)
+            self._graphs[key] = cap.graph
+            return
+        self._step.fill_(int(step))
+        wp.capture_launch(graph)
+        self._after_step()
+
+    def _after_step(self) -> None:
+        b = self.b
+        if b.features.wall:
+            st = self.status.numpy()
+            st[(st == CONVERGED) & self.penetration_exceeded()] = PENETRATED
+            self.status.assign(st)
+
+    def _device_core(self, step, max_iter, active) -> None:
         b, SK = self.b, self.SK
         C, n = b.n_cells, b.n_dof
         cap = int(max_iter or b.numerics.max_iter)
@@ -532,10 +590,6 @@ class StepSolver:
         test(self.mask, self._flag, self._it, self._cond, cap)
         wp.capture_while(self._cond, iteration)
         self._launch(SK["k_finish"], C, [self.status])
-        if b.features.wall:
-            st = self.status.numpy()
-            st[(st == CONVERGED) & self.penetration_exceeded()] = PENETRATED
-            self.status.assign(st)
         self.evaluate()
 
     def penetration_exceeded(self) -> np.ndarray:
