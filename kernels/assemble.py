@@ -17,7 +17,6 @@ are deterministic on every device).
 
 import functools
 from dataclasses import dataclass
-from typing import Any
 
 import warp as wp
 
@@ -543,7 +542,6 @@ def build(dtype, features: Features):
         fr = f64(0.0)
         mo = f64(0.0)
         dt = f64(cellp[c, P_DT])
-        r = f64(stepv[c, S_RWALL])
         for q in range(nq):
             xi = local_xi(x, c, q, first, Nb)
             pc = pack(c, q, cellp, stepv, red, refq, oldq, kappa, v0q)

@@ -2,7 +2,6 @@
 import dataclasses
 import math
 import tomllib
-from pathlib import Path
 
 import pytest
 

@@ -189,7 +189,7 @@ def test_two_writers_of_one_store_are_refused(tmp_path):
     """A second process (here: a second writer) on a store being written is refused with
     the owner named, and the first run completes unaffected."""
     from warp_metaboly.params import Cell
-    from warp_metaboly.store import StoreLockedError, read_store, store_lock
+    from warp_metaboly.store import StoreLockedError, read_store
     num = Numerics(n_el=6, steps_per_cycle=10, cycles=0.4, output_every=2,
                    squeeze_cycles=0.0, ramp_cycles=0.0)
     store = str(tmp_path / "s.zarr")

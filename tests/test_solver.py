@@ -2,7 +2,6 @@
 import numpy as np
 import pytest
 
-from warp_metaboly import geometry
 from warp_metaboly.batch import make_batch
 from warp_metaboly.kernels import assemble as A
 from warp_metaboly.params import Activation, Cell

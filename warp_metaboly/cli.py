@@ -50,7 +50,6 @@ def cmd_run(args) -> int:
         cfg = load_sweep(args.config).config   # a sweep spec runs as one batch too
         numerics = cfg.numerics
         if args.precision:
-            from .params import Numerics
             import dataclasses
             numerics = dataclasses.replace(numerics, precision=args.precision).validate()
     except (ConfigError, OSError) as e:
@@ -60,7 +59,7 @@ def cmd_run(args) -> int:
         print(f"warp-metaboly run: {args.out} exists (use --resume to complete it, "
               f"--overwrite to replace it)", file=sys.stderr)
         return 2
-    wp = _quiet_warp()
+    _quiet_warp()
     device = _device(args.device or cfg.device)
     from .simulate import ResumeError, simulate
     from .store import StoreLockedError
@@ -93,7 +92,7 @@ def _summary(fr, names) -> None:
 
 
 def cmd_demo(args) -> int:
-    wp = _quiet_warp()
+    _quiet_warp()
     from .config import demo_config
     from .plot import plot_shapes
     from .simulate import simulate

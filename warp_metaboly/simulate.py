@@ -5,7 +5,6 @@ at output times only (and, for now, once per Newton iteration to count active ce
 """
 from __future__ import annotations
 
-import math
 import os
 import time
 from dataclasses import dataclass, field
@@ -226,7 +225,6 @@ def simulate(cells: Sequence[Cell], numerics: Numerics, *, names: Sequence[str] 
     (each frame keeps the solver state), giving the numbers of an uninterrupted run; a store
     of another configuration or package version is refused and left untouched.
     """
-    from .store import StoreWriter, cell_coords, json_safe, last_complete_frame, open_store
 
     cells = [c.validate(f"cell[{i}]") for i, c in enumerate(cells)]
     numerics = numerics.validate()

@@ -476,13 +476,7 @@ class StepSolver:
             if int(self.mask.numpy().sum()) == 0:
                 break
             for _ls in range(MAX_LINESEARCH):
-                self._launch(SK["k_trial"], (C, n), [self.pending, b["x"], b["d"], self.alpha, b["xtrial"]])
-                self.evaluate("xtrial", "gtrial", "redtrial", mask=self.pending)
-                self._launch(SK["k_ls_test"], C, [self.pending, n, b["red"], b["redtrial"],
-                             b["gtrial"], b["d"], self.info, self.alpha, self.accepted,
-                             self.status, self.eps_f, self.xtol])
-                self._launch(SK["k_take"], (C, n), [self.accepted, b["xtrial"], b["gtrial"], b["x"], b["g"]])
-                self._launch(SK["k_take_red"], C, [self.accepted, b["redtrial"], b["red"], self.iters])
+                self._trial()
                 if int(self.pending.numpy().sum()) == 0:
                     break
             if self.lbfgs:
@@ -495,6 +489,18 @@ class StepSolver:
             st[(st == CONVERGED) & self.penetration_exceeded()] = PENETRATED
         self.status.assign(st)
         self.evaluate()
+
+    def _trial(self) -> None:
+        """One line-search trial x + αd for the pending cells: evaluate, test, take."""
+        b, SK = self.b, self.SK
+        C, n = b.n_cells, b.n_dof
+        self._launch(SK["k_trial"], (C, n), [self.pending, b["x"], b["d"], self.alpha, b["xtrial"]])
+        self.evaluate("xtrial", "gtrial", "redtrial", mask=self.pending)
+        self._launch(SK["k_ls_test"], C, [self.pending, n, b["red"], b["redtrial"],
+                     b["gtrial"], b["d"], self.info, self.alpha, self.accepted,
+                     self.status, self.eps_f, self.xtol])
+        self._launch(SK["k_take"], (C, n), [self.accepted, b["xtrial"], b["gtrial"], b["x"], b["g"]])
+        self._launch(SK["k_take_red"], C, [self.accepted, b["redtrial"], b["red"], self.iters])
 
     def _solve_device(self, step: int, max_iter: int | None = None, active=None) -> None:
         """The same iterations as the host loop of :meth:`_solve`, with every loop test on the
@@ -563,13 +569,7 @@ class StepSolver:
             self._launch(SK["k_loop"], 1, [flag, count, limit, cond])
 
         def line_search():
-            self._launch(SK["k_trial"], (C, n), [self.pending, b["x"], b["d"], self.alpha, b["xtrial"]])
-            self.evaluate("xtrial", "gtrial", "redtrial", mask=self.pending)
-            self._launch(SK["k_ls_test"], C, [self.pending, n, b["red"], b["redtrial"],
-                         b["gtrial"], b["d"], self.info, self.alpha, self.accepted,
-                         self.status, self.eps_f, self.xtol])
-            self._launch(SK["k_take"], (C, n), [self.accepted, b["xtrial"], b["gtrial"], b["x"], b["g"]])
-            self._launch(SK["k_take_red"], C, [self.accepted, b["redtrial"], b["red"], self.iters])
+            self._trial()
             test(self.pending, self._lsflag, self._lsit, self._lscond, MAX_LINESEARCH)
 
         def iteration():

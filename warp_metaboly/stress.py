@@ -27,7 +27,6 @@ which must never happen. Results: JSON (``stress.json``) and a Markdown table
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 import time
@@ -105,7 +104,6 @@ def _run_group(cells: list[Cell], numerics: Numerics, device: str) -> list[dict]
     from .simulate import Simulation
     from .solver import CONVERGED, FAILED, RECOVERED, STATUS_NAMES
     sim = Simulation(cells, numerics, device)
-    C = len(cells)
     rec = {k: [] for k in ("volume", "area", "max_radius", "friction_force",
                            "hydraulic_force", "contact_length", "status", "finite")}
 
@@ -234,9 +232,8 @@ def run_stress(subset: str = "full", out_dir: str | None = None, device: str = "
               "numerics": {k: dataclasses.asdict(v) for k, v in nums.items()},
               "summary": summary, "scenes": results}
     if out_dir is not None:
-        os.makedirs(out_dir, exist_ok=True)
-        with open(os.path.join(out_dir, "stress.json"), "w", encoding="utf-8") as f:
-            json.dump(report, f, indent=1, default=str)
+        from .benchio import save_report
+        save_report(out_dir, "stress", report)
         lines = [f"# Stress matrix ({subset}, {report['device']}, "
                  f"{report['wall_time']:.0f} s)", "",
                  "| " + " | ".join(f"{k}" for k in ("scenes", "finished", "recovered",

@@ -464,7 +464,7 @@ def _execute(todo, bs, store, text, device, session, workers, scheduler):
             yield run_batch(store, text, lo, hi, device, session, lo // bs)
         return
     try:
-        from distributed import Client, LocalCluster, as_completed
+        from distributed import Client, as_completed
     except ImportError:
         raise RuntimeError("--workers/--scheduler need Dask: pip install "
                            "'warp_metaboly[dask]' (dask[distributed])") from None

@@ -16,8 +16,6 @@ yet a baseline here (the Speed issue's vmap + L-BFGS implementation is still to 
 from __future__ import annotations
 
 import dataclasses
-import json
-import os
 import time
 
 import numpy as np
@@ -117,11 +115,8 @@ def run_throughput(sizes=CPU_SIZES, precisions=("f64", "f32"), device: str = "cp
               "scene": "confinement 0.875, 1.0, 1.375, none, cycling", "rows": rows,
               "reference": ref, "jax": None,
               "features": {"batch": n_cmp, "precision": precisions[0], **features}}
-    if out_dir is not None:
-        os.makedirs(out_dir, exist_ok=True)
-        with open(os.path.join(out_dir, "throughput.json"), "w", encoding="utf-8") as f:
-            json.dump(report, f, indent=1)
-        _figure(report, os.path.join(out_dir, "throughput.png"))
+    from .benchio import save_report
+    save_report(out_dir, "throughput", report, _figure)
     return report
 
 

@@ -22,9 +22,7 @@ cheapest run with speed error ≤ 1 %.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
-import os
 import time
 from typing import Any
 
@@ -180,11 +178,8 @@ def run_work_precision(subset: str = "full", out_dir: str | None = None, device:
               "reference_speeds": _cycle_speeds(ref, period).tolist(),
               "observed_order": orders, "default_choice": choice, "runs": rows,
               "wall_time": time.perf_counter() - t0}
-    if out_dir is not None:
-        os.makedirs(out_dir, exist_ok=True)
-        with open(os.path.join(out_dir, "work_precision.json"), "w", encoding="utf-8") as f:
-            json.dump(report, f, indent=1)
-        _figure(report, os.path.join(out_dir, "work_precision.png"))
+    from .benchio import save_report
+    save_report(out_dir, "work_precision", report, _figure)
     return report
 
 

@@ -1,0 +1,18 @@
+"""Where a benchmark's report goes: ``<out_dir>/<name>.json`` and, given, its figure."""
+from __future__ import annotations
+
+import json
+import os
+from typing import Callable
+
+
+def save_report(out_dir: str | None, name: str, report: dict,
+                figure: Callable[[dict, str], str] | None = None) -> None:
+    """Write ``report`` as JSON (non-JSON values as str) and ``figure(report, path)`` as PNG."""
+    if out_dir is None:
+        return
+    os.makedirs(out_dir, exist_ok=True)
+    with open(os.path.join(out_dir, f"{name}.json"), "w", encoding="utf-8") as f:
+        json.dump(report, f, indent=1, default=str)
+    if figure is not None:
+        figure(report, os.path.join(out_dir, f"{name}.png"))
