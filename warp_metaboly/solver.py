@@ -192,6 +192,24 @@ def _step_kernels(dtype):
             status[c] = 2                   # still running at the cap: MAX_ITER
 
     @wp.kernel(enable_backward=False, module="unique")
+    def k_penetration(x: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype),
+                      cellp: wp.array2d(dtype=dtype), nc: int, deltas: f64, rel: f64,
+                      status: wp.array(dtype=wp.int32)):
+        # a converged step with a control point beyond the wall by more than the bound
+        c = wp.tid()
+        if status[c] != 1:
+            return
+        r0 = f64(stepv[c, A.S_RWALL])
+        if not wp.isfinite(r0):
+            return
+        taper = f64(cellp[c, A.P_TAPER])
+        bound = wp.max(deltas * f64(cellp[c, A.P_DELTA]), rel * r0)
+        for I in range(nc):
+            if f64(x[c, 4 * I]) - (r0 + taper * f64(x[c, 4 * I + 1])) > bound:
+                status[c] = 7               # PENETRATED
+                return
+
+    @wp.kernel(enable_backward=False, module="unique")
     def k_fill_U(mask: wp.array(dtype=wp.int32), gv: wp.array2d(dtype=f64),
                  gq: wp.array2d(dtype=f64), U: wp.array3d(dtype=f64)):
         c, i = wp.tid()
@@ -202,7 +220,7 @@ def _step_kernels(dtype):
 
     return dict(k_trial=k_trial, k_ls_test=k_ls_test, k_take=k_take, k_take_red=k_take_red,
                 k_apply_conv=k_apply_conv, k_masks=k_masks, k_fill_U=k_fill_U, k_flag=k_flag,
-                k_loop=k_loop, k_start=k_start, k_finish=k_finish)
+                k_loop=k_loop, k_start=k_start, k_finish=k_finish, k_penetration=k_penetration)
 
 
 class StepSolver:
@@ -485,9 +503,8 @@ class StepSolver:
                              self.hrho, self.hcount])
         st = self.status.numpy()
         st[st == RUNNING] = MAX_ITER
-        if b.features.wall:
-            st[(st == CONVERGED) & self.penetration_exceeded()] = PENETRATED
         self.status.assign(st)
+        self._penetration()
         self.evaluate()
 
     def _trial(self) -> None:
@@ -512,13 +529,12 @@ class StepSolver:
         skips by a host test run with all-zero masks (no-ops), so the numbers are the same
         bit for bit (tests/test_solver.py)."""
         self._device_core(step, max_iter, active)
-        self._after_step()
 
     def _solve_graph(self, step: int, max_iter: int | None = None) -> None:
         """:meth:`_solve_device` as a captured graph (CUDA graph, or Warp's CPU recorder),
         one per (iteration cap, solver) and replayed every step with the step index set on
-        the device: the host launches one graph a step and reads back only the status for
-        the penetration test and the sub-step recovery. The first step of each kind runs
+        the device: the host launches one graph a step and reads back only the status, for
+        the sub-step recovery. The first step of each kind runs
         uncaptured (it loads every module, which a capture may not do) and is then captured
         for the next ones."""
         key = (int(max_iter or self.b.numerics.max_iter), self.lbfgs)
@@ -531,14 +547,12 @@ class StepSolver:
             return
         self._step.fill_(int(step))
         wp.capture_launch(graph)
-        self._after_step()
 
-    def _after_step(self) -> None:
+    def _penetration(self) -> None:
         b = self.b
         if b.features.wall:
-            st = self.status.numpy()
-            st[(st == CONVERGED) & self.penetration_exceeded()] = PENETRATED
-            self.status.assign(st)
+            self._launch(self.SK["k_penetration"], b.n_cells, [b["x"], b["stepv"], b["cellp"],
+                         b.n_ctrl, PENETRATION_DELTAS, PENETRATION_REL, self.status])
 
     def _device_core(self, step, max_iter, active) -> None:
         b, SK = self.b, self.SK
@@ -590,6 +604,7 @@ class StepSolver:
         test(self.mask, self._flag, self._it, self._cond, cap)
         wp.capture_while(self._cond, iteration)
         self._launch(SK["k_finish"], C, [self.status])
+        self._penetration()
         self.evaluate()
 
     def penetration_exceeded(self) -> np.ndarray:
