@@ -53,12 +53,16 @@ def run_tp_cmd(args) -> int:
         print("warp-metaboly bench throughput: --sizes and --steps must be >= 1",
               file=sys.stderr)
         return 2
-    rep = run_throughput(sizes, tuple(args.precision), device, args.steps, out_dir=args.out)
+    rep = run_throughput(sizes, tuple(args.precision), device, args.steps, out_dir=args.out,
+                         jax_max_batch=1000 if device.startswith("cuda") else 64)
     ref = rep["reference"]
     for r in rep["rows"]:
         sp = f", {r['speedup_vs_reference']:.0f}x the reference" if ref else ""
+        jx = (f"; JAX {r['jax_cell_steps_per_s']:.1f} ({r['cell_steps_per_s'] / r['jax_cell_steps_per_s']:.1f}x), "
+              f"its steps off by up to {r['jax_max_state_difference']:.1e} µm"
+              if "jax_cell_steps_per_s" in r else "")
         print(f"{r['precision']} batch {r['batch']:>6}: {r['cell_steps_per_s']:10.1f} "
-              f"cell-steps/s{sp}")
+              f"cell-steps/s{sp}{jx}")
     f = rep["features"]
     print(f"batch {f['batch']} {f['precision']}: unconfined {f['unconfined']:.1f}, confined "
           f"{f['confined d=1.0']:.1f} cell-steps/s "

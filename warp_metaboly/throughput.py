@@ -8,10 +8,13 @@ write: the NumPy/SciPy reference (``reference.ReferenceModel.solve_step``, dense
 finite-difference Newton) stepping one cell at a time from the same states, driven to the
 same per-step stopping test family (relative gradient 1e-10, the xtol of the numerics). Both
 solve the same problems: the reference's states after the timed steps are compared with the
-kernels' for the first four cells (``max_state_difference``, µm). Last, an unconfined batch
+kernels' for the first four cells (``max_state_difference``, µm). With JAX installed (the
+``bench`` extra), each float64 batch up to ``jax_max_batch`` is also solved by the JAX
+baseline (``jaxstep``: the same functional, jax.grad, vmap, JAX's L-BFGS), each step from the
+kernels' previous state, timed after its compilation, with the largest state difference
+per step (``jax_max_state_difference``, µm). Last, an unconfined batch
 and a confined one (d = 1.0) of the largest size are timed side by side (``features``): the
-first runs kernels compiled without wall, friction and plug. JAX, when installed, is not
-yet a baseline here (the Speed issue's vmap + L-BFGS implementation is still to be written).
+first runs kernels compiled without wall, friction and plug.
 """
 from __future__ import annotations
 
@@ -20,6 +23,7 @@ import time
 
 import numpy as np
 
+from .jaxstep import available as jax_available
 from .params import Cell, Numerics
 
 __all__ = ["scene_cells", "run_throughput"]
@@ -34,20 +38,22 @@ def scene_cells(n: int, confinements=CONFINEMENTS) -> list[Cell]:
 
 
 def _warp_rate(n: int, num: Numerics, device: str, warm: int, steps: int,
-               confinements=CONFINEMENTS):
+               confinements=CONFINEMENTS, record: bool = True):
     from .simulate import Simulation
     sim = Simulation(scene_cells(n, confinements), num, device)
     sim.relax_rest_shape()
     for k in range(warm):
         sim.solver.step(k)
     x0 = sim.batch.state()
-    stepv = []
+    stepv, states = [], []
     t0 = time.perf_counter()
     for k in range(warm, warm + steps):
         sim.solver.step(k)
-        stepv.append(sim.batch["stepv"].numpy()[:min(n, 4)].copy())
+        if record:
+            stepv.append(sim.batch["stepv"].numpy().copy())
+            states.append(sim.batch.state())
     wall = time.perf_counter() - t0
-    return n * steps / wall, wall, x0, sim.batch.state(), stepv, sim.rest_volume
+    return n * steps / wall, wall, x0, sim.batch.state(), stepv, sim.rest_volume, states
 
 
 def _reference_rate(cells, num, x0, stepv, rest_volume, steps):
@@ -68,9 +74,29 @@ def _reference_rate(cells, num, x0, stepv, rest_volume, steps):
     return len(cells) * steps / wall, wall, np.array(out)
 
 
+def _jax_rate(n, num, x0, stepv, states, vbar, steps):
+    """JAX vmap + L-BFGS on the same steps (from the same states); the first solve compiles
+    and is not timed. Returns (cell-steps/s, max |x_jax − x_kernels| after each step, µm)."""
+    from .kernels.assemble import S_RAMP, S_RWALL, S_T
+    from .jaxstep import JaxStep
+    cells = scene_cells(n)
+    js = JaxStep(cells, num)
+    dt = np.array([c.activation.period / num.steps_per_cycle for c in cells])
+    data = [js.step_data(x0 if s == 0 else states[s - 1], stepv[s][:, S_T], stepv[s][:, S_RWALL],
+                         stepv[s][:, S_RAMP], dt, vbar) for s in range(steps)]
+    js.solve(x0, data[0], vbar)                       # compile
+    diffs, t0 = [], time.perf_counter()
+    for s in range(steps):
+        xs = js.solve(x0 if s == 0 else states[s - 1], data[s], vbar)
+        diffs.append(float(np.max(np.abs(xs.reshape(n, -1) - states[s]))))
+    wall = time.perf_counter() - t0
+    return n * steps / wall, diffs
+
+
 def run_throughput(sizes=CPU_SIZES, precisions=("f64", "f32"), device: str = "cpu",
                    steps: int = 10, warm: int = 5, out_dir: str | None = None,
-                   ref_cells: int = 4, log=print) -> dict:
+                   ref_cells: int = 4, log=print, jax_max_batch: int = 64,
+                   jax_steps: int = 3) -> dict:
     import warp as wp
     from . import __version__
     base = Numerics()
@@ -80,14 +106,22 @@ def run_throughput(sizes=CPU_SIZES, precisions=("f64", "f32"), device: str = "cp
         num = dataclasses.replace(base, precision=prec)
         _warp_rate(1, num, device, 1, 1)              # compile outside the timing
         for n in sizes:
-            rate, wall, x0, x1, stepv, vbar = _warp_rate(n, num, device, warm, steps)
+            rate, wall, x0, x1, stepv, vbar, states = _warp_rate(n, num, device, warm, steps)
             row = {"precision": prec, "batch": n, "cell_steps_per_s": rate, "wall_time": wall,
                    "steps": steps}
+            if prec == "f64" and n <= jax_max_batch and jax_available():
+                # each JAX step starts from the kernels' previous state: a per-step comparison
+                j_rate, diffs = _jax_rate(n, num, x0, stepv, states, vbar,
+                                          min(jax_steps, steps))
+                row["jax_cell_steps_per_s"] = j_rate
+                row["jax_max_state_difference"] = max(diffs)
+                log(f"throughput: jax vmap+L-BFGS batch {n:>6}: {j_rate:10.1f} cell-steps/s, "
+                    f"its steps differ from the kernels' by up to {max(diffs):.1e} µm")
             if prec == "f64" and ref is None and ref_cells:
                 m = min(ref_cells, n, 4)
                 if n >= m:
-                    r_rate, r_wall, xr = _reference_rate(scene_cells(m), num, x0, stepv, vbar,
-                                                         steps)
+                    r_rate, r_wall, xr = _reference_rate(scene_cells(m), num, x0,
+                                                         [sv[:m] for sv in stepv], vbar, steps)
                     ref = {"cells": m, "cell_steps_per_s": r_rate, "wall_time": r_wall,
                            "max_state_difference": float(np.max(np.abs(xr - x1[:m]))),
                            "compared_with_batch": n}
@@ -107,13 +141,14 @@ def run_throughput(sizes=CPU_SIZES, precisions=("f64", "f32"), device: str = "cp
     _warp_rate(1, num, device, 1, 1, confinements=(1.0,))
     features = {}
     for name, conf in (("unconfined", (None,)), ("confined d=1.0", (1.0,))):
-        rate = _warp_rate(n_cmp, num, device, warm, steps, confinements=conf)[0]
+        rate = _warp_rate(n_cmp, num, device, warm, steps, confinements=conf, record=False)[0]
         features[name] = rate
         log(f"throughput: {precisions[0]} batch {n_cmp} {name}: {rate:10.1f} cell-steps/s")
     report = {"device": str(wp.get_device(device)), "package_version": __version__,
               "warp_version": wp.config.version, "numerics": dataclasses.asdict(base),
               "scene": "confinement 0.875, 1.0, 1.375, none, cycling", "rows": rows,
-              "reference": ref, "jax": None,
+              "reference": ref, "jax": "jax vmap + jax.scipy L-BFGS per row (f64)"
+              if jax_available() else None,
               "features": {"batch": n_cmp, "precision": precisions[0], **features}}
     from .benchio import save_report
     save_report(out_dir, "throughput", report, _figure)
@@ -128,6 +163,10 @@ def _figure(report: dict, path: str) -> str:
         sel = [r for r in report["rows"] if r["precision"] == prec]
         ax.loglog([r["batch"] for r in sel], [r["cell_steps_per_s"] for r in sel], "o-",
                   color=f"C{j}", label=f"warp_metaboly {prec}")
+    jx = [r for r in report["rows"] if "jax_cell_steps_per_s" in r]
+    if jx:
+        ax.loglog([r["batch"] for r in jx], [r["jax_cell_steps_per_s"] for r in jx], "s:",
+                  color="C3", label="JAX vmap + L-BFGS, f64 (looser steps)")
     if report["reference"]:
         ax.axhline(report["reference"]["cell_steps_per_s"], color="k", ls="--",
                    label="NumPy reference, one cell at a time")
