@@ -322,3 +322,61 @@ def test_readme_xarray_snippet_runs_on_a_sweep_store(reference_store, tmp_path, 
     monkeypatch.chdir(tmp_path)
     exec(compile(block.replace('"quick.zarr"', repr(reference_store)), "README", "exec"), {})
     assert (tmp_path / "slice.png").stat().st_size > 5_000
+
+
+NUMGRID = """
+[numerics]
+steps_per_cycle = 20
+cycles = 1.0
+output_every = 2
+squeeze_cycles = 0.25
+ramp_cycles = 0.25
+[sweep]
+batch_size = 3
+trajectories = "centroid"
+[grid]
+confinement = [0.875, 1.0]
+[grid.numerics]
+n_el = [6, 8]
+steps_per_cycle = [20, 40]
+"""
+
+
+def test_a_numerics_grid_runs_each_block_as_its_own_numerics(tmp_path):
+    from warp_metaboly.params import Cell, Numerics
+    from warp_metaboly.simulate import simulate
+    spec = load_sweep(NUMGRID)
+    assert spec.n_points == 8 and len(spec.blocks) == 4
+    c = point_coords(spec)
+    np.testing.assert_array_equal(c["n_el"][0], [6, 6, 6, 6, 8, 8, 8, 8])
+    np.testing.assert_array_equal(c["steps_per_cycle"][0], [20, 20, 40, 40] * 2)
+    np.testing.assert_array_equal(c["confinement"][0], [0.875, 1.0] * 4)
+    out = str(tmp_path / "ng.zarr")
+    res = run_sweep(spec, out, device="cpu")
+    assert res.batch_size == 2                 # 3 cut to a divisor of the block size (2)
+    a = _arrays(out)
+    assert np.all(a["status"] >= 1)
+    # block 3 (n_el 8, T/40): the same numbers as a direct run with those numerics
+    num = Numerics(n_el=8, steps_per_cycle=40, cycles=1.0, output_every=2,
+                   squeeze_cycles=0.25, ramp_cycles=0.25)
+    fr = simulate([Cell(confinement=0.875), Cell(confinement=1.0)], num, device="cpu")
+    np.testing.assert_array_equal(a["centroid_z"][6:8], fr["centroid_z"])
+    # the T/20 blocks have 11 frames of the 21: NaN after their end
+    assert np.all(np.isfinite(a["centroid_z"][0, :11])) and np.all(np.isnan(a["centroid_z"][0, 11:]))
+    xr = pytest.importorskip("xarray")
+    ds = xr.open_zarr(out)
+    grid = ds.set_index(point=["n_el", "steps_per_cycle", "confinement"]).unstack("point")
+    assert grid.speed.shape == (2, 2, 2)
+
+
+@pytest.mark.parametrize("table, field", [
+    ("[grid.numerics]\nwidth = [1, 2]\n", "grid.numerics.width"),
+    ("[grid.numerics]\nn_el = 6\n", "grid.numerics.n_el"),
+    ("[grid.numerics]\nn_el = [2, 6]\n", "numerics.n_el"),
+    ("[sweep]\ntrajectories = \"frames\"\n[grid.numerics]\nn_nodes = [33, 65]\n",
+     "grid.numerics.n_nodes"),
+])
+def test_bad_numerics_grids_name_the_field(table, field):
+    with pytest.raises(ConfigError) as e:
+        load_sweep("[[cell]]\nconfinement = 1.0\n" + table)
+    assert e.value.field == field

@@ -2,7 +2,11 @@
 
 A **sweep spec** is a run config (:mod:`warp_metaboly.config`: ``[numerics]``,
 ``[defaults]``, ``[[cell]]`` entries, a ``[grid]``, ``replicates``) plus an optional
-``[sweep]`` table::
+``[sweep]`` table, and the grid may hold a ``[grid.numerics]`` table over Numerics keys
+(resolution, Δt, cycles, precision, solver, tolerances): the config's cells are then run once
+per numerics combination, that axis slowest (points b·n_cells … (b+1)·n_cells − 1 are block
+b), each key a point coordinate, and a batch never straddles two blocks (the batch size is
+cut to a divisor of the block size)::
 
     [sweep]
     batch_size = "auto"          # points per batch (= per store chunk); "auto": see below
@@ -73,10 +77,28 @@ class SweepSpec:
     trajectories: str = "none"
     gait_tol: float = 1e-2
     document: dict = dataclasses.field(default_factory=dict)   # the spec as written
+    #: [grid.numerics]: the swept numerics keys and, per block, its Numerics (slowest axis:
+    #: block b holds points b·n_cells … (b+1)·n_cells − 1, the config's cells each time)
+    numerics_axes: tuple = ()
+    blocks: tuple = ()
+
+    @property
+    def n_cells(self) -> int:
+        return self.config.n_cells
 
     @property
     def n_points(self) -> int:
-        return self.config.n_cells
+        return self.config.n_cells * max(1, len(self.blocks))
+
+    def numerics_of(self, point: int):
+        """The Numerics of a point (its block's)."""
+        if not self.blocks:
+            return self.config.numerics
+        return self.blocks[point // self.config.n_cells]
+
+    @property
+    def all_numerics(self) -> list:
+        return list(self.blocks) if self.blocks else [self.config.numerics]
 
     @property
     def text(self) -> str:
@@ -89,6 +111,8 @@ class SweepSpec:
         from .activation import pattern_digests
         payload = {"config": self.config.raw, "trajectories": self.trajectories,
                    "gait_tol": self.gait_tol}
+        if self.blocks:
+            payload["numerics_blocks"] = [to_dict(b) for b in self.blocks]
         tables = pattern_digests(self.config.cells)
         if tables:
             payload["pattern_sha256"] = tables
@@ -121,11 +145,58 @@ def sweep_from_dict(doc: Mapping[str, Any]) -> SweepSpec:
     tol = opts.get("gait_tol", 1e-2)
     if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not 0 < tol < 1:
         raise ConfigError("sweep.gait_tol", tol, "must be a number in (0, 1)")
-    cfg = config_from_dict(doc)
     document = dict(doc)
+    axes, blocks = (), ()
+    grid = doc.get("grid")
+    if isinstance(grid, Mapping) and "numerics" in grid:
+        grid = dict(grid)
+        axes, blocks = _numerics_grid(grid.pop("numerics"), doc.get("numerics", {}))
+        doc = dict(doc)
+        if grid:
+            doc["grid"] = grid
+        else:
+            doc.pop("grid")
+    cfg = config_from_dict(doc)
     if opts:
         document["sweep"] = dict(opts)
-    return SweepSpec(cfg, bs, traj, float(tol), document)
+    if traj == "frames" and len({b.n_nodes for b in blocks}) > 1:
+        raise ConfigError("grid.numerics.n_nodes", [b.n_nodes for b in blocks],
+                          "cannot vary with sweep.trajectories = \"frames\" (one node axis)")
+    return SweepSpec(cfg, bs, traj, float(tol), document, axes, blocks)
+
+
+def _numerics_grid(tbl, base_tbl) -> tuple[tuple, tuple]:
+    """[grid.numerics] → (axes ((key, values), …), blocks (Numerics, …)) in product order
+    (first key slowest), each block the spec's [numerics] with that combination."""
+    import itertools
+    from .config import NUMERICS_KEYS, _convert
+    from .params import numerics_from_dict
+    if not isinstance(tbl, Mapping) or not tbl:
+        raise ConfigError("grid.numerics", tbl, "must be a table of arrays of values")
+    axes = []
+    for key, values in tbl.items():
+        path = f"grid.numerics.{key}"
+        if key not in NUMERICS_KEYS:
+            raise ConfigError(path, values, f"unknown key; allowed keys: {', '.join(NUMERICS_KEYS)}")
+        if not isinstance(values, list) or not values:
+            raise ConfigError(path, values, "must be a non-empty array of values")
+        conv = [_convert("Numerics", key, v, f"{path}[{j}]") for j, v in enumerate(values)]
+        if len(set(map(repr, conv))) != len(conv):
+            raise ConfigError(path, values, "grid values must be distinct")
+        axes.append((key, tuple(conv)))
+    base = {k: _convert("Numerics", k, v, f"numerics.{k}") for k, v in dict(base_tbl).items()} \
+        if isinstance(base_tbl, Mapping) else {}
+    blocks = []
+    for combo in itertools.product(*[v for _, v in axes]):
+        merged = dict(base)
+        merged.update({k: v for (k, _), v in zip(axes, combo)})
+        label = ", ".join(f"{k}={v}" for (k, _), v in zip(axes, combo))
+        try:
+            blocks.append(numerics_from_dict(merged, "numerics"))
+        except ConfigError as e:
+            raise ConfigError(e.field, e.value, f"{e.allowed} (in the grid.numerics block "
+                              f"{label})") from None
+    return tuple(axes), tuple(blocks)
 
 
 def load_sweep(source) -> SweepSpec:
@@ -204,7 +275,26 @@ def point_coords(spec: SweepSpec) -> dict[str, tuple[np.ndarray, str, str]]:
             else 0 for nm in cfg.names]
     if any(reps):
         out["replicate"] = (np.array(reps, dtype=np.int64), "1", "replicate index")
-    return out
+    if not spec.blocks:
+        return out
+    # [grid.numerics]: the config's cells once per numerics block, the block slowest
+    nb = len(spec.blocks)
+    tiled = {k: (np.tile(v, nb), u, d) for k, (v, u, d) in out.items()}
+    tiled["point"] = (np.arange(n * nb, dtype=np.int64),) + out["point"][1:]
+    labels = [", ".join(f"{k}={_num_label(getattr(b, k))}" for k, _ in spec.numerics_axes)
+              for b in spec.blocks]
+    tiled["name"] = (np.array([f"{lab}, {nm}" if nm else lab for lab in labels
+                               for nm in cfg.names], dtype=str),) + out["name"][1:]
+    for key, _ in spec.numerics_axes:
+        vals = [getattr(b, key) for b in spec.blocks for _ in range(n)]
+        arr = np.array(vals, dtype=str) if isinstance(vals[0], str) else np.array(vals)
+        q = FIELD_QUANTITIES.get(("Numerics", key))
+        tiled[key] = (arr, QUANTITIES.get(q, "") if q else "", f"numerics parameter {key}")
+    return tiled
+
+
+def _num_label(v) -> str:
+    return f"{v:g}" if isinstance(v, float) else str(v)
 
 
 def plan_batches(n_points: int, batch_size: int) -> list[tuple[int, int]]:
@@ -214,8 +304,18 @@ def plan_batches(n_points: int, batch_size: int) -> list[tuple[int, int]]:
 
 def _bytes_per_cell(spec: SweepSpec) -> int:
     from .batch import make_batch
-    b = make_batch([spec.config.cells[0]], spec.config.numerics, device="cpu")
+    num = max(spec.all_numerics, key=lambda m: m.n_el * m.n_gauss)
+    b = make_batch([spec.config.cells[0]], num, device="cpu")
     return int(sum(a.capacity for a in b.arrays.values())) * 4
+
+
+def block_batch_size(spec: SweepSpec, requested: int) -> int:
+    """With [grid.numerics] a batch must not straddle two numerics blocks: the largest
+    divisor of the block size (the config's cell count) that is ≤ ``requested``."""
+    if not spec.blocks:
+        return requested
+    n = spec.n_cells
+    return max(d for d in range(1, min(requested, n) + 1) if n % d == 0)
 
 
 def auto_batch_size(spec: SweepSpec, device: str, n_workers: int = 1) -> int:
@@ -324,9 +424,11 @@ def run_batch(store: str, spec_text: str, lo: int, hi: int, device: str,
     spec = _spec_from_text(spec_text)
     cfg = spec.config
     dev = _task_device(device)
-    cells = cfg.cells[lo:hi]
+    nc = cfg.n_cells
+    a, b = lo % nc, (hi - 1) % nc + 1          # a batch lies inside one numerics block
+    cells = cfg.cells[a:b]
     t0 = time.perf_counter()
-    fr = simulate(cells, cfg.numerics, names=cfg.names[lo:hi], device=dev)
+    fr = simulate(cells, spec.numerics_of(lo), names=cfg.names[a:b], device=dev)
     wall = time.perf_counter() - t0
     values, status = summarize(fr, cells, spec.gait_tol)
     n = hi - lo
@@ -368,8 +470,9 @@ def _store_attrs(spec: SweepSpec, device: str, batch_size: int) -> dict:
     return {"kind": "sweep", "spec": spec.document, "spec_toml": spec.text,
             "spec_digest": spec.digest(), "description": spec.config.raw.get("description", ""),
             "numerics": to_dict(spec.config.numerics), "package_version": __version__,
+            "numerics_blocks": [to_dict(b) for b in spec.blocks],
             "warp_version": wp.config.version, "device": device,
-            "precision": spec.config.numerics.precision,
+            "precision": ",".join(sorted({m.precision for m in spec.all_numerics})),
             "preparation": prep_protocol(spec.config.numerics),
             "status_codes": {str(k): v for k, v in STATUS_NAMES.items()},
             "swept": [k for k in point_coords(spec) if k not in ("point", "name")],
@@ -418,14 +521,17 @@ def run_sweep(spec: SweepSpec, store: str, *, resume: bool = False, overwrite: b
         else:
             if exists:
                 shutil.rmtree(store)
-            bs = batch_size or spec.batch_size or auto_batch_size(
-                spec, device, workers or 1)
-            num = spec.config.numerics
-            n_times = run_steps(num) // num.output_every + 1
-            F = num.steps_per_cycle // num.output_every
+            bs = block_batch_size(spec, batch_size or spec.batch_size or auto_batch_size(
+                spec, device, workers or 1))
+            # with [grid.numerics] the time and cycle axes hold the longest block (NaN after
+            # a shorter block's end)
+            times = [run_steps(m) // m.output_every + 1 for m in spec.all_numerics]
+            cycles = [(t - 1) // max(m.steps_per_cycle // m.output_every, 1)
+                      for t, m in zip(times, spec.all_numerics)]
+            num = spec.all_numerics[0]
             g = create_sweep_store(
                 store, coords=point_coords(spec), batch_size=bs,
-                n_cycles=max((n_times - 1) // max(F, 1), 0), n_times=n_times,
+                n_cycles=max(max(cycles), 0), n_times=max(times),
                 n_nodes=num.n_nodes, u_nodes=geometry.node_grid(num.n_nodes),
                 trajectories=spec.trajectories, attrs=_store_attrs(spec, device, bs))
         status = point_status(g, bs)

@@ -187,7 +187,8 @@ def write_batch(path, lo: int, hi: int, values: Mapping[str, np.ndarray],
         v = np.asarray(v)
         if arr.dtype.kind in "OT" or str(arr.dtype).startswith("<U") or v.dtype.kind == "U":
             v = v.astype(object)
-        arr[lo:hi, ...] = v
+        # a block with fewer frames or cycles fills the start of the time / cycle axis
+        arr[(slice(lo, hi),) + tuple(slice(0, k) for k in v.shape[1:])] = v
     g["status"][lo:hi] = np.asarray(status, dtype=np.int8)
 
 
