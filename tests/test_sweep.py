@@ -380,3 +380,11 @@ def test_bad_numerics_grids_name_the_field(table, field):
     with pytest.raises(ConfigError) as e:
         load_sweep("[[cell]]\nconfinement = 1.0\n" + table)
     assert e.value.field == field
+
+
+def test_run_refuses_a_numerics_grid(tmp_path, capsys):
+    from warp_metaboly.cli import main
+    p = tmp_path / "ng.toml"
+    p.write_text(NUMGRID)
+    assert main(["run", str(p), "--out", str(tmp_path / "x.zarr")]) == 2
+    assert "grid.numerics" in capsys.readouterr().err and not (tmp_path / "x.zarr").exists()

@@ -47,7 +47,12 @@ def cmd_run(args) -> int:
     from .params import ConfigError
     from .sweep import load_sweep
     try:
-        cfg = load_sweep(args.config).config   # a sweep spec runs as one batch too
+        spec = load_sweep(args.config)         # a sweep spec runs as one batch too
+        if spec.blocks:
+            raise ConfigError("grid.numerics", [k for k, _ in spec.numerics_axes],
+                              "a run is one batch with one numerics: run this spec with "
+                              "'warp-metaboly sweep'")
+        cfg = spec.config
         numerics = cfg.numerics
         if args.precision:
             import dataclasses
