@@ -53,6 +53,18 @@ def _progress():
     return report
 
 
+def _step_progress():
+    """Inside a long batch (in this process): its step count, at most every 10 s."""
+    last = [time.perf_counter()]
+
+    def report(lo: int, hi: int, done: int, total: int) -> None:
+        now = time.perf_counter()
+        if now - last[0] >= 10.0 and done < total:
+            last[0] = now
+            print(f"sweep: points {lo}-{hi - 1}: step {done}/{total}", flush=True)
+    return report
+
+
 def run(args) -> int:
     from .params import ConfigError
     from .sweep import SweepSpecError, load_sweep, run_sweep
@@ -82,7 +94,8 @@ def run(args) -> int:
     try:
         res = run_sweep(spec, args.out, resume=args.resume, overwrite=args.overwrite,
                         workers=args.workers, scheduler=args.scheduler, device=args.device,
-                        batch_size=args.batch_size, progress=_progress())
+                        batch_size=args.batch_size, progress=_progress(),
+                        on_step=_step_progress())
     except (SweepSpecError, StoreLockedError, ValueError) as e:
         print(f"warp-metaboly sweep: {e}", file=sys.stderr)
         return 2

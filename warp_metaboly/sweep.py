@@ -412,7 +412,7 @@ def _task_device(device: str) -> str:
 
 
 def run_batch(store: str, spec_text: str, lo: int, hi: int, device: str,
-              session: int, batch: int = 0) -> dict:
+              session: int, batch: int = 0, on_step=None) -> dict:
     """Simulate points lo..hi−1 of the spec and write them (status last). Returns
     ``{"lo", "hi", "failed", "wall_time", "device"}``. Runs in any process."""
     import logging
@@ -428,7 +428,9 @@ def run_batch(store: str, spec_text: str, lo: int, hi: int, device: str,
     a, b = lo % nc, (hi - 1) % nc + 1          # a batch lies inside one numerics block
     cells = cfg.cells[a:b]
     t0 = time.perf_counter()
-    fr = simulate(cells, spec.numerics_of(lo), names=cfg.names[a:b], device=dev)
+    step_cb = None if on_step is None else (lambda done, total: on_step(lo, hi, done, total))
+    fr = simulate(cells, spec.numerics_of(lo), names=cfg.names[a:b], device=dev,
+                  on_progress=step_cb)
     wall = time.perf_counter() - t0
     values, status = summarize(fr, cells, spec.gait_tol)
     n = hi - lo
@@ -496,11 +498,13 @@ def run_sweep(spec: SweepSpec, store: str, *, resume: bool = False, overwrite: b
               workers: int | None = None, scheduler: str | None = None,
               device: str | None = None, batch_size: int | None = None,
               progress: Callable[[int, int, int, float], None] | None = None,
-              on_batch: Callable[[dict], None] | None = None) -> SweepResult:
+              on_batch: Callable[[dict], None] | None = None,
+              on_step: Callable[[int, int, int, int], None] | None = None) -> SweepResult:
     """Run (or, with ``resume``, complete) a sweep into ``store``; see the module doc.
 
     ``progress(done, total, failed, elapsed)`` after every batch; ``on_batch(info)`` with
-    :func:`run_batch`'s return. ``batch_size`` overrides the spec's (new stores only)."""
+    :func:`run_batch`'s return; ``on_step(lo, hi, step, steps)`` inside each batch (in this
+    process only: a Dask worker reports per batch). ``batch_size`` overrides the spec's (new stores only)."""
     import shutil
     from .store import store_lock
     from .sweep_store import (create_sweep_store, finalize, open_sweep, point_status)
@@ -549,7 +553,8 @@ def run_sweep(spec: SweepSpec, store: str, *, resume: bool = False, overwrite: b
         if progress:
             progress(done, n, failed, 0.0)
         text = spec.text
-        for info in _execute(todo, bs, store, text, device, session, workers, scheduler):
+        for info in _execute(todo, bs, store, text, device, session, workers, scheduler,
+                             on_step):
             done += info["hi"] - info["lo"]
             failed += info["failed"]
             if on_batch:
@@ -561,13 +566,13 @@ def run_sweep(spec: SweepSpec, store: str, *, resume: bool = False, overwrite: b
                        device)
 
 
-def _execute(todo, bs, store, text, device, session, workers, scheduler):
+def _execute(todo, bs, store, text, device, session, workers, scheduler, on_step=None):
     """Yield run_batch's results as batches finish."""
     if not todo:
         return
     if workers is None and scheduler is None:
         for lo, hi in todo:
-            yield run_batch(store, text, lo, hi, device, session, lo // bs)
+            yield run_batch(store, text, lo, hi, device, session, lo // bs, on_step)
         return
     try:
         from distributed import Client, as_completed
