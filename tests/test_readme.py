@@ -13,3 +13,16 @@ def test_readme_python_example_runs(tmp_path, monkeypatch, capsys):
     out = capsys.readouterr().out
     assert "µm/s; worst status: 1" in out and "cpu" in out
     assert (tmp_path / "run.zarr" / "zarr.json").exists()
+
+
+def test_readme_sweep_python_example_runs(tmp_path, monkeypatch, capsys):
+    root = os.path.join(os.path.dirname(__file__), "..")
+    readme = open(os.path.join(root, "README.md")).read()
+    block = readme.split("From Python, the same in three lines:")[1].split("```python")[1]
+    block = block.split("```")[0]
+    monkeypatch.chdir(tmp_path)
+    os.symlink(os.path.join(os.path.abspath(root), "sweeps"), tmp_path / "sweeps")
+    exec(compile(block, "README.md", "exec"), {})
+    out = capsys.readouterr().out
+    assert "16 points in" in out and "failed: 0" in out, out
+    assert (tmp_path / "quick_py.zarr" / "zarr.json").exists()
