@@ -24,3 +24,22 @@ def test_power_budget_closes_first_order_in_dt():
     # halving Δt roughly halves the error (first order), for both cells
     assert np.all(out[50]["closure"] < 0.7 * out[25]["closure"]), (out[25]["closure"],
                                                                     out[50]["closure"])
+
+
+def test_simulate_with_budget_writes_it_into_the_store(tmp_path):
+    from warp_metaboly.simulate import simulate
+    from warp_metaboly.store import read_store
+    num = Numerics(n_el=8, steps_per_cycle=25, cycles=1.0, output_every=5,
+                   squeeze_cycles=0.2, ramp_cycles=0.2)
+    store = str(tmp_path / "b.zarr")
+    fr = simulate([Cell(confinement=1.0)], num, store=store, device="cpu", budget=True)
+    d = read_store(store)
+    assert d["budget_work"].shape == (1, 1) and d["var_attrs"]["budget_work"]["units"] == "nN*um"
+    np.testing.assert_array_equal(d["budget_work"], fr.budget["work"])
+    # the same numbers as the stand-alone analysis of the same run
+    alone = power_budget([Cell(confinement=1.0)], num)
+    np.testing.assert_allclose(fr.budget["closure"], alone["closure"], rtol=1e-12)
+    assert 0 < fr.budget["closure"][0, 0] < 0.3
+    import pytest
+    with pytest.raises(ValueError, match="resume"):
+        simulate([Cell()], num, store=store, device="cpu", budget=True, resume=True)

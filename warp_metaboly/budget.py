@@ -25,56 +25,113 @@ import numpy as np
 
 from .params import Cell, Numerics
 
-__all__ = ["power_budget", "TERMS"]
+__all__ = ["power_budget", "BudgetAccumulator", "BUDGET_META", "TERMS"]
 
 TERMS = ("friction", "fluid", "motor", "gauge")
+
+
+class BudgetAccumulator:
+    """Per-step accumulation of the budget (module doc) for a :class:`Simulation`'s cells;
+    :meth:`step` after every solver step with the state before it, :meth:`result` at the end."""
+
+    ENERGY = ("stretch", "bend", "volume", "contact")
+
+    def __init__(self, sim):
+        from .reference import ReferenceModel
+        self.sim = sim
+        num = sim.numerics
+        self.cells = list(sim.cells)
+        self.refs = []
+        for c, cell in enumerate(self.cells):
+            ref = ReferenceModel(cell, num)
+            ref.V_bar = float(sim.rest_volume[c])
+            self.refs.append(ref)
+        self.spc = num.steps_per_cycle
+        self.n_cyc = int(math.floor(num.cycles + 1e-9))
+        C = len(self.cells)
+        self.acc = {k: np.zeros((C, self.n_cyc)) for k in
+                    ("work", "dE") + tuple(f"D_{t}" for t in TERMS)}
+
+    def step(self, k: int, xold: np.ndarray) -> None:
+        """Account step ``k`` (global index, preparation included) from state ``xold``."""
+        from .kernels.assemble import S_RAMP, S_RWALL, S_T
+        sim = self.sim
+        if k < sim.n_prep:
+            return
+        j = (k - sim.n_prep) // self.spc
+        if j >= self.n_cyc:
+            return
+        x = sim.batch.state()
+        sv = sim.batch["stepv"].numpy()
+        for c, (cell, ref) in enumerate(zip(self.cells, self.refs)):
+            if sim.solver.failed[c]:
+                continue
+            xo, xn = xold[c].reshape(-1, 4), x[c].reshape(-1, 4)
+            dt = cell.activation.period / self.spc
+            args = (float(sv[c, S_T]), dt, float(sv[c, S_RWALL]), float(sv[c, S_RAMP]))
+            kap = ref.contact_kappa(xo, args[2])
+            plus = ref.step_terms(xn, xo, *args, kappa=kap)
+            minus = ref.step_terms(2.0 * xo - xn, xo, *args, kappa=kap)
+            old = ref.step_terms(xo, xo, *args, kappa=kap)
+            self.acc["dE"][c, j] += sum(plus[t] - old[t] for t in self.ENERGY)
+            for t in TERMS:
+                a = 0.5 * (plus[t] + minus[t])
+                b = 0.5 * (plus[t] - minus[t])
+                self.acc[f"D_{t}"][c, j] += 2.0 * a
+                if t == "motor":
+                    self.acc["work"][c, j] += -b
+
+    def result(self) -> dict:
+        out = {k: v.copy() for k, v in self.acc.items()}
+        dissipated = sum(out[f"D_{t}"] for t in TERMS)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out["closure"] = np.abs(out["work"] - out["dE"] - dissipated) / np.abs(out["work"])
+        return out
+
+
+#: name → (units, long_name) of the (cell, cycle) budget arrays a store gets with budget=True
+BUDGET_META = {
+    "work": ("nN*um", "active work of the motors over the cycle"),
+    "dE": ("nN*um", "change of the elastic + contact + volume energy over the cycle"),
+    "D_friction": ("nN*um", "energy dissipated by wall friction over the cycle"),
+    "D_fluid": ("nN*um", "energy dissipated by the hydraulic plug over the cycle"),
+    "D_motor": ("nN*um", "energy dissipated by the motors over the cycle"),
+    "D_gauge": ("nN*um", "energy dissipated by the gauge drag over the cycle [D6]"),
+    "closure": ("1", "|work - dE - dissipation| / work: the backward-Euler error, O(dt)"),
+}
 
 
 def power_budget(cells: Sequence[Cell], numerics: Numerics, device: str = "cpu") -> dict:
     """Per cell and cycle after the preparation (arrays (cells, cycles), nN·µm per cycle):
     ``work`` (active), ``dE``, ``D_friction``, ``D_fluid``, ``D_motor``, ``D_gauge`` and
     ``closure`` (relative); see the module doc."""
-    from .kernels.assemble import S_RAMP, S_RWALL, S_T
-    from .reference import ReferenceModel
     from .simulate import Simulation
-    cells = [c.validate() for c in cells]
-    sim = Simulation(cells, numerics, device)
+    sim = Simulation([c.validate() for c in cells], numerics, device)
     sim.relax_rest_shape()
-    refs = []
-    for c, cell in enumerate(cells):
-        ref = ReferenceModel(cell, numerics)
-        ref.V_bar = float(sim.rest_volume[c])
-        refs.append(ref)
-    C, spc = len(cells), numerics.steps_per_cycle
-    n_cyc = int(math.floor(numerics.cycles + 1e-9))
-    acc = {k: np.zeros((C, n_cyc)) for k in ("work", "dE") + tuple(f"D_{t}" for t in TERMS)}
-    energy = ("stretch", "bend", "volume", "contact")
+    acc = BudgetAccumulator(sim)
     for k in range(sim.n_prep + sim.n_run):
         xold = sim.batch.state()
         sim.solver.step(k)
-        if k < sim.n_prep:
-            continue
-        j = (k - sim.n_prep) // spc
-        if j >= n_cyc:
-            break
-        x = sim.batch.state()
-        sv = sim.batch["stepv"].numpy()
-        for c, (cell, ref) in enumerate(zip(cells, refs)):
-            xo, xn = xold[c].reshape(-1, 4), x[c].reshape(-1, 4)
-            dt = cell.activation.period / spc
-            args = (float(sv[c, S_T]), dt, float(sv[c, S_RWALL]), float(sv[c, S_RAMP]))
-            kap = ref.contact_kappa(xo, args[2])
-            plus = ref.step_terms(xn, xo, *args, kappa=kap)
-            minus = ref.step_terms(2.0 * xo - xn, xo, *args, kappa=kap)
-            old = ref.step_terms(xo, xo, *args, kappa=kap)
-            acc["dE"][c, j] += sum(plus[t] - old[t] for t in energy)
-            for t in TERMS:
-                a = 0.5 * (plus[t] + minus[t])
-                b = 0.5 * (plus[t] - minus[t])
-                acc[f"D_{t}"][c, j] += 2.0 * a
-                if t == "motor":
-                    acc["work"][c, j] += -b
-    dissipated = sum(acc[f"D_{t}"] for t in TERMS)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        acc["closure"] = np.abs(acc["work"] - acc["dE"] - dissipated) / np.abs(acc["work"])
-    return acc
+        acc.step(k, xold)
+    return acc.result()
+
+
+def write_budget(writer, result: dict) -> None:
+    """The (cell, cycle) budget arrays into a store being written (``budget_<name>``)."""
+    g = writer._group
+    n_cyc = result["work"].shape[1]
+    cyc = g.create_array("cycle", shape=(n_cyc,), dtype=np.int64, chunks=(max(n_cyc, 1),),
+                         fill_value=-1, dimension_names=["cycle"], overwrite=True,
+                         attributes={"units": "1", "long_name": "cycle index k: t in [kT, (k+1)T]"})
+    if n_cyc:
+        cyc[...] = np.arange(n_cyc)
+    coords = " ".join(writer._cell_coord_names + ["cycle"])
+    for name, (units, long_name) in BUDGET_META.items():
+        data = np.asarray(result[name], dtype=np.float64)
+        arr = g.create_array(f"budget_{name}", shape=data.shape, dtype=np.float64,
+                             chunks=tuple(max(k, 1) for k in data.shape), fill_value=np.nan,
+                             dimension_names=["cell", "cycle"], overwrite=True,
+                             attributes={"units": units, "long_name": long_name,
+                                         "coordinates": coords})
+        if data.size:
+            arr[...] = data

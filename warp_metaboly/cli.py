@@ -73,8 +73,8 @@ def cmd_run(args) -> int:
     try:
         fr = simulate(cfg.cells, numerics, names=cfg.names, store=args.out, device=device,
                       config_raw=raw, overwrite=args.overwrite, resume=args.resume,
-                      on_progress=_progress("run"))
-    except (ResumeError, StoreLockedError) as e:
+                      on_progress=_progress("run"), budget=args.budget)
+    except (ResumeError, StoreLockedError, ValueError) as e:
         print(f"warp-metaboly run: {e}", file=sys.stderr)
         return 2
     _summary(fr, cfg.names)
@@ -130,6 +130,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--overwrite", action="store_true")
     r.add_argument("--resume", action="store_true",
                    help="complete an interrupted store of the same config")
+    r.add_argument("--budget", action="store_true",
+                   help="also the per-cycle power budget into the store (budget_* arrays; "
+                        "slow: the reference evaluates every step)")
     r.set_defaults(func=cmd_run)
     d = sub.add_parser("demo", help="the SI's four confinements and a free cell, 2 cycles")
     d.add_argument("--out", default="warp_metaboly_demo", help="output directory")

@@ -36,6 +36,7 @@ class Frames:
     u: np.ndarray
     wall_time: float = 0.0
     attrs: dict = field(default_factory=dict)
+    budget: dict | None = None      # simulate(budget=True): budget.BUDGET_META per (cell, cycle)
 
     def __getitem__(self, name):
         if name in self.obs:
@@ -168,7 +169,8 @@ class Simulation:
 
     def run(self, on_frame: Callable[[int, dict, dict, np.ndarray, np.ndarray], None],
             on_progress: Callable[[int, int], None] | None = None,
-            on_prepared: Callable[["Simulation"], None] | None = None) -> None:
+            on_prepared: Callable[["Simulation"], None] | None = None,
+            on_step: Callable[[int, np.ndarray], None] | None = None) -> None:
         """Advance through preparation and the run; call ``on_frame`` at each output time
         (after :meth:`restore`, from the frame after the restored one)."""
         total = self.n_prep + self.n_run
@@ -187,7 +189,10 @@ class Simulation:
             obs, fields = self.initial_observation()
             on_frame(0, obs, fields, np.full(C, CONVERGED, dtype=np.int32), iters.copy())
         for k in range(first, total):
+            xold = self.batch.state() if on_step is not None else None
             self.solver.step(k)
+            if on_step is not None:
+                on_step(k, xold)
             st = self.solver.status.numpy()
             worst = np.maximum(worst, st)
             iters = np.maximum(iters, self.solver.iters.numpy())
@@ -217,9 +222,13 @@ def run_attrs(config_raw: dict | None, cells, numerics: Numerics, device: str) -
 
 def simulate(cells: Sequence[Cell], numerics: Numerics, *, names: Sequence[str] | None = None,
              store: str | None = None, device: str | None = None, config_raw: dict | None = None,
-             overwrite: bool = False, resume: bool = False, on_progress=None) -> Frames:
+             overwrite: bool = False, resume: bool = False, on_progress=None,
+             budget: bool = False) -> Frames:
     """Simulate a batch of cells; returns the frames and, with ``store``, writes a zarr store.
 
+    With ``budget`` the per-cycle power budget (:mod:`warp_metaboly.budget`, the terms
+    evaluated by the reference at every step: slow, an analysis) goes into ``Frames.budget``
+    and the store (``budget_<name>``, dims (cell, cycle)).
     Inputs are validated before anything is computed or written. With ``resume`` an
     unfinished store of the same configuration is completed from its last complete frame
     (each frame keeps the solver state), giving the numbers of an uninterrupted run; a store
@@ -231,17 +240,20 @@ def simulate(cells: Sequence[Cell], numerics: Numerics, *, names: Sequence[str] 
     names = list(names) if names is not None else [f"cell{i}" for i in range(len(cells))]
     if len(names) != len(cells):
         raise ValueError(f"names: {len(names)} labels for {len(cells)} cells")
+    if budget and resume:
+        raise ValueError("budget: the power budget needs every step of the run; it cannot be "
+                         "combined with resume")
     if store is None:
         return _simulate(cells, numerics, names, None, device, config_raw, overwrite, resume,
-                         on_progress)
+                         on_progress, budget)
     from .store import store_lock
     with store_lock(store):     # one writer per store: a second one is refused, not mixed in
         return _simulate(cells, numerics, names, store, device, config_raw, overwrite, resume,
-                         on_progress)
+                         on_progress, budget)
 
 
 def _simulate(cells, numerics, names, store, device, config_raw, overwrite, resume,
-              on_progress) -> Frames:
+              on_progress, budget=False) -> Frames:
     from .store import StoreWriter, cell_coords, json_safe, last_complete_frame, open_store
     attrs = run_attrs(config_raw, cells, numerics, str(wp.get_device(device)))
     existing = None
@@ -275,7 +287,12 @@ def _simulate(cells, numerics, names, store, device, config_raw, overwrite, resu
                              cell_coords=cell_coords(cells, names), attrs=attrs,
                              overwrite=overwrite, n_dof=sim.batch.n_dof)
 
+    accumulator = []
+
     def on_prepared(s):
+        if budget:
+            from .budget import BudgetAccumulator
+            accumulator.append(BudgetAccumulator(s))
         if writer is not None:
             from .kernels import assemble as A
             cp = s.batch["cellp"].numpy()
@@ -303,13 +320,19 @@ def _simulate(cells, numerics, names, store, device, config_raw, overwrite, resu
 
     t0 = time.perf_counter()
     try:
-        sim.run(on_frame, on_progress, on_prepared)
+        on_step = (lambda k, xold: accumulator[0].step(k, xold)) if budget else None
+        sim.run(on_frame, on_progress, on_prepared, on_step)
     except BaseException:
         if writer is not None:
             writer.close(complete=False)
         raise
     frames.wall_time = time.perf_counter() - t0
+    if accumulator:
+        frames.budget = accumulator[0].result()
     if writer is not None:
+        if accumulator:
+            from .budget import write_budget
+            write_budget(writer, frames.budget)
         writer.write_cell_summary("final_status", frames.status[:, -1].astype(np.int8))
         writer.write_cell_summary("steps_done", np.full(C, sim.n_run, dtype=np.int64))
         writer.write_cell_summary("wall_time", np.full(C, frames.wall_time))
