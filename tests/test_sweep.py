@@ -388,3 +388,21 @@ def test_run_refuses_a_numerics_grid(tmp_path, capsys):
     p.write_text(NUMGRID)
     assert main(["run", str(p), "--out", str(tmp_path / "x.zarr")]) == 2
     assert "grid.numerics" in capsys.readouterr().err and not (tmp_path / "x.zarr").exists()
+
+
+def test_task_device_per_worker(monkeypatch):
+    """Worker k of a plain LocalCluster takes cuda:(k mod n); a dask-cuda worker its first
+    visible GPU; cpu stays cpu."""
+    import warp as wp
+    from warp_metaboly import sweep as S
+    assert S._task_device("cpu") == "cpu"
+    monkeypatch.setattr(wp, "get_cuda_device_count", lambda: 4)
+
+    class W:
+        name = 6
+    import distributed
+    monkeypatch.setattr(distributed, "get_worker", lambda: W())
+    monkeypatch.delenv("WM_DASK_CUDA", raising=False)
+    assert S._task_device("cuda") == "cuda:2"
+    monkeypatch.setenv("WM_DASK_CUDA", "1")
+    assert S._task_device("cuda") == "cuda:0"

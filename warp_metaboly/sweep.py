@@ -399,8 +399,8 @@ def _task_device(device: str) -> str:
         return device
     import warp as wp
     n = wp.get_cuda_device_count()
-    if n <= 1 or "CUDA_VISIBLE_DEVICES" in os.environ and "," not in \
-            os.environ["CUDA_VISIBLE_DEVICES"]:
+    # dask-cuda gives each worker its own CUDA_VISIBLE_DEVICES with its GPU first
+    if n <= 1 or os.environ.get("WM_DASK_CUDA") == "1":
         return "cuda:0"
     try:
         from distributed import get_worker
@@ -602,6 +602,7 @@ def _local_cluster(workers: int, device: str):
     if device == "cuda":
         try:
             from dask_cuda import LocalCUDACluster
+            os.environ["WM_DASK_CUDA"] = "1"        # inherited by the workers it spawns
             return LocalCUDACluster(n_workers=workers, threads_per_worker=1,
                                     dashboard_address=None)
         except ImportError:
