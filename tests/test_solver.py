@@ -268,3 +268,27 @@ def test_device_loop_equals_the_host_loop(solver):
     assert {CONVERGED, 6} <= codes                     # converged and failed cells were seen
     if solver == "newton":
         assert 5 in codes                              # and recovered ones (iteration cap 6)
+
+
+@pytest.mark.parametrize("rescue", [False, True])
+def test_float32_cells_that_fail_get_the_step_in_float64(rescue):
+    """A float32 cell that fails every sub-step level (stress scene f32 / d=1.375, in the
+    run: the Newton corrections stall at the f32 gradient noise) is given that step in
+    float64 and goes on (RECOVERED); without the rescue it is frozen (FAILED)."""
+    from warp_metaboly.params import Numerics
+    from warp_metaboly.simulate import Simulation
+    from warp_metaboly.solver import FAILED, RECOVERED
+    num = Numerics(n_el=12, steps_per_cycle=100, cycles=0.5, output_every=5, n_nodes=33,
+                   squeeze_cycles=0.25, ramp_cycles=0.25, precision="f32")
+    sim = Simulation([Cell(confinement=1.375, mu_bar=1e-2)], num, device="cpu")
+    sim.solver.rescue_f64 = rescue
+    sim.relax_rest_shape()
+    codes = set()
+    for k in range(sim.n_prep + sim.n_run):
+        sim.solver.step(k)
+        codes.add(int(sim.solver.status.numpy()[0]))
+    assert np.isfinite(sim.batch.state()).all()
+    if rescue:
+        assert FAILED not in codes and RECOVERED in codes, codes
+    else:
+        assert FAILED in codes, codes

@@ -264,6 +264,8 @@ class StepSolver:
         self.work = wp.zeros((C, L.NWORK, n), dtype=wp.float64, device=dev)
         self.lbfgs = batch.numerics.solver == "lbfgs"
         self.recover = batch.numerics.substeps > 0
+        # a float32 cell that fails every sub-step level gets the step in float64 (_recover)
+        self.rescue_f64 = True
         self.failed = np.zeros(C, dtype=bool)
         # why and when a FAILED cell failed: the status of its first failed attempt at the
         # step (MAX_ITER, LINESEARCH_FAILED, NONFINITE) and the step index; 0 / -1 if never
@@ -441,6 +443,11 @@ class StepSolver:
                 break
         b["cellp"].assign(snap["cellp"])
         b["S"].assign(snap["S"])
+        rescued_x = None
+        if remaining.any() and b.dtype == wp.float32 and self.rescue_f64:
+            rescued_x, ok64 = self._rescue_in_f64(step, remaining, xn, snap["cellp"], max_iter)
+            recovered |= ok64
+            remaining &= ~ok64
         keep = ~(recovered | remaining)            # cells that had converged: their numbers
         frozen = remaining                         # failed every level: back to Xⁿ
         for k in _STEP_ARRAYS:
@@ -448,7 +455,12 @@ class StepSolver:
             now[keep] = snap[k][keep]
             if k in ("x", "xold"):
                 now[frozen] = xn[frozen]
+            if k == "x" and rescued_x is not None:
+                sel = np.isfinite(rescued_x[:, 0]) & recovered
+                now[sel] = rescued_x[sel]
             b[k].assign(now)
+        if rescued_x is not None and np.any(np.isfinite(rescued_x[:, 0]) & recovered):
+            self.evaluate()                        # g, red of the rescued states
         self.fail_reason[frozen] = first_status[frozen]
         self.fail_step[frozen] = step
         st = first_status
@@ -457,6 +469,34 @@ class StepSolver:
         self.status.assign(st)
         self.iters.assign(iters.astype(np.int32))
         self.failed |= frozen
+
+    def _rescue_in_f64(self, step, cells_mask, xn, cellp, max_iter):
+        """float32 cells that failed every sub-step level: the same step from Xⁿ in float64
+        (a one-off batch of just those cells, their parameters and preparation outputs
+        copied, its own sub-stepping). Returns (x (C, n) with NaN rows where not rescued,
+        rescued mask). In float32 the Newton corrections in contact stall at the gradient's
+        rounding noise (docs/status.md, stress matrix); float64 resolves the step."""
+        import dataclasses
+        from .batch import make_batch
+        b = self.b
+        idx = np.flatnonzero(cells_mask)
+        num64 = dataclasses.replace(b.numerics, precision="f64")
+        rb = make_batch([b.cells[i] for i in idx], num64, b.device)
+        rb["cellp"].assign(cellp[idx].astype(np.float64))
+        rs = StepSolver(rb)
+        rs.loop = "host"
+        rs.rescue_f64 = False
+        x0 = xn[idx].astype(np.float64)
+        rb.set_state(x0, "x")
+        rb.set_state(x0, "xold")
+        rs.step(step, max_iter)
+        st = rs.status.numpy()
+        ok_local = np.isin(st, (CONVERGED, RECOVERED)) & ~rs.failed
+        out = np.full((b.n_cells, b.n_dof), np.nan)
+        out[idx[ok_local]] = rb.state()[ok_local]
+        ok = np.zeros(b.n_cells, dtype=bool)
+        ok[idx[ok_local]] = True
+        return out, ok
 
     def _solve(self, step: int, max_iter: int | None = None, active=None) -> None:
         """One backward-Euler step for the ``active`` cells (all by default)."""
