@@ -1,4 +1,5 @@
 """The time loop, the demo, the store written by a run, and the CLI."""
+import dataclasses
 import os
 
 import numpy as np
@@ -297,3 +298,19 @@ def test_reversing_the_pattern_reverses_the_crawl():
     v = [cycle_speeds(fr.t[c], fr["centroid_z"][c], 10)[-1] for c in range(2)]
     assert v[0] > 0.1 and v[1] < -0.1
     assert abs(v[0] + v[1]) <= 0.06 * abs(v[0]), v
+
+
+def test_float32_runs_start_from_the_float64_rest_cell():
+    """[D10] The rest shape is relaxed in float64 whatever the run's precision, and cast."""
+    from warp_metaboly.params import Cell
+    from warp_metaboly.simulate import Simulation
+    num = Numerics(n_el=8, steps_per_cycle=20, cycles=0.2, output_every=1,
+                   squeeze_cycles=0.0, ramp_cycles=0.0)
+    s64 = Simulation([Cell(), Cell(D=50.0)], num, device="cpu")
+    s32 = Simulation([Cell(), Cell(D=50.0)], dataclasses.replace(num, precision="f32"),
+                     device="cpu")
+    s64.relax_rest_shape()
+    s32.relax_rest_shape()
+    np.testing.assert_array_equal(s32.rest_volume, s64.rest_volume)
+    np.testing.assert_array_equal(s32.batch.state(),
+                                  s64.batch.state().astype(np.float32).astype(np.float64))

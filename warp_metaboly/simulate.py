@@ -90,6 +90,8 @@ class Simulation:
         """
         b, s = self.batch, self.solver
         from .kernels import assemble as A
+        if self.numerics.precision == "f32":
+            return self._relax_in_f64(n_steps)
         cp0 = b["cellp"].numpy().copy()
         cp = cp0.copy()
         cp[:, A.P_K] = 0.0
@@ -123,6 +125,29 @@ class Simulation:
         b["cellp"].assign(cp0)
         self.rest_volume = cp0[:, A.P_VBAR].copy()
         self.rest_radius = rmax
+        self.relax_steps = n_steps
+        return n_steps
+
+    def _relax_in_f64(self, n_steps: int) -> int:
+        """[D10] The rest shape of a float32 batch is relaxed in float64 (the same protocol)
+        and cast: the rest cell is one cell whatever the run's precision (measured: a float32
+        relaxation with 10·D leaves a state from which no step converges, in either
+        precision)."""
+        import dataclasses
+        from .kernels import assemble as A
+        twin = Simulation(self.cells, dataclasses.replace(self.numerics, precision="f64"),
+                          self.batch.device)
+        twin.relax_rest_shape(n_steps)
+        b = self.batch
+        cp = b["cellp"].numpy().copy()
+        cp64 = twin.batch["cellp"].numpy()
+        cp[:, A.P_VBAR] = cp64[:, A.P_VBAR]
+        cp[:, A.P_RSTART] = cp64[:, A.P_RSTART]
+        b["cellp"].assign(cp)
+        b.set_state(twin.batch.state())
+        b.set_state(twin.batch.state(), "xold")
+        self.rest_volume = twin.rest_volume.copy()
+        self.rest_radius = twin.rest_radius
         self.relax_steps = n_steps
         return n_steps
 
