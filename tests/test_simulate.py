@@ -314,3 +314,44 @@ def test_float32_runs_start_from_the_float64_rest_cell():
     np.testing.assert_array_equal(s32.rest_volume, s64.rest_volume)
     np.testing.assert_array_equal(s32.batch.state(),
                                   s64.batch.state().astype(np.float32).astype(np.float64))
+
+
+def test_sigkill_during_run_then_resume_gives_the_uninterrupted_store(tmp_path):
+    """A real SIGKILL of `warp-metaboly run` partway; `--resume` completes the store to the
+    numbers of an uninterrupted run (stale lock taken over)."""
+    import signal
+    import subprocess
+    import sys
+    import time
+    import zarr
+    from warp_metaboly.store import read_store
+    cfg = tmp_path / "k.toml"
+    cfg.write_text("[numerics]\nn_el = 8\nsteps_per_cycle = 40\ncycles = 2.0\noutput_every = 2\n"
+                   "squeeze_cycles = 0.25\nramp_cycles = 0.25\n"
+                   "[[cell]]\nconfinement = 1.0\n[[cell]]\nconfinement = 0.875\n")
+    full, cut = str(tmp_path / "full.zarr"), str(tmp_path / "cut.zarr")
+    assert main(["run", str(cfg), "--out", full, "--device", "cpu"]) == 0
+    proc = subprocess.Popen([sys.executable, "-m", "warp_metaboly.cli", "run", str(cfg),
+                             "--out", cut, "--device", "cpu"], cwd=tmp_path,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+
+    def frames_done():
+        try:
+            st = zarr.open_group(cut, mode="r", zarr_format=3)["status"][...]
+            return int((st >= 0).all(axis=0).sum())
+        except Exception:   # noqa: BLE001 - not created yet
+            return 0
+    t0 = time.time()
+    while frames_done() < 5:
+        assert proc.poll() is None, "the run ended before the kill"
+        assert time.time() - t0 < 300
+        time.sleep(0.02)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert frames_done() < 41                    # partway (41 frames in all)
+    assert main(["run", str(cfg), "--out", cut, "--device", "cpu", "--resume"]) == 0
+    a, b = read_store(full), read_store(cut)
+    for name in ("centroid_z", "rho", "state", "status", "iterations", "t"):
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+    assert b["attrs"]["complete"] is True
