@@ -118,20 +118,5 @@ def power_budget(cells: Sequence[Cell], numerics: Numerics, device: str = "cpu")
 
 def write_budget(writer, result: dict) -> None:
     """The (cell, cycle) budget arrays into a store being written (``budget_<name>``)."""
-    g = writer._group
-    n_cyc = result["work"].shape[1]
-    cyc = g.create_array("cycle", shape=(n_cyc,), dtype=np.int64, chunks=(max(n_cyc, 1),),
-                         fill_value=-1, dimension_names=["cycle"], overwrite=True,
-                         attributes={"units": "1", "long_name": "cycle index k: t in [kT, (k+1)T]"})
-    if n_cyc:
-        cyc[...] = np.arange(n_cyc)
-    coords = " ".join(writer._cell_coord_names + ["cycle"])
-    for name, (units, long_name) in BUDGET_META.items():
-        data = np.asarray(result[name], dtype=np.float64)
-        arr = g.create_array(f"budget_{name}", shape=data.shape, dtype=np.float64,
-                             chunks=tuple(max(k, 1) for k in data.shape), fill_value=np.nan,
-                             dimension_names=["cell", "cycle"], overwrite=True,
-                             attributes={"units": units, "long_name": long_name,
-                                         "coordinates": coords})
-        if data.size:
-            arr[...] = data
+    writer.write_cycle_arrays({f"budget_{name}": (result[name], units, long_name)
+                               for name, (units, long_name) in BUDGET_META.items()})

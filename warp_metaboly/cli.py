@@ -35,6 +35,16 @@ def _progress(label: str):
     return report
 
 
+def refuse_existing(command: str, args) -> bool:
+    """True (with the message on stderr) when ``args.out`` exists and neither --resume nor
+    --overwrite was given: nothing is computed or written then."""
+    if os.path.exists(args.out) and not (args.overwrite or args.resume):
+        print(f"warp-metaboly {command}: {args.out} exists (use --resume to complete it, "
+              f"--overwrite to replace it)", file=sys.stderr)
+        return True
+    return False
+
+
 def _quiet_warp():
     import logging
     import warp as wp
@@ -60,9 +70,7 @@ def cmd_run(args) -> int:
     except (ConfigError, OSError) as e:
         print(f"warp-metaboly run: {e}", file=sys.stderr)
         return 2
-    if os.path.exists(args.out) and not (args.overwrite or args.resume):
-        print(f"warp-metaboly run: {args.out} exists (use --resume to complete it, "
-              f"--overwrite to replace it)", file=sys.stderr)
+    if refuse_existing("run", args):
         return 2
     _quiet_warp()
     device = _device(args.device or cfg.device)

@@ -81,12 +81,9 @@ def run(args) -> int:
         print(f"warp-metaboly sweep: --batch-size = {args.batch_size}: must be >= 1",
               file=sys.stderr)
         return 2
-    import os
-    if os.path.exists(args.out) and not (args.resume or args.overwrite):
-        print(f"warp-metaboly sweep: {args.out} exists (use --resume to complete it, "
-              f"--overwrite to replace it)", file=sys.stderr)
+    from .cli import _quiet_warp, refuse_existing
+    if refuse_existing("sweep", args):
         return 2
-    from .cli import _quiet_warp
     _quiet_warp()
     print(f"warp-metaboly sweep: {spec.n_points} points from {args.spec}"
           + (f", {args.workers} workers" if args.workers else "")

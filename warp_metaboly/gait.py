@@ -71,7 +71,7 @@ from __future__ import annotations
 import math
 import os
 import warnings
-from typing import Any, Mapping
+from typing import Mapping
 
 import numpy as np
 
@@ -330,27 +330,8 @@ def analyze(store_path, write: bool = True, tol: float = DEFAULT_TOL) -> dict[st
                 w.write_cell_summary(name, out[name], units=units, long_name=long_name)
             w.write_cell_summary("gait_tol", out["gait_tol"], units="1",
                                  long_name="relative shape tolerance of cycles_to_limit")
-            _write_cycle_arrays(w, out)
+            w.write_cycle_arrays({name: (out[name], units, long_name)
+                                  for name, (units, long_name) in CYCLE_META.items()})
         finally:
             w.close(complete=complete)
     return out
-
-
-def _write_cycle_arrays(writer, out: Mapping[str, Any]) -> None:
-    g = writer._group
-    n_cyc = out["speed"].shape[1]
-    cyc = g.create_array("cycle", shape=(n_cyc,), dtype=np.int64, chunks=(max(n_cyc, 1),),
-                   fill_value=-1, dimension_names=["cycle"], overwrite=True,
-                   attributes={"units": "1", "long_name": "cycle index k: t in [kT, (k+1)T]"})
-    if n_cyc:
-        cyc[...] = np.arange(n_cyc)
-    coords = " ".join(writer._cell_coord_names + ["cycle"])
-    for name, (units, long_name) in CYCLE_META.items():
-        data = np.asarray(out[name], dtype=np.float64)
-        arr = g.create_array(name, shape=data.shape, dtype=np.float64,
-                             chunks=tuple(max(s, 1) for s in data.shape), fill_value=np.nan,
-                             dimension_names=["cell", "cycle"], overwrite=True,
-                             attributes={"units": units, "long_name": long_name,
-                                         "coordinates": coords})
-        if data.size:
-            arr[...] = data

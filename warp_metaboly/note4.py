@@ -33,7 +33,7 @@ from typing import Mapping
 
 import numpy as np
 
-__all__ = ["measure_note4", "note4_table"]
+__all__ = ["measure_note4", "note4_table", "contact_xi"]
 
 CONTACT = 0.995
 
@@ -51,11 +51,26 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     return [(a, b) for a, b in out if b - a >= 3]
 
 
+def contact_xi(rho, z, radius, cell, r_frames) -> float:
+    """Eq. (33) with µ_wall ℓ_c = µ̄ ∫ V'(ρ) dz on the node grid, mean over frames."""
+    from .reference import contact_potential
+    if not math.isfinite(radius) or cell.zeta <= 0:
+        return math.nan
+    vals = []
+    for j in r_frames:
+        _, V1, _ = contact_potential(rho[j], radius, cell.k_contact, cell.delta)
+        dz = np.abs(np.diff(z[j]))
+        vals.append(float(np.sum(0.5 * (V1[1:] + V1[:-1]) * dz)))
+    m = float(np.mean(vals))
+    if m <= 0.0:
+        return math.nan         # never in contact over the cycle: no friction to compare
+    return 2.0 * cell.mu_bar * m / (cell.zeta * radius ** 3)
+
+
 def measure_note4(store, cell_params: Mapping | None = None) -> dict[str, np.ndarray]:
     """The quantities of the module doc for every cell of a run store (path or the dict of
     ``store.read_store``)."""
     from .gait import _load, measure, wall_sliding
-    from .sweep import _xi
     from .figures import cell_config
     from .theory import power_phase
     d = _load(store)
@@ -96,7 +111,7 @@ def measure_note4(store, cell_params: Mapping | None = None) -> dict[str, np.nda
         cos_t = float(np.median(thin)) / r
         th = math.acos(min(max(cos_t, 0.0), 1.0))
         cell = cell_config(d["attrs"], c)[0] if cell_params is None else cell_params[c]
-        xi = _xi(rho[c], z[c], r, cell, range(a, a + F))
+        xi = contact_xi(rho[c], z[c], r, cell, range(a, a + F))
         vs, _ = wall_sliding(tt, R, Z, r)
         vf = float(np.mean(np.asarray(d["flow_rate"][c, a:a + F], dtype=float))) / (math.pi * r * r)
         out.update({})

@@ -508,16 +508,7 @@ class StepSolver:
             return
         b, SK = self.b, self.SK
         C, n = b.n_cells, b.n_dof
-        wp.copy(b["xold"], b["x"])
-        self.prepare(step)
-        if active is None:
-            self.status.zero_()
-        else:
-            self.status.assign(np.where(active, RUNNING, CONVERGED).astype(np.int32))
-        self.iters.zero_()
-        self.conv.zero_()
-        self.evaluate()
-        masks = [self.status, self.conv, b["red"], self.mask, self.pending, self.alpha]
+        masks = self._begin(step, active)
         if self.lbfgs:
             self._launch(SK["k_masks"], C, masks)
             self.hessian(self.mask)
@@ -546,6 +537,23 @@ class StepSolver:
         self.status.assign(st)
         self._penetration()
         self.evaluate()
+
+    def _begin(self, step, active) -> list:
+        """The start of a step for both loops: Xⁿ kept, the step's data, every ``active``
+        cell (all by default) RUNNING and the others CONVERGED, R and its gradient at Xⁿ;
+        returns k_masks's inputs."""
+        b = self.b
+        wp.copy(b["xold"], b["x"])
+        self.prepare(step)
+        if active is None:
+            self.status.zero_()
+        else:
+            self.active.assign(np.asarray(active, dtype=np.int32))
+            self._launch(self.SK["k_start"], b.n_cells, [self.active, self.status])
+        self.iters.zero_()
+        self.conv.zero_()
+        self.evaluate()
+        return [self.status, self.conv, b["red"], self.mask, self.pending, self.alpha]
 
     def _trial(self) -> None:
         """One line-search trial x + αd for the pending cells: evaluate, test, take."""
@@ -598,17 +606,7 @@ class StepSolver:
         b, SK = self.b, self.SK
         C, n = b.n_cells, b.n_dof
         cap = int(max_iter or b.numerics.max_iter)
-        wp.copy(b["xold"], b["x"])
-        self.prepare(step)
-        if active is None:
-            self.status.zero_()
-        else:
-            self.active.assign(np.asarray(active, dtype=np.int32))
-            self._launch(SK["k_start"], C, [self.active, self.status])
-        self.iters.zero_()
-        self.conv.zero_()
-        self.evaluate()
-        masks = [self.status, self.conv, b["red"], self.mask, self.pending, self.alpha]
+        masks = self._begin(step, active)
         self._launch(SK["k_masks"], C, masks)
         if self.lbfgs:
             self.hessian(self.mask)

@@ -448,6 +448,32 @@ class StoreWriter:
             data = arr.astype(dtype)
         self._create(name, data, units=units, long_name=long_name, dtype=dtype)
 
+    def write_cycle_arrays(self, arrays: Mapping[str, tuple[np.ndarray, str, str]]) -> None:
+        """Arrays of dims (cell, cycle), ``{name: (data, units, long_name)}``, with the
+        ``cycle`` coordinate (the cycle index k: t in [kT, (k+1)T]); writing a name again
+        replaces it (gait analysis, power budget)."""
+        self._check_open()
+        g = self._group
+        n_cyc = next(iter(arrays.values()))[0].shape[1]
+        cyc = g.create_array("cycle", shape=(n_cyc,), dtype=np.int64, chunks=(max(n_cyc, 1),),
+                             fill_value=-1, dimension_names=["cycle"], overwrite=True,
+                             attributes={"units": "1",
+                                         "long_name": "cycle index k: t in [kT, (k+1)T]"})
+        if n_cyc:
+            cyc[...] = np.arange(n_cyc)
+        coords = " ".join(self._cell_coord_names + ["cycle"])
+        for name, (values, units, long_name) in arrays.items():
+            data = np.asarray(values, dtype=np.float64)
+            if data.shape != (self.n_cells, n_cyc):
+                raise ValueError(f"{name}: shape {data.shape}, expected ({self.n_cells}, {n_cyc})")
+            arr = g.create_array(name, shape=data.shape, dtype=np.float64,
+                                 chunks=tuple(max(k, 1) for k in data.shape), fill_value=np.nan,
+                                 dimension_names=["cell", "cycle"], overwrite=True,
+                                 attributes={"units": units, "long_name": long_name,
+                                             "coordinates": coords})
+            if data.size:
+                arr[...] = data
+
     def close(self, complete: bool = True) -> None:
         """Finish: set ``attrs['complete']`` (True unless told otherwise) and consolidate
         the metadata. Further writes raise; closing twice is a no-op."""

@@ -334,27 +334,12 @@ def auto_batch_size(spec: SweepSpec, device: str, n_workers: int = 1) -> int:
 # ---------------------------------------------------------------------------------------
 # one batch (a Dask task, or a call in this process)
 
-def _xi(rho, z, radius, cell, r_frames) -> float:
-    """Eq. (33) with µ_wall ℓ_c = µ̄ ∫ V'(ρ) dz on the node grid, mean over frames."""
-    from .reference import contact_potential
-    if not math.isfinite(radius) or cell.zeta <= 0:
-        return math.nan
-    vals = []
-    for j in r_frames:
-        _, V1, _ = contact_potential(rho[j], radius, cell.k_contact, cell.delta)
-        dz = np.abs(np.diff(z[j]))
-        vals.append(float(np.sum(0.5 * (V1[1:] + V1[:-1]) * dz)))
-    m = float(np.mean(vals))
-    if m <= 0.0:
-        return math.nan         # never in contact over the cycle: no friction to compare
-    return 2.0 * cell.mu_bar * m / (cell.zeta * radius ** 3)
-
-
 def summarize(frames, cells, gait_tol: float) -> dict[str, np.ndarray]:
     """(values, status): the per-point summaries (:data:`sweep_store.SUMMARIES`) and
     ``speed_cycle`` of a batch's frames, through the gait module (cells without a valid
     gait get NaN), and the worst status per point."""
     from . import gait
+    from .note4 import contact_xi
     C = len(cells)
     radius = np.array([c.capillary_radius if c.confinement is not None else math.nan
                        for c in cells])
@@ -373,7 +358,8 @@ def summarize(frames, cells, gait_tol: float) -> dict[str, np.ndarray]:
         nc = (NT - 1) // int(F[c])
         if valid[c] and nc >= 1:
             a = (nc - 1) * int(F[c])
-            xi[c] = _xi(d["rho"][c], d["z"][c], radius[c], cells[c], range(a, a + int(F[c])))
+            xi[c] = contact_xi(d["rho"][c], d["z"][c], radius[c], cells[c],
+                               range(a, a + int(F[c])))
     out = {"speed": m["speed_last"], "body_lengths_per_cycle": m["body_lengths_per_cycle"],
            "body_length": m["body_length"], "cycles_to_limit": m["cycles_to_limit"],
            "contact_length": m["contact_length_mean"], "contact_fraction": m["contact_fraction"],
