@@ -1,38 +1,67 @@
 #!/usr/bin/env bash
-# The GPU acceptance runs, one stage per device call (each call is limited to 600 s):
+# The GPU acceptance runs. Device calls are limited to 600 s and the machine goes back after
+# 30 s idle, so one call runs several stages, each under its own time limit:
+#   python benchmarks/precompile_cuda.py .wpcache && tar -cJf .wpcache.tar.xz .wpcache
 #   ../shared/gpu/stage.sh zarr .            # here, once per code change
 #   call 1: bash .stage1/keep.sh              (carry [".stage1"])
-#   call 2: source .stage2/install.sh && bash benchmarks/gpu_session.sh smoke   (carry [".stage2"])
-#   later:  source /root/.warp-stage/env.sh && bash benchmarks/gpu_session.sh STAGE
-# Stages (outputs under $OUT, ≤ 8 small files; stores go to /tmp on the device):
-#   smoke       compile every kernel variant on cuda:0 (NVRTC, minutes the first time) and
-#               check CPU/GPU agreement (benchmarks/gpu_smoke.py)
-#   demo        the demo on cuda:0 and on the CPU, wall times and the per-cell summary
+#   call 2: source .stage2/install.sh && bash benchmarks/gpu_session.sh smoke scale …
+#           (carry [".stage2", ".wpcache.tar.xz"])
+#   later:  source /root/.warp-stage/env.sh && bash benchmarks/gpu_session.sh STAGE …
+# The kernel cache built on a CPU machine (benchmarks/precompile_cuda.py) is unpacked to
+# /tmp/.wpcache and used through WARP_CACHE_PATH: NVRTC then runs only for what it lacks (the
+# count is printed at the end). Stages (outputs under $OUT; stores go to /tmp on the device):
+#   smoke       CPU/GPU agreement, host and graph loops (benchmarks/gpu_smoke.py)
+#   scale       bench scale: 1e4 cells x 3 cycles, f32 and f64 (the Speed target)
+#   throughput  bench throughput, batches 1 … 1e5, f32 and f64, NumPy reference and JAX
+#   demo        the demo on cuda:0 and on the CPU, wall times
 #   stress      bench stress, the full 245-scene matrix on cuda:0 (Robustness issue)
-#   throughput  bench throughput, batches 1 … 1e5, f32 and f64 (Speed issue)
-#   sweep       sweeps/phase_confinement_friction.toml (2223 points) on cuda:0, then its
-#               phase figure (Sweeps issue); prints points, wall time, device
+#   sweep       sweeps/phase_confinement_friction.toml (2223 points) on cuda:0 and its phase
+#               figure (Sweeps issue)
 #   wp          bench work-precision on cuda:0
-set -euo pipefail
-stage="${1:?stage: smoke|demo|stress|throughput|sweep|wp}"
+#   limits      the SI's limits at the default resolution (benchmarks/gpu_limits.py)
+#   share2      sweeps/quick.toml with 2 Dask workers sharing the GPU and with none (Multi-GPU)
+# STAGE_LIMIT (seconds, default 240) caps each stage; NAME=SECONDS overrides one, e.g.
+# `bash benchmarks/gpu_session.sh smoke=60 scale=200`.
+set -uo pipefail
 OUT="${OUT:-/tmp/gpu_out}"
 mkdir -p "$OUT"
-nvidia-smi --query-gpu=name,memory.total --format=csv,noheader > "$OUT/device.txt" || true
-case "$stage" in
-  smoke)
-    python benchmarks/gpu_smoke.py "$OUT/smoke.json" ;;
-  demo)
-    { time warp-metaboly demo --out /tmp/demo_gpu --device cuda:0; } 2>&1 | tail -14 | tee "$OUT/demo_gpu.txt"
-    { time warp-metaboly demo --out /tmp/demo_cpu --device cpu; } 2>&1 | tail -14 | tee "$OUT/demo_cpu.txt" ;;
-  stress)
-    warp-metaboly bench stress --out "$OUT" --device cuda:0 | tee "$OUT/stress.txt" ;;
-  throughput)
-    warp-metaboly bench throughput --out "$OUT" --device cuda:0 --sizes 1 10 100 1000 10000 100000 | tee "$OUT/throughput.txt" ;;
-  sweep)
-    { time warp-metaboly sweep sweeps/phase_confinement_friction.toml \
-        --out /tmp/phase.zarr --overwrite --device cuda; } 2>&1 | tail -8 | tee "$OUT/sweep.txt"
-    warp-metaboly plot /tmp/phase.zarr --out "$OUT" | tee -a "$OUT/sweep.txt" ;;
-  wp)
-    warp-metaboly bench work-precision --out "$OUT" --device cuda:0 | tee "$OUT/wp.txt" ;;
-  *) echo "unknown stage $stage" >&2; exit 2 ;;
-esac
+WM="python -m warp_metaboly"
+DEV="${DEV:-cuda:0}"
+if [ -f .wpcache.tar.xz ] && [ ! -d /tmp/.wpcache ]; then tar -xJf .wpcache.tar.xz -C /tmp; fi
+[ -d /tmp/.wpcache ] && export WARP_CACHE_PATH=/tmp/.wpcache
+ncubin() { find /tmp/.wpcache -name '*.cubin' -o -name '*.ptx' 2>/dev/null | wc -l; }
+n0=$(ncubin)
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > "$OUT/device.txt" 2>&1 || true
+stage() {
+  case "$1" in
+    smoke) python benchmarks/gpu_smoke.py "$OUT/smoke.json" ;;
+    scale) $WM bench scale --device $DEV --cells 10000 --cycles 3 --out "$OUT" ;;
+    throughput) $WM bench throughput --out "$OUT" --device $DEV \
+                  --sizes 1 10 100 1000 10000 100000 ;;
+    demo)
+      rm -rf /tmp/demo_gpu /tmp/demo_cpu; { time $WM demo --out /tmp/demo_gpu --device $DEV; } 2>&1 | tail -6
+      { time $WM demo --out /tmp/demo_cpu --device cpu; } 2>&1 | tail -6 ;;
+    stress) $WM bench stress --out "$OUT" --device $DEV ;;
+    sweep)
+      { time $WM sweep sweeps/phase_confinement_friction.toml \
+          --out /tmp/phase.zarr --overwrite --device ${DEV%%:*}; } 2>&1 | tail -8
+      $WM plot /tmp/phase.zarr --kind phase --out "$OUT" ;;
+    wp) $WM bench work-precision --out "$OUT" --device $DEV ;;
+    limits) python benchmarks/gpu_limits.py "$OUT/limits.json" --device $DEV ;;
+    share2)
+      { time $WM sweep sweeps/quick.toml --out /tmp/q1.zarr --overwrite --device ${DEV%%:*}; } 2>&1 | tail -4
+      { time $WM sweep sweeps/quick.toml --out /tmp/q2.zarr --overwrite --device ${DEV%%:*} --workers 2; } 2>&1 | tail -4
+      python benchmarks/compare_stores.py /tmp/q1.zarr /tmp/q2.zarr ;;
+    *) echo "unknown stage $1" >&2; return 2 ;;
+  esac
+}
+for arg in "$@"; do
+  name="${arg%%=*}"; limit="${STAGE_LIMIT:-240}"
+  [ "$name" != "$arg" ] && limit="${arg#*=}"
+  t0=$(date +%s)
+  ( export -f stage; export OUT WM DEV; timeout -k 5 "$limit" bash -c "stage $name" ) 2>&1 \
+    | grep -v "^Warp CUDA warning" | tee "$OUT/$name.txt"
+  rc=${PIPESTATUS[0]}
+  echo "$name rc=$rc $(( $(date +%s) - t0 )) s" | tee -a "$OUT/stages.txt"
+done
+echo "kernel cache: $n0 binaries carried, $(( $(ncubin) - n0 )) compiled on this machine" | tee -a "$OUT/stages.txt"

@@ -1,4 +1,4 @@
-"""``warp-metaboly bench stress | work-precision | throughput [options] [--out DIR] [--device D]``.
+"""``warp-metaboly bench stress | work-precision | throughput | scale [options] [--out DIR] [--device D]``.
 
 Benchmarks are commands, not timed tests: each prints its table and writes JSON (and a
 Markdown table or PNG) into ``--out``.
@@ -40,7 +40,31 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     t.add_argument("--out", default="bench_throughput", help="output directory")
     t.add_argument("--device", default=None)
     t.set_defaults(func=run_tp_cmd)
+    c = sub.add_parser("scale", help="one whole run of many cells (preparation and cycles), "
+                                     "timed: the 1e4 cells x 3 cycles target")
+    c.add_argument("--cells", type=int, default=None,
+                   help="cells (default: 10000 on a GPU, 64 on a CPU)")
+    c.add_argument("--cycles", type=float, default=3.0)
+    c.add_argument("--precision", nargs="+", choices=("f32", "f64"), default=["f32", "f64"])
+    c.add_argument("--out", default="bench_scale", help="output directory")
+    c.add_argument("--device", default=None)
+    c.set_defaults(func=run_scale_cmd)
     return p
+
+
+def run_scale_cmd(args) -> int:
+    from .cli import _device, _quiet_warp
+    _quiet_warp()
+    from .throughput import run_scale
+    device = _device(args.device)
+    n = args.cells or (10_000 if device.startswith("cuda") else 64)
+    if n < 1 or not args.cycles > 0:
+        print("warp-metaboly bench scale: --cells must be >= 1 and --cycles > 0",
+              file=sys.stderr)
+        return 2
+    rep = run_scale(n, args.cycles, tuple(args.precision), device, out_dir=args.out)
+    print(f"written: {args.out}/scale.json ({rep['device']})")
+    return 0
 
 
 def run_tp_cmd(args) -> int:

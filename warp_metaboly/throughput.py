@@ -106,10 +106,17 @@ def run_throughput(sizes=CPU_SIZES, precisions=("f64", "f32"), device: str = "cp
         num = dataclasses.replace(base, precision=prec)
         _warp_rate(1, num, device, 1, 1)              # compile outside the timing
         for n in sizes:
-            rate, wall, x0, x1, stepv, vbar, states = _warp_rate(n, num, device, warm, steps)
+            # timed without copies to the host; the comparisons below replay the same
+            # (deterministic) steps untimed with every state recorded, only where needed
+            rate, wall = _warp_rate(n, num, device, warm, steps, record=False)[:2]
             row = {"precision": prec, "batch": n, "cell_steps_per_s": rate, "wall_time": wall,
                    "steps": steps}
-            if prec == "f64" and n <= jax_max_batch and jax_available():
+            want_jax = prec == "f64" and n <= jax_max_batch and jax_available()
+            want_ref = prec == "f64" and ref is None and bool(ref_cells)
+            if want_jax or want_ref:
+                x0, x1, stepv, vbar, states = _warp_rate(
+                    n if want_jax else min(ref_cells, n, 4), num, device, warm, steps)[2:]
+            if want_jax:
                 # each JAX step starts from the kernels' previous state: a per-step comparison
                 j_rate, diffs = _jax_rate(n, num, x0, stepv, states, vbar,
                                           min(jax_steps, steps))
@@ -117,17 +124,16 @@ def run_throughput(sizes=CPU_SIZES, precisions=("f64", "f32"), device: str = "cp
                 row["jax_max_state_difference"] = max(diffs)
                 log(f"throughput: jax vmap+L-BFGS batch {n:>6}: {j_rate:10.1f} cell-steps/s, "
                     f"its steps differ from the kernels' by up to {max(diffs):.1e} µm")
-            if prec == "f64" and ref is None and ref_cells:
+            if want_ref:
                 m = min(ref_cells, n, 4)
-                if n >= m:
-                    r_rate, r_wall, xr = _reference_rate(scene_cells(m), num, x0,
-                                                         [sv[:m] for sv in stepv], vbar, steps)
-                    ref = {"cells": m, "cell_steps_per_s": r_rate, "wall_time": r_wall,
-                           "max_state_difference": float(np.max(np.abs(xr - x1[:m]))),
-                           "compared_with_batch": n}
-                    log(f"throughput: reference (NumPy, one cell at a time): {r_rate:.2f} "
-                        f"cell-steps/s; states differ by {ref['max_state_difference']:.1e} "
-                        f"µm from the kernels'")
+                r_rate, r_wall, xr = _reference_rate(scene_cells(m), num, x0,
+                                                     [sv[:m] for sv in stepv], vbar, steps)
+                ref = {"cells": m, "cell_steps_per_s": r_rate, "wall_time": r_wall,
+                       "max_state_difference": float(np.max(np.abs(xr - x1[:m]))),
+                       "compared_with_batch": n if want_jax else m}
+                log(f"throughput: reference (NumPy, one cell at a time): {r_rate:.2f} "
+                    f"cell-steps/s; states differ by {ref['max_state_difference']:.1e} "
+                    f"µm from the kernels'")
             rows.append(row)
             log(f"throughput: {prec} batch {n:>6}: {rate:10.1f} cell-steps/s")
     for r in rows:
@@ -179,3 +185,60 @@ def _figure(report: dict, path: str) -> str:
     fig.subplots_adjust(left=0.14, right=0.97, bottom=0.13, top=0.9)
     fig.savefig(path, dpi=120)
     return path
+
+
+def run_scale(n_cells: int = 10_000, cycles: float = 3.0, precisions=("f32", "f64"),
+              device: str = "cpu", out_dir: str | None = None, log=print) -> dict:
+    """One whole run at scale, as a user would: ``n_cells`` cells of the throughput scene at
+    the default resolution, rest shape, squeeze and ramp (the preparation), then ``cycles``
+    cycles, the observations at each output time included; compiled first on a one-cell run.
+    Reports the wall time of the preparation and of the cycles, cell-steps per second of the
+    cycles and the worst status each cell reached."""
+    import warp as wp
+
+    from . import __version__
+    from .simulate import Simulation
+    from .solver import STATUS_NAMES
+    rows = []
+    for prec in precisions:
+        num = dataclasses.replace(Numerics(), precision=prec, cycles=cycles)
+        _warp_rate(1, num, device, 1, 1)                 # compile outside the timing
+        stamps = {}
+        worst = np.zeros(n_cells, dtype=np.int32)
+
+        def on_prepared(_s, stamps=stamps):
+            wp.synchronize_device(device)
+            stamps["prepared"] = time.perf_counter()
+
+        def on_frame(j, obs, fields, status, iters, worst=worst, stamps=stamps):
+            np.maximum(worst, status, out=worst)
+            if j == 0:
+                stamps["cycles_start"] = time.perf_counter()
+
+        t0 = time.perf_counter()
+        sim = Simulation(scene_cells(n_cells), num, device)
+        t_build = time.perf_counter() - t0
+        sim.run(on_frame, on_prepared=on_prepared)
+        wp.synchronize_device(device)
+        t1 = time.perf_counter()
+        counts = {STATUS_NAMES.get(int(k), str(k)): int(v)
+                  for k, v in zip(*np.unique(worst, return_counts=True))}
+        row = {"precision": prec, "cells": n_cells, "cycles": cycles,
+               "prep_steps": sim.n_prep, "run_steps": sim.n_run, "wall_time": t1 - t0,
+               "build_s": t_build, "rest_shape_s": stamps["prepared"] - t0 - t_build,
+               "squeeze_ramp_s": stamps["cycles_start"] - stamps["prepared"],
+               "cycles_s": t1 - stamps["cycles_start"],
+               "cycles_cell_steps_per_s": n_cells * sim.n_run / (t1 - stamps["cycles_start"]),
+               "worst_status": counts}
+        rows.append(row)
+        log(f"scale: {prec} {n_cells} cells: {row['wall_time']:.1f} s in all (build "
+            f"{t_build:.1f}, rest shape {row['rest_shape_s']:.1f}, squeeze+ramp "
+            f"{row['squeeze_ramp_s']:.1f} s over {sim.n_prep} prep steps, {cycles:g} cycles "
+            f"{row['cycles_s']:.1f} s = {row['cycles_cell_steps_per_s']:.0f} cell-steps/s); "
+            f"worst status {counts}")
+    report = {"device": str(wp.get_device(device)), "package_version": __version__,
+              "warp_version": wp.config.version, "numerics": dataclasses.asdict(Numerics()),
+              "scene": "confinement 0.875, 1.0, 1.375, none, cycling", "rows": rows}
+    from .benchio import save_report
+    save_report(out_dir, "scale", report)
+    return report

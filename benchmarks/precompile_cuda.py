@@ -1,0 +1,63 @@
+"""Compile every CUDA kernel variant here, on a machine without a GPU, into a Warp kernel cache
+that a GPU session then loads instead of running NVRTC on device time.
+
+    python benchmarks/precompile_cuda.py .wpcache        # then carry .wpcache.tar.xz
+    # on the GPU: tar -xJf .wpcache.tar.xz && export WARP_CACHE_PATH=$PWD/.wpcache
+
+Warp names a module by a hash of its generated code, which does not depend on the device, so
+the cubin (sm_90: H100 and H200) and PTX (Warp's default PTX arch, used when the driver is
+older than Warp's NVRTC) built here are the files `Module.load` looks for there. Every
+variant the package can build is compiled: assemble.build over both dtypes and all feature
+sets (wall / friction / plug / activity), linalg.build and the solver's step kernels.
+"""
+from __future__ import annotations
+
+import os
+import sys
+import time
+from pathlib import Path
+
+
+def main(argv: list[str]) -> int:
+    root = Path(argv[0] if argv else ".wpcache").resolve()
+    os.environ["WARP_CACHE_PATH"] = str(root)
+    import itertools
+
+    import warp as wp
+
+    wp.config.quiet = True
+    wp.init()
+    import warp._src.context as ctx
+
+    from warp_metaboly import solver
+    from warp_metaboly.kernels import assemble, linalg
+
+    before = set(ctx.user_modules)
+    for dtype in (wp.float32, wp.float64):
+        for wall, friction, plug, activity in itertools.product((False, True), repeat=4):
+            if not wall and (friction or plug):
+                continue  # Features folds these onto the wall-free set
+            assemble.build(dtype, assemble.Features(wall=wall, friction=friction, plug=plug,
+                                                    activity=activity))
+        linalg.build(dtype)
+        solver._step_kernels(dtype)
+    mods = [m for name, m in ctx.user_modules.items() if name not in before and m.kernels]
+    ptx_arch = ctx.runtime.default_ptx_arch
+    t0 = time.perf_counter()
+    slow = []
+    for m in mods:
+        t = time.perf_counter()
+        wp.compile_aot_module(m, arch=90, use_ptx=False)
+        wp.compile_aot_module(m, arch=ptx_arch, use_ptx=True)
+        dt = time.perf_counter() - t
+        if dt > 5.0:
+            slow.append((m.name, round(dt, 1)))
+    for cu in Path(wp.config.kernel_cache_dir).glob("wp_*/*.cu"):
+        cu.unlink()  # the binaries and .meta are what a load reads
+    print(f"precompile_cuda: {len(mods)} modules (sm_90 cubin + sm_{ptx_arch} PTX) in "
+          f"{time.perf_counter() - t0:.0f} s into {wp.config.kernel_cache_dir}; slow: {slow}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
