@@ -11,6 +11,7 @@
 # /tmp/.wpcache and used through WARP_CACHE_PATH: NVRTC then runs only for what it lacks (the
 # count is printed at the end). Stages (outputs under $OUT; stores go to /tmp on the device):
 #   smoke       CPU/GPU agreement, host and graph loops (benchmarks/gpu_smoke.py)
+#   profile     per-kernel GPU time of 5 steps of 1e4 cells, f64 and f32 (gpu_profile.py)
 #   scale       bench scale: 1e4 cells x 3 cycles, f32 and f64 (the Speed target)
 #   throughput  bench throughput, batches 1 … 1e5, f32 and f64, NumPy reference and JAX
 #   demo        the demo on cuda:0 and on the CPU, wall times
@@ -35,6 +36,8 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > 
 stage() {
   case "$1" in
     smoke) python benchmarks/gpu_smoke.py "$OUT/smoke.json" ;;
+    profile) python benchmarks/gpu_profile.py "$OUT/profile_f64.json" --device $DEV
+             python benchmarks/gpu_profile.py "$OUT/profile_f32.json" --device $DEV --precision f32 ;;
     scale) $WM bench scale --device $DEV --cells 10000 --cycles 3 --out "$OUT" ;;
     throughput) $WM bench throughput --out "$OUT" --device $DEV \
                   --sizes 1 10 100 1000 10000 100000 ;;

@@ -1,0 +1,67 @@
+"""Where a step's GPU time goes: per-kernel totals over a few steps of a large batch (the
+host loop, so each launch is timed; Warp's CUDA activity timing), with the bytes each
+kernel's arrays hold, for the roofline note.
+
+    python benchmarks/gpu_profile.py OUT.json [--cells 10000] [--steps 5] [--precision f64]
+"""
+import argparse
+import collections
+import json
+import os
+import time
+
+import warp as wp
+
+wp.config.quiet = True
+
+from warp_metaboly.simulate import Simulation     # noqa: E402
+from warp_metaboly.throughput import scene_cells  # noqa: E402
+from warp_metaboly.params import Numerics         # noqa: E402
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("out")
+    ap.add_argument("--cells", type=int, default=10_000)
+    ap.add_argument("--steps", type=int, default=5)
+    ap.add_argument("--precision", default="f64")
+    ap.add_argument("--device", default="cuda:0")
+    a = ap.parse_args()
+    num = Numerics(precision=a.precision)
+    sim = Simulation(scene_cells(a.cells), num, a.device)
+    sim.relax_rest_shape()
+    sim.solver.loop = "host"
+    for k in range(3):                      # into the squeeze, compiled and warm
+        sim.solver.step(k)
+    wp.synchronize_device(a.device)
+    wp.timing_begin(cuda_filter=wp.TIMING_ALL)
+    t = time.perf_counter()
+    for k in range(3, 3 + a.steps):
+        sim.solver.step(k)
+    wp.synchronize_device(a.device)
+    wall = time.perf_counter() - t
+    res = wp.timing_end()
+    tot = collections.defaultdict(lambda: [0, 0.0])
+    for r in res:
+        name = r.name.split("build__locals__")[-1].rsplit("_", 1)[0] if "build__locals__" in r.name else r.name
+        tot[name][0] += 1
+        tot[name][1] += r.elapsed
+    rows = sorted(([n, c, ms] for n, (c, ms) in tot.items()), key=lambda x: -x[2])
+    gpu_ms = sum(r[2] for r in rows)
+    arrays = {k: v.capacity for k, v in sim.batch.arrays.items()} \
+        if hasattr(sim.batch, "arrays") else {}
+    rep = {"device": str(wp.get_device(a.device)), "cells": a.cells, "steps": a.steps,
+           "precision": a.precision, "wall_s": wall, "gpu_ms": gpu_ms,
+           "cell_steps_per_s": a.cells * a.steps / wall,
+           "iters_max": int(sim.solver.iters.numpy().max()),
+           "kernels": [{"name": n, "launches": c, "ms": ms, "share": ms / gpu_ms}
+                       for n, c, ms in rows], "array_bytes": arrays}
+    json.dump(rep, open(a.out, "w"), indent=1)
+    print(f"profile: {a.cells} cells x {a.steps} steps {a.precision}: wall {wall:.3f} s, GPU "
+          f"activity {gpu_ms:.1f} ms, {rep['cell_steps_per_s']:.0f} cell-steps/s")
+    for n, c, ms in rows[:20]:
+        print(f"  {n:34s} {c:6d} launches {ms:9.2f} ms {100 * ms / gpu_ms:5.1f} %")
+
+
+if __name__ == "__main__":
+    main()
