@@ -1,0 +1,182 @@
+"""Roofline numbers for the energy+gradient evaluation and one Newton iteration.
+
+FLOPs: counted statically in the C++ Warp generates for each kernel (the CPU source of the
+same module the GPU compiles): every scalar arithmetic builtin in a function body, with the
+bodies of the functions it calls added in (Warp emits each @wp.func as a function, their
+adjoints as adj_* functions, so the count follows the call graph). Weights: add, sub, mul,
+div, sqrt, neg = 1; adj_add, adj_sub = 2; adj_mul = 4; adj_div = 5; adj_sqrt = 3; min, max,
+select, loads = 0. A body with a runtime loop is counted once per loop trip and flagged
+(``loops``); the kernel's launch dimension multiplies the per-thread count.
+Bytes: every array a kernel takes, at its full size, once (a lower bound on DRAM traffic for
+a kernel that touches all of it; the per-cell rows of these kernels are read once per launch).
+
+    python benchmarks/roofline.py OUT.json [--profile profile_f64.json]
+
+With a GPU profile (benchmarks/gpu_profile.py on the device), each kernel's achieved FLOP/s
+and bytes/s and their fractions of the device's peaks are added.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+from pathlib import Path
+
+W = {"add": 1, "sub": 1, "mul": 1, "div": 1, "sqrt": 1, "neg": 1, "adj_add": 2, "adj_sub": 2,
+     "adj_mul": 4, "adj_div": 5, "adj_sqrt": 3}
+OPS = re.compile(r"wp::(" + "|".join(sorted(W, key=len, reverse=True)) + r")\(")
+FUNC = re.compile(r"^static (?:WP_FORCEINLINE )?(?:CUDA_CALLABLE )?[\w:<>, ]+?\b(\w+)\(", re.M)
+
+# per-device peaks (non-tensor FP64 / FP32 FLOP/s, DRAM B/s), from NVIDIA's data sheets
+PEAKS = {"H100 80GB HBM3": (34e12, 67e12, 3.35e12), "H100 PCIe": (25.6e12, 51.2e12, 2.0e12),
+         "H200": (34e12, 67e12, 4.8e12)}
+
+
+def parse_functions(src: str) -> dict[str, str]:
+    out, lines = {}, src.splitlines()
+    i = 0
+    while i < len(lines):
+        m = FUNC.match(lines[i])
+        if m and not lines[i].rstrip().endswith(";"):
+            j = i + 1
+            while j < len(lines) and lines[j] != "}":
+                j += 1
+            out[m.group(1)] = "\n".join(lines[i + 1:j])
+            i = j
+        i += 1
+    return out
+
+
+def flop_counts(funcs: dict[str, str]) -> tuple[dict[str, int], dict[str, bool]]:
+    memo, loops = {}, {}
+    names = sorted(funcs, key=len, reverse=True)
+    call = re.compile(r"\b(" + "|".join(map(re.escape, names)) + r")\(") if names else None
+
+    def count(name, depth=0):
+        if name in memo:
+            return memo[name]
+        body = funcs[name]
+        n = sum(W[o] for o in OPS.findall(body))
+        loops[name] = bool(re.search(r"\bstart_(?:for|while)_\d+:", body))
+        if depth < 50:
+            for c in call.findall(body):
+                if c != name:
+                    n += count(c, depth + 1)
+                    loops[name] |= loops.get(c, False)
+        memo[name] = n
+        return n
+    for f in funcs:
+        count(f)
+    return memo, loops
+
+
+def kernel_source(module, device="cpu") -> str:
+    import warp as wp
+    m = module
+    wp.compile_aot_module(m, device=device)
+    d = Path(wp.config.kernel_cache_dir) / m.get_module_identifier()
+    return next(d.glob("*.cpp")).read_text()
+
+
+def analyze(n_cells: int = 10_000) -> dict:
+    import warp as wp
+    wp.config.quiet = True
+    wp.init()
+    from warp_metaboly.params import Numerics
+    from warp_metaboly.simulate import Simulation
+    from warp_metaboly.throughput import scene_cells
+    sim = Simulation(scene_cells(4), Numerics(), "cpu")
+    b, s = sim.batch, sim.solver
+    nq, n = b.nq, b.n_dof
+    dims = {"k_point": nq, "k_reduce": 1, "k_gather_grad": n, "k_project": 1,
+            "k_point_hess": nq, "k_band": n, "k_gather": n, "k_fill_U": n, "k_factor": 1}
+    rows = {}
+    for name, dim in dims.items():
+        k = s.K.get(name) or s.SK.get(name) or s.LK.get(name)
+        if k is None:
+            continue
+        funcs = parse_functions(kernel_source(k.module))
+        fl, lp = flop_counts(funcs)
+        fwd = [f for f in funcs if f.endswith("_cpu_kernel_forward")]
+        per_thread = max(fl[f] for f in fwd) if fwd else 0
+        rows[name] = {"flops_per_cell": per_thread * dim, "threads_per_cell": dim,
+                      "loops": any(lp[f] for f in fwd)}
+    bytes_per_cell = {}
+    args = {"k_point": ["x", "first", "Nb", "cellp", "stepv", "red", "refq", "oldq", "kappa",
+                        "v0q", "e_loc", "e_vol", "e_flow", "d_loc", "d_vol", "d_flow"],
+            "k_reduce": ["x", "xold", "cellp", "stepv", "e_loc", "e_vol", "e_flow", "red"],
+            "k_gather_grad": ["Nb", "d_loc", "d_vol", "d_flow", "red", "cellp", "stepv", "g"],
+            "k_point_hess": ["x", "first", "Nb", "cellp", "stepv", "red", "refq", "oldq",
+                             "kappa", "v0q", "hxi", "d_vol", "d_flow"],
+            "k_band": ["Nb", "hxi", "band"], "k_gather": ["Nb", "d_vol", "gradV"]}
+    for name, arrs in args.items():
+        tot = 0
+        for a in arrs:
+            arr = b[a]
+            per = arr.capacity / b.n_cells if arr.shape[0] == b.n_cells else 0
+            tot += per
+        bytes_per_cell[name] = tot
+    for name in rows:
+        rows[name]["bytes_per_cell"] = bytes_per_cell.get(name)
+        if rows[name]["bytes_per_cell"]:
+            rows[name]["intensity_flop_per_byte"] = (rows[name]["flops_per_cell"]
+                                                     / rows[name]["bytes_per_cell"])
+    ev = ["k_point", "k_reduce", "k_gather_grad", "k_project"]
+    it = ev + ["k_point_hess", "k_band", "k_gather", "k_fill_U", "k_factor"]
+    return {"n_el": b.numerics.n_el, "nq": nq, "n_dof": n, "precision": "f64",
+            "kernels": rows,
+            "eval_flops_per_cell": sum(rows[k]["flops_per_cell"] for k in ev if k in rows),
+            "eval_bytes_per_cell": sum(bytes_per_cell.get(k, 0) for k in ev),
+            "newton_iter_flops_per_cell": sum(rows[k]["flops_per_cell"] for k in it if k in rows)}
+
+
+def with_profile(rep: dict, prof: dict) -> dict:
+    dev = prof["device"]
+    name = prof.get("device_name", dev)
+    peak = next((v for k, v in PEAKS.items() if k in name), None)
+    C = prof["cells"]
+    f64 = prof["precision"] == "f64"
+    out = []
+    for kr in prof["kernels"]:
+        k = kr["name"]
+        if k not in rep["kernels"] or not kr["launches"]:
+            continue
+        t = kr["ms"] / kr["launches"] * 1e-3
+        row = rep["kernels"][k]
+        fl = row["flops_per_cell"] * C / t
+        by = (row.get("bytes_per_cell") or 0) * C / t
+        r = {"kernel": k, "ms_per_launch": t * 1e3, "gflop_s": fl / 1e9, "gb_s": by / 1e9}
+        if peak:
+            r["flop_fraction"] = fl / (peak[0] if f64 else peak[1])
+            r["bandwidth_fraction"] = by / peak[2]
+        out.append(r)
+    rep["achieved"] = {"device": name, "cells": C, "precision": prof["precision"],
+                       "peaks": peak, "kernels": out}
+    return rep
+
+
+def main(argv):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("out")
+    ap.add_argument("--profile", default=None)
+    a = ap.parse_args(argv)
+    rep = analyze()
+    if a.profile:
+        rep = with_profile(rep, json.load(open(a.profile)))
+    json.dump(rep, open(a.out, "w"), indent=1)
+    for k, r in rep["kernels"].items():
+        print(f"{k:14s} {r['flops_per_cell']:>10.0f} FLOP/cell {r.get('bytes_per_cell') or 0:>10.0f} "
+              f"B/cell{'  (loops: per trip)' if r['loops'] else ''}")
+    print(f"evaluation: {rep['eval_flops_per_cell']:.0f} FLOP, {rep['eval_bytes_per_cell']:.0f} "
+          f"B per cell; Newton iteration {rep['newton_iter_flops_per_cell']:.0f} FLOP per cell")
+    for r in rep.get("achieved", {}).get("kernels", []):
+        print(f"  {r['kernel']:14s} {r['ms_per_launch']:.3f} ms {r['gflop_s']:.0f} GFLOP/s "
+              f"{r['gb_s']:.0f} GB/s" + (f" ({100 * r['flop_fraction']:.1f} % FLOP, "
+                                         f"{100 * r['bandwidth_fraction']:.1f} % BW)"
+                                         if "flop_fraction" in r else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
