@@ -432,20 +432,6 @@ def build(dtype, features: Features):
         return f
 
     @wp.func
-    def field_start(f: int):
-        """First ξ index of field f (ρ 0–2, z 3–5, ψ 6–7, γ 8; 9 past the end)."""
-        s = 9
-        if f == 0:
-            s = 0
-        elif f == 1:
-            s = 3
-        elif f == 2:
-            s = 6
-        elif f == 3:
-            s = 8
-        return s
-
-    @wp.func
     def deriv_of(a: int):
         d = 0
         if a < 3:
@@ -650,18 +636,15 @@ def build(dtype, features: Features):
         fi = i % 4
         for k in range(wp.static(NBAND)):
             band[c, i, k] = f64(0.0)
-        # Runtime loop bounds throughout: constant ranges are unrolled by Warp, and the
-        # unrolled 16×9×9 nest took NVRTC ~4 minutes per variant (the accumulation order,
-        # hence every bit of the result, is the same as the masked 0..8 loops).
-        a_lo = field_start(fi)
-        a_hi = field_start(fi + 1)
+        # The k, e and q loops have runtime bounds and only the 9×9 (a, b) nest is unrolled
+        # (a, b, the ξ-derivative and the packed index fold to constants): unrolling k too
+        # (16×81 bodies) took NVRTC ~4 minutes per variant; runtime a, b loops were 3.7×
+        # slower on the CPU. The accumulation order is that of the masked 0..8 loops.
         kmax = wp.min(16, i + 1)
         for k in range(kmax):
             j = i - k
             J = j // 4
             fj = j % 4
-            b_lo = field_start(fj)
-            b_hi = field_start(fj + 1)
             if I - J <= 3:
                 acc = f64(0.0)
                 e0 = wp.max(I - 3, 0)
@@ -669,12 +652,14 @@ def build(dtype, features: Features):
                 for e in range(e0, e1 + 1):
                     for gq in range(ng):
                         q = e * ng + gq
-                        for a in range(a_lo, a_hi):
-                            na = f64(Nb[q, I - e, deriv_of(a)])
-                            for b in range(b_lo, b_hi):
-                                nb = f64(Nb[q, J - e, deriv_of(b)])
-                                kk = wp.max(a, b) * (wp.max(a, b) + 1) // 2 + wp.min(a, b)
-                                acc += na * hxi[c, q, kk] * nb
+                        for a in range(9):
+                            if field_of(a) == fi:
+                                na = f64(Nb[q, I - e, deriv_of(a)])
+                                for b in range(9):
+                                    if field_of(b) == fj:
+                                        nb = f64(Nb[q, J - e, deriv_of(b)])
+                                        kk = wp.max(a, b) * (wp.max(a, b) + 1) // 2 + wp.min(a, b)
+                                        acc += na * hxi[c, q, kk] * nb
                     band[c, i, k] = acc
 
     return dict(k_set_time=k_set_time, k_set_time_arr=k_set_time_arr, k_beta=k_beta, k_v0=k_v0, k_old_values=k_old_values, k_kappa=k_kappa,
