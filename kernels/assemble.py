@@ -1,14 +1,17 @@
 """Batched energy, gradient and banded-Hessian kernels of the step functional R_Δt (Eq. 49).
 
 ``build(dtype, features)`` returns the kernels of one compiled variant; terms a scene does not
-need (no wall, no friction, no plug, no activity) are removed with ``wp.static`` rather than
-multiplied by zero. Variants are cached per (dtype, features).
+need (no wall, no friction, no plug, no activity, no wall profile) are removed with
+``wp.static`` rather than multiplied by zero. Variants are cached per (dtype, features).
 
 Layout (one batch = C cells with the same knot vector):
 - state ``x[c, 4·I + f]``, control point I, field f ∈ (ρ, z, ψ, γ) = 0..3;
 - per-cell parameters ``cellp[c, P_*]``; per-step values ``stepv[c, S_*]``;
 - per-quadrature-point tables ``refq[c, q]`` = (ρ₀, a₀, dS₀, ω, σ, W = πρ₀²z₀′ω), ``oldq[c, q]`` = the
   previous state (ρⁿ, zⁿ, ψⁿ, γⁿ), ``kappa[c, q]`` [D5], ``v0q[c, q]`` [D7];
+- wall profiles [D8]: ``wall[c, i]`` = (z_i, r_i − r(0), m_i), the samples of cell c's
+  r(z), their offsets from r(0) and the PCHIP node slopes (``batch.wall_table``), n_c =
+  ``cellp[c, P_WN]`` of them (0: no profile);
 - basis: ``first[q]`` (first of the 4 nonzero basis functions) and ``Nb[q, j, d]``.
 Evaluation is three passes: per point (values and local partials), per cell (sums, the
 global multipliers of the volume and flow-rate terms), per DOF (gather, no atomics, so sums
@@ -21,14 +24,15 @@ from dataclasses import dataclass
 import warp as wp
 
 from .terms import (bulge, wall_radius, bend_density, contact_potential, contact_pressure,
-                    flow_density, friction_density, mean_curvature, motor_density, pole_envelope,
-                    smoothstep, stretch_density, table_pattern, volume_density)
+                    flow_density, friction_density, hermite_value, mean_curvature, motor_density,
+                    pole_envelope, smoothstep, stretch_density, table_pattern, volume_density,
+                    wall_interval, wall_profile_offset)
 
 # per-cell parameter columns
 (P_Y, P_D, P_K, P_KC, P_DELTA, P_MU, P_ZETA, P_TAU, P_W, P_VEPS, P_CG, P_DT, P_R, P_VBAR,
  P_SHEAR, P_PERIOD, P_WIDTH, P_WAVE, P_DIR, P_PHASE, P_RSTART, P_TSQ, P_TRAMP, P_CGFREE,
- P_VMAX, P_G0, P_COMP, P_ENV, P_TAPER, P_KIND, P_TABNT) = range(31)
-NP = 31
+ P_VMAX, P_G0, P_COMP, P_ENV, P_TAPER, P_KIND, P_TABNT, P_WN) = range(32)
+NP = 32
 # per-step columns: clock, wall radius, activation ramp, gauge drag in force this step, β̇ [D7]
 S_T, S_RWALL, S_RAMP, S_CG, S_BDOT = range(5)
 NS = 5
@@ -50,16 +54,20 @@ TWO_PI = wp.constant(wp.float64(6.283185307179586))
 
 @dataclass(frozen=True)
 class Features:
-    """Which terms a batch needs; each False compiles the term out."""
+    """Which terms a batch needs; each False compiles the term out. ``profile``: some cell
+    has a general wall r(z) (``Cell.wall_profile``) — the interval lookup and the Hermite
+    offset [D8]; off, the wall is r₀ + taper·z as before (the same code, bit for bit)."""
     wall: bool = True
     friction: bool = True
     plug: bool = True
     activity: bool = True
+    profile: bool = False
 
     def __post_init__(self):
-        if not self.wall and (self.friction or self.plug):
+        if not self.wall and (self.friction or self.plug or self.profile):
             object.__setattr__(self, "friction", False)
             object.__setattr__(self, "plug", False)
+            object.__setattr__(self, "profile", False)
 
 
 def _hidx(a: int, b: int) -> int:
@@ -71,10 +79,11 @@ def _hidx(a: int, b: int) -> int:
 @functools.cache
 def build(dtype, features: Features):
     WALL, FRICTION, PLUG, ACTIVE = features.wall, features.friction, features.plug, features.activity
+    PROFILE = features.profile
     vec9 = wp.types.vector(length=NXI, dtype=dtype)
     vec6 = wp.types.vector(length=6, dtype=dtype)
     vec4 = wp.types.vector(length=4, dtype=dtype)
-    NPC = 23
+    NPC = 29 if PROFILE else 23
     vecP = wp.types.vector(length=NPC, dtype=dtype)
     vecT = wp.types.vector(length=8, dtype=dtype)
     f64 = wp.float64
@@ -83,6 +92,28 @@ def build(dtype, features: Features):
     # --- point functions -------------------------------------------------------------
     # pc layout: 0 ρ0, 1 a0, 2 dS0, 3 ω, 4 ρⁿ, 5 zⁿ, 6 ψⁿ, 7 γⁿ, 8 κ, 9 v0, 10 Y, 11 D,
     # 12 k, 13 δ, 14 r (at z = 0), 15 µ̄, 16 τ, 17 w, 18 v_ε, 19 Δt, 20 λ_V, 21 λ_Q, 22 dr/dz
+    # (taper); with PROFILE, the profile's interval at this point's z [D8]: 23 z_i, 24 h,
+    # 25 r_i − r(0), 26 r_{i+1} − r(0), 27 m_i, 28 m_{i+1}
+    @wp.func
+    def wall_at_point(z: dtype, pc: vecP):
+        """[D8] r(z) at a point: r₀(t) + taper·z, plus (PROFILE) the profile's Hermite offset
+        on the interval packed into pc (a polynomial in z: ``wp.grad`` gives dr/dz exactly;
+        the interval is the one of the point's z at packing, ``wall_local``)."""
+        rw = wall_radius(pc[14], pc[22], z)
+        if wp.static(PROFILE):
+            rw = rw + hermite_value((z - pc[23]) / pc[24], pc[24], pc[25], pc[26], pc[27], pc[28])
+        return rw
+
+    @wp.func
+    def wall_at(c: int, z: f64, cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype),
+                wall: wp.array3d(dtype=f64)):
+        """[D8] r(z) of cell c at the step's squeeze radius (outside wp.grad): r₀(t) + taper·z
+        plus the profile offset."""
+        rw = f64(wall_radius(stepv[c, S_RWALL], cellp[c, P_TAPER], dtype(z)))
+        if wp.static(PROFILE):
+            rw = rw + wall_profile_offset(wall, c, int(cellp[c, P_WN]), z)[0]
+        return rw
+
     @wp.func
     def point_terms(xi: vec9, pc: vecP):
         """Local densities at one point: stretch, bend, contact, friction, motor (× dS₀),
@@ -98,7 +129,7 @@ def build(dtype, features: Features):
         e_q = ZERO
         cw = ZERO
         if wp.static(WALL):
-            rw = wall_radius(pc[14], pc[22], xi[3])
+            rw = wall_at_point(xi[3], pc)
             e_c = contact_potential(rho, rw, pc[12], pc[13])
             p = contact_pressure(rho, rw, pc[12], pc[13])
             cw = p * pc[2]
@@ -163,10 +194,41 @@ def build(dtype, features: Features):
         return xi
 
     @wp.func
-    def pack(c: int, q: int, cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype),
-             red: wp.array2d(dtype=f64), refq: wp.array2d(dtype=vec6),
-             oldq: wp.array2d(dtype=vec4), kappa: wp.array2d(dtype=dtype),
-             v0q: wp.array2d(dtype=dtype)):
+    def wall_local(c: int, z: dtype, n: int, wall: wp.array3d(dtype=f64), pc: vecP):
+        """[D8] The profile interval of z into pc[23:29] (``wall_at_point``): beyond the
+        ends (and without a profile, n = 0) a constant (d0 = d1, slopes 0) with z_i = z."""
+        out = pc
+        out[23] = z
+        out[24] = dtype(1.0)
+        out[25] = ZERO
+        out[26] = ZERO
+        out[27] = ZERO
+        out[28] = ZERO
+        if n > 0:
+            i = wall_interval(wall, c, n, f64(z))
+            if i < 0:
+                out[25] = dtype(wall[c, 0, 1])
+                out[26] = out[25]
+            elif i >= n - 1:
+                out[25] = dtype(wall[c, n - 1, 1])
+                out[26] = out[25]
+            else:
+                out[23] = dtype(wall[c, i, 0])
+                out[24] = dtype(wall[c, i + 1, 0] - wall[c, i, 0])
+                out[25] = dtype(wall[c, i, 1])
+                out[26] = dtype(wall[c, i + 1, 1])
+                out[27] = dtype(wall[c, i, 2])
+                out[28] = dtype(wall[c, i + 1, 2])
+        return out
+
+    @wp.func
+    def pack(c: int, q: int, z: dtype, cellp: wp.array2d(dtype=dtype),
+             stepv: wp.array2d(dtype=dtype), red: wp.array2d(dtype=f64),
+             refq: wp.array2d(dtype=vec6), oldq: wp.array2d(dtype=vec4),
+             kappa: wp.array2d(dtype=dtype), v0q: wp.array2d(dtype=dtype),
+             wall: wp.array3d(dtype=f64)):
+        """The constants of point q of cell c (pc layout above) for a point at axial
+        position z (the profile's interval is looked up for it)."""
         pc = vecP()
         rf = refq[c, q]
         od = oldq[c, q]
@@ -193,6 +255,8 @@ def build(dtype, features: Features):
         pc[20] = dtype(red[c, R_LAMV])
         pc[21] = dtype(red[c, R_LAMQ])
         pc[22] = cellp[c, P_TAPER]
+        if wp.static(PROFILE):
+            pc = wall_local(c, z, int(cellp[c, P_WN]), wall, pc)
         return pc
 
     # --- per-step preparation ------------------------------------------------------------
@@ -308,18 +372,18 @@ def build(dtype, features: Features):
     @wp.kernel(enable_backward=False, module="unique")
     def k_kappa(nq: int, oldq: wp.array2d(dtype=vec4), refq: wp.array2d(dtype=vec6),
                 cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype),
-                kappa: wp.array2d(dtype=dtype)):
+                wall: wp.array3d(dtype=f64), kappa: wp.array2d(dtype=dtype)):
         """[D5] Cumulative contact weight of the previous state, frozen for the step."""
         c = wp.tid()
         total = f64(0.0)
         for q in range(nq):
-            p = contact_pressure(oldq[c, q][0], wall_radius(stepv[c, S_RWALL], cellp[c, P_TAPER], oldq[c, q][1]), cellp[c, P_KC], cellp[c, P_DELTA])
+            p = contact_pressure(oldq[c, q][0], dtype(wall_at(c, f64(oldq[c, q][1]), cellp, stepv, wall)), cellp[c, P_KC], cellp[c, P_DELTA])
             total += f64(p * refq[c, q][2])
         acc = f64(0.0)
         for q in range(nq):
             cq = f64(0.0)
             if total > f64(0.0):
-                p = contact_pressure(oldq[c, q][0], wall_radius(stepv[c, S_RWALL], cellp[c, P_TAPER], oldq[c, q][1]), cellp[c, P_KC], cellp[c, P_DELTA])
+                p = contact_pressure(oldq[c, q][0], dtype(wall_at(c, f64(oldq[c, q][1]), cellp, stepv, wall)), cellp[c, P_KC], cellp[c, P_DELTA])
                 cq = f64(p * refq[c, q][2])
                 kappa[c, q] = dtype((acc + f64(0.5) * cq) / total)
             else:
@@ -329,7 +393,7 @@ def build(dtype, features: Features):
     @wp.kernel(enable_backward=False, module="unique")
     def k_gauge(nq: int, oldq: wp.array2d(dtype=vec4), refq: wp.array2d(dtype=vec6),
                 cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype),
-                S: wp.array2d(dtype=f64)):
+                wall: wp.array3d(dtype=f64), S: wp.array2d(dtype=f64)):
         """[D6] Gauge drag of the step: the tiny c_g while friction holds the rigid modes (the
         previous state touches the wall and µ̄ > 0), the free-cell c_g,free otherwise (nothing
         else holds them; any value pins exactly, a larger one keeps them above rounding)."""
@@ -337,7 +401,7 @@ def build(dtype, features: Features):
         total = f64(0.0)
         if wp.static(WALL):
             for q in range(nq):
-                p = contact_pressure(oldq[c, q][0], wall_radius(stepv[c, S_RWALL], cellp[c, P_TAPER], oldq[c, q][1]), cellp[c, P_KC], cellp[c, P_DELTA])
+                p = contact_pressure(oldq[c, q][0], dtype(wall_at(c, f64(oldq[c, q][1]), cellp, stepv, wall)), cellp[c, P_KC], cellp[c, P_DELTA])
                 total += f64(p * refq[c, q][2])
         cg = cellp[c, P_CGFREE]
         if total > f64(0.0) and f64(cellp[c, P_MU]) > f64(0.0):
@@ -353,7 +417,7 @@ def build(dtype, features: Features):
                 cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype),
                 red: wp.array2d(dtype=f64), refq: wp.array2d(dtype=vec6),
                 oldq: wp.array2d(dtype=vec4), kappa: wp.array2d(dtype=dtype),
-                v0q: wp.array2d(dtype=dtype),
+                v0q: wp.array2d(dtype=dtype), wall: wp.array3d(dtype=f64),
                 e_loc: wp.array2d(dtype=dtype), e_vol: wp.array2d(dtype=dtype),
                 e_flow: wp.array2d(dtype=dtype), d_loc: wp.array2d(dtype=vec9),
                 d_vol: wp.array2d(dtype=vec9), d_flow: wp.array2d(dtype=vec9)):
@@ -362,7 +426,7 @@ def build(dtype, features: Features):
         if mask[c] == 0:
             return
         xi = local_xi(x, c, q, first, Nb)
-        pc = pack(c, q, cellp, stepv, red, refq, oldq, kappa, v0q)
+        pc = pack(c, q, xi[3], cellp, stepv, red, refq, oldq, kappa, v0q, wall)
         # Gradients before values: in Warp 1.19 a forward call of a function placed before
         # wp.grad of the same function in one kernel makes that gradient zero.
         gl, gpl = wp.grad(point_local)(xi, pc)
@@ -535,7 +599,7 @@ def build(dtype, features: Features):
                   stepv: wp.array2d(dtype=dtype), red: wp.array2d(dtype=f64),
                   refq: wp.array2d(dtype=vec6), oldq: wp.array2d(dtype=vec4),
                   kappa: wp.array2d(dtype=dtype), v0q: wp.array2d(dtype=dtype),
-                  out: wp.array2d(dtype=f64)):
+                  wall: wp.array3d(dtype=f64), out: wp.array2d(dtype=f64)):
         """Per-cell observables of the step just taken (docs/model.md, "Observables").
 
         out: 0 E, 1 V, 2 area, 3 centroid z, 4 contact length, 5 Q, 6 friction force,
@@ -558,7 +622,7 @@ def build(dtype, features: Features):
         dt = f64(cellp[c, P_DT])
         for q in range(nq):
             xi = local_xi(x, c, q, first, Nb)
-            pc = pack(c, q, cellp, stepv, red, refq, oldq, kappa, v0q)
+            pc = pack(c, q, xi[3], cellp, stepv, red, refq, oldq, kappa, v0q, wall)
             t = point_terms(xi, pc)
             w = f64(refq[c, q][3])
             rho = f64(xi[0])
@@ -570,10 +634,10 @@ def build(dtype, features: Features):
             vol += f64(t[5])
             zc += f64(t[5]) * f64(xi[3])
             area += TWO_PI * rho * wp.sqrt(f64(xi[1] * xi[1] + xi[4] * xi[4])) * w
-            if rho > f64(wall_radius(pc[14], pc[22], xi[3])):
+            if rho > f64(wall_at_point(xi[3], pc)):
                 lc += f64(xi[4]) * w
             if wp.static(WALL):
-                p = contact_pressure(xi[0], wall_radius(pc[14], pc[22], xi[3]), pc[12], pc[13])
+                p = contact_pressure(xi[0], wall_at_point(xi[3], pc), pc[12], pc[13])
                 ff += f64(cellp[c, P_MU]) * f64(p) * f64(xi[3] - pc[5]) / dt * f64(pc[2])
             aeff -= f64(kappa[c, q]) * f64(2.0) * rho * f64(xi[1]) * w
         dv = vol - f64(cellp[c, P_VBAR])
@@ -605,7 +669,8 @@ def build(dtype, features: Features):
                      cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype),
                      red: wp.array2d(dtype=f64), refq: wp.array2d(dtype=vec6),
                      oldq: wp.array2d(dtype=vec4), kappa: wp.array2d(dtype=dtype),
-                     v0q: wp.array2d(dtype=dtype), hxi: wp.array3d(dtype=f64),
+                     v0q: wp.array2d(dtype=dtype), wall: wp.array3d(dtype=f64),
+                     hxi: wp.array3d(dtype=f64),
                      d_vol: wp.array2d(dtype=vec9), d_flow: wp.array2d(dtype=vec9)):
         """9×9 local Hessian of ``point_total`` by central differences of its exact
         gradient (lower triangle, float64), and the local partials of V and Q."""
@@ -613,7 +678,7 @@ def build(dtype, features: Features):
         if mask[c] == 0:
             return
         xi = local_xi(x, c, q, first, Nb)
-        pc = pack(c, q, cellp, stepv, red, refq, oldq, kappa, v0q)
+        pc = pack(c, q, xi[3], cellp, stepv, red, refq, oldq, kappa, v0q, wall)
         gv, gpv = wp.grad(point_volume)(xi, pc)
         d_vol[c, q] = gv
         if wp.static(PLUG):
@@ -681,4 +746,5 @@ def build(dtype, features: Features):
                 k_gauge=k_gauge, k_point=k_point, k_observe=k_observe, k_reduce=k_reduce, k_gather_grad=k_gather_grad,
                 k_gather=k_gather, k_project=k_project,
                 k_point_hess=k_point_hess, k_band=k_band, point_terms=point_terms,
-                local_xi=local_xi, pack=pack, vec9=vec9, vec6=vec6, vec4=vec4, vecT=vecT)
+                local_xi=local_xi, pack=pack, wall_at=wall_at, vec9=vec9, vec6=vec6, vec4=vec4,
+                vecT=vecT)

@@ -48,8 +48,79 @@ def bend_density(H: Any, D: Any):
 @wp.func
 def wall_radius(r0: Any, taper: Any, z: Any):
     """[D8] Capillary radius at axial position z: r(z) = r₀ + (dr/dz)·z (uniform: dr/dz = 0;
-    the experiments' pulled capillaries are tapered, SI Supp. Fig. 2b)."""
+    the experiments' pulled capillaries are tapered, SI Supp. Fig. 2b). A general profile
+    adds its offset r_p(z) − r_p(0) to this (taper 0 then; ``wall_profile_offset``)."""
     return r0 + taper * z
+
+
+@wp.func
+def hermite_value(t: Any, h: Any, d0: Any, d1: Any, m0: Any, m1: Any):
+    """[D8] Cubic Hermite on one interval of a wall profile, t = (z − z_i)/h ∈ [0, 1]:
+    values d0, d1 and slopes m0, m1 (per µm) at its ends (``params.hermite_eval``). Written
+    in z through t so that ``wp.grad`` gives the wall's dr/dz to the contact terms."""
+    one = type(t)(1.0)
+    two = type(t)(2.0)
+    three = type(t)(3.0)
+    t2 = t * t
+    t3 = t2 * t
+    return ((two * t3 - three * t2 + one) * d0 + (t3 - two * t2 + t) * h * m0
+            + (three * t2 - two * t3) * d1 + (t3 - t2) * h * m1)
+
+
+@wp.func
+def hermite_slope(t: Any, h: Any, d0: Any, d1: Any, m0: Any, m1: Any):
+    """[D8] d/dz of :func:`hermite_value`: the wall's slope dr/dz on the interval."""
+    two = type(t)(2.0)
+    three = type(t)(3.0)
+    four = type(t)(4.0)
+    six = type(t)(6.0)
+    t2 = t * t
+    return ((six * t2 - six * t) / h * (d0 - d1) + (three * t2 - four * t + type(t)(1.0)) * m0
+            + (three * t2 - two * t) * m1)
+
+
+@wp.func
+def wall_interval(wall: wp.array3d(dtype=wp.float64), c: int, n: int, z: wp.float64):
+    """[D8] Index i of the profile interval z_i ≤ z < z_{i+1} of cell c (n samples in
+    wall[c, :, 0]); −1 below z_0, n − 1 at or above z_{n−1} (constant extrapolation).
+    Bisection with a runtime loop (log₂ n turns; never unrolled)."""
+    i = int(-1)
+    if z >= wall[c, n - 1, 0]:
+        i = n - 1
+    elif z >= wall[c, 0, 0]:
+        lo = int(0)
+        hi = n - 1
+        while hi - lo > 1:
+            mid = (lo + hi) // 2
+            if wall[c, mid, 0] <= z:
+                lo = mid
+            else:
+                hi = mid
+        i = lo
+    return i
+
+
+@wp.func
+def wall_profile_offset(wall: wp.array3d(dtype=wp.float64), c: int, n: int, z: wp.float64):
+    """[D8] (r(z) − r(0), dr/dz) of cell c's wall profile, the table wall[c, i] = (z_i,
+    r_i − r(0), m_i) (``batch.wall_table``); constant beyond the ends (slope 0); (0, 0)
+    for a cell without a profile (n = 0). Outside ``wp.grad`` only (it has a loop)."""
+    out = wp.vec2d(wp.float64(0.0), wp.float64(0.0))
+    if n > 0:
+        i = wall_interval(wall, c, n, z)
+        if i < 0:
+            out = wp.vec2d(wall[c, 0, 1], wp.float64(0.0))
+        elif i >= n - 1:
+            out = wp.vec2d(wall[c, n - 1, 1], wp.float64(0.0))
+        else:
+            h = wall[c, i + 1, 0] - wall[c, i, 0]
+            t = (z - wall[c, i, 0]) / h
+            d0 = wall[c, i, 1]
+            d1 = wall[c, i + 1, 1]
+            m0 = wall[c, i, 2]
+            m1 = wall[c, i + 1, 2]
+            out = wp.vec2d(hermite_value(t, h, d0, d1, m0, m1), hermite_slope(t, h, d0, d1, m0, m1))
+    return out
 
 
 @wp.func

@@ -116,7 +116,7 @@ def _reference_compare(cells, num, rng, amp=1.0):
     P = geometry.constraint_projector(b.n_ctrl)
     wp.launch(s.K["k_observe"], dim=b.n_cells, inputs=[b.nq, b["x"], b["first"], b["Nb"],
               b["cellp"], b["stepv"], b["red"], b["refq"], b["oldq"], b["kappa"], b["v0q"],
-              obs := wp.zeros((b.n_cells, 14), dtype=wp.float64)], device="cpu")
+              b["wall"], obs := wp.zeros((b.n_cells, 14), dtype=wp.float64)], device="cpu")
     obs = obs.numpy()
     for c, (cell, ref) in enumerate(zip(cells, refs)):
         t_new, dt = step_args(cell, num)
@@ -196,7 +196,8 @@ def test_sphere_bending_energy_is_8_pi_D():
     s.value_and_grad(x, x, STEP)
     obs = wp.zeros((2, 14), dtype=wp.float64)
     wp.launch(s.K["k_observe"], dim=2, inputs=[b.nq, b["x"], b["first"], b["Nb"], b["cellp"],
-              b["stepv"], b["red"], b["refq"], b["oldq"], b["kappa"], b["v0q"], obs], device="cpu")
+              b["stepv"], b["red"], b["refq"], b["oldq"], b["kappa"], b["v0q"], b["wall"], obs],
+              device="cpu")
     bend = obs.numpy()[:, 10]
     assert np.allclose(bend, [8 * math.pi * 5.0, 8 * math.pi * 2.0], rtol=1e-5)
 

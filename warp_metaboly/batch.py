@@ -22,12 +22,13 @@ SQUEEZE_CLEARANCE = 1.02   # [D9] the squeeze starts 2 % outside the reference r
 
 def features_for(cells: list[Cell]) -> Features:
     """The smallest feature set that serves every cell of the batch."""
-    wall = any(c.confinement is not None for c in cells)
+    wall = any(c.has_wall for c in cells)
     return Features(
         wall=wall,
-        friction=wall and any(c.confinement is not None and c.mu_bar > 0 for c in cells),
-        plug=wall and any(c.confinement is not None and c.zeta > 0 for c in cells),
+        friction=wall and any(c.has_wall and c.mu_bar > 0 for c in cells),
+        plug=wall and any(c.has_wall and c.zeta > 0 for c in cells),
         activity=any(c.activation.kind != "none" and c.activation.shear > 0 for c in cells),
+        profile=any(c.wall_profile is not None for c in cells),
     )
 
 
@@ -107,8 +108,8 @@ def cell_parameter_row(cell: Cell, numerics: Numerics, ref: geometry.Reference) 
     rmax0 = float(np.max(ref.ctrl[:, geometry.RHO]))
     row[A.P_Y], row[A.P_D], row[A.P_K] = cell.Y, cell.D, cell.K
     row[A.P_KC], row[A.P_DELTA] = cell.k_contact, cell.delta
-    row[A.P_MU] = cell.mu_bar if cell.confinement is not None else 0.0
-    row[A.P_ZETA] = cell.zeta if cell.confinement is not None else 0.0
+    row[A.P_MU] = cell.mu_bar if cell.has_wall else 0.0
+    row[A.P_ZETA] = cell.zeta if cell.has_wall else 0.0
     row[A.P_TAU], row[A.P_W], row[A.P_VEPS] = cell.tau_stall, cell.strip_width, cell.v_eps
     row[A.P_CG], row[A.P_DT], row[A.P_R] = cell.gauge_drag, dt, r
     row[A.P_VBAR] = ref.volume
@@ -123,6 +124,7 @@ def cell_parameter_row(cell: Cell, numerics: Numerics, ref: geometry.Reference) 
     row[A.P_TRAMP] = numerics.ramp_cycles * act.period
     row[A.P_CGFREE] = cell.gauge_drag_free
     row[A.P_TAPER] = cell.taper if cell.confinement is not None else 0.0
+    row[A.P_WN] = cell.wall_profile.n if cell.wall_profile is not None else 0
     row[A.P_KIND] = {"euglena": 1.0, "peranema": 2.0, "distigma": 3.0,
                      "table": 4.0}.get(act.kind, 0.0)
     if act.kind == "table":
@@ -201,6 +203,22 @@ def pattern_table(cells: list[Cell], refs) -> np.ndarray:
     return out
 
 
+def wall_table(cells: list[Cell]) -> np.ndarray:
+    """[D8] (C, n_max, 3) float64 wall profiles for the kernels: row i of cell c is (z_i,
+    r_i − r(0), m_i) — the samples, their offsets from the radius at z = 0 (the squeeze
+    moves r(0), D9) and the PCHIP node slopes (``params.pchip_slopes``); zeros for cells
+    without a profile (their ``P_WN`` is 0). n_max ≥ 1, so the array is never empty."""
+    n = max([c.wall_profile.n for c in cells if c.wall_profile is not None] + [1])
+    out = np.zeros((len(cells), n, 3))
+    for i, c in enumerate(cells):
+        p = c.wall_profile
+        if p is not None:
+            out[i, :p.n, 0] = np.asarray(p.z, float)
+            out[i, :p.n, 1] = p.offsets()
+            out[i, :p.n, 2] = p.slopes
+    return out
+
+
 def make_batch(cells: list[Cell], numerics: Numerics, device: str | None = None,
                features: Features | None = None) -> Batch:
     """Validate the cells and lay out their arrays on ``device`` (default: Warp's default)."""
@@ -236,6 +254,7 @@ def make_batch(cells: list[Cell], numerics: Numerics, device: str | None = None,
                      for r in refs])
     put("refq", refq.astype(npdt), vec6)
     put("tab", pattern_table(cells, refs), wp.float64)
+    put("wall", wall_table(cells), wp.float64)
     put("first", quad.first.astype(np.int32), wp.int32)
     put("Nb", quad.N.astype(npdt), dt)
     for name in ("x", "xold", "xtrial", "g", "gtrial", "d"):

@@ -3,7 +3,9 @@
 ``add_parser(subparsers)`` adds the ``plot`` command (``set_defaults(func=run)``); ``main(argv)``
 is a stand-alone entry point (used by the tests). Kinds: ``shapes`` (``plot.plot_shapes``,
 all cells), ``kymograph``, ``activation``, ``animation`` (one file per cell: ``--cell N``, or
-every cell when omitted), ``speed`` (``figures.speed_vs_confinement``, all cells); ``all``
+every cell when omitted), ``speed`` (``figures.speed_vs_confinement``, all cells), ``local``
+(``figures.speed_vs_local_confinement``: per-cycle speed against the local d_cap/d_cell,
+made by ``all`` only when some cell's wall is not uniform); ``all``
 (default) makes every kind. A sweep store (``warp-metaboly sweep``) has one kind, ``phase``
 (``phase.phase_diagram``). Prints each path written; returns 0, or 2 with a one-line
 message on stderr when the store does not exist or ``--cell`` is out of range. The store is
@@ -16,7 +18,7 @@ import os
 import sys
 from typing import Sequence
 
-KINDS = ("shapes", "kymograph", "activation", "speed", "animation")
+KINDS = ("shapes", "kymograph", "activation", "speed", "local", "animation")
 SWEEP_KINDS = ("phase",)
 PER_CELL = ("kymograph", "activation", "animation")
 
@@ -70,6 +72,8 @@ def run(args) -> int:
                      f"{store!r})")
     cells = range(n_cells) if args.cell is None else [args.cell]
     kinds = KINDS if args.kind == "all" else (args.kind,)
+    if args.kind == "all" and not _nonuniform_walls(d):
+        kinds = tuple(k for k in kinds if k != "local")
     os.makedirs(args.out, exist_ok=True)
     stem = os.path.splitext(os.path.basename(os.path.normpath(store)))[0]
     out = lambda name: os.path.join(args.out, f"{stem}_{name}")  # noqa: E731
@@ -79,6 +83,8 @@ def run(args) -> int:
             written.append(plot_shapes(store, out("shapes.png")))
         elif kind == "speed":
             written.append(F.speed_vs_confinement(d, out("speed_vs_confinement.png")))
+        elif kind == "local":
+            written.append(F.speed_vs_local_confinement(d, out("speed_vs_local_confinement.png")))
         else:
             for c in cells:
                 if kind == "kymograph":
@@ -90,6 +96,15 @@ def run(args) -> int:
     for w in written:
         print(w)
     return 0
+
+
+def _nonuniform_walls(d) -> bool:
+    """Some cell's wall is a taper or a profile (the recorded config says so)."""
+    for raw in d.get("attrs", {}).get("config", {}).get("cell", []):
+        wp_ = raw.get("wall_profile") if hasattr(raw, "get") else None
+        if isinstance(wp_, dict) or (hasattr(raw, "get") and raw.get("taper", 0.0) not in (0, 0.0)):
+            return True
+    return False
 
 
 def main(argv: Sequence[str] | None = None) -> int:

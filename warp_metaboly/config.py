@@ -19,6 +19,12 @@ Format (every table optional except that at least one cell must result)::
     [cell.activation]
     kind = "euglena"
 
+    [[cell]]                         # a general wall r(z) instead of confinement / taper
+    name = "profile"
+    [cell.wall_profile]              # z, r in µm (lab frame, z = 0 the cell's start centre)
+    z = [-200.0, 0.0, 200.0]         # or: file = "wall.npz" (.npz z, r; .npy (n, 2); .csv)
+    r = [5.4, 4.5, 4.0]              # unit = "mm" for other length units
+
     [grid]                           # cartesian product over Cell keys (arrays of values)
     confinement = [0.875, 1.0, "none"]
     mu_bar = [1e-5, 1e-4]
@@ -241,6 +247,11 @@ def _parse_device(value: Any) -> str | None:
 def _fmt(v: Any) -> str:
     if v is None:
         return "none"
+    if isinstance(v, Mapping):          # a wall profile table: its file, or a digest
+        if "file" in v:
+            return f"profile:{os.path.basename(str(v['file']))}"
+        import hashlib
+        return "profile:" + hashlib.sha256(repr(sorted(v.items())).encode()).hexdigest()[:8]
     if isinstance(v, float):
         return f"{v:g}"
     return str(v)
@@ -313,7 +324,12 @@ def config_from_dict(d: Mapping[str, Any]) -> RunConfig:
                 _check_compensable(cell, numerics, "cell")
             except ConfigError as e:
                 key = e.field[5:] if e.field.startswith("cell.") else e.field
-                src = merged_prov.get(key, f"{epath}.{key}")
+                head = key.split(".", 1)[0]
+                src = merged_prov.get(key)
+                if src is None and head != key and head in merged_prov:
+                    src = merged_prov[head] + key[len(head):]   # wall_profile.z[3]
+                if src is None:
+                    src = f"{epath}.{key}"
                 allowed = e.allowed
                 if axes or not src.startswith("cell["):
                     allowed += f" (in cell {len(cells)}, {label!r})"

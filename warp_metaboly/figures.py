@@ -7,6 +7,8 @@ the output ``path``, writes one file and returns its path as a string.
 * :func:`activation_map` — the force-free motor velocity v⁰(σ, t) over one cycle.
 * :func:`speed_vs_confinement` — ``speed_last`` of :func:`warp_metaboly.gait.measure` against
   d_cap/d_cell; failed cells marked, the unconfined cells in a panel of their own.
+* :func:`speed_vs_local_confinement` — per-cycle speed against the local d_cap/d_cell
+  2r(z̄)/d_cell where the cell is (a taper, a wall profile), with the wall r(z) above.
 * :func:`animation` — GIF of ±ρ(z) in the capillary over the stored frames.
 """
 from __future__ import annotations
@@ -20,8 +22,8 @@ from matplotlib.figure import Figure
 
 from .gait import CONTACT_FACTOR, OK_STATUS
 
-__all__ = ["load", "kymograph", "activation_map", "speed_vs_confinement", "animation",
-           "cell_config", "rho_on_z_grid"]
+__all__ = ["load", "kymograph", "activation_map", "speed_vs_confinement",
+           "speed_vs_local_confinement", "animation", "cell_config", "rho_on_z_grid"]
 
 WALL_COLOR = "0.6"
 
@@ -109,14 +111,19 @@ def kymograph(store, path, cell: int = 0, n_bins: int = 400) -> str:
     cb = fig.colorbar(m, ax=ax)
     cb.set_label("ρ [µm]")
     if np.isfinite(r):
-        contact = np.where(np.isfinite(img), img, 0.0) > CONTACT_FACTOR * r
+        from .plot import _wall
+        rz = _wall(d, c)(mids)                            # r(z) of the wall at the bins
+        contact = np.where(np.isfinite(img), img, 0.0) > CONTACT_FACTOR * rz[None, :]
         if contact.any() and len(t) > 1:
             ax.contour(mids, t, contact.astype(float), levels=[0.5], colors="k",
                        linewidths=1.0)
-        ax.plot([], [], "k-", lw=1.0, label=f"wall contact (ρ > {CONTACT_FACTOR} r)")
+        ax.plot([], [], "k-", lw=1.0, label=f"wall contact (ρ > {CONTACT_FACTOR} r(z))")
         cb.ax.axhline(r, color="r", lw=2)
         cb.ax.text(1.6, r, " r", color="r", va="center", transform=cb.ax.get_yaxis_transform())
         title = f"wall radius r = {r:.3g} µm (red on the colour bar)"
+        if np.ptp(rz) > 1e-9 * r:
+            title = (f"wall radius r(z) = {np.min(rz):.3g}–{np.max(rz):.3g} µm over the "
+                     f"window, r(0) = {r:.3g} µm (red on the colour bar)")
     else:
         title = "no wall"
     ax.legend(loc="upper left", fontsize=7, framealpha=0.7)
@@ -261,6 +268,61 @@ def speed_vs_confinement(store, path, gait: Mapping | None = None) -> str:
 
 # ---------------------------------------------------------------------------------------
 
+def speed_vs_local_confinement(store, path, local: Mapping | None = None) -> str:
+    """Speed of every cycle [µm/s] against the local confinement d_cap/d_cell = 2r(z̄)/d_cell
+    at the cycle's mean centroid z̄ (``gait.speed_vs_local_confinement``), one line per
+    cell with a wall (arrows: the order of the cycles), failed cells left out (named in the
+    title); below, the walls r(z) over the cells' excursions with the centroid path
+    marked. ``local``: a precomputed ``gait.speed_vs_local_confinement`` dict."""
+    from .gait import speed_vs_local_confinement as svl
+    from .plot import _wall
+    d = load(store)
+    s = svl(d) if local is None else local
+    names = d.get("name")
+    C = s["speed"].shape[0]
+    fig = Figure(figsize=(7, 6.4))
+    ax, axw = fig.subplots(2, 1, gridspec_kw=dict(height_ratios=[3, 2]))
+    failed = []
+    for c in range(C):
+        lab = str(names[c]) if names is not None else f"cell {c}"
+        if not s["gait_valid"][c]:
+            failed.append(lab)
+            continue
+        x, v = s["local_confinement"][c], s["speed"][c]
+        ok = np.isfinite(x) & np.isfinite(v)
+        if not ok.any():
+            continue
+        (ln,) = ax.plot(x[ok], v[ok], "o-", ms=4, lw=1.0, label=lab)
+        xs, vs = x[ok], v[ok]
+        for k in range(len(xs) - 1):
+            ax.annotate("", (xs[k + 1], vs[k + 1]), (xs[k], vs[k]),
+                        arrowprops=dict(arrowstyle="->", color=ln.get_color(), lw=0.8))
+        zc = np.asarray(d["centroid_z"][c], float)
+        zc = zc[np.isfinite(zc)]
+        if zc.size:
+            lo, hi = float(zc.min()) - 30.0, float(zc.max()) + 30.0
+            zz = np.linspace(lo, hi, 241)
+            axw.plot(zz, _wall(d, c)(zz), color=ln.get_color(), lw=1.2)
+            zb = s["cycle_centroid"][c][ok]
+            axw.plot(zb, _wall(d, c)(zb), "o", color=ln.get_color(), ms=4)
+    ax.axhline(0.0, color="k", lw=0.5)
+    ax.grid(alpha=0.3)
+    ax.set_xlabel("local confinement d_cap / d_cell = 2 r(z̄) / d_cell")
+    ax.set_ylabel("speed over the cycle [µm/s]")
+    title = "Crawling speed vs local confinement (one point per cycle)"
+    if failed:
+        title += f"\nleft out (solver failure): {', '.join(failed)}"
+    ax.set_title(title, fontsize=9)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7, loc="best")
+    axw.set_xlabel("z [µm] (lab frame)")
+    axw.set_ylabel("wall r(z) [µm]")
+    axw.set_title("walls; dots: mean centroid of each cycle", fontsize=8)
+    axw.grid(alpha=0.3)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
 def animation(store, path, cell: int = 0, fps: int = 8, dpi: int = 100) -> str:
     """GIF (``matplotlib.animation.PillowWriter``) of the generating curve ±ρ(z) of cell
     ``cell`` over all stored frames, in the lab frame, inside its capillary (grey walls at
@@ -275,9 +337,10 @@ def animation(store, path, cell: int = 0, fps: int = 8, dpi: int = 100) -> str:
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
     if np.isfinite(r):
-        from .plot import _taper
-        zz = np.array([lo, hi])
-        rz = r + _taper(d, c) * zz                        # r(z) = r0 + τz
+        from .plot import _wall
+        zz = np.linspace(lo, hi, 241)
+        rz = _wall(d, c)(zz)                              # the wall's r(z)
+        ymax = max(ymax, float(np.max(rz)) + 1.5)
         ax.fill_between(zz, rz, ymax, color=WALL_COLOR)
         ax.fill_between(zz, -ymax, -rz, color=WALL_COLOR)
     (up,) = ax.plot([], [], "C0-", lw=1.5)

@@ -44,7 +44,8 @@ Quantities (the keys of the returned dict):
     cycle: for each pair of consecutive frames j, j+1 of the cycle and each node with
     ρ > 0.995·r at both frames (r the capillary radius), (z_{j+1} − z_j)/(t_{j+1} − t_j) at
     that node (nodes are material points, fixed u); the mean over all those samples. In a
-    tapered tube r is r(z) = r0 + τz at the node (τ = ``Cell.taper``).
+    tapered tube or a general wall profile r is the wall's r(z) at the node
+    (``wall.store_wall_radius``: r0 + τz, τ = ``Cell.taper``, or ``Cell.wall_profile``).
     ≈ 0 for a cell that crawls without slipping on the wall. NaN without contact (and
     for unconfined cells).
 ``contact_fraction`` [1]
@@ -62,9 +63,17 @@ Quantities (the keys of the returned dict):
     measured quantity (``period`` and ``frames_per_cycle`` stay, they are settings).
 ``worst_status`` [code]
     the largest status code in the cell's frames (or −1 if any frame is not computed).
+``cycle_centroid`` (cell, cycle) [µm]
+    mean centroid_z over cycle k's F frames: where the cell was during the cycle.
+``local_confinement`` (cell, cycle) [1]
+    the wall's local d_cap/d_cell during cycle k, 2 r(z̄_k)/d_cell = r(z̄_k)/b with z̄_k
+    its ``cycle_centroid`` and r(z) the cell's wall (uniform: the confinement; a taper or
+    a profile: the radius where the cell is, :func:`speed_vs_local_confinement`). NaN
+    without a wall.
 
 Array-level helpers (no store needed): :func:`shape_errors`, :func:`cycles_to_limit`,
-:func:`cycle_speeds`, :func:`wall_sliding`.
+:func:`cycle_speeds`, :func:`wall_sliding`. Along a non-uniform wall:
+:func:`speed_vs_local_confinement` (per-cycle speed against the local d_cap/d_cell).
 """
 from __future__ import annotations
 
@@ -77,7 +86,8 @@ import numpy as np
 
 __all__ = ["OK_STATUS", "CONTACT_FACTOR", "SPEED_ZERO", "DEFAULT_TOL", "analyze", "measure",
            "shape_errors", "cycles_to_limit", "cycle_speeds", "wall_sliding",
-           "frames_per_cycle", "SUMMARY_META", "CYCLE_META"]
+           "frames_per_cycle", "speed_vs_local_confinement", "frames_dict", "SUMMARY_META",
+           "CYCLE_META"]
 
 #: solver status codes that are not failures: converged, recovered
 OK_STATUS = (1, 5)
@@ -118,6 +128,9 @@ CYCLE_META: dict[str, tuple[str, str]] = {
     "speed": ("um/s", "mean axial centroid speed over cycle k: (z_c((k+1)T) - z_c(kT)) / T"),
     "shape_error": ("1", "max node difference of (rho, z - centroid_z) between t = kT and "
                          "(k+1)T, over the body length"),
+    "cycle_centroid": ("um", "mean centroid_z over cycle k"),
+    "local_confinement": ("1", "local d_cap/d_cell of cycle k: r(mean centroid_z) / b, r(z) "
+                               "the wall (NaN: no wall)"),
 }
 
 
@@ -206,17 +219,21 @@ def _load(store) -> dict:
     return read_store(store)
 
 
-def _tapers(d: Mapping, C: int) -> np.ndarray:
-    """τ of r(z) = r0 + τz per cell: the dict's ``taper`` array, else the store's config."""
-    if "taper" in d:
-        return np.asarray(d["taper"], dtype=float)
+def _half_widths(d: Mapping, C: int) -> np.ndarray:
+    """b (µm) per cell, d_cell = 2b: capillary_radius / confinement where both are stored,
+    else the recorded config's ``b`` (default 4.5)."""
+    out = np.full(C, np.nan)
+    if "confinement" in d and "capillary_radius" in d:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out = (np.asarray(d["capillary_radius"], float)
+                   / np.asarray(d["confinement"], float))
     cells = d.get("attrs", {}).get("config", {}).get("cell", [])
-    out = np.zeros(C)
-    for c, raw in enumerate(cells[:C]):
-        try:
-            out[c] = float(raw.get("taper", 0.0))
-        except (TypeError, ValueError):
-            pass
+    for c in range(C):
+        if not np.isfinite(out[c]):
+            try:
+                out[c] = float(cells[c].get("b", 4.5))
+            except (IndexError, TypeError, ValueError, AttributeError):
+                out[c] = 4.5
     return out
 
 
@@ -235,8 +252,9 @@ def measure(store, tol: float = DEFAULT_TOL) -> dict[str, np.ndarray]:
     zc = np.asarray(d["centroid_z"], dtype=float)
     C, NT = t.shape
     period = np.asarray(d["period"], dtype=float) if "period" in d else np.full(C, np.nan)
-    radius = np.asarray(d["capillary_radius"], dtype=float)
-    taper = _tapers(d, C)
+    from .wall import store_wall_radius
+    walls = [store_wall_radius(d, c) for c in range(C)]
+    half = _half_widths(d, C)
     status = np.asarray(d["status"])
     worst = _worst_status(status)
     ok_status = np.all(np.isin(status, OK_STATUS), axis=1)
@@ -254,6 +272,8 @@ def measure(store, tol: float = DEFAULT_TOL) -> dict[str, np.ndarray]:
     out: dict[str, np.ndarray] = {k: np.full(C, np.nan) for k in names_scalar}
     out["speed"] = np.full((C, n_cyc), np.nan)
     out["shape_error"] = np.full((C, n_cyc), np.nan)
+    out["cycle_centroid"] = np.full((C, n_cyc), np.nan)
+    out["local_confinement"] = np.full((C, n_cyc), np.nan)
     valid = ok_status & np.all(np.isfinite(t), axis=1)
     for c in range(C):
         Fc = int(F[c])
@@ -265,6 +285,9 @@ def measure(store, tol: float = DEFAULT_TOL) -> dict[str, np.ndarray]:
             continue
         out["speed"][c, :nc] = cycle_speeds(t[c], zc[c], Fc)
         out["shape_error"][c, :nc] = shape_errors(rho[c], z[c], zc[c], Fc, L)
+        zbar = zc[c, :nc * Fc].reshape(nc, Fc).mean(axis=1)
+        out["cycle_centroid"][c, :nc] = zbar
+        out["local_confinement"][c, :nc] = walls[c](zbar) / half[c]
         hit = np.nonzero(out["shape_error"][c, :nc] <= tol)[0]
         out["cycles_to_limit"][c] = float(hit[0]) if hit.size else math.nan
         a = (nc - 1) * Fc
@@ -277,7 +300,7 @@ def measure(store, tol: float = DEFAULT_TOL) -> dict[str, np.ndarray]:
         out["direction"][c] = 0.0 if abs(v) < SPEED_ZERO else float(np.sign(v))
         out["contact_length_mean"][c] = float(np.mean(d["contact_length"][c, win]))
         out["flow_rate_mean"][c] = float(np.mean(d["flow_rate"][c, win]))
-        r_nodes = radius[c] + taper[c] * z[c, full]      # r(z) = r0 + τz at the nodes
+        r_nodes = walls[c](z[c, full])                   # the wall's r(z) at the nodes
         vw, frac = wall_sliding(t[c, full], rho[c, full], z[c, full], r_nodes)
         out["wall_sliding_velocity"][c] = vw
         out["contact_fraction"][c] = frac
@@ -289,6 +312,55 @@ def measure(store, tol: float = DEFAULT_TOL) -> dict[str, np.ndarray]:
     out["gait_valid"] = valid
     out["worst_status"] = worst
     out["gait_tol"] = np.full(C, float(tol))
+    return out
+
+
+def frames_dict(frames, cells=None) -> dict:
+    """The store-like dict :func:`measure` reads, from the in-memory ``simulate.Frames`` of a
+    run (``cells``: its cells; default: rebuilt from ``frames.attrs['config']``)."""
+    from .store import cell_coords
+    if cells is None:
+        from .figures import cell_config
+        n = frames.t.shape[0]
+        cells = [cell_config(frames.attrs, c)[0] for c in range(n)]
+    d = {"t": frames.t, "rho": frames.fields["rho"], "z": frames.fields["z"],
+         "status": frames.status, "u": frames.u, "attrs": frames.attrs,
+         "wall_profile": [c.wall_profile for c in cells],
+         "taper": np.array([c.taper for c in cells], dtype=float)}
+    d.update({k: frames.obs[k] for k in frames.obs})
+    d.update(cell_coords(cells, [f"cell {i}" for i in range(len(cells))]))
+    return d
+
+
+def speed_vs_local_confinement(source, cells=None, tol: float = DEFAULT_TOL) -> dict[str, np.ndarray]:
+    """Crawling speed against the *local* confinement, cycle by cycle, for cells moving
+    along a non-uniform wall (a taper, ``Cell.wall_profile``; a uniform tube gives one
+    confinement).
+
+    ``source``: a store path, the dict ``store.read_store`` gives, or the ``Frames`` of
+    ``simulate`` (then ``cells``, or the config in its attrs). Returns arrays (cell, cycle):
+    ``speed`` [µm/s] (:func:`cycle_speeds`), ``cycle_centroid`` [µm] (mean centroid z over
+    the cycle), ``local_confinement`` [1] (2 r(z̄)/d_cell = r(z̄)/b at that centroid, r(z)
+    the cell's wall, NaN without a wall), ``local_radius`` [µm] (r(z̄)),
+    ``body_lengths_per_cycle`` [1] (speed·T / L); and per cell ``gait_valid`` (bool) and
+    ``period`` [s]. Cells with a solver failure (``gait_valid`` False) get NaN. The speed of
+    a cycle is the mean over one period, so it is attributed to the confinement at the
+    cycle's mean position; the confinement changes over a cycle by speed·T·dr/dz/b.
+    """
+    if hasattr(source, "fields") and hasattr(source, "obs"):
+        source = frames_dict(source, cells)
+    m = measure(source, tol=tol)
+    half = _half_widths(_load(source), len(m["period"]))
+    out = {"speed": m["speed"].copy(), "cycle_centroid": m["cycle_centroid"].copy(),
+           "local_confinement": m["local_confinement"].copy()}
+    out["local_radius"] = out["local_confinement"] * half[:, None]
+    L = m["body_length"][:, None]
+    out["body_lengths_per_cycle"] = out["speed"] * m["period"][:, None] / L
+    bad = ~m["gait_valid"]
+    for v in out.values():
+        v[bad] = np.nan
+    out["gait_valid"] = m["gait_valid"]
+    out["period"] = m["period"]
     return out
 
 

@@ -79,6 +79,248 @@ def _check_pattern(name: str, path: Any, shear: float) -> None:
                           "must be <= 10 (the range of activation.shear)")
 
 
+MAX_PROFILE_SAMPLES = 4096    # samples (z_i, r_i) of a wall profile
+MAX_PROFILE_Z = 1e7           # µm (10 m): |z_i| of a wall profile
+MAX_PROFILE_R = 1e4           # µm (1 cm): r_i of a wall profile
+MAX_WALL_SLOPE = 0.2          # |dr/dz| of a wall (taper or profile): the contact is radial [D8]
+
+
+def pchip_slopes(z: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """[D8] Node slopes m_i of the monotone piecewise-cubic Hermite interpolant (Fritsch–
+    Carlson, in the form of ``scipy.interpolate.PchipInterpolator``): the weighted harmonic
+    mean of the neighbouring secants where they have one sign, 0 at a local extremum; the
+    one-sided three-point formula at the ends (limited to keep monotonicity). Why this
+    interpolant: it is C¹ (the contact force, which involves dr/dz, stays continuous), it
+    never overshoots the samples (a wall measured from a micrograph does not get bumps
+    narrower than any sample) and it reproduces a linear profile exactly (a taper given as
+    samples is the taper). Two samples: the straight line."""
+    z = np.asarray(z, dtype=np.float64)
+    r = np.asarray(r, dtype=np.float64)
+    h = np.diff(z)
+    d = np.diff(r) / h
+    n = z.size
+    m = np.zeros(n)
+    if n == 2:
+        m[:] = d[0]
+        return m
+    w1 = 2.0 * h[1:] + h[:-1]
+    w2 = h[1:] + 2.0 * h[:-1]
+    same = np.sign(d[1:]) * np.sign(d[:-1]) > 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        hm = (w1 + w2) / (w1 / d[:-1] + w2 / d[1:])
+    m[1:-1] = np.where(same, hm, 0.0)
+
+    def edge(h0, h1, d0, d1):
+        e = ((2.0 * h0 + h1) * d0 - h0 * d1) / (h0 + h1)
+        if np.sign(e) != np.sign(d0):
+            return 0.0
+        if np.sign(d0) != np.sign(d1) and abs(e) > 3.0 * abs(d0):
+            return 3.0 * d0
+        return e
+
+    m[0] = edge(h[0], h[1], d[0], d[1])
+    m[-1] = edge(h[-1], h[-2], d[-1], d[-2])
+    return m
+
+
+def hermite_eval(z: np.ndarray, r: np.ndarray, m: np.ndarray, x) -> tuple[np.ndarray, np.ndarray]:
+    """[D8] (value, d/dx) at ``x`` of the cubic Hermite interpolant of (z_i, r_i) with node
+    slopes m_i, constant beyond the ends (value r_0 or r_{n−1}, slope 0). The NumPy twin of
+    ``kernels.terms.wall_profile_offset``: same interval search (z_i ≤ x < z_{i+1}), same
+    formula."""
+    x = np.asarray(x, dtype=np.float64)
+    n = z.size
+    i = np.clip(np.searchsorted(z, x, side="right") - 1, 0, n - 2)
+    h = z[i + 1] - z[i]
+    t = (x - z[i]) / h
+    t2, t3 = t * t, t * t * t
+    val = ((2.0 * t3 - 3.0 * t2 + 1.0) * r[i] + (t3 - 2.0 * t2 + t) * h * m[i]
+           + (-2.0 * t3 + 3.0 * t2) * r[i + 1] + (t3 - t2) * h * m[i + 1])
+    der = ((6.0 * t2 - 6.0 * t) / h * (r[i] - r[i + 1]) + (3.0 * t2 - 4.0 * t + 1.0) * m[i]
+           + (3.0 * t2 - 2.0 * t) * m[i + 1])
+    below, above = x < z[0], x >= z[-1]
+    val = np.where(below, r[0], np.where(above, r[-1], val))
+    der = np.where(below | above, 0.0, der)
+    return val, der
+
+
+def _as_tuple(v):
+    if isinstance(v, np.ndarray):
+        return tuple(v.tolist())
+    if isinstance(v, list):
+        return tuple(v)
+    return v
+
+
+@dataclass(frozen=True)
+class WallProfile:
+    """[D8] An axisymmetric capillary wall of radius r(z), given by samples.
+
+    ``z``: strictly increasing axial positions, µm, in the cell's lab frame (z = 0 is the
+    centre of the cell as it starts, the same frame as the stored ``z`` and ``centroid_z``);
+    ``r``: the wall radius at each z, µm; ``source``: where the samples came from (a file
+    path, a function's name; informational only, the samples are the profile).
+
+    Between samples r(z) is the monotone cubic Hermite (PCHIP) interpolant of
+    :func:`pchip_slopes`: C¹, no overshoot, exact for a straight line. Beyond the ends r is
+    constant (r_0 below z_0, r_{n−1} above z_{n−1}), with dr/dz = 0 there: a profile whose
+    end slopes are not 0 has a kink (C⁰) at its ends, so let the samples cover the cell's
+    whole excursion when that matters. Build one from samples, from a function
+    (``wall.wall_profile_from_function``) or a file (``wall.load_wall_profile``); give it to a
+    cell as ``Cell(wall_profile=...)`` (instead of ``confinement`` and ``taper``).
+
+    Validation (:meth:`validate`): at least 2 and at most :data:`MAX_PROFILE_SAMPLES`
+    samples, z and r of one length, every value a finite number, z strictly increasing with
+    |z| ≤ :data:`MAX_PROFILE_Z`, 0 < r ≤ :data:`MAX_PROFILE_R`, |dr/dz| ≤
+    :data:`MAX_WALL_SLOPE` (the contact gap is measured radially, as for ``taper``); the
+    cell adds its own checks (``Cell.validate``).
+    """
+    z: tuple[float, ...]
+    r: tuple[float, ...]
+    source: str | None = None
+
+    def __post_init__(self):
+        object.__setattr__(self, "z", _as_tuple(self.z))
+        object.__setattr__(self, "r", _as_tuple(self.r))
+
+    # -- the interpolant ----------------------------------------------------------------
+    @functools.cached_property
+    def _arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        z = np.asarray(self.z, dtype=np.float64)
+        r = np.asarray(self.r, dtype=np.float64)
+        return z, r, pchip_slopes(z, r)
+
+    @property
+    def n(self) -> int:
+        return len(self.z)
+
+    @property
+    def slopes(self) -> np.ndarray:
+        """dr/dz at the samples (the interpolant's node slopes)."""
+        return self._arrays[2].copy()
+
+    def radius(self, z) -> np.ndarray | float:
+        """r(z), µm (an array for an array, a float for a scalar)."""
+        zz, rr, m = self._arrays
+        v = hermite_eval(zz, rr, m, z)[0]
+        return float(v) if np.ndim(v) == 0 else v
+
+    def slope(self, z) -> np.ndarray | float:
+        """dr/dz at z (0 beyond the ends)."""
+        zz, rr, m = self._arrays
+        v = hermite_eval(zz, rr, m, z)[1]
+        return float(v) if np.ndim(v) == 0 else v
+
+    def offsets(self) -> np.ndarray:
+        """r_i − r(0): the samples the kernels interpolate. The wall is the squeezed radius
+        at z = 0 (``stepv[S_RWALL]``, r(0) after the squeeze [D9]) plus this offset, so the
+        squeeze lowers the whole profile as it lowers a uniform or tapered wall."""
+        return self._arrays[1] - self.radius(0.0)
+
+    def offset(self, z) -> np.ndarray:
+        """r(z) − r(0) as the kernels compute it (the interpolant of :meth:`offsets`)."""
+        zz, _, m = self._arrays
+        return hermite_eval(zz, self.offsets(), m, z)[0]
+
+    def min_radius(self, z0: float, z1: float) -> tuple[float, float]:
+        """(min r, where) over [z0, z1]: PCHIP is monotone on every interval, so the min is
+        at a sample inside [z0, z1] or at an end."""
+        zz, rr, _ = self._arrays
+        cand = np.concatenate([[z0, z1], zz[(zz > z0) & (zz < z1)]])
+        rv = np.asarray(self.radius(cand))
+        k = int(np.argmin(rv))
+        return float(rv[k]), float(cand[k])
+
+    def max_abs_slope(self) -> tuple[float, float]:
+        """(max |dr/dz|, where), sampled 16 times per interval (and at the samples)."""
+        zz, _, _ = self._arrays
+        t = np.linspace(0.0, 1.0, 17)[:-1]
+        x = np.concatenate([(zz[:-1, None] + t[None, :] * np.diff(zz)[:, None]).ravel(),
+                            zz[-1:]])
+        s = np.abs(np.asarray(self.slope(x)))
+        s[-1] = abs(self._arrays[2][-1])
+        k = int(np.argmax(s))
+        return float(s[k]), float(x[k])
+
+    # -- validation ---------------------------------------------------------------------
+    def validate(self, prefix: str = "wall_profile") -> "WallProfile":
+        for name in ("z", "r"):
+            v = getattr(self, name)
+            if not isinstance(v, tuple):
+                raise ConfigError(f"{prefix}.{name}", v, "must be an array of numbers (µm)")
+            if not 2 <= len(v) <= MAX_PROFILE_SAMPLES:
+                raise ConfigError(f"{prefix}.{name}", f"{len(v)} samples",
+                                  f"must have at least 2 and at most {MAX_PROFILE_SAMPLES} "
+                                  f"samples")
+        if len(self.z) != len(self.r):
+            raise ConfigError(f"{prefix}.r", f"{len(self.r)} samples",
+                              f"must have as many samples as z ({len(self.z)})")
+        for i, v in enumerate(self.z):
+            _check_number(f"{prefix}.z[{i}]", v, -MAX_PROFILE_Z, MAX_PROFILE_Z)
+            if i and not v > self.z[i - 1]:
+                raise ConfigError(f"{prefix}.z[{i}]", v, f"must be > z[{i - 1}] = "
+                                  f"{self.z[i - 1]:g} µm (z strictly increasing)")
+        for i, v in enumerate(self.r):
+            _check_number(f"{prefix}.r[{i}]", v, 0.0, MAX_PROFILE_R, lo_open=True)
+        if self.source is not None and not isinstance(self.source, str):
+            raise ConfigError(f"{prefix}.source", self.source, "must be a string or none")
+        s, where = self.max_abs_slope()
+        if s > MAX_WALL_SLOPE:
+            raise ConfigError(f"{prefix}.r", f"|dr/dz| = {s:.4g} at z = {where:.6g} µm",
+                              f"|dr/dz| must be <= {MAX_WALL_SLOPE:g} everywhere (as taper): "
+                              f"the contact gap is measured radially [D8]")
+        return self
+
+
+def wall_profile_from_dict(data: Any, prefix: str = "wall_profile") -> WallProfile:
+    """A :class:`WallProfile` from a TOML-like table (or a path string, = ``{file = path}``):
+    ``z`` and ``r`` arrays (µm), or ``file``
+    (a path read by ``wall.load_wall_profile``: .npz with arrays z and r, .npy of shape
+    (n, 2), or a two-column .csv/.txt); ``unit`` (optional, default "um"): the length unit
+    of z and r (e.g. "mm", "m"); ``source`` (optional, informational). Not yet validated."""
+    if isinstance(data, WallProfile):
+        return data
+    if isinstance(data, str):                   # wall_profile = "wall.npz": a file
+        data = {"file": data}
+    if not isinstance(data, Mapping):
+        raise ConfigError(prefix, data, "must be a table with arrays z and r (µm), or file")
+    allowed = ("z", "r", "file", "unit", "source")
+    for k in data:
+        if k not in allowed:
+            raise ConfigError(f"{prefix}.{k}", data[k],
+                              f"unknown key; allowed keys: {', '.join(allowed)}")
+    unit = data.get("unit", "um")
+    from .units import to_kernel
+    if not isinstance(unit, str):
+        raise ConfigError(f"{prefix}.unit", unit, "must be a length unit, e.g. \"um\"")
+    factor = float(to_kernel(1.0, unit, "length", field=f"{prefix}.unit"))
+    source = data.get("source")
+    if isinstance(source, str) and source.strip().lower() == "none":
+        source = None
+    if "file" in data:
+        if "z" in data or "r" in data:
+            raise ConfigError(f"{prefix}.file", data["file"], "give file, or the arrays z "
+                              "and r, not both")
+        from .wall import load_wall_profile
+        p = load_wall_profile(data["file"], unit=unit, field=f"{prefix}.file")
+        return WallProfile(p.z, p.r, source if source is not None else p.source)
+    for k in ("z", "r"):
+        if k not in data:
+            raise ConfigError(f"{prefix}.{k}", None, "missing: a wall profile needs arrays "
+                              "z and r (µm), or a file")
+        if not isinstance(data[k], (list, tuple, np.ndarray)):
+            raise ConfigError(f"{prefix}.{k}", data[k], "must be an array of numbers")
+    vals = {}
+    for k in ("z", "r"):
+        out = []
+        for i, v in enumerate(data[k]):
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)):
+                raise ConfigError(f"{prefix}.{k}[{i}]", v, "must be a number")
+            out.append(float(v) * factor)
+        vals[k] = tuple(out)
+    return WallProfile(vals["z"], vals["r"], source)
+
+
 ACTIVATION_KINDS = ("euglena", "peranema", "distigma", "table", "none")
 
 #: [D7] Widest travelling bulge, in wavelengths, that the 4-image sum represents smoothly.
@@ -181,6 +423,12 @@ class Cell:
       small-strain calibration of Y. The range [0.3, 10] is checked first.
     - *A taper needs a wall*: ``taper`` ≠ 0 with ``confinement = None`` is refused (there
       is no wall to taper); with a wall, the tube must stay open over ±4a around z = 0.
+    - *A general wall* ``wall_profile`` (:class:`WallProfile`, r(z) from samples) replaces
+      ``confinement`` and ``taper``: with a profile both must be left out (``confinement =
+      None``, ``taper = 0``; the profile's r(0)/b is the cell's d_cap/d_cell at z = 0,
+      :attr:`wall_confinement`). Its r(0) must pass the checks of a uniform wall (the fit,
+      δ < r(0)/2), and r(z) > 2δ over ±4a around z = 0 (the tube stays open, as for a
+      taper).
     - ``delta`` < r/2; ``motor_v_eps`` ≤ ``v_max``; ``b`` ≤ ``a``; every float finite.
     """
     Y: float = 400.0            # nN/µm, stretching modulus
@@ -203,11 +451,35 @@ class Cell:
     confinement: float | None = None
     taper: float = 0.0          # dr/dz of the wall: r(z) = confinement·b + taper·z [D8]
     activation: Activation = field(default_factory=Activation)
+    wall_profile: WallProfile | None = None   # r(z) from samples, instead of confinement/taper [D8]
+
+    @property
+    def has_wall(self) -> bool:
+        """A capillary wall: ``confinement`` (uniform or tapered) or ``wall_profile``."""
+        return self.confinement is not None or self.wall_profile is not None
 
     @property
     def capillary_radius(self) -> float:
-        """Wall radius r in µm (inf without a wall)."""
+        """Wall radius r at z = 0 in µm (inf without a wall)."""
+        if self.wall_profile is not None:
+            return self.wall_profile.radius(0.0)
         return math.inf if self.confinement is None else self.confinement * self.b
+
+    @property
+    def wall_confinement(self) -> float | None:
+        """d_cap/d_cell at z = 0: ``confinement``, or r(0)/b of the profile (None: no wall)."""
+        if self.wall_profile is not None:
+            return self.capillary_radius / self.b
+        return self.confinement
+
+    def wall_radius(self, z):
+        """[D8] The wall radius r(z) in µm at axial positions z (µm, lab frame): inf without a
+        wall, confinement·b + taper·z, or the profile's interpolant."""
+        z = np.asarray(z, dtype=np.float64)
+        if self.wall_profile is not None:
+            return np.asarray(self.wall_profile.radius(z), dtype=np.float64)
+        return np.full_like(z, math.inf) if self.confinement is None else \
+            self.confinement * self.b + self.taper * z
 
     @property
     def reference_axes(self) -> tuple[float, float]:
@@ -258,7 +530,9 @@ class Cell:
         _check_number(f"{prefix}.b", self.b, 0.0, self.a, lo_open=True)
         _check_number(f"{prefix}.rest_shear", self.rest_shear, 0.0, 3.0)
         _check_number(f"{prefix}.rest_shear_envelope", self.rest_shear_envelope, 0.0, 8.0)
-        _check_number(f"{prefix}.taper", self.taper, -0.2, 0.2)
+        _check_number(f"{prefix}.taper", self.taper, -MAX_WALL_SLOPE, MAX_WALL_SLOPE)
+        if self.wall_profile is not None:
+            self._validate_profile(prefix)
         if self.confinement is not None:
             _check_number(f"{prefix}.confinement", self.confinement, 0.3, 10.0)
             c_min = self.min_confinement
@@ -270,10 +544,10 @@ class Cell:
                                   f"long in this capillary (radius {self.capillary_radius:.4g} µm), "
                                   f"more than {MAX_PLUG_LENGTH:g} cell lengths 2a = "
                                   f"{MAX_PLUG_LENGTH * 2 * self.a:.4g} µm")
-            if self.delta >= 0.5 * self.capillary_radius:
-                raise ConfigError(f"{prefix}.delta", self.delta,
-                                  f"must be > 0 and < half the capillary radius "
-                                  f"({0.5 * self.capillary_radius:g} µm)")
+        if self.has_wall and self.delta >= 0.5 * self.capillary_radius:
+            raise ConfigError(f"{prefix}.delta", self.delta,
+                              f"must be > 0 and < half the capillary radius "
+                              f"({0.5 * self.capillary_radius:g} µm)")
         if self.taper != 0.0:
             if self.confinement is None:
                 raise ConfigError(f"{prefix}.taper", self.taper,
@@ -287,6 +561,38 @@ class Cell:
                                   f"must be > {-lim:.3g} and < {lim:.3g}")
         self.activation.validate(f"{prefix}.activation")
         return self
+
+    def _validate_profile(self, prefix: str) -> None:
+        """The checks of a ``wall_profile`` cell (see the class doc)."""
+        name = f"{prefix}.wall_profile"
+        p = self.wall_profile
+        if not isinstance(p, WallProfile):
+            raise ConfigError(name, p, "must be a WallProfile (or a table with arrays z and "
+                              "r in µm, or a file)")
+        p.validate(name)
+        r0 = p.radius(0.0)
+        if self.confinement is not None:
+            raise ConfigError(f"{prefix}.confinement", self.confinement,
+                              f"must be none with a wall_profile: the profile sets the wall "
+                              f"(d_cap/d_cell at z = 0 is r(0)/b = {r0 / self.b:.4g})")
+        if self.taper != 0.0:
+            raise ConfigError(f"{prefix}.taper", self.taper,
+                              "must be 0 with a wall_profile: give a linear taper as "
+                              "confinement + taper, or as a profile, not both")
+        lo = max(0.3, self.min_confinement) * self.b
+        if not lo <= r0 <= 10.0 * self.b:
+            why = ("the cell's resting volume would fill a plug longer than "
+                   f"{MAX_PLUG_LENGTH:g} cell lengths 2a there") if r0 < lo else "too wide"
+            raise ConfigError(f"{name}.r", f"r(0) = {r0:.6g} µm",
+                              f"r at z = 0 must be >= {lo:.4g} µm and <= {10.0 * self.b:.4g} "
+                              f"µm (d_cap/d_cell = r(0)/b in [{lo / self.b:.4g}, 10], as "
+                              f"confinement): {why}")
+        reach = 4.0 * self.a          # the wall must stay open over ±4a around z = 0
+        rmin, where = p.min_radius(-reach, reach)
+        if rmin <= 2.0 * self.delta:
+            raise ConfigError(f"{name}.r", f"r({where:.6g}) = {rmin:.6g} µm",
+                              f"closes the capillary within ±{reach:g} µm of z = 0: r(z) "
+                              f"must stay > 2·delta = {2.0 * self.delta:g} µm there")
 
 
 @functools.lru_cache(maxsize=256)
@@ -427,7 +733,7 @@ def check_contact_calibration(cell: Cell, pressure: float = 1.0) -> dict:
     """
     d = cell.delta * math.sqrt(pressure * cell.delta / cell.k_contact)
     mu_wall = cell.mu_bar * pressure
-    return {"penetration": d / cell.capillary_radius if cell.confinement else 0.0,
+    return {"penetration": d / cell.capillary_radius if cell.has_wall else 0.0,
             "mu_wall": mu_wall, "mu_wall_Pa_s_per_m": mu_wall * 1e9}
 
 
@@ -443,6 +749,11 @@ def _from_mapping(cls, data: Mapping[str, Any], prefix: str):
     for key, value in data.items():
         if key == "activation" and cls is Cell:
             value = _from_mapping(Activation, value, f"{prefix}.activation")
+        if key == "wall_profile" and cls is Cell and value is not None:
+            if isinstance(value, str) and value.strip().lower() == "none":
+                value = None
+            else:
+                value = wall_profile_from_dict(value, f"{prefix}.wall_profile")
         kwargs[key] = value
     return cls(**kwargs)
 

@@ -17,11 +17,10 @@ def _load(source):
     return d
 
 
-def _taper(d, c: int) -> float:
-    try:
-        return float(d["attrs"]["config"]["cell"][c].get("taper", 0.0))
-    except (KeyError, IndexError, TypeError, ValueError, AttributeError):
-        return 0.0
+def _wall(d, c: int):
+    """r(z) of cell c's wall (uniform, taper or profile; ``wall.store_wall_radius``)."""
+    from .wall import store_wall_radius
+    return store_wall_radius(d, c)
 
 
 def plot_shapes(source, path, n_shapes: int = 8, cycle: int = -1) -> str:
@@ -54,8 +53,8 @@ def plot_shapes(source, path, n_shapes: int = 8, cycle: int = -1) -> str:
         r = radius[c] if c < len(radius) else np.nan
         lo, hi = np.nanmin(z[c, sel]) - 3, np.nanmax(z[c, sel]) + 3
         if np.isfinite(r):
-            zz = np.array([lo, hi])
-            rz = r + _taper(d, c) * zz                    # r(z) = r0 + τz
+            zz = np.linspace(lo, hi, 241)
+            rz = _wall(d, c)(zz)                          # the wall's r(z)
             ax.fill_between(zz, rz, rz + 1.0, color="0.7")
             ax.fill_between(zz, -rz - 1.0, -rz, color="0.7")
         ax.set_xlim(lo, hi)

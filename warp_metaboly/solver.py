@@ -22,6 +22,7 @@ import warp as wp
 from .batch import Batch
 from .kernels import assemble as A
 from .kernels import linalg as L
+from .kernels.terms import wall_profile_offset
 
 RUNNING, CONVERGED, MAX_ITER, LINESEARCH_FAILED, NONFINITE, RECOVERED, FAILED, PENETRATED = \
     range(8)
@@ -193,9 +194,10 @@ def _step_kernels(dtype):
 
     @wp.kernel(enable_backward=False, module="unique")
     def k_penetration(x: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype),
-                      cellp: wp.array2d(dtype=dtype), nc: int, deltas: f64, rel: f64,
-                      status: wp.array(dtype=wp.int32)):
-        # a converged step with a control point beyond the wall by more than the bound
+                      cellp: wp.array2d(dtype=dtype), wall: wp.array3d(dtype=f64), nc: int,
+                      deltas: f64, rel: f64, status: wp.array(dtype=wp.int32)):
+        # a converged step with a control point beyond the wall r(z) by more than the bound
+        # (r(z): r0 + taper·z, plus the profile's offset where the cell has one [D8])
         c = wp.tid()
         if status[c] != 1:
             return
@@ -203,9 +205,14 @@ def _step_kernels(dtype):
         if not wp.isfinite(r0):
             return
         taper = f64(cellp[c, A.P_TAPER])
+        nw = int(cellp[c, A.P_WN])
         bound = wp.max(deltas * f64(cellp[c, A.P_DELTA]), rel * r0)
         for I in range(nc):
-            if f64(x[c, 4 * I]) - (r0 + taper * f64(x[c, 4 * I + 1])) > bound:
+            zI = f64(x[c, 4 * I + 1])
+            rw = r0 + taper * zI
+            if nw > 0:
+                rw = rw + wall_profile_offset(wall, c, nw, zI)[0]
+            if f64(x[c, 4 * I]) - rw > bound:
                 status[c] = 7               # PENETRATED
                 return
 
@@ -270,6 +277,7 @@ class StepSolver:
         # why and when a FAILED cell failed: the status of its first failed attempt at the
         # step (MAX_ITER, LINESEARCH_FAILED, NONFINITE) and the step index; 0 / -1 if never
         self._taper = np.array([c.taper for c in batch.cells], dtype=np.float64)
+        self._profiles = [c.wall_profile for c in batch.cells]
         self._delta = np.array([c.delta for c in batch.cells], dtype=np.float64)
         self.fail_reason = np.zeros(C, dtype=np.int32)
         self.fail_step = np.full(C, -1, dtype=np.int64)
@@ -306,7 +314,7 @@ class StepSolver:
         for i, c in enumerate(b.cells):
             dt = c.activation.period / b.numerics.steps_per_cycle
             S[i, 0] = c.K
-            if b.features.plug and c.confinement is not None:
+            if b.features.plug and c.has_wall:
                 S[i, 1] = c.zeta * dt / np.pi
         b["U"].assign(U)
         b["S"].assign(S)
@@ -325,9 +333,11 @@ class StepSolver:
         else:
             self._launch(K["k_set_time"], C, [step, b["cellp"], b["stepv"]])
         self._launch(K["k_old_values"], (C, nq), [b["xold"], b["first"], b["Nb"], b["oldq"]])
-        self._launch(K["k_gauge"], C, [nq, b["oldq"], b["refq"], b["cellp"], b["stepv"], b["S"]])
+        self._launch(K["k_gauge"], C, [nq, b["oldq"], b["refq"], b["cellp"], b["stepv"],
+                                       b["wall"], b["S"]])
         if b.features.plug:
-            self._launch(K["k_kappa"], C, [nq, b["oldq"], b["refq"], b["cellp"], b["stepv"], b["kappa"]])
+            self._launch(K["k_kappa"], C, [nq, b["oldq"], b["refq"], b["cellp"], b["stepv"],
+                                           b["wall"], b["kappa"]])
         if b.features.activity:
             self._launch(K["k_beta"], C, [nq, b["cellp"], b["stepv"], b["refq"], b["tab"]])
             self._launch(K["k_v0"], (C, nq), [b["cellp"], b["stepv"], b["refq"], b["v0q"],
@@ -339,7 +349,7 @@ class StepSolver:
         mask = self.all if mask is None else mask
         C, nq, n = b.n_cells, b.nq, b.n_dof
         self._launch(K["k_point"], (C, nq), [mask, b[x], b["first"], b["Nb"], b["cellp"],
-                     b["stepv"], b[red], b["refq"], b["oldq"], b["kappa"], b["v0q"],
+                     b["stepv"], b[red], b["refq"], b["oldq"], b["kappa"], b["v0q"], b["wall"],
                      b["e_loc"], b["e_vol"], b["e_flow"], b["d_loc"], b["d_vol"], b["d_flow"]])
         self._launch(K["k_reduce"], C, [mask, nq, b.n_ctrl, b[x], b["xold"], b["cellp"],
                      b["stepv"], b["e_loc"], b["e_vol"], b["e_flow"], b[red]])
@@ -354,7 +364,8 @@ class StepSolver:
         C, nq, n = b.n_cells, b.nq, b.n_dof
         b["hxi"].zero_()
         self._launch(K["k_point_hess"], (C, nq), [mask, b[x], b["first"], b["Nb"], b["cellp"],
-                     b["stepv"], b[red], b["refq"], b["oldq"], b["kappa"], b["v0q"], b["hxi"],
+                     b["stepv"], b[red], b["refq"], b["oldq"], b["kappa"], b["v0q"], b["wall"],
+                     b["hxi"],
                      b["d_vol"], b["d_flow"]])
         ne, ng = b.numerics.n_el, b.numerics.n_gauss
         self._launch(K["k_band"], (C, n), [mask, ne, ng, b["Nb"], b["hxi"], b["band"]])
@@ -600,7 +611,7 @@ class StepSolver:
         b = self.b
         if b.features.wall:
             self._launch(self.SK["k_penetration"], b.n_cells, [b["x"], b["stepv"], b["cellp"],
-                         b.n_ctrl, PENETRATION_DELTAS, PENETRATION_REL, self.status])
+                         b["wall"], b.n_ctrl, PENETRATION_DELTAS, PENETRATION_REL, self.status])
 
     def _device_core(self, step, max_iter, active) -> None:
         b, SK = self.b, self.SK
@@ -652,6 +663,9 @@ class StepSolver:
         r0 = b["stepv"].numpy()[:, 1].astype(np.float64)
         taper = self._taper
         r = r0[:, None] + taper[:, None] * x[:, :, 1]
+        for c, p in enumerate(self._profiles):       # r(z) = r0 + the profile's offset [D8]
+            if p is not None:
+                r[c] += p.offset(x[c, :, 1])
         bound = np.maximum(PENETRATION_DELTAS * self._delta, PENETRATION_REL * r0)
         with np.errstate(invalid="ignore"):
             pen = np.max(x[:, :, 0] - r, axis=1)

@@ -67,8 +67,8 @@ _C, _CT, _CTN = ("cell",), ("cell", "time"), ("cell", "time", "node")
 VARIABLES: dict[str, tuple[tuple[str, ...], str, str]] = {
     # cell coordinates
     "confinement": (_C, "1", "confinement d_cap/d_cell (capillary over reference cell "
-                             "diameter 2b); NaN: no wall"),
-    "capillary_radius": (_C, "um", "capillary (wall) radius r; NaN: no wall"),
+                             "diameter 2b) at z = 0; NaN: no wall"),
+    "capillary_radius": (_C, "um", "capillary (wall) radius r at z = 0; NaN: no wall"),
     "mu_bar": (_C, "s/um", "wall friction per contact pressure mu_bar"),
     "zeta": (_C, "nN*s/um^5", "hydraulic resistance zeta of the plug"),
     "activation": (_C, "", "activation pattern kind (params.Activation.kind)"),
@@ -163,9 +163,9 @@ def cell_coords(cells: Sequence, names: Sequence[str]) -> dict[str, np.ndarray]:
         raise ValueError(f"{len(cells)} cells but {len(names)} names")
     nan = float("nan")
     return {
-        "confinement": np.array([nan if c.confinement is None else c.confinement
+        "confinement": np.array([nan if not c.has_wall else c.wall_confinement
                                  for c in cells], dtype=np.float64),
-        "capillary_radius": np.array([nan if c.confinement is None else c.capillary_radius
+        "capillary_radius": np.array([nan if not c.has_wall else c.capillary_radius
                                       for c in cells], dtype=np.float64),
         "mu_bar": np.array([c.mu_bar for c in cells], dtype=np.float64),
         "zeta": np.array([c.zeta for c in cells], dtype=np.float64),

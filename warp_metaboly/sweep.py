@@ -341,14 +341,14 @@ def summarize(frames, cells, gait_tol: float) -> dict[str, np.ndarray]:
     from . import gait
     from .note4 import contact_xi
     C = len(cells)
-    radius = np.array([c.capillary_radius if c.confinement is not None else math.nan
-                       for c in cells])
+    radius = np.array([c.capillary_radius if c.has_wall else math.nan for c in cells])
     d = {"t": frames.t, "rho": frames.fields["rho"], "z": frames.fields["z"],
          "centroid_z": frames.obs["centroid_z"], "contact_length": frames.obs["contact_length"],
          "flow_rate": frames.obs["flow_rate"], "volume": frames.obs["volume"],
          "area": frames.obs["area"], "status": frames.status,
          "period": np.array([c.activation.period for c in cells]), "capillary_radius": radius,
-         "taper": np.array([c.taper for c in cells]), "attrs": {}}
+         "taper": np.array([c.taper for c in cells]),
+         "wall_profile": [c.wall_profile for c in cells], "attrs": {}}
     m = gait.measure(d, tol=gait_tol)
     valid = m["gait_valid"]
     F = m["frames_per_cycle"]
