@@ -6,17 +6,21 @@ import math
 
 import numpy as np
 import pytest
+from helpers import STEP, numerics
+from test_kernels import R_TOUCH, fd_projected_gradient, states
 
 from warp_metaboly import theory as T
 from warp_metaboly.batch import make_batch
 from warp_metaboly.config import dump_toml, load_config
 from warp_metaboly.params import Activation, Cell, ConfigError, Numerics, WallProfile
 from warp_metaboly.solver import StepSolver
-from warp_metaboly.wall import (load_wall_profile, taper_as_profile, wall_profile_from_function,
-                                write_wall_profile, zeta_of_profile)
-
-from helpers import STEP, numerics
-from test_kernels import R_TOUCH, fd_projected_gradient, states
+from warp_metaboly.wall import (
+    load_wall_profile,
+    taper_as_profile,
+    wall_profile_from_function,
+    write_wall_profile,
+    zeta_of_profile,
+)
 
 NOCOMP = Activation(compensate=False)
 
@@ -106,6 +110,7 @@ def test_penetration_check_follows_the_profile():
     pen = s.penetration_exceeded()
     assert not pen[0] and pen[1]                       # r(20) ≈ 4.47 for the profile
     import warp as wp
+
     from warp_metaboly import solver as S
     status = wp.array(np.ones(2, dtype=np.int32), dtype=wp.int32, device="cpu")
     wp.launch(s.SK["k_penetration"], dim=2, inputs=[b["x"], b["stepv"], b["cellp"], b["wall"],

@@ -225,7 +225,7 @@ class WallProfile:
     def min_radius(self, z0: float, z1: float) -> tuple[float, float]:
         """(min r, where) over [z0, z1]: PCHIP is monotone on every interval, so the min is
         at a sample inside [z0, z1] or at an end."""
-        zz, rr, _ = self._arrays
+        zz = self._arrays[0]
         cand = np.concatenate([[z0, z1], zz[(zz > z0) & (zz < z1)]])
         rv = np.asarray(self.radius(cand))
         k = int(np.argmin(rv))
@@ -548,6 +548,8 @@ class Cell:
             raise ConfigError(f"{prefix}.delta", self.delta,
                               f"must be > 0 and < half the capillary radius "
                               f"({0.5 * self.capillary_radius:g} µm)")
+        if self.wall_profile is not None:
+            self._check_profile_open(prefix)
         if self.taper != 0.0:
             if self.confinement is None:
                 raise ConfigError(f"{prefix}.taper", self.taper,
@@ -587,10 +589,13 @@ class Cell:
                               f"r at z = 0 must be >= {lo:.4g} µm and <= {10.0 * self.b:.4g} "
                               f"µm (d_cap/d_cell = r(0)/b in [{lo / self.b:.4g}, 10], as "
                               f"confinement): {why}")
-        reach = 4.0 * self.a          # the wall must stay open over ±4a around z = 0
-        rmin, where = p.min_radius(-reach, reach)
+
+    def _check_profile_open(self, prefix: str) -> None:
+        """The profile stays open (r > 2δ) over ±4a around z = 0, as a taper must."""
+        reach = 4.0 * self.a
+        rmin, where = self.wall_profile.min_radius(-reach, reach)
         if rmin <= 2.0 * self.delta:
-            raise ConfigError(f"{name}.r", f"r({where:.6g}) = {rmin:.6g} µm",
+            raise ConfigError(f"{prefix}.wall_profile.r", f"r({where:.6g}) = {rmin:.6g} µm",
                               f"closes the capillary within ±{reach:g} µm of z = 0: r(z) "
                               f"must stay > 2·delta = {2.0 * self.delta:g} µm there")
 

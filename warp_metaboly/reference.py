@@ -76,6 +76,10 @@ class ReferenceModel:
         if cell.taper != 0.0:
             raise ValueError("cell.taper: the reference implements uniform capillaries only; "
                              "tapered walls are in the kernels (checked by finite differences)")
+        if cell.wall_profile is not None:
+            raise ValueError("cell.wall_profile: the reference implements uniform capillaries "
+                             "only; wall profiles are in the kernels (checked by finite "
+                             "differences)")
         self.cell = cell
         self.numerics = numerics
         self.quad = geometry.quadrature(numerics.n_el, numerics.n_gauss, numerics.pole_grading)

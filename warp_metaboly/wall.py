@@ -14,15 +14,29 @@ from __future__ import annotations
 
 import math
 import os
-from typing import Callable, Mapping
+from collections.abc import Callable, Mapping
 
 import numpy as np
 
-from .params import MAX_PROFILE_SAMPLES, Cell, ConfigError, WallProfile, wall_profile_from_dict
+from .params import (
+    MAX_PROFILE_SAMPLES,
+    Cell,
+    ConfigError,
+    WallProfile,
+    wall_profile_from_dict,
+)
 
-__all__ = ["WallProfile", "wall_profile_from_function", "taper_as_profile", "load_wall_profile",
-           "write_wall_profile", "zeta_of_profile", "wall_radius_function", "store_wall_radius",
-           "store_wall_profile"]
+__all__ = [
+    "WallProfile",
+    "load_wall_profile",
+    "store_wall_profile",
+    "store_wall_radius",
+    "taper_as_profile",
+    "wall_profile_from_function",
+    "wall_radius_function",
+    "write_wall_profile",
+    "zeta_of_profile",
+]
 
 
 def wall_profile_from_function(f: Callable, z0: float, z1: float, n: int = 65,
