@@ -69,8 +69,8 @@ TOML_CASES = [
     # a wall profile r(z) [D8]: samples, their order and values, the wall it makes, exclusivity
     ("[[cell]]\n[cell.wall_profile]\nz = [0.0]\nr = [4.5]\n", "cell[0].wall_profile.z",
      "1 samples", "at least 2 and at most 4096 samples"),
-    ("[[cell]]\n[cell.wall_profile]\nz = [%s]\nr = [%s]\n"
-     % (", ".join(f"{i}.0" for i in range(4097)), ", ".join(["4.5"] * 4097)),
+    ("[[cell]]\n[cell.wall_profile]\nz = [" + ", ".join(f"{i}.0" for i in range(4097))
+     + "]\nr = [" + ", ".join(["4.5"] * 4097) + "]\n",
      "cell[0].wall_profile.z", "4097 samples", "at most 4096 samples"),
     ("[[cell]]\n[cell.wall_profile]\nz = [0.0, 1.0, 2.0]\nr = [4.5, 4.5]\n",
      "cell[0].wall_profile.r", "2 samples", "as many samples as z (3)"),

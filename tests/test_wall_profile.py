@@ -219,3 +219,16 @@ def test_features_and_the_wall_of_a_cell():
     assert math.isinf(Cell().wall_radius(0.0))
     with pytest.raises(ConfigError):
         wall_profile_from_function(lambda z: 4.5 - z, 0.0, 10.0, 5)     # too steep
+
+
+def test_a_sweep_over_wall_profiles_has_coordinates():
+    """Sweep points of profile cells: a wall_profile label and confinement r(0)/b."""
+    from warp_metaboly.sweep import load_sweep, point_coords
+    spec = load_sweep('[grid]\nwall_profile = [{z = [-50.0, 50.0], r = [4.5, 4.5], '
+                      'source = "tube"}, {z = [-50.0, 50.0], r = [5.4, 6.3]}, "none"]\n')
+    c = point_coords(spec)
+    np.testing.assert_allclose(c["confinement"][0], [1.0, 1.3, np.inf])
+    labels = list(c["wall_profile"][0])
+    assert labels[0].startswith("tube [") and labels[1].startswith("profile [")
+    assert labels[2] == ""
+    assert len(set(spec.config.names)) == 3

@@ -268,6 +268,11 @@ def simulate(cells: Sequence[Cell], numerics: Numerics, *, names: Sequence[str] 
     if budget and resume:
         raise ValueError("budget: the power budget needs every step of the run; it cannot be "
                          "combined with resume")
+    for i, c in enumerate(cells):
+        if budget and (c.taper != 0.0 or c.wall_profile is not None):
+            raise ValueError(f"budget: cell[{i}] has a non-uniform wall (taper or "
+                             f"wall_profile); the power budget is evaluated by the NumPy "
+                             f"reference, which implements uniform capillaries only")
     if store is None:
         return _simulate(cells, numerics, names, None, device, config_raw, overwrite, resume,
                          on_progress, budget)

@@ -228,6 +228,17 @@ def _flat(cell) -> dict:
     d = to_dict(cell)
     act = d.pop("activation")
     d.update({f"activation_{k}": v for k, v in act.items()})
+    # [D8] a wall profile: its label (source, else a digest of the samples; "" without),
+    # and the confinement at z = 0 (r(0)/b), not the "none" of a missing wall
+    d.pop("wall_profile", None)
+    p = cell.wall_profile
+    if p is None:
+        d["wall_profile"] = ""
+    else:
+        import hashlib
+        digest = hashlib.sha256(repr((p.z, p.r)).encode()).hexdigest()[:8]
+        d["wall_profile"] = f"{p.source or 'profile'} [{digest}]"
+        d["confinement"] = cell.wall_confinement
     return d
 
 
@@ -261,7 +272,8 @@ def point_coords(spec: SweepSpec) -> dict[str, tuple[np.ndarray, str, str]]:
             arr = np.array(vals, dtype=np.bool_)
         elif all(isinstance(v, int) and not isinstance(v, bool) for v in vals):
             arr = np.array(vals, dtype=np.int64)
-        elif all(isinstance(v, str) and v not in ("none", "inf") for v in vals):
+        elif all(isinstance(v, str) and v not in ("none", "inf") for v in vals) \
+                or k == "wall_profile":
             arr = np.array(vals, dtype=str)
         else:
             # no wall is +inf here (d_cap/d_cell → ∞), not the run store's NaN: NaN labels
