@@ -287,11 +287,11 @@ CLI_BAD = [
     ("[[cell]]\nY = nan\n", "cell[0].Y"),
     ("[[cell]]\nconfinement = 0.5\n", "cell[0].confinement"),
     ("[[cell]]\ntaper = 0.02\n", "cell[0].taper"),
-    ("[[cell]]\n[cell.wall_profile]\nz = [0.0, 0.0]\nr = [4.5, 4.5]\n",
-     "cell[0].wall_profile.z[1]"),
     ("[[cell]]\nrest_shear = 0.0\n", "cell[0].activation.shear"),     # was a traceback
     ("[numerics]\noutput_every = 3\n[[cell]]\n", "numerics.output_every"),
     ("[[cell]]\n[[cell]]\n[cell.activation]\nperiod = -1.0\n", "cell[1].activation.period"),
+    ("[[cell]]\n[cell.wall_profile]\nz = [0.0, 0.0]\nr = [4.5, 4.5]\n",
+     "cell[0].wall_profile.z[1]"),
 ]
 
 GOOD = """
