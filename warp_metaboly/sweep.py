@@ -359,6 +359,8 @@ def summarize(frames, cells, gait_tol: float) -> dict[str, np.ndarray]:
          "flow_rate": frames.obs["flow_rate"], "volume": frames.obs["volume"],
          "area": frames.obs["area"], "status": frames.status,
          "period": np.array([c.activation.period for c in cells]), "capillary_radius": radius,
+         "confinement": np.array([c.wall_confinement if c.has_wall else math.nan
+                                  for c in cells]),
          "taper": np.array([c.taper for c in cells]),
          "wall_profile": [c.wall_profile for c in cells], "attrs": {}}
     m = gait.measure(d, tol=gait_tol)
