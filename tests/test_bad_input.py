@@ -16,7 +16,8 @@ import pytest
 
 from warp_metaboly.cli import main
 from warp_metaboly.config import load_config
-from warp_metaboly.params import (MAX_PLUG_LENGTH, Activation, Cell, ConfigError, Numerics)
+from warp_metaboly.params import (MAX_PLUG_LENGTH, Activation, Cell, ConfigError, Numerics,
+                                  WallProfile)
 
 NAN, INF = math.nan, math.inf
 
@@ -65,6 +66,48 @@ TOML_CASES = [
     ("[[cell]]\nconfinement = 1.0\ntaper = 0.5\n", "cell[0].taper", 0.5, ">= -0.2 and <= 0.2"),
     ("[defaults]\ntaper = 0.01\n[grid]\nconfinement = [1.0, \"none\"]\n", "defaults.taper",
      0.01, "must be 0 without a wall"),
+    # a wall profile r(z) [D8]: samples, their order and values, the wall it makes, exclusivity
+    ("[[cell]]\n[cell.wall_profile]\nz = [0.0]\nr = [4.5]\n", "cell[0].wall_profile.z",
+     "1 samples", "at least 2 and at most 4096 samples"),
+    ("[[cell]]\n[cell.wall_profile]\nz = [" + ", ".join(f"{i}.0" for i in range(4097))
+     + "]\nr = [" + ", ".join(["4.5"] * 4097) + "]\n",
+     "cell[0].wall_profile.z", "4097 samples", "at most 4096 samples"),
+    ("[[cell]]\n[cell.wall_profile]\nz = [0.0, 1.0, 2.0]\nr = [4.5, 4.5]\n",
+     "cell[0].wall_profile.r", "2 samples", "as many samples as z (3)"),
+    ("[[cell]]\n[cell.wall_profile]\nz = [0.0, 5.0, 5.0]\nr = [4.5, 4.5, 4.5]\n",
+     "cell[0].wall_profile.z[2]", 5.0, "must be > z[1] = 5 µm (z strictly increasing)"),
+    ("[[cell]]\n[cell.wall_profile]\nz = [0.0, nan]\nr = [4.5, 4.5]\n",
+     "cell[0].wall_profile.z[1]", NAN, "finite"),
+    ("[[cell]]\n[cell.wall_profile]\nz = [-50.0, 50.0]\nr = [4.5, -4.5]\n",
+     "cell[0].wall_profile.r[1]", -4.5, "> 0 and <= 10000"),
+    ("[[cell]]\n[cell.wall_profile]\nz = [-50.0, 50.0]\nr = [4.5, inf]\n",
+     "cell[0].wall_profile.r[1]", INF, "finite"),
+    ("[[cell]]\n[cell.wall_profile]\nz = [-50.0, 50.0]\nr = [4.5, \"a\"]\n",
+     "cell[0].wall_profile.r[1]", "a", "must be a number"),
+    ("[[cell]]\n[cell.wall_profile]\nz = [0.0, 1.0]\nr = [4.5, 5.0]\n",
+     "cell[0].wall_profile.r", "|dr/dz| = 0.5 at z = 0 µm", "must be <= 0.2 everywhere"),
+    ("[[cell]]\n[cell.wall_profile]\nz = [-100.0, 0.0, 100.0]\nr = [0.15, 4.5, 4.5]\n",
+     "cell[0].wall_profile.r", "r(-100) = 0.15 µm", "must stay > 2·delta = 0.2 µm"),
+    ("[[cell]]\n[cell.wall_profile]\nz = [-10.0, 10.0]\nr = [2.0, 2.0]\n",
+     "cell[0].wall_profile.r", "r(0) = 2 µm", "must be >= 2.598 µm and <= 45 µm"),
+    ("[[cell]]\nconfinement = 1.0\n[cell.wall_profile]\nz = [-10.0, 10.0]\nr = [4.5, 4.5]\n",
+     "cell[0].confinement", 1.0, "must be none with a wall_profile"),
+    ("[[cell]]\ntaper = 0.01\n[cell.wall_profile]\nz = [-10.0, 10.0]\nr = [4.5, 4.5]\n",
+     "cell[0].taper", 0.01, "must be 0 with a wall_profile"),
+    ("[[cell]]\ndelta = 2.5\n[cell.wall_profile]\nz = [-10.0, 10.0]\nr = [4.5, 4.5]\n",
+     "cell[0].delta", 2.5, "< half the capillary radius (2.25 µm)"),
+    ("[[cell]]\n[cell.wall_profile]\nz = [-10.0, 10.0]\nradius = [4.5, 4.5]\n",
+     "cell[0].wall_profile.radius", [4.5, 4.5], "unknown key; allowed keys: z, r, file"),
+    ("[[cell]]\n[cell.wall_profile]\nz = [-10.0, 10.0]\n", "cell[0].wall_profile.r", None,
+     "missing"),
+    ("[[cell]]\n[cell.wall_profile]\nfile = \"no-such-wall.npz\"\n",
+     "cell[0].wall_profile.file", "no-such-wall.npz", "must be an existing .npz, .npy"),
+    ("[[cell]]\n[cell.wall_profile]\nz = [-10.0, 10.0]\nr = [4.5, 4.5]\nunit = \"s\"\n",
+     "cell[0].wall_profile.unit", "s", "length"),
+    ("[defaults.wall_profile]\nz = [0.0, -1.0]\nr = [4.5, 4.5]\n[[cell]]\n",
+     "defaults.wall_profile.z[1]", -1.0, "must be > z[0]"),
+    ("[grid]\nwall_profile = [{z = [0.0, 1.0], r = [4.5, 4.5]}, {z = [0.0, 1.0], r = [0.0, 4.5]}]\n",
+     "grid.wall_profile[1].r[0]", 0.0, "> 0"),
     # activation: non-periodic (T <= 0, non-finite), out of range, not smooth, not compensable
     ("[[cell]]\n[cell.activation]\nperiod = 0.0\n", "cell[0].activation.period", 0.0,
      ">= 0.001 and <= 100000"),
@@ -154,6 +197,16 @@ DATACLASS_CASES = [
     (Cell(a=-25.0), "cell.a", -25.0, "> 0"),
     (Cell(confinement=0.55), "cell.confinement", 0.55, ">= 0.5774"),
     (Cell(taper=-0.01), "cell.taper", -0.01, "must be 0 without a wall"),
+    (Cell(wall_profile=WallProfile((0.0, 1.0), (4.5, 4.5)), confinement=1.0),
+     "cell.confinement", 1.0, "must be none with a wall_profile"),
+    (Cell(wall_profile=WallProfile((1.0, 0.0), (4.5, 4.5))), "cell.wall_profile.z[1]", 0.0,
+     "strictly increasing"),
+    (Cell(wall_profile=WallProfile((0.0, 1.0), (4.5, math.nan))), "cell.wall_profile.r[1]",
+     NAN, "finite and > 0"),
+    (Cell(wall_profile="profile.npz"), "cell.wall_profile", "profile.npz",
+     "must be a WallProfile"),
+    (WallProfile((0.0, 1.0, 2.0), (4.5, 4.5)), "wall_profile.r", "2 samples",
+     "as many samples as z"),
     (Cell(activation=Activation(period=INF)), "cell.activation.period", INF, "finite"),
     (Cell(activation=Activation(width=0.34)), "cell.activation.width", 0.34,
      "<= wavelength/3"),
@@ -237,6 +290,8 @@ CLI_BAD = [
     ("[[cell]]\nrest_shear = 0.0\n", "cell[0].activation.shear"),     # was a traceback
     ("[numerics]\noutput_every = 3\n[[cell]]\n", "numerics.output_every"),
     ("[[cell]]\n[[cell]]\n[cell.activation]\nperiod = -1.0\n", "cell[1].activation.period"),
+    ("[[cell]]\n[cell.wall_profile]\nz = [0.0, 0.0]\nr = [4.5, 4.5]\n",
+     "cell[0].wall_profile.z[1]"),
 ]
 
 GOOD = """

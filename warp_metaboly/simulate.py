@@ -157,7 +157,7 @@ class Simulation:
         K = self.solver.K
         wp.launch(K["k_observe"], dim=b.n_cells, inputs=[b.nq, b["x"], b["first"], b["Nb"],
                   b["cellp"], b["stepv"], b["red"], b["refq"], b["oldq"], b["kappa"], b["v0q"],
-                  self._obs], device=b.device)
+                  b["wall"], self._obs], device=b.device)
         o = self._obs.numpy()
         x = b.state().reshape(b.n_cells, b.n_ctrl, geometry.N_FIELDS)
         fields = {name: np.einsum("nk,ck->cn", self._Bn, x[:, :, f])
@@ -268,6 +268,11 @@ def simulate(cells: Sequence[Cell], numerics: Numerics, *, names: Sequence[str] 
     if budget and resume:
         raise ValueError("budget: the power budget needs every step of the run; it cannot be "
                          "combined with resume")
+    for i, c in enumerate(cells):
+        if budget and (c.taper != 0.0 or c.wall_profile is not None):
+            raise ValueError(f"budget: cell[{i}] has a non-uniform wall (taper or "
+                             f"wall_profile); the power budget is evaluated by the NumPy "
+                             f"reference, which implements uniform capillaries only")
     if store is None:
         return _simulate(cells, numerics, names, None, device, config_raw, overwrite, resume,
                          on_progress, budget)

@@ -228,6 +228,17 @@ def _flat(cell) -> dict:
     d = to_dict(cell)
     act = d.pop("activation")
     d.update({f"activation_{k}": v for k, v in act.items()})
+    # [D8] a wall profile: its label (source, else a digest of the samples; "" without),
+    # and the confinement at z = 0 (r(0)/b), not the "none" of a missing wall
+    d.pop("wall_profile", None)
+    p = cell.wall_profile
+    if p is None:
+        d["wall_profile"] = ""
+    else:
+        import hashlib
+        digest = hashlib.sha256(repr((p.z, p.r)).encode()).hexdigest()[:8]
+        d["wall_profile"] = f"{p.source or 'profile'} [{digest}]"
+        d["confinement"] = cell.wall_confinement
     return d
 
 
@@ -261,7 +272,8 @@ def point_coords(spec: SweepSpec) -> dict[str, tuple[np.ndarray, str, str]]:
             arr = np.array(vals, dtype=np.bool_)
         elif all(isinstance(v, int) and not isinstance(v, bool) for v in vals):
             arr = np.array(vals, dtype=np.int64)
-        elif all(isinstance(v, str) and v not in ("none", "inf") for v in vals):
+        elif all(isinstance(v, str) and v not in ("none", "inf") for v in vals) \
+                or k == "wall_profile":
             arr = np.array(vals, dtype=str)
         else:
             # no wall is +inf here (d_cap/d_cell → ∞), not the run store's NaN: NaN labels
@@ -341,14 +353,16 @@ def summarize(frames, cells, gait_tol: float) -> dict[str, np.ndarray]:
     from . import gait
     from .note4 import contact_xi
     C = len(cells)
-    radius = np.array([c.capillary_radius if c.confinement is not None else math.nan
-                       for c in cells])
+    radius = np.array([c.capillary_radius if c.has_wall else math.nan for c in cells])
     d = {"t": frames.t, "rho": frames.fields["rho"], "z": frames.fields["z"],
          "centroid_z": frames.obs["centroid_z"], "contact_length": frames.obs["contact_length"],
          "flow_rate": frames.obs["flow_rate"], "volume": frames.obs["volume"],
          "area": frames.obs["area"], "status": frames.status,
          "period": np.array([c.activation.period for c in cells]), "capillary_radius": radius,
-         "taper": np.array([c.taper for c in cells]), "attrs": {}}
+         "confinement": np.array([c.wall_confinement if c.has_wall else math.nan
+                                  for c in cells]),
+         "taper": np.array([c.taper for c in cells]),
+         "wall_profile": [c.wall_profile for c in cells], "attrs": {}}
     m = gait.measure(d, tol=gait_tol)
     valid = m["gait_valid"]
     F = m["frames_per_cycle"]
