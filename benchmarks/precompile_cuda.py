@@ -8,7 +8,7 @@ Warp names a module by a hash of its generated code, which does not depend on th
 the cubin (sm_90: H100 and H200) and PTX (Warp's default PTX arch, used when the driver is
 older than Warp's NVRTC) built here are the files `Module.load` looks for there. Every
 variant the package can build is compiled: assemble.build over both dtypes and all feature
-sets (wall / friction / plug / activity), linalg.build and the solver's step kernels.
+sets (wall / friction / plug / activity / wall profile), linalg.build and the solver's step kernels.
 """
 from __future__ import annotations
 
@@ -34,11 +34,12 @@ def main(argv: list[str]) -> int:
 
     before = set(ctx.user_modules)
     for dtype in (wp.float32, wp.float64):
-        for wall, friction, plug, activity in itertools.product((False, True), repeat=4):
-            if not wall and (friction or plug):
+        for wall, friction, plug, activity, profile in itertools.product((False, True),
+                                                                          repeat=5):
+            if not wall and (friction or plug or profile):
                 continue  # Features folds these onto the wall-free set
             assemble.build(dtype, assemble.Features(wall=wall, friction=friction, plug=plug,
-                                                    activity=activity))
+                                                    activity=activity, profile=profile))
         linalg.build(dtype)
         solver._step_kernels(dtype)
     mods = [m for name, m in ctx.user_modules.items() if name not in before and m.kernels]

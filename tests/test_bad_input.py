@@ -41,8 +41,8 @@ TOML_CASES = [
     ("[[cell]]\nk_contact = 0.0\n", "cell[0].k_contact", 0.0, "> 0"),
     ("[[cell]]\ndelta = -0.1\n", "cell[0].delta", -0.1, "> 0"),
     ("[[cell]]\na = 0.0\n", "cell[0].a", 0.0, "> 0"),
-    ("[[cell]]\nb = -4.5\n", "cell[0].b", -4.5, "> 0 and <= 25"),
-    ("[[cell]]\nb = \"30 um\"\n", "cell[0].b", 30.0, "> 0 and <= 25"),
+    ("[[cell]]\nb = -4.5\n", "cell[0].b", -4.5, "> 0 and <= 30"),
+    ("[[cell]]\nb = \"35 um\"\n", "cell[0].b", 35.0, "> 0 and <= 30"),
     ("[[cell]]\nstrip_width = 0.0\n", "cell[0].strip_width", 0.0, "> 0"),
     ("[[cell]]\nmu_bar = -1e-5\n", "cell[0].mu_bar", -1e-5, ">= 0"),
     ("[[cell]]\ngauge_drag = 0.0\n", "cell[0].gauge_drag", 0.0, "> 0"),
@@ -51,18 +51,18 @@ TOML_CASES = [
     ("[[cell]]\nrest_shear_envelope = -1.0\n", "cell[0].rest_shear_envelope", -1.0,
      ">= 0 and <= 8"),
     # the capillary: too narrow for the cell's volume, too wide, contact too thick, taper
-    ("[[cell]]\nconfinement = 0.5\n", "cell[0].confinement", 0.5, ">= 0.5774 and <= 10"),
+    ("[[cell]]\nconfinement = 0.5\n", "cell[0].confinement", 0.5, ">= 0.5883 and <= 10"),
     ("[[cell]]\nconfinement = 0.57\na = 10.0\nb = 3.0\n", "cell[0].confinement", 0.57,
-     ">= 0.5774 and <= 10"),
+     ">= 0.5883 and <= 10"),
     ("[[cell]]\nconfinement = 0.44\nrest_shear_envelope = 1.0\n", "cell[0].confinement", 0.44,
-     ">= 0.4437 and <= 10"),
+     ">= 0.4498 and <= 10"),
     ("[[cell]]\nconfinement = 0.2\n", "cell[0].confinement", 0.2, ">= 0.3 and <= 10"),
     ("[[cell]]\nconfinement = 20.0\n", "cell[0].confinement", 20.0, ">= 0.3 and <= 10"),
     ("[[cell]]\nconfinement = 1.0\ndelta = 2.5\n", "cell[0].delta", 2.5,
      "< half the capillary radius (2.25 µm)"),
     ("[[cell]]\ntaper = 0.01\n", "cell[0].taper", 0.01, "must be 0 without a wall"),
     ("[[cell]]\nconfinement = 1.0\ntaper = 0.05\n", "cell[0].taper", 0.05,
-     "must be > -0.043 and < 0.043"),
+     "must be > -0.0358 and < 0.0358"),
     ("[[cell]]\nconfinement = 1.0\ntaper = 0.5\n", "cell[0].taper", 0.5, ">= -0.2 and <= 0.2"),
     ("[defaults]\ntaper = 0.01\n[grid]\nconfinement = [1.0, \"none\"]\n", "defaults.taper",
      0.01, "must be 0 without a wall"),
@@ -87,9 +87,9 @@ TOML_CASES = [
     ("[[cell]]\n[cell.wall_profile]\nz = [0.0, 1.0]\nr = [4.5, 5.0]\n",
      "cell[0].wall_profile.r", "|dr/dz| = 0.5 at z = 0 µm", "must be <= 0.2 everywhere"),
     ("[[cell]]\n[cell.wall_profile]\nz = [-100.0, 0.0, 100.0]\nr = [0.15, 4.5, 4.5]\n",
-     "cell[0].wall_profile.r", "r(-100) = 0.15 µm", "must stay > 2·delta = 0.2 µm"),
+     "cell[0].wall_profile.r", "r(-120) = 0.15 µm", "must stay > 2·delta = 0.2 µm"),
     ("[[cell]]\n[cell.wall_profile]\nz = [-10.0, 10.0]\nr = [2.0, 2.0]\n",
-     "cell[0].wall_profile.r", "r(0) = 2 µm", "must be >= 2.598 µm and <= 45 µm"),
+     "cell[0].wall_profile.r", "r(0) = 2 µm", "must be >= 2.648 µm and <= 45 µm"),
     ("[[cell]]\nconfinement = 1.0\n[cell.wall_profile]\nz = [-10.0, 10.0]\nr = [4.5, 4.5]\n",
      "cell[0].confinement", 1.0, "must be none with a wall_profile"),
     ("[[cell]]\ntaper = 0.01\n[cell.wall_profile]\nz = [-10.0, 10.0]\nr = [4.5, 4.5]\n",
@@ -135,9 +135,9 @@ TOML_CASES = [
      ">= 0 and <= 1"),
     ("[[cell]]\n[cell.activation]\nkind = \"wave\"\n", "cell[0].activation.kind", "wave",
      "one of ('euglena', 'peranema', 'distigma', 'table', 'none')"),
-    ("[[cell]]\nrest_shear = 0.0\n", "cell[0].activation.shear", 3.5,
+    ("[[cell]]\nrest_shear = 0.0\n", "cell[0].activation.shear", 4.0,
      "allowed: rest_shear > 0, or compensate = false"),
-    ("[[cell]]\nrest_shear = 0.3\n", "cell[0].activation.shear", 3.5,
+    ("[[cell]]\nrest_shear = 0.3\n", "cell[0].activation.shear", 4.0,
      "must be >= 0 and <= 0.8"),
     # numerics: incompatible options and ranges
     ("[numerics]\ncycles = 0.123\n[[cell]]\n", "numerics.cycles", 0.123,
@@ -195,7 +195,7 @@ def test_bad_toml(text, field, value, allowed):
 DATACLASS_CASES = [
     (Cell(D=NAN), "cell.D", NAN, "finite and > 0"),
     (Cell(a=-25.0), "cell.a", -25.0, "> 0"),
-    (Cell(confinement=0.55), "cell.confinement", 0.55, ">= 0.5774"),
+    (Cell(confinement=0.55), "cell.confinement", 0.55, ">= 0.5883"),
     (Cell(taper=-0.01), "cell.taper", -0.01, "must be 0 without a wall"),
     (Cell(wall_profile=WallProfile((0.0, 1.0), (4.5, 4.5)), confinement=1.0),
      "cell.confinement", 1.0, "must be none with a wall_profile"),
@@ -234,8 +234,12 @@ def test_case_count():
 def test_bounds_are_what_the_docstrings_say():
     """The plug rule and the bulge-width rule at and just inside their bounds."""
     c = Cell()
-    assert c.rest_volume == pytest.approx(4.0 / 3.0 * math.pi * 25.0 * 4.5 ** 2, rel=1e-14)
-    assert c.min_confinement == pytest.approx(math.sqrt(1.0 / 3.0), rel=1e-14)
+    n = c.shape_exponent          # the superellipse meridian [D10]: V = 2π a b² n/(n+1)
+    assert c.rest_volume == pytest.approx(2.0 * math.pi * 30.0 * 4.5 ** 2 * n / (n + 1.0),
+                                          rel=1e-14)
+    assert c.min_confinement == pytest.approx(math.sqrt(n / (2.0 * (n + 1.0))), rel=1e-14)
+    assert Cell(shape_exponent=2.0).rest_volume == pytest.approx(
+        4.0 / 3.0 * math.pi * 30.0 * 4.5 ** 2, rel=1e-14)           # the prolate spheroid
     for cell in (Cell(), Cell(rest_shear_envelope=0.5), Cell(a=10.0, b=3.0, rest_shear=0.0)):
         d = cell.min_confinement
         r = d * cell.b
@@ -244,8 +248,10 @@ def test_bounds_are_what_the_docstrings_say():
         Cell(**{**_kw(cell), "confinement": d * (1 + 1e-9)}).validate()
         with pytest.raises(ConfigError):
             Cell(**{**_kw(cell), "confinement": d * (1 - 1e-9)}).validate()
-    # the envelope's thin tips hold less volume (measured relaxed: 1517 µm³, docs D10)
-    assert Cell(rest_shear_envelope=0.5).rest_volume == pytest.approx(1517.0, rel=0.02)
+    # the envelope's thin tips hold less volume (the prolate a = 25 µm: measured relaxed
+    # 1517 µm³, docs D10)
+    assert Cell(rest_shear_envelope=0.5, a=25.0, shape_exponent=2.0).rest_volume == \
+        pytest.approx(1517.0, rel=0.02)
     Activation(width=1.0 / 3.0).validate()
     Activation(kind="peranema", width=1.0).validate()      # no images: any width in range
     Numerics(steps_per_cycle=10, cycles=0.2, output_every=2).validate()

@@ -172,7 +172,7 @@ def test_cross_field_errors_point_to_the_source():
     # motor_v_eps above the cell's own v_max (set in the cell): the cell entry is named
     e = _err("[defaults]\nmotor_v_eps = 0.4\n[[cell]]\nname = \"x\"\nv_max = 0.3\n")
     assert e.field.endswith("motor_v_eps") and "<= 0.3" in e.allowed
-    e = _err("[defaults]\nb = 30.0\n[[cell]]\nname = \"x\"\n")
+    e = _err("[defaults]\nb = 35.0\n[[cell]]\nname = \"x\"\n")
     assert e.field == "defaults.b" and "'x'" in e.allowed
     e = _err("[[cell]]\ndelta = 2.0\n[grid]\nconfinement = [0.875, \"none\"]\n")
     assert e.field == "cell[0].delta" and "cell 0" in e.allowed

@@ -190,7 +190,7 @@ def test_rigid_invariance_of_energy():
 
 def test_sphere_bending_energy_is_8_pi_D():
     """[D1] H = κ₁ + κ₂: a sphere of any radius costs 8πD."""
-    cells = [Cell(rest_shear=0.0, activation=NOCOMP, a=5.0, b=5.0), Cell(rest_shear=0.0, activation=NOCOMP, a=12.0, b=12.0, D=2.0)]
+    cells = [Cell(rest_shear=0.0, activation=NOCOMP, a=5.0, b=5.0, shape_exponent=2.0), Cell(rest_shear=0.0, activation=NOCOMP, a=12.0, b=12.0, D=2.0, shape_exponent=2.0)]
     b, s, _ = pair(cells, numerics(n_el=24))
     x = b.initial_state()
     s.value_and_grad(x, x, STEP)

@@ -30,7 +30,7 @@ def test_gait_analysis_writes_the_note4_quantities(tmp_path):
     from warp_metaboly.gait import analyze
     from warp_metaboly.store import read_store
     store = str(tmp_path / "g.zarr")
-    num = Numerics(n_el=8, steps_per_cycle=40, cycles=1.0, output_every=4,
+    num = Numerics(n_el=12, steps_per_cycle=40, cycles=1.0, output_every=4,
                    squeeze_cycles=0.25, ramp_cycles=0.25)
     simulate([Cell(confinement=1.0), Cell()], num, store=store, device="cpu")
     g = analyze(store)

@@ -25,7 +25,7 @@ def test_table_interpolates_periodically_with_its_time_derivative(eug_table):
     assert P.shape == (200, 129)
     sig = np.linspace(0.0, 1.0, 129)
     # at the grid nodes the pattern is the samples themselves (times i·T/n_t)
-    np.testing.assert_allclose(bulge(sig, 7 * EUG.period / 200, act)[0], 3.5 * P[7], atol=1e-12)
+    np.testing.assert_allclose(bulge(sig, 7 * EUG.period / 200, act)[0], EUG.shear * P[7], atol=1e-12)
     rng = np.random.default_rng(1)
     s = rng.uniform(0, 1, 40)
     for t in (0.3, 5.0, 11.1):

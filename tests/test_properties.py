@@ -60,7 +60,8 @@ def logs(lo, hi):
 def activations(draw):
     kind = draw(st.sampled_from(["euglena", "euglena", "peranema", "distigma", "none"]))
     wavelength = draw(st.floats(1.0, 2.0))
-    top = wavelength / 6.0 if kind == "distigma" else 0.3     # params: width ≤ spacing / 3
+    # params: width ≤ spacing / 3 (just inside: Λ/6 and (1/3)·0.5·Λ differ in the last bit)
+    top = wavelength / 6.0 * (1.0 - 1e-12) if kind == "distigma" else 0.3
     return Activation(kind=kind,
                       shear=draw(st.floats(0.0, 5.0)), period=draw(st.floats(5.0, 30.0)),
                       width=draw(st.floats(0.08, top)), wavelength=wavelength,

@@ -108,7 +108,7 @@ def test_contact_and_motor_scalar_derivatives():
 
 # --------------------------------------------------------------------------- energy checks
 def test_initial_state_has_zero_stretch_and_volume_error():
-    cell = Cell(rest_shear=0.0)
+    cell = Cell(rest_shear=0.0, shape_exponent=2.0)   # the prolate spheroid: closed forms
     m = ReferenceModel(cell, Numerics(n_el=12))
     x0 = m.initial_state()
     e = m.energy_terms(x0, math.inf)
@@ -121,7 +121,7 @@ def test_initial_state_has_zero_stretch_and_volume_error():
 
 def test_sphere_bending_energy_tends_to_8_pi_D():
     """[D1] H = κ1 + κ2 = 2/R on a sphere: the bending energy is 8πD, independent of R."""
-    cell = Cell(rest_shear=0.0, a=5.0, b=5.0)
+    cell = Cell(rest_shear=0.0, a=5.0, b=5.0, shape_exponent=2.0)   # a sphere
     errs = []
     for n_el in (4, 8, 16, 32):
         m = ReferenceModel(cell, Numerics(n_el=n_el))
@@ -316,7 +316,7 @@ def test_solve_from_random_state_and_unconfined_gauge():
 
 # --------------------------------------------------------------------------- observables
 def test_observables_reference_state():
-    cell = Cell(rest_shear=0.0)
+    cell = Cell(rest_shear=0.0, shape_exponent=2.0)   # the prolate spheroid: closed forms
     m = ReferenceModel(cell, Numerics(n_el=16))
     x0 = m.initial_state()
     ob = m.observables(x0, x0, DT, 0.0, math.inf)

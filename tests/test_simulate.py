@@ -235,7 +235,7 @@ def test_rest_shape_steps_converge_and_do_not_depend_on_K():
     rank-one term kept K)."""
     from warp_metaboly.params import Cell
     from warp_metaboly.simulate import Simulation
-    from warp_metaboly.solver import CONVERGED
+    from warp_metaboly.solver import CONVERGED, RECOVERED
     out = {}
     for K in (10.0, 1000.0):
         num = Numerics(n_el=8, steps_per_cycle=20, cycles=0.2, output_every=1,
@@ -252,8 +252,9 @@ def test_rest_shape_steps_converge_and_do_not_depend_on_K():
         sim.solver.step = step
         assert codes == [CONVERGED] * 20, codes
         out[K] = (sim.batch.state(), sim.rest_volume)
-        sim.solver.step(0)
-        assert sim.solver.status.numpy()[0] == CONVERGED
+        sim.solver.step(0)       # Newton steps from it (at T/20, the activation switched on
+        # at full strength at once, by sub-steps if need be)
+        assert sim.solver.status.numpy()[0] in (CONVERGED, RECOVERED)
     np.testing.assert_allclose(out[10.0][1], out[1000.0][1], rtol=1e-10)
     np.testing.assert_allclose(out[10.0][0], out[1000.0][0], rtol=0, atol=1e-9)
 

@@ -280,7 +280,12 @@ def test_float32_cells_that_fail_get_the_step_in_float64(rescue):
     from warp_metaboly.solver import FAILED, RECOVERED
     num = Numerics(n_el=12, steps_per_cycle=100, cycles=0.5, output_every=5, n_nodes=33,
                    squeeze_cycles=0.25, ramp_cycles=0.25, precision="f32")
-    sim = Simulation([Cell(confinement=1.375, mu_bar=1e-2)], num, device="cpu")
+    # the scene's cell as the stress matrix had it (before the D10 default of 2026-12-16):
+    # the 50 µm prolate, shear 3.5, whose f32 steps stall in contact at this resolution
+    from warp_metaboly.params import Activation
+    old = Cell(confinement=1.375, mu_bar=1e-2, a=25.0, shape_exponent=2.0,
+               activation=Activation(shear=3.5))
+    sim = Simulation([old], num, device="cpu")
     sim.solver.rescue_f64 = rescue
     sim.relax_rest_shape()
     codes = set()

@@ -231,7 +231,7 @@ def make_batch(cells: list[Cell], numerics: Numerics, device: str | None = None,
     features = features or features_for(cells)
     quad = geometry.quadrature(numerics.n_el, numerics.n_gauss, numerics.pole_grading)
     refs = [geometry.reference(numerics.n_el, numerics.n_gauss, numerics.pole_grading,
-                               *c.reference_axes) for c in cells]
+                               *c.reference_shape) for c in cells]
     from .activation import check_compensable
     for i, (c, r) in enumerate(zip(cells, refs)):
         check_compensable(c.activation, r.sigma, r.volume_weight, c.rest_shear,

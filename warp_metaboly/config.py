@@ -99,6 +99,7 @@ FIELD_QUANTITIES: dict[tuple[str, str], str] = {
     ("Cell", "rest_shear"): "dimensionless",
     ("Cell", "taper"): "dimensionless",
     ("Cell", "rest_shear_envelope"): "dimensionless",
+    ("Cell", "shape_exponent"): "dimensionless",
     ("Cell", "a"): "length",
     ("Cell", "b"): "length",
     ("Cell", "confinement"): "dimensionless",
@@ -363,7 +364,7 @@ def _check_compensable(cell: Cell, numerics: Numerics, prefix: str) -> None:
     a = cell.activation
     if a.kind == "none" or not a.compensate:
         return
-    key = (cell.reference_axes, cell.rest_shear, cell.rest_shear_envelope, numerics.n_el,
+    key = (cell.reference_shape, cell.rest_shear, cell.rest_shear_envelope, numerics.n_el,
            numerics.n_gauss, numerics.pole_grading)
     err = _compensable(a, *key)
     if err is None:
@@ -389,7 +390,7 @@ def _compensable(act: Activation, axes: tuple, rest_shear: float, envelope_p: fl
                  n_el: int, n_gauss: int, grading: float):
     from . import geometry
     from .activation import check_compensable
-    ref = geometry.reference(n_el, n_gauss, grading, *axes)
+    ref = geometry.reference(n_el, n_gauss, grading, *axes)   # (a_Γ, b_Γ, n)
     try:
         check_compensable(act, ref.sigma, ref.volume_weight, rest_shear, prefix="",
                           envelope_p=envelope_p)

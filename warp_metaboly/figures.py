@@ -170,7 +170,7 @@ def activation_map(store, path, cell: int = 0, n_times: int = 120) -> str:
     d = load(store)
     c = _check_cell(d, cell)
     cellp, num = cell_config(d["attrs"], c)
-    ref = reference(num.n_el, num.n_gauss, num.pole_grading, *cellp.reference_axes)
+    ref = reference(num.n_el, num.n_gauss, num.pole_grading, *cellp.reference_shape)
     sig, W = np.asarray(ref.sigma), np.asarray(ref.volume_weight)
     act = cellp.activation
     T = act.period

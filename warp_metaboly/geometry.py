@@ -132,10 +132,19 @@ class Reference:
     volume_weight: np.ndarray  # (nq,) W_q = π ρ₀² z₀' ω, the volume per point of Γ [D7]
 
 
-def prolate_controls(quad: Quadrature, a: float, b: float) -> np.ndarray:
-    """Constrained least-squares fit of (b sin πu, −a cos πu) with the BCs built in."""
+def meridian_radius(c: np.ndarray, b: float, n: float = 2.0) -> np.ndarray:
+    """[D10] ρ = b·(1 − |z/a|ⁿ)^½ at z/a = c: the superellipse meridian of exponent n (n = 2:
+    the prolate spheroid, b·sin πu at c = −cos πu; n > 2: blunter, fuller ends)."""
+    return b * np.sqrt(np.maximum(1.0 - np.abs(c) ** n, 0.0))
+
+
+def prolate_controls(quad: Quadrature, a: float, b: float, n: float = 2.0) -> np.ndarray:
+    """Constrained least-squares fit of (ρ(−cos πu), −a cos πu), ρ of :func:`meridian_radius`
+    (n = 2: (b sin πu, −a cos πu)), with the BCs built in."""
     us = np.linspace(0.0, 1.0, 40 * quad.n_el + 1)
-    return fit_meridian(quad, us, b * np.sin(np.pi * us), -a * np.cos(np.pi * us))
+    c = -np.cos(np.pi * us)
+    rho = b * np.sin(np.pi * us) if n == 2.0 else meridian_radius(c, b, n)
+    return fit_meridian(quad, us, rho, a * c)
 
 
 def fit_meridian(quad: Quadrature, us: np.ndarray, rho_s: np.ndarray, z_s: np.ndarray) -> np.ndarray:
@@ -157,9 +166,11 @@ def fit_meridian(quad: Quadrature, us: np.ndarray, rho_s: np.ndarray, z_s: np.nd
 
 
 @lru_cache(maxsize=64)
-def reference(n_el: int, n_gauss: int, pole_grading: float, a: float, b: float) -> Reference:
+def reference(n_el: int, n_gauss: int, pole_grading: float, a: float, b: float,
+              n: float = 2.0) -> Reference:
+    """The unsheared reference Γ: semi-axes a, b, meridian exponent n [D10]."""
     quad = quadrature(n_el, n_gauss, pole_grading)
-    ctrl = prolate_controls(quad, a, b)
+    ctrl = prolate_controls(quad, a, b, n)
     N, N1, _ = quad.dense()
     rho0 = N @ ctrl[:, RHO]
     drho0 = N1 @ ctrl[:, RHO]

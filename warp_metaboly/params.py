@@ -363,7 +363,7 @@ class Activation:
       |v⁰| ≤ ramp·v_max at every point and time, and that v⁰ is T-periodic.
     """
     kind: str = "euglena"
-    shear: float = 3.5
+    shear: float = 4.0
     period: float = 16.7
     width: float = 0.15
     wavelength: float = 1.0
@@ -444,10 +444,11 @@ class Cell:
     motor_v_eps: float | None = None  # µm/s [D4], None → 1e-3·v_max
     gauge_drag: float = 1e-9    # nN·s/µm [D6], while touching the wall
     gauge_drag_free: float = 1e-3  # nN·s/µm [D6], while not touching it
-    a: float = 25.0             # µm, semi-major axis of the resting cell (SI Note 3)
+    a: float = 30.0             # µm, semi-major axis of the resting cell (60 µm long) [D10]
     b: float = 4.5              # µm, semi-minor axis of the resting cell; d_cell = 2b
     rest_shear: float = 2.0     # γ₀ of the resting cell [D10]
     rest_shear_envelope: float = 0.0  # p of the pole envelope e = sin(πσ)^p of γ₀ and β [D7, D10]
+    shape_exponent: float = 2.25  # n of the resting meridian ρ = b(1 − |z/a|ⁿ)^½; 2: prolate [D10]
     confinement: float | None = None
     taper: float = 0.0          # dr/dz of the wall: r(z) = confinement·b + taper·z [D8]
     activation: Activation = field(default_factory=Activation)
@@ -494,12 +495,20 @@ class Cell:
         f = math.sqrt(1.0 + self.rest_shear ** 2)
         if self.rest_shear_envelope == 0.0 or self.rest_shear == 0.0:
             return self.a * f, self.b / f
-        return _enveloped_axes(self.a, self.b, self.rest_shear, self.rest_shear_envelope)
+        return _enveloped_axes(self.a, self.b, self.rest_shear, self.rest_shear_envelope,
+                               self.shape_exponent)
+
+    @property
+    def reference_shape(self) -> tuple[float, float, float]:
+        """[D10] (a_Γ, b_Γ, n): Γ's semi-axes (:attr:`reference_axes`) and the meridian
+        exponent n (``shape_exponent``), the arguments of ``geometry.reference``."""
+        return (*self.reference_axes, float(self.shape_exponent))
 
     @property
     def rest_volume(self) -> float:
         """[D10] Leading-order volume of the resting cell, µm³ (:func:`rest_volume_estimate`)."""
-        return rest_volume_estimate(self.a, self.b, self.rest_shear, self.rest_shear_envelope)
+        return rest_volume_estimate(self.a, self.b, self.rest_shear, self.rest_shear_envelope,
+                                    self.shape_exponent)
 
     @property
     def min_confinement(self) -> float:
@@ -530,6 +539,7 @@ class Cell:
         _check_number(f"{prefix}.b", self.b, 0.0, self.a, lo_open=True)
         _check_number(f"{prefix}.rest_shear", self.rest_shear, 0.0, 3.0)
         _check_number(f"{prefix}.rest_shear_envelope", self.rest_shear_envelope, 0.0, 8.0)
+        _check_number(f"{prefix}.shape_exponent", self.shape_exponent, 1.5, 4.0)
         _check_number(f"{prefix}.taper", self.taper, -MAX_WALL_SLOPE, MAX_WALL_SLOPE)
         if self.wall_profile is not None:
             self._validate_profile(prefix)
@@ -601,7 +611,8 @@ class Cell:
 
 
 @functools.lru_cache(maxsize=256)
-def rest_volume_estimate(a: float, b: float, rest_shear: float, envelope_p: float) -> float:
+def rest_volume_estimate(a: float, b: float, rest_shear: float, envelope_p: float,
+                         n: float = 2.0) -> float:
     """[D7, D10] Leading-order volume of the resting cell (Γ with the shear γ₀·e(σ)), µm³.
 
     V = ∫ π ρ_Γ² z_Γ′ √(1 + (γ₀ e(σ))²) du on the reference prolate Γ (a shear γ makes the
@@ -609,30 +620,49 @@ def rest_volume_estimate(a: float, b: float, rest_shear: float, envelope_p: floa
     leading order as the compensation of D7). Uniform (p = 0 or γ₀ = 0): exactly
     (4/3)π a b², the SI's prolate. Enveloped: a fine-grid quadrature (p = 0.5, a = 25,
     b = 4.5, γ₀ = 2: 1531 µm³; the relaxed rest state measures 1517 µm³, docs/model.md D10).
-    Needs no discretization, so it can be checked before any compute."""
+    Needs no discretization, so it can be checked before any compute. A meridian exponent
+    n ≠ 2 (ρ = b(1 − |z/a|ⁿ)^½): uniform, exactly 2π a b² n/(n+1)."""
     if envelope_p == 0.0 or rest_shear == 0.0:
-        return 4.0 / 3.0 * math.pi * a * b * b
+        if n == 2.0:
+            return 4.0 / 3.0 * math.pi * a * b * b
+        return 2.0 * math.pi * a * b * b * n / (n + 1.0)
     import numpy as np
-    aG, bG = _enveloped_axes(a, b, rest_shear, envelope_p)
+    aG, bG = _enveloped_axes(a, b, rest_shear, envelope_p, n)
     u = np.linspace(0.0, 1.0, 4001)
     su, cu = np.sin(np.pi * u), np.cos(np.pi * u)
-    a0 = np.pi * np.hypot(bG * cu, aG * su)
+    rho_G, drho_G = _meridian(u, bG, n)
+    a0 = np.hypot(drho_G, np.pi * aG * su)
     s = np.concatenate([[0.0], np.cumsum(0.5 * (a0[1:] + a0[:-1]) * np.diff(u))])
     e = np.maximum(np.sin(np.pi * s / s[-1]), 0.0) ** envelope_p
-    f = np.pi * (bG * su) ** 2 * (np.pi * aG * su) * np.sqrt(1.0 + (rest_shear * e) ** 2)
+    f = np.pi * rho_G ** 2 * (np.pi * aG * su) * np.sqrt(1.0 + (rest_shear * e) ** 2)
     return float(np.sum(0.5 * (f[1:] + f[:-1]) * np.diff(u)))
 
 
+def _meridian(u, bG: float, n: float):
+    """ρ_Γ(u) and dρ_Γ/du of Γ's meridian (z = −a_Γ cos πu): b_Γ sin πu for n = 2 (exact
+    derivative), else b_Γ(1 − |cos πu|ⁿ)^½ (derivative by finite differences)."""
+    import numpy as np
+    if n == 2.0:
+        return bG * np.sin(np.pi * u), np.pi * bG * np.cos(np.pi * u)
+    rho = bG * np.sqrt(np.maximum(1.0 - np.abs(np.cos(np.pi * u)) ** n, 0.0))
+    return rho, np.gradient(rho, u, edge_order=2)
+
+
 @functools.lru_cache(maxsize=256)
-def _enveloped_axes(a: float, b: float, g0: float, p: float) -> tuple[float, float]:
+def _enveloped_axes(a: float, b: float, g0: float, p: float,
+                    n: float = 2.0) -> tuple[float, float]:
     """[D10] Semi-axes of Γ whose sheared image under γ₀·sin(πσ)^p is 2a long, 2b wide."""
     import numpy as np
     u = np.linspace(0.0, 1.0, 4001)
     bG = b / math.sqrt(1.0 + g0 * g0)
     aG = a * math.sqrt(1.0 + g0 * g0)
     for _ in range(100):
-        rho0 = bG * np.sin(np.pi * u)
-        a0 = np.pi * np.hypot(bG * np.cos(np.pi * u), aG * np.sin(np.pi * u))
+        if n == 2.0:
+            rho0 = bG * np.sin(np.pi * u)
+            a0 = np.pi * np.hypot(bG * np.cos(np.pi * u), aG * np.sin(np.pi * u))
+        else:
+            rho0, drho0 = _meridian(u, bG, n)
+            a0 = np.hypot(drho0, np.pi * aG * np.sin(np.pi * u))
         s = np.concatenate([[0.0], np.cumsum(0.5 * (a0[1:] + a0[:-1]) * np.diff(u))])
         gam = g0 * np.maximum(np.sin(np.pi * s / s[-1]), 0.0) ** p
         rho = rho0 * np.sqrt(1.0 + gam * gam)

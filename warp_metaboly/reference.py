@@ -84,7 +84,7 @@ class ReferenceModel:
         self.numerics = numerics
         self.quad = geometry.quadrature(numerics.n_el, numerics.n_gauss, numerics.pole_grading)
         self.ref = geometry.reference(numerics.n_el, numerics.n_gauss, numerics.pole_grading,
-                                      *cell.reference_axes)
+                                      *cell.reference_shape)
         self.n_ctrl = self.quad.n_ctrl
         self.nq = self.quad.nq
         N0, N1, N2 = self.quad.dense()
