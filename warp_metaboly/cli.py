@@ -142,7 +142,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also the per-cycle power budget into the store (budget_* arrays; "
                         "slow: the reference evaluates every step)")
     r.set_defaults(func=cmd_run)
-    d = sub.add_parser("demo", help="the SI's four confinements and a free cell, 2 cycles")
+    d = sub.add_parser("demo", help="the SI's four confinements and a free cell, 3 cycles")
     d.add_argument("--out", default="warp_metaboly_demo", help="output directory")
     d.add_argument("--device")
     d.set_defaults(func=cmd_demo)
