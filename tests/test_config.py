@@ -16,7 +16,7 @@ def test_demo_config():
     assert [c.confinement for c in cfg.cells] == [0.875, 1.0, 1.375, 1.8, None]
     assert cfg.cells == [Cell(confinement=d) for d in (0.875, 1.0, 1.375, 1.8, None)]
     assert all(c.activation == Activation() for c in cfg.cells)
-    assert cfg.numerics == Numerics(n_el=20, steps_per_cycle=100, cycles=2.0)
+    assert cfg.numerics == Numerics(n_el=20, steps_per_cycle=100, cycles=3.0)
     assert len(cfg.names) == 5 == len(set(cfg.names))
     assert cfg.device is None
     assert math.isinf(cfg.cells[-1].capillary_radius)

@@ -2,10 +2,11 @@
 d_cap/d_cell = 1.0): with friction high against hydraulics the speed does not depend on µ̄;
 with hydraulic resistance high, Q → 0 and the speed does not depend on ζ.
 
-Measured (this resolution, CPU): µ̄ = 1 → 10 s/µm: 0.2545 → 0.2524 µm/s (0.8 %); the decade
-below, 0.1 → 1, still moves it by 2.4 % (the contact's edges, where V'(ρ) and so µ_wall are
-small, keep a low local ξ): "high friction" here means µ̄ ≥ 1. ζ = 5e-3 → 5e-2: 0.57578 →
-0.57589 µm/s (0.02 %), |Q| = 2.5e-4 and 2.5e-5 of πr²|v|.
+Measured (this resolution, CPU, the D10 resting cell of 2026-12-16): µ̄ = 1 → 10 s/µm:
+0.3216 → 0.3210 µm/s (0.2 %); the decade below, 0.1 → 1, still moves it by 1.6 % (the
+contact's edges, where V'(ρ) and so µ_wall are small, keep a low local ξ): "high friction"
+here means µ̄ ≥ 1. ζ = 5e-3 → 5e-2: 0.71325 → 0.71343 µm/s (0.03 %), |Q| = 3.1e-4 and 3.1e-5
+of πr²|v|. (On the 50 µm prolate before: 0.8 %, 2.4 %, 0.02 %.)
 """
 import numpy as np
 import pytest
