@@ -18,3 +18,16 @@ def test_small_throughput_run_matches_the_reference(tmp_path):
     assert [c.confinement for c in scene_cells(5)] == [0.875, 1.0, 1.375, None, 0.875]
     f = rep["features"]
     assert f["batch"] == 2 and f["unconfined"] > 0 and f["confined d=1.0"] > 0
+
+
+def test_scale_run_times_each_stage_and_counts_statuses(tmp_path):
+    from warp_metaboly.throughput import run_scale
+    rep = run_scale(n_cells=2, cycles=0.2, precisions=("f64",), device="cpu",
+                    out_dir=str(tmp_path), log=lambda *_: None)
+    (row,) = rep["rows"]
+    assert row["cells"] == 2 and row["run_steps"] == 20 and row["prep_steps"] == 150
+    assert 0 < row["rest_shape_s"] and 0 < row["squeeze_ramp_s"] and 0 < row["cycles_s"]
+    assert row["wall_time"] >= row["rest_shape_s"] + row["squeeze_ramp_s"] + row["cycles_s"]
+    assert sum(row["worst_status"].values()) == 2
+    assert set(row["worst_status"]) <= {"converged", "recovered"}
+    assert json.loads((tmp_path / "scale.json").read_text())["rows"][0]["cells"] == 2
