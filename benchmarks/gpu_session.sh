@@ -26,7 +26,8 @@
 set -uo pipefail
 OUT="${OUT:-/tmp/gpu_out}"
 mkdir -p "$OUT"
-WM="python -m warp_metaboly"
+# -P: the source tree's warp_metaboly/ (cwd) must not shadow the installed wheel, which maps kernels/
+WM="python -P -m warp_metaboly"
 DEV="${DEV:-cuda:0}"
 if [ -f .wpcache.tar.xz ] && [ ! -d /tmp/.wpcache ]; then tar -xJf .wpcache.tar.xz -C /tmp; fi
 [ -d /tmp/.wpcache ] && export WARP_CACHE_PATH=/tmp/.wpcache
@@ -42,8 +43,8 @@ stage() {
     throughput) $WM bench throughput --out "$OUT" --device $DEV \
                   --sizes 1 10 100 1000 10000 100000 ;;
     demo)
-      rm -rf /tmp/demo_gpu /tmp/demo_cpu; { time $WM demo --out /tmp/demo_gpu --device $DEV; } 2>&1 | tail -6
-      { time $WM demo --out /tmp/demo_cpu --device cpu; } 2>&1 | tail -6 ;;
+      rm -rf /tmp/demo_gpu /tmp/demo_cpu; { time $WM demo --out /tmp/demo_gpu --device $DEV; } 2>&1 | tail -14
+      { time $WM demo --out /tmp/demo_cpu --device cpu; } 2>&1 | tail -14 ;;
     stress) $WM bench stress --out "$OUT" --device $DEV ;;
     sweep)
       { time $WM sweep sweeps/phase_confinement_friction.toml \
