@@ -7,7 +7,7 @@ adjoints as adj_* functions, so the count follows the call graph). Weights: add,
 div, sqrt, neg = 1; adj_add, adj_sub = 2; adj_mul = 4; adj_div = 5; adj_sqrt = 3; min, max,
 select, loads = 0. A body with a runtime loop is counted once per loop trip and flagged
 (``loops``); the kernel's launch dimension multiplies the per-thread count.
-Bytes: every array a kernel takes, at its full size, once (a lower bound on DRAM traffic for
+Bytes: every per-cell array a kernel takes (read from its signature), at its full size, once (a lower bound on DRAM traffic for
 a kernel that touches all of it; the per-cell rows of these kernels are read once per launch).
 
     python benchmarks/roofline.py OUT.json [--profile profile_f64.json]
@@ -102,20 +102,17 @@ def analyze(n_cells: int = 10_000) -> dict:
         per_thread = max(fl[f] for f in fwd) if fwd else 0
         rows[name] = {"flops_per_cell": per_thread * dim, "threads_per_cell": dim,
                       "loops": any(lp[f] for f in fwd)}
+    # the arrays a kernel takes, from its own signature (the batch's names), so the count
+    # follows the kernels; k_gather's generic src/out are the arrays the Hessian passes
+    rename = {"k_gather": {"src": "d_vol", "out": "gradV"}}
     bytes_per_cell = {}
-    args = {"k_point": ["x", "first", "Nb", "cellp", "stepv", "red", "refq", "oldq", "kappa",
-                        "v0q", "e_loc", "e_vol", "e_flow", "d_loc", "d_vol", "d_flow"],
-            "k_reduce": ["x", "xold", "cellp", "stepv", "e_loc", "e_vol", "e_flow", "red"],
-            "k_gather_grad": ["Nb", "d_loc", "d_vol", "d_flow", "red", "cellp", "stepv", "g"],
-            "k_point_hess": ["x", "first", "Nb", "cellp", "stepv", "red", "refq", "oldq",
-                             "kappa", "v0q", "hxi", "d_vol", "d_flow"],
-            "k_band": ["Nb", "hxi", "band"], "k_gather": ["Nb", "d_vol", "gradV"]}
-    for name, arrs in args.items():
-        tot = 0
-        for a in arrs:
-            arr = b[a]
-            per = arr.capacity / b.n_cells if arr.shape[0] == b.n_cells else 0
-            tot += per
+    for name in ("k_point", "k_reduce", "k_gather_grad", "k_point_hess", "k_band", "k_gather"):
+        tot = 0.0
+        for arg in s.K[name].adj.args:
+            key = rename.get(name, {}).get(arg.label, arg.label)
+            arr = b.arrays.get(key)
+            if arr is not None and arr.shape[0] == b.n_cells:
+                tot += arr.capacity / b.n_cells
         bytes_per_cell[name] = tot
     for name in rows:
         rows[name]["bytes_per_cell"] = bytes_per_cell.get(name)

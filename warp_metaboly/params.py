@@ -629,23 +629,25 @@ def rest_volume_estimate(a: float, b: float, rest_shear: float, envelope_p: floa
     import numpy as np
     aG, bG = _enveloped_axes(a, b, rest_shear, envelope_p, n)
     u = np.linspace(0.0, 1.0, 4001)
-    su, cu = np.sin(np.pi * u), np.cos(np.pi * u)
-    rho_G, drho_G = _meridian(u, bG, n)
-    a0 = np.hypot(drho_G, np.pi * aG * su)
+    su = np.sin(np.pi * u)
+    rho_G, a0 = _meridian(u, aG, bG, n)
     s = np.concatenate([[0.0], np.cumsum(0.5 * (a0[1:] + a0[:-1]) * np.diff(u))])
     e = np.maximum(np.sin(np.pi * s / s[-1]), 0.0) ** envelope_p
     f = np.pi * rho_G ** 2 * (np.pi * aG * su) * np.sqrt(1.0 + (rest_shear * e) ** 2)
     return float(np.sum(0.5 * (f[1:] + f[:-1]) * np.diff(u)))
 
 
-def _meridian(u, bG: float, n: float):
-    """ρ_Γ(u) and dρ_Γ/du of Γ's meridian (z = −a_Γ cos πu): b_Γ sin πu for n = 2 (exact
-    derivative), else b_Γ(1 − |cos πu|ⁿ)^½ (derivative by finite differences)."""
+def _meridian(u, aG: float, bG: float, n: float):
+    """ρ_Γ(u) and a₀ = |x_Γ′|(u) of Γ's meridian z = −a_Γ cos πu: for n = 2 the prolate
+    b_Γ sin πu with its exact derivative (the prolate's numbers bit for bit as before the
+    exponent existed), else ``geometry.meridian_radius`` with ρ′ by finite differences."""
     import numpy as np
     if n == 2.0:
-        return bG * np.sin(np.pi * u), np.pi * bG * np.cos(np.pi * u)
-    rho = bG * np.sqrt(np.maximum(1.0 - np.abs(np.cos(np.pi * u)) ** n, 0.0))
-    return rho, np.gradient(rho, u, edge_order=2)
+        return (bG * np.sin(np.pi * u),
+                np.pi * np.hypot(bG * np.cos(np.pi * u), aG * np.sin(np.pi * u)))
+    from .geometry import meridian_radius
+    rho = meridian_radius(np.cos(np.pi * u), bG, n)
+    return rho, np.hypot(np.gradient(rho, u, edge_order=2), np.pi * aG * np.sin(np.pi * u))
 
 
 @functools.lru_cache(maxsize=256)
@@ -657,12 +659,7 @@ def _enveloped_axes(a: float, b: float, g0: float, p: float,
     bG = b / math.sqrt(1.0 + g0 * g0)
     aG = a * math.sqrt(1.0 + g0 * g0)
     for _ in range(100):
-        if n == 2.0:
-            rho0 = bG * np.sin(np.pi * u)
-            a0 = np.pi * np.hypot(bG * np.cos(np.pi * u), aG * np.sin(np.pi * u))
-        else:
-            rho0, drho0 = _meridian(u, bG, n)
-            a0 = np.hypot(drho0, np.pi * aG * np.sin(np.pi * u))
+        rho0, a0 = _meridian(u, aG, bG, n)
         s = np.concatenate([[0.0], np.cumsum(0.5 * (a0[1:] + a0[:-1]) * np.diff(u))])
         gam = g0 * np.maximum(np.sin(np.pi * s / s[-1]), 0.0) ** p
         rho = rho0 * np.sqrt(1.0 + gam * gam)

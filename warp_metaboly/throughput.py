@@ -113,9 +113,10 @@ def run_throughput(sizes=CPU_SIZES, precisions=("f64", "f32"), device: str = "cp
                    "steps": steps}
             want_jax = prec == "f64" and n <= jax_max_batch and jax_available()
             want_ref = prec == "f64" and ref is None and bool(ref_cells)
+            m = min(ref_cells, n, 4)                  # the reference's cells
             if want_jax or want_ref:
                 x0, x1, stepv, vbar, states = _warp_rate(
-                    n if want_jax else min(ref_cells, n, 4), num, device, warm, steps)[2:]
+                    n if want_jax else m, num, device, warm, steps)[2:]
             if want_jax:
                 # each JAX step starts from the kernels' previous state: a per-step comparison
                 j_rate, diffs = _jax_rate(n, num, x0, stepv, states, vbar,
@@ -125,7 +126,6 @@ def run_throughput(sizes=CPU_SIZES, precisions=("f64", "f32"), device: str = "cp
                 log(f"throughput: jax vmap+L-BFGS batch {n:>6}: {j_rate:10.1f} cell-steps/s, "
                     f"its steps differ from the kernels' by up to {max(diffs):.1e} µm")
             if want_ref:
-                m = min(ref_cells, n, 4)
                 r_rate, r_wall, xr = _reference_rate(scene_cells(m), num, x0,
                                                      [sv[:m] for sv in stepv], vbar, steps)
                 ref = {"cells": m, "cell_steps_per_s": r_rate, "wall_time": r_wall,
