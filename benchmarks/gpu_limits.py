@@ -4,7 +4,8 @@ preparation), on any device: the GPU run of the Gaits issue beside tests/test_li
 
     python benchmarks/gpu_limits.py OUT.json [--device cuda:0]
 
-High friction: µ̄ = 1, 3.16, 10 s/µm at ζ = 5e-5 (speed change over the decade); high hydraulic
+High friction (against the hydraulics, ξ ≫ 1, not against the motors: tests/test_limits.py
+says why): µ̄ = 1e-4, 3.16e-4, 1e-3 s/µm at ζ = 5e-9 (speed change over the decade); high hydraulic
 resistance: ζ = 5e-3, 1.58e-2, 5e-2 at µ̄ = 1e-5 (speed change over the decade, and |Q| against
 π r² |v|), each at d_cap/d_cell = 0.875, 1.0 and 1.375.
 """
@@ -19,7 +20,8 @@ from warp_metaboly.params import Cell, Numerics
 from warp_metaboly.simulate import simulate
 
 CONF = (0.875, 1.0, 1.375)
-MU = (1.0, 3.16, 10.0)
+MU = (1e-4, 3.16e-4, 1e-3)
+ZETA_FRICTION = 5e-9
 ZETA = (5e-3, 1.58e-2, 5e-2)
 
 
@@ -32,7 +34,7 @@ def main():
     cells, keys = [], []
     for d in CONF:
         for m in MU:
-            cells.append(Cell(confinement=d, mu_bar=m, zeta=5e-5))
+            cells.append(Cell(confinement=d, mu_bar=m, zeta=ZETA_FRICTION))
             keys.append(("friction", d, m))
         for z in ZETA:
             cells.append(Cell(confinement=d, mu_bar=1e-5, zeta=z))

@@ -28,7 +28,9 @@ OUT="${OUT:-/tmp/gpu_out}"
 mkdir -p "$OUT"
 # -P: the source tree's warp_metaboly/ (cwd) must not shadow the installed wheel, which maps kernels/
 WM="python -P -m warp_metaboly"
+export PYTHONUNBUFFERED=1   # stages cut by their time limit still leave their progress lines
 DEV="${DEV:-cuda:0}"
+SCALE_PREC="${SCALE_PREC:-f64 f32}"
 if [ -f .wpcache.tar.xz ] && [ ! -d /tmp/.wpcache ]; then tar -xJf .wpcache.tar.xz -C /tmp; fi
 [ -d /tmp/.wpcache ] && export WARP_CACHE_PATH=/tmp/.wpcache
 ncubin() { find /tmp/.wpcache -name '*.cubin' -o -name '*.ptx' 2>/dev/null | wc -l; }
@@ -39,7 +41,8 @@ stage() {
     smoke) python benchmarks/gpu_smoke.py "$OUT/smoke.json" ;;
     profile) python benchmarks/gpu_profile.py "$OUT/profile_f64.json" --device $DEV
              python benchmarks/gpu_profile.py "$OUT/profile_f32.json" --device $DEV --precision f32 ;;
-    scale) $WM bench scale --device $DEV --cells 10000 --cycles 3 --out "$OUT" ;;
+    scale) $WM bench scale --device $DEV --cells 10000 --cycles 3 --out "$OUT" \
+             --precision ${SCALE_PREC:-f64 f32} ;;
     throughput) $WM bench throughput --out "$OUT" --device $DEV \
                   --sizes 1 10 100 1000 10000 100000 ;;
     demo)
@@ -63,7 +66,7 @@ for arg in "$@"; do
   name="${arg%%=*}"; limit="${STAGE_LIMIT:-240}"
   [ "$name" != "$arg" ] && limit="${arg#*=}"
   t0=$(date +%s)
-  ( export -f stage; export OUT WM DEV; timeout -k 5 "$limit" bash -c "stage $name" ) 2>&1 \
+  ( export -f stage; export OUT WM DEV SCALE_PREC; timeout -k 5 "$limit" bash -c "stage $name" ) 2>&1 \
     | grep -v "^Warp CUDA warning" | tee "$OUT/$name.txt"
   rc=${PIPESTATUS[0]}
   echo "$name rc=$rc $(( $(date +%s) - t0 )) s" | tee -a "$OUT/stages.txt"

@@ -2,11 +2,15 @@
 d_cap/d_cell = 1.0): with friction high against hydraulics the speed does not depend on µ̄;
 with hydraulic resistance high, Q → 0 and the speed does not depend on ζ.
 
-Measured (this resolution, CPU, the D10 resting cell of 2026-12-16): µ̄ = 1 → 10 s/µm:
-0.3216 → 0.3210 µm/s (0.2 %); the decade below, 0.1 → 1, still moves it by 1.6 % (the
-contact's edges, where V'(ρ) and so µ_wall are small, keep a low local ξ): "high friction"
-here means µ̄ ≥ 1. ζ = 5e-3 → 5e-2: 0.71325 → 0.71343 µm/s (0.03 %), |Q| = 3.1e-4 and 3.1e-5
-of πr²|v|. (On the 50 µm prolate before: 0.8 %, 2.4 %, 0.02 %.)
+"High friction" is high against the hydraulic resistance (ξ ≫ 1: the SI's global balance
+µ̄∫V'ż dS₀ + ζr²Q = 0 becomes the no-sliding constraint ∫V'ż dS₀ = 0), not against the
+motors: µ̄ = 1e-4 → 1e-3 s/µm at ζ = 5e-9 (µ̄/ζ ≥ 2e4). Measured (this resolution, CPU, the D10
+resting cell): 0.33120 → 0.33104 µm/s (0.05 %). Once µ̄ ≥ 1e-2 the wall friction competes
+with the motors' own dissipation and slows the shape change itself: at the default
+resolution (benchmarks/gpu_limits.py) d = 0.875 loses 3 % from µ̄ 1e-3 to 1e-2 and 24 % by
+0.1, and at µ̄ = 100 the squeezed cell jams (−0.007 µm/s); µ̄ = 1 → 10 at ζ = 5e-5, the
+earlier choice, moved d = 0.875 by 20 % (d = 1.0: 1.7 %, this test's point: 0.2 %).
+ζ = 5e-3 → 5e-2: 0.71325 → 0.71343 µm/s (0.03 %), |Q| = 3.1e-4 and 3.1e-5 of πr²|v|.
 """
 import numpy as np
 import pytest
@@ -15,7 +19,7 @@ from warp_metaboly.gait import cycle_speeds
 from warp_metaboly.params import Cell, Numerics
 from warp_metaboly.simulate import simulate
 
-PAIRS = {"friction lo": (1.0, 5e-5), "friction hi": (10.0, 5e-5),
+PAIRS = {"friction lo": (1e-4, 5e-9), "friction hi": (1e-3, 5e-9),
          "hydraulic lo": (1e-5, 5e-3), "hydraulic hi": (1e-5, 5e-2)}
 
 

@@ -215,10 +215,15 @@ def run_scale(n_cells: int = 10_000, cycles: float = 3.0, precisions=("f32", "f6
             if j == 0:
                 stamps["cycles_start"] = time.perf_counter()
 
+        def on_progress(done, total, prec=prec):
+            # a run cut short by a time limit still says how far it got and how fast
+            if done % max(1, total // 10) == 0:
+                log(f"scale: {prec} step {done}/{total} at {time.perf_counter() - t0:.1f} s")
+
         t0 = time.perf_counter()
         sim = Simulation(scene_cells(n_cells), num, device)
         t_build = time.perf_counter() - t0
-        sim.run(on_frame, on_prepared=on_prepared)
+        sim.run(on_frame, on_prepared=on_prepared, on_progress=on_progress)
         wp.synchronize_device(device)
         t1 = time.perf_counter()
         counts = {STATUS_NAMES.get(int(k), str(k)): int(v)
