@@ -20,6 +20,33 @@ from .kernels.assemble import Features
 SQUEEZE_CLEARANCE = 1.02   # [D9] the squeeze starts 2 % outside the reference radius
 
 
+def cell_minor(device) -> bool:
+    """Whether per-cell work arrays put the cell index fastest in memory (see
+    :func:`per_cell_zeros`): on CUDA by default, never on the CPU, where one thread walks one
+    cell's row and wants it contiguous. ``WARP_METABOLY_LAYOUT=cell|row`` overrides it (for
+    measuring the two side by side; results are bit-identical, only addresses move)."""
+    import os
+    forced = os.environ.get("WARP_METABOLY_LAYOUT", "")
+    if forced not in ("", "cell", "row"):
+        raise ValueError(f"WARP_METABOLY_LAYOUT={forced!r}: allowed 'cell' or 'row'")
+    if forced:
+        return forced == "cell"
+    return wp.get_device(device).is_cuda
+
+
+def per_cell_zeros(shape: tuple, dtype, device) -> wp.array:
+    """A zero array indexed [cell, …] for kernels that run one thread per cell over the whole
+    row (factorization, triangular solves, L-BFGS history). With :func:`cell_minor` the
+    storage is [… , cell] and the returned view transposes it back, so the kernels are
+    unchanged but the 32 threads of a warp read 32 neighbouring words (one or two cache
+    lines) instead of 32 rows kilobytes apart."""
+    if not cell_minor(device) or len(shape) < 2:
+        return wp.zeros(shape, dtype=dtype, device=device)
+    store = wp.zeros(tuple(shape[1:]) + (shape[0],), dtype=dtype, device=device)
+    k = len(shape)
+    return store.transpose((k - 1,) + tuple(range(k - 1)))   # the view keeps ``store`` alive
+
+
 def features_for(cells: list[Cell]) -> Features:
     """The smallest feature set that serves every cell of the batch."""
     wall = any(c.has_wall for c in cells)
@@ -268,9 +295,8 @@ def make_batch(cells: list[Cell], numerics: Numerics, device: str | None = None,
     for name in ("d_loc", "d_vol", "d_flow"):
         zeros(name, (C, nq), vec9)
     zeros("hxi", (C, nq, A.NH), wp.float64)
-    zeros("band", (C, n, A.NBAND), wp.float64)
-    zeros("fact", (C, n, A.NBAND), wp.float64)
-    zeros("U", (C, 4, n), wp.float64)
+    for name, shape in (("band", (C, n, A.NBAND)), ("fact", (C, n, A.NBAND)), ("U", (C, 4, n))):
+        arr[name] = per_cell_zeros(shape, wp.float64, device)
     zeros("S", (C, 4), wp.float64)
     zeros("gradV", (C, n), wp.float64)
     zeros("gradQ", (C, n), wp.float64)

@@ -19,7 +19,7 @@ import functools
 import numpy as np
 import warp as wp
 
-from .batch import Batch
+from .batch import Batch, per_cell_zeros
 from .kernels import assemble as A
 from .kernels import linalg as L
 from .kernels.terms import wall_profile_offset
@@ -263,12 +263,12 @@ class StepSolver:
         self._lscond = wp.zeros(1, dtype=wp.int32, device=dev)
         self._step = wp.zeros(1, dtype=wp.int32, device=dev)
         self._graphs: dict = {}
-        self.info = wp.zeros((C, L.NI), dtype=wp.float64, device=dev)
+        self.info = per_cell_zeros((C, L.NI), wp.float64, dev)
         n = batch.n_dof
-        self.Z = wp.zeros((C, 4, n), dtype=wp.float64, device=dev)
+        self.Z = per_cell_zeros((C, 4, n), wp.float64, dev)
         self.Ainv = wp.zeros(C, dtype=wp.mat44d, device=dev)
-        self.pre = wp.zeros((C, L.NF), dtype=wp.float64, device=dev)
-        self.work = wp.zeros((C, L.NWORK, n), dtype=wp.float64, device=dev)
+        self.pre = per_cell_zeros((C, L.NF), wp.float64, dev)
+        self.work = per_cell_zeros((C, L.NWORK, n), wp.float64, dev)
         self.lbfgs = batch.numerics.solver == "lbfgs"
         self.recover = batch.numerics.substeps > 0
         # a float32 cell that fails every sub-step level gets the step in float64 (_recover)
@@ -283,10 +283,10 @@ class StepSolver:
         self.fail_step = np.full(C, -1, dtype=np.int64)
         if self.lbfgs:
             m = batch.numerics.lbfgs_history
-            self.hs = wp.zeros((C, m, n), dtype=wp.float64, device=dev)
-            self.hy = wp.zeros((C, m, n), dtype=wp.float64, device=dev)
-            self.hrho = wp.zeros((C, m), dtype=wp.float64, device=dev)
-            self.halpha = wp.zeros((C, m), dtype=wp.float64, device=dev)
+            self.hs = per_cell_zeros((C, m, n), wp.float64, dev)
+            self.hy = per_cell_zeros((C, m, n), wp.float64, dev)
+            self.hrho = per_cell_zeros((C, m), wp.float64, dev)
+            self.halpha = per_cell_zeros((C, m), wp.float64, dev)
             self.hcount = wp.zeros(C, dtype=wp.int32, device=dev)
             self.verify = wp.zeros(C, dtype=wp.int32, device=dev)
             self.xprev = wp.zeros((C, n), dtype=wp.float64, device=dev)

@@ -1,0 +1,36 @@
+"""Per-cell work arrays in cell-fastest layout (batch.per_cell_zeros, the CUDA default) give
+bit-identical results to the row layout: only the addresses move, never the arithmetic."""
+import numpy as np
+import pytest
+import warp as wp
+
+from warp_metaboly.batch import cell_minor, per_cell_zeros
+from warp_metaboly.params import Cell, Numerics
+from warp_metaboly.simulate import simulate
+
+
+def _run(monkeypatch, layout, solver):
+    monkeypatch.setenv("WARP_METABOLY_LAYOUT", layout)
+    num = Numerics(n_el=8, steps_per_cycle=40, cycles=0.25, output_every=5, solver=solver)
+    fr = simulate([Cell(confinement=0.875), Cell(confinement=1.0), Cell()], num, device="cpu")
+    return np.stack([fr["centroid_z"], fr["area"], fr["max_radius"]])
+
+
+@pytest.mark.parametrize("solver", ["newton", "lbfgs"])
+def test_cell_fastest_layout_is_bit_identical(monkeypatch, solver):
+    row = _run(monkeypatch, "row", solver)
+    cell = _run(monkeypatch, "cell", solver)
+    assert np.isfinite(row).all()
+    np.testing.assert_array_equal(cell, row)
+
+
+def test_layout_view_and_override(monkeypatch):
+    monkeypatch.setenv("WARP_METABOLY_LAYOUT", "cell")
+    assert cell_minor("cpu")
+    a = per_cell_zeros((3, 4, 5), wp.float64, "cpu")
+    assert a.shape == (3, 4, 5) and a.strides == (8, 5 * 3 * 8, 3 * 8)
+    monkeypatch.setenv("WARP_METABOLY_LAYOUT", "row")
+    assert not cell_minor("cpu") and per_cell_zeros((3, 4, 5), wp.float64, "cpu").is_contiguous
+    monkeypatch.setenv("WARP_METABOLY_LAYOUT", "columns")
+    with pytest.raises(ValueError, match="WARP_METABOLY_LAYOUT"):
+        cell_minor("cpu")
