@@ -41,12 +41,24 @@ def bset(A: wp.array3d(dtype=f64), c: int, i: int, j: int, v: f64):
         A[c, ii, k] = v
 
 
+class vecband(wp.types.vector(length=BAND, dtype=wp.float64)):
+    pass
+
+
+# The band loops run over the fixed offsets 0…BAND, unrolled (wp.static), with the ends of the
+# matrix masked by a test on the row: every load of one row is then independent of the others
+# and issues at once. On a GPU one thread walks a whole cell, and with runtime-bounded loops
+# each load waited on the one before (one L1/L2 latency per multiply-add, ~4 ms per Newton
+# iteration at any batch size); on the CPU the unrolled loops vectorize. Band storage slots
+# with k > i (columns before the first) are zero, so they may be read freely.
+
+
 @wp.func
 def band_matvec(A: wp.array3d(dtype=f64), c: int, n: int, shift: f64, v: wp.array3d(dtype=f64),
                 vs: int, out: wp.array3d(dtype=f64), os: int):
     for i in range(n):
         acc = shift * v[c, vs, i]
-        for k in range(NBAND):
+        for k in range(wp.static(NBAND)):
             j = i - k
             if j >= 0:
                 acc += A[c, i, k] * v[c, vs, j]
@@ -57,7 +69,14 @@ def band_matvec(A: wp.array3d(dtype=f64), c: int, n: int, shift: f64, v: wp.arra
 
 @wp.func
 def band_cholesky(L: wp.array3d(dtype=f64), c: int, n: int):
-    """In-place L Lᵀ of the lower band; returns 0 where a pivot is not positive."""
+    """In-place L Lᵀ of the lower band; returns 0 where a pivot is not positive.
+
+    Off the diagonal right-looking: column j is scaled, then its outer product leaves the
+    strict (BAND × BAND) triangle below it, 171 independent updates per column instead of a
+    chain of dependent dot products; each entry receives them in the left-looking form's order
+    (ascending column). The pivot is the left-looking dot product (descending column), as
+    before: the result is bit-identical to the left-looking loops this replaced, which
+    matters because the rest-shape relaxation (D10) amplifies rounding differences."""
     ok = int(1)
     dmax = f64(0.0)
     for j in range(n):
@@ -65,18 +84,23 @@ def band_cholesky(L: wp.array3d(dtype=f64), c: int, n: int):
     for j in range(n):
         if ok == 1:
             s = L[c, j, 0]
-            for k in range(1, wp.min(j, BAND) + 1):
+            for k in range(1, wp.static(NBAND)):
                 s -= L[c, j, k] * L[c, j, k]
             if not (s > f64(1e-14) * dmax):
                 ok = 0
             else:
                 ljj = wp.sqrt(s)
                 L[c, j, 0] = ljj
-                for i in range(j + 1, wp.min(n - 1, j + BAND) + 1):
-                    t = L[c, i, i - j]
-                    for m in range(wp.max(0, i - BAND), j):
-                        t -= L[c, i, i - m] * L[c, j, j - m]
-                    L[c, i, i - j] = t / ljj
+                col = vecband()
+                for d in range(wp.static(BAND)):
+                    if j + d + 1 < n:
+                        col[d] = L[c, j + d + 1, d + 1] / ljj
+                        L[c, j + d + 1, d + 1] = col[d]
+                for a in range(wp.static(BAND)):
+                    if j + a + 1 < n:
+                        for b in range(wp.static(BAND)):
+                            if b < a:
+                                L[c, j + a + 1, a - b] = L[c, j + a + 1, a - b] - col[a] * col[b]
     return ok
 
 
@@ -85,15 +109,46 @@ def band_solve(L: wp.array3d(dtype=f64), c: int, n: int, b: wp.array3d(dtype=f64
     """Solve L Lᵀ x = b in place (slot s of b)."""
     for i in range(n):
         t = b[c, s, i]
-        for m in range(wp.max(0, i - BAND), i):
-            t -= L[c, i, i - m] * b[c, s, m]
+        for q in range(wp.static(BAND)):
+            m = i - BAND + q
+            if m >= 0:
+                t -= L[c, i, BAND - q] * b[c, s, m]
         b[c, s, i] = t / L[c, i, 0]
     for ii in range(n):
         i = n - 1 - ii
         t = b[c, s, i]
-        for m in range(i + 1, wp.min(n - 1, i + BAND) + 1):
-            t -= L[c, m, m - i] * b[c, s, m]
+        for q in range(wp.static(BAND)):
+            m = i + 1 + q
+            if m < n:
+                t -= L[c, m, 1 + q] * b[c, s, m]
         b[c, s, i] = t / L[c, i, 0]
+
+
+@wp.func
+def band_solve4(L: wp.array3d(dtype=f64), c: int, n: int, b: wp.array3d(dtype=f64)):
+    """:func:`band_solve` of slots 0–3 of b at once (the Woodbury columns): four independent
+    chains per row, each column's arithmetic that of band_solve."""
+    for i in range(n):
+        t = wp.vec4d(b[c, 0, i], b[c, 1, i], b[c, 2, i], b[c, 3, i])
+        for q in range(wp.static(BAND)):
+            m = i - BAND + q
+            if m >= 0:
+                l = L[c, i, BAND - q]
+                t = t - wp.vec4d(l * b[c, 0, m], l * b[c, 1, m], l * b[c, 2, m], l * b[c, 3, m])
+        d = L[c, i, 0]
+        for k in range(4):
+            b[c, k, i] = t[k] / d
+    for ii in range(n):
+        i = n - 1 - ii
+        t = wp.vec4d(b[c, 0, i], b[c, 1, i], b[c, 2, i], b[c, 3, i])
+        for q in range(wp.static(BAND)):
+            m = i + 1 + q
+            if m < n:
+                l = L[c, m, 1 + q]
+                t = t - wp.vec4d(l * b[c, 0, m], l * b[c, 1, m], l * b[c, 2, m], l * b[c, 3, m])
+        d = L[c, i, 0]
+        for k in range(4):
+            b[c, k, i] = t[k] / d
 
 
 @wp.func
@@ -155,14 +210,22 @@ def build(dtype):
            out: wp.array3d(dtype=f64), os: int):
         """out = (A + shift·I + Σ_k s_k u_k u_kᵀ) v."""
         band_matvec(A, c, n, shift, v, vs, out, os)
+        # the four dot products in one pass (independent chains), then the four updates in
+        # the order k = 0…3: each column's arithmetic is that of one column at a time
+        dot = wp.vec4d()
+        for i in range(n):
+            vi = v[c, vs, i]
+            dot = dot + wp.vec4d(U[c, 0, i] * vi, U[c, 1, i] * vi, U[c, 2, i] * vi,
+                                 U[c, 3, i] * vi)
+        sd = wp.vec4d()
         for k in range(NW):
-            sk = S[c, k]
-            if sk != f64(0.0):
-                dot = f64(0.0)
-                for i in range(n):
-                    dot += U[c, k, i] * v[c, vs, i]
-                for i in range(n):
-                    out[c, os, i] = out[c, os, i] + sk * dot * U[c, k, i]
+            sd[k] = S[c, k] * dot[k]
+        for i in range(n):
+            o = out[c, os, i]
+            for k in range(NW):
+                if S[c, k] != f64(0.0):
+                    o = o + sd[k] * U[c, k, i]
+            out[c, os, i] = o
 
     @wp.kernel(enable_backward=False, module="unique")
     def k_factor(mask: wp.array(dtype=wp.int32), n: int, nc: int,
@@ -197,11 +260,11 @@ def build(dtype):
         pre[c, F_OK] = f64(ok)
         if ok == 0:
             return
+        # all four columns in one pass (a column whose S is 0 is never used unscaled)
         for k in range(NW):
             for i in range(n):
                 Z[c, k, i] = U[c, k, i]
-            if S[c, k] != f64(0.0):
-                band_solve(fact, c, n, Z, k)
+        band_solve4(fact, c, n, Z)
         A = wp.identity(n=4, dtype=f64)
         for k in range(NW):
             for l in range(NW):
