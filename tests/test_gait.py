@@ -117,11 +117,10 @@ def test_direction_and_validity(analyzed):
 def test_failed_cell_is_masked(store, tmp_path):
     d = dict(read_store(store))
     d["status"] = d["status"].copy()
-    before = int(d["status"][0].max())           # this coarse scene may recover a sub-step
     d["status"][0, 3] = 2                        # max_iter in one frame of cell 0
     m = gait.measure(d)
     assert list(m["gait_valid"]) == [False, True]
-    assert m["worst_status"][0] == max(2, before)
+    assert m["worst_status"][0] == 2
     # analyze masks it: fake it through a copy of the store
     import shutil
     p = str(tmp_path / "copy.zarr")

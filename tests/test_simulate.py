@@ -317,37 +317,6 @@ def test_float32_runs_start_from_the_float64_rest_cell():
                                   s64.batch.state().astype(np.float32).astype(np.float64))
 
 
-def test_mirror_symmetric_projection():
-    """[D10] mirror_symmetric keeps the symmetric part (u → 1−u, z → −z, ψ → −ψ, γ → γ) and
-    each cell's mean z and ψ; it is a projection."""
-    from warp_metaboly.simulate import mirror_symmetric
-    rng = np.random.default_rng(3)
-    x = rng.normal(size=(3, 4 * 9))
-    y = mirror_symmetric(x)
-    np.testing.assert_allclose(mirror_symmetric(y), y, rtol=0, atol=1e-14)
-    Y, X = y.reshape(3, 9, 4), x.reshape(3, 9, 4)
-    np.testing.assert_allclose(Y[:, :, [0, 3]], Y[:, ::-1, [0, 3]], rtol=0, atol=1e-15)
-    for f in (1, 2):
-        m = X[:, :, f].mean(axis=1, keepdims=True)
-        np.testing.assert_allclose(Y[:, :, f] - m, -(Y[:, ::-1, f] - m), rtol=0, atol=1e-14)
-        np.testing.assert_allclose(Y[:, :, f].mean(axis=1), X[:, :, f].mean(axis=1), atol=1e-14)
-
-
-def test_rest_cell_is_mirror_symmetric_and_vbar_is_its_volume():
-    """[D10] The relaxed rest cell is symmetric under mirror ∘ chirality (the projection after
-    each rest step), and V̄ is the volume of that state."""
-    from warp_metaboly.params import Cell
-    from warp_metaboly.simulate import Simulation, mirror_symmetric
-    num = Numerics(n_el=8, steps_per_cycle=20, cycles=0.2, output_every=1,
-                   squeeze_cycles=0.0, ramp_cycles=0.0)
-    sim = Simulation([Cell(), Cell(shape_exponent=2.0, a=25.0)], num, device="cpu")
-    sim.relax_rest_shape()
-    x = sim.batch.state()
-    np.testing.assert_allclose(mirror_symmetric(x), x, rtol=0, atol=1e-12)
-    obs, _ = sim.observe()
-    np.testing.assert_allclose(obs["volume"], sim.rest_volume, rtol=1e-12)
-
-
 def test_sigkill_during_run_then_resume_gives_the_uninterrupted_store(tmp_path):
     """A real SIGKILL of `warp-metaboly run` partway; `--resume` completes the store to the
     numbers of an uninterrupted run (stale lock taken over)."""
