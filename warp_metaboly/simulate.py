@@ -57,25 +57,6 @@ def prep_protocol(numerics: Numerics) -> dict:
             "prep_steps": prep_steps(numerics), "clock": "t = 0 at the end of the ramp"}
 
 
-def mirror_symmetric(state: np.ndarray) -> np.ndarray:
-    """[D10] The part of each cell's controls (C, 4·n_ctrl) symmetric under mirror ∘ chirality
-    (u → 1 − u, z → −z, ψ → −ψ, γ → γ: a symmetry of E and W with the activation off and no
-    wall, on the symmetric knots), keeping each cell's mean z and ψ (rigid modes).
-
-    The rest relaxation is symmetric, but it amplifies an antisymmetric part that only
-    rounding seeds: measured, a Cholesky pivot summed in the other order moved V̄ from 2627 to
-    3329 µm³ and left an asymmetric cell from which no step converged; with this projection
-    after each rest step the two orders give 2620.9 and 2626.6 µm³ (0.2 %)."""
-    x = np.asarray(state, dtype=float)
-    C = x.shape[0]
-    x = x.reshape(C, -1, geometry.N_FIELDS)
-    r = x[:, ::-1, :]
-    y = 0.5 * (x + r)
-    for f in (geometry.Z, geometry.PSI):
-        y[:, :, f] = 0.5 * (x[:, :, f] - r[:, :, f]) + x[:, :, f].mean(axis=1, keepdims=True)
-    return y.reshape(C, -1)
-
-
 class Simulation:
     """A batch, its solver and the output sampling, advanced step by step."""
 
@@ -132,8 +113,6 @@ class Simulation:
         try:
             for _ in range(n_steps):
                 s.step(-10**6, max_iter=400)    # a time long before the ramp: activation off
-                b.set_state(mirror_symmetric(b.state()), "x")
-            s.evaluate()                         # the volume of the symmetric state
         finally:
             s.lbfgs, s.recover = lbfgs, recover
             b["S"].assign(S0)
