@@ -265,13 +265,17 @@ def build(dtype):
             for i in range(n):
                 Z[c, k, i] = U[c, k, i]
         band_solve4(fact, c, n, Z)
+        # the 16 dot products UᵀZ in one pass over i (independent chains, each in the order
+        # of its own loop before)
+        G = wp.mat44d()
+        for i in range(n):
+            u = wp.vec4d(U[c, 0, i], U[c, 1, i], U[c, 2, i], U[c, 3, i])
+            z = wp.vec4d(Z[c, 0, i], Z[c, 1, i], Z[c, 2, i], Z[c, 3, i])
+            G = G + wp.outer(u, z)
         A = wp.identity(n=4, dtype=f64)
         for k in range(NW):
             for l in range(NW):
-                acc = f64(0.0)
-                for i in range(n):
-                    acc += U[c, k, i] * Z[c, l, i]
-                A[k, l] = A[k, l] + acc * S[c, l]
+                A[k, l] = A[k, l] + G[k, l] * S[c, l]
         Ainv[c] = wp.inverse(A)
         for m in range(2):
             for i in range(n):
@@ -311,9 +315,9 @@ def build(dtype):
         for sweep in range(2):
             band_solve(fact, c, n, work, 1)
             w = wp.vec4d()
-            for k in range(NW):
-                for i in range(n):
-                    w[k] = w[k] + U[c, k, i] * work[c, 1, i]
+            for i in range(n):
+                r = work[c, 1, i]
+                w = w + wp.vec4d(U[c, 0, i] * r, U[c, 1, i] * r, U[c, 2, i] * r, U[c, 3, i] * r)
             tt = Ai @ w
             for i in range(n):
                 acc = work[c, 1, i]
