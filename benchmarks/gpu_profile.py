@@ -52,14 +52,14 @@ def main():
         if hasattr(sim.batch, "arrays") else {}
     from warp_metaboly.batch import cell_minor
     rep = {"device": str(wp.get_device(a.device)), "cells": a.cells, "steps": a.steps,
-           "layout": "cell" if cell_minor(a.device) else "row",
+           "layout": "cell" if cell_minor(a.device) else "row", "band": sim.solver.band_name,
            "precision": a.precision, "wall_s": wall, "gpu_ms": gpu_ms,
            "cell_steps_per_s": a.cells * a.steps / wall,
            "iters_max": int(sim.solver.iters.numpy().max()),
            "kernels": [{"name": n, "launches": c, "ms": ms, "share": ms / gpu_ms}
                        for n, c, ms in rows], "array_bytes": arrays}
     json.dump(rep, open(a.out, "w"), indent=1)
-    print(f"profile: {a.cells} cells x {a.steps} steps {a.precision} {rep['layout']} layout: wall {wall:.3f} s, GPU "
+    print(f"profile: {a.cells} cells x {a.steps} steps {a.precision} {rep['layout']} layout, {rep['band']}: wall {wall:.3f} s, GPU "
           f"activity {gpu_ms:.1f} ms, {rep['cell_steps_per_s']:.0f} cell-steps/s")
     for n, c, ms in rows[:20]:
         print(f"  {n:34s} {c:6d} launches {ms:9.2f} ms {100 * ms / gpu_ms:5.1f} %")

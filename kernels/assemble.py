@@ -496,6 +496,27 @@ def build(dtype, features: Features):
         return f
 
     @wp.func
+    def xi_start(f: int):
+        # first index in ξ of field f's derivatives (XI_FIELD: ρ 0-2, z 3-5, ψ 6-7, γ 8)
+        a = 8
+        if f == 0:
+            a = 0
+        elif f == 1:
+            a = 3
+        elif f == 2:
+            a = 6
+        return a
+
+    @wp.func
+    def xi_count(f: int):
+        n = 1
+        if f < 2:
+            n = 3
+        elif f == 2:
+            n = 2
+        return n
+
+    @wp.func
     def deriv_of(a: int):
         d = 0
         if a < 3:
@@ -727,9 +748,54 @@ def build(dtype, features: Features):
                                         acc += na * hxi[c, q, kk] * nb
                     band[c, i, k] = acc
 
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_band_fields(mask: wp.array(dtype=wp.int32), n_el: int, ng: int,
+                      Nb: wp.array3d(dtype=dtype), hxi: wp.array3d(dtype=f64),
+                      band: wp.array3d(dtype=f64)):
+        """k_band visiting only row i's and column j's field offsets (a 3 × 3 masked nest
+        instead of the 9 × 9 one): the same products in the same order, bit-identical. On a
+        GPU a warp's lanes hold rows of all four fields, so the 9 × 9 nest diverges ~4-way;
+        on the CPU this one is 20–50 % slower (runtime packed indices). Chosen by
+        ``WARP_METABOLY_BAND=fields`` (solver.band_kernel) until a GPU profile decides."""
+        c, i = wp.tid()
+        if mask[c] == 0:
+            return
+        I = i // 4
+        fi = i % 4
+        for k in range(wp.static(NBAND)):
+            band[c, i, k] = f64(0.0)
+        ai0 = xi_start(fi)
+        na_n = xi_count(fi)
+        kmax = wp.min(16, i + 1)
+        for k in range(kmax):
+            j = i - k
+            J = j // 4
+            fj = j % 4
+            bj0 = xi_start(fj)
+            nb_n = xi_count(fj)
+            if I - J <= 3:
+                acc = f64(0.0)
+                e0 = wp.max(I - 3, 0)
+                e1 = wp.min(J, n_el - 1)
+                for e in range(e0, e1 + 1):
+                    for gq in range(ng):
+                        q = e * ng + gq
+                        for da in range(wp.static(3)):
+                            if da < na_n:
+                                a = ai0 + da
+                                na = f64(Nb[q, I - e, da])
+                                for db in range(wp.static(3)):
+                                    if db < nb_n:
+                                        b = bj0 + db
+                                        nb = f64(Nb[q, J - e, db])
+                                        kk = wp.max(a, b) * (wp.max(a, b) + 1) // 2 + wp.min(a, b)
+                                        acc += na * hxi[c, q, kk] * nb
+                    band[c, i, k] = acc
+
     return dict(k_set_time=k_set_time, k_set_time_arr=k_set_time_arr, k_beta=k_beta, k_v0=k_v0, k_old_values=k_old_values, k_kappa=k_kappa,
                 k_gauge=k_gauge, k_point=k_point, k_observe=k_observe, k_reduce=k_reduce, k_gather_grad=k_gather_grad,
                 k_gather=k_gather, k_project=k_project,
-                k_point_hess=k_point_hess, k_band=k_band, point_terms=point_terms,
+                k_point_hess=k_point_hess, k_band=k_band, k_band_fields=k_band_fields,
+                point_terms=point_terms,
                 local_xi=local_xi, pack=pack, wall_at=wall_at, vec9=vec9, vec6=vec6, vec4=vec4,
                 vecT=vecT)

@@ -1,5 +1,6 @@
 """Per-cell work arrays in cell-fastest layout (batch.per_cell_zeros, the CUDA default) give
-bit-identical results to the row layout: only the addresses move, never the arithmetic."""
+bit-identical results to the row layout: only the addresses move, never the arithmetic; and
+the field-offset band assembly (WARP_METABOLY_BAND=fields) is bit-identical to the default."""
 import numpy as np
 import pytest
 import warp as wp
@@ -9,8 +10,9 @@ from warp_metaboly.params import Cell, Numerics
 from warp_metaboly.simulate import simulate
 
 
-def _run(monkeypatch, layout, solver):
+def _run(monkeypatch, layout, solver, band="masked"):
     monkeypatch.setenv("WARP_METABOLY_LAYOUT", layout)
+    monkeypatch.setenv("WARP_METABOLY_BAND", band)
     num = Numerics(n_el=8, steps_per_cycle=40, cycles=0.25, output_every=5, solver=solver)
     fr = simulate([Cell(confinement=0.875), Cell(confinement=1.0), Cell()], num, device="cpu")
     return np.stack([fr["centroid_z"], fr["area"], fr["max_radius"]])
@@ -22,6 +24,7 @@ def test_cell_fastest_layout_is_bit_identical(monkeypatch, solver):
     cell = _run(monkeypatch, "cell", solver)
     assert np.isfinite(row).all()
     np.testing.assert_array_equal(cell, row)
+    np.testing.assert_array_equal(_run(monkeypatch, "row", solver, band="fields"), row)
 
 
 def test_layout_view_and_override(monkeypatch):
@@ -34,3 +37,9 @@ def test_layout_view_and_override(monkeypatch):
     monkeypatch.setenv("WARP_METABOLY_LAYOUT", "columns")
     with pytest.raises(ValueError, match="WARP_METABOLY_LAYOUT"):
         cell_minor("cpu")
+    from warp_metaboly.solver import band_kernel
+    monkeypatch.setenv("WARP_METABOLY_BAND", "fields")
+    assert band_kernel() == "k_band_fields"
+    monkeypatch.setenv("WARP_METABOLY_BAND", "dense")
+    with pytest.raises(ValueError, match="WARP_METABOLY_BAND"):
+        band_kernel()

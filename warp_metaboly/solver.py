@@ -24,6 +24,17 @@ from .kernels import assemble as A
 from .kernels import linalg as L
 from .kernels.terms import wall_profile_offset
 
+def band_kernel() -> str:
+    """Which band assembly runs: ``k_band`` (the masked 9 × 9 nest, the default) or
+    ``k_band_fields`` (``WARP_METABOLY_BAND=fields``; bit-identical, kernels/assemble.py says
+    why both exist)."""
+    import os
+    v = os.environ.get("WARP_METABOLY_BAND", "masked")
+    if v not in ("masked", "fields"):
+        raise ValueError(f"WARP_METABOLY_BAND={v!r}: allowed 'masked' or 'fields'")
+    return "k_band_fields" if v == "fields" else "k_band"
+
+
 RUNNING, CONVERGED, MAX_ITER, LINESEARCH_FAILED, NONFINITE, RECOVERED, FAILED, PENETRATED = \
     range(8)
 STATUS_NAMES = {-1: "not computed", RUNNING: "running", CONVERGED: "converged",
@@ -237,6 +248,7 @@ class StepSolver:
         self.b = batch
         dt = batch.dtype
         self.K = A.build(dt, batch.features)
+        self.band_name = band_kernel()          # resolved (and checked) before any compute
         self.LK = L.build(dt)
         self.SK = _step_kernels(dt)
         C, dev = batch.n_cells, batch.device
@@ -368,7 +380,7 @@ class StepSolver:
                      b["hxi"],
                      b["d_vol"], b["d_flow"]])
         ne, ng = b.numerics.n_el, b.numerics.n_gauss
-        self._launch(K["k_band"], (C, n), [mask, ne, ng, b["Nb"], b["hxi"], b["band"]])
+        self._launch(K[self.band_name], (C, n), [mask, ne, ng, b["Nb"], b["hxi"], b["band"]])
         self._launch(K["k_gather"], (C, n), [mask, ne, ng, b["Nb"], b["d_vol"], b["gradV"]])
         if b.features.plug:
             self._launch(K["k_gather"], (C, n), [mask, ne, ng, b["Nb"], b["d_flow"], b["gradQ"]])
