@@ -43,7 +43,8 @@ def main():
     res = wp.timing_end()
     tot = collections.defaultdict(lambda: [0, 0.0])
     for r in res:
-        name = r.name.split("build__locals__")[-1].rsplit("_", 1)[0] if "build__locals__" in r.name else r.name
+        # kernels built in factories are named <factory>__locals__<kernel>_<hash>
+        name = r.name.split("__locals__")[-1].rsplit("_", 1)[0] if "__locals__" in r.name else r.name
         tot[name][0] += 1
         tot[name][1] += r.elapsed
     rows = sorted(([n, c, ms] for n, (c, ms) in tot.items()), key=lambda x: -x[2])

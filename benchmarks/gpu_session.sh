@@ -46,7 +46,7 @@ stage() {
              WARP_METABOLY_BAND=fields python benchmarks/gpu_profile.py "$OUT/profile_f64_fields.json" --device $DEV
              python benchmarks/gpu_profile.py "$OUT/profile_f32.json" --device $DEV --precision f32 ;;
     scale) $WM bench scale --device $DEV --cells 10000 --cycles 3 --out "$OUT" \
-             --precision ${SCALE_PREC:-f64 f32} ;;
+             --precision $SCALE_PREC ;;
     throughput) $WM bench throughput --out "$OUT" --device $DEV \
                   --sizes 1 10 100 1000 10000 100000 ;;
     demo)

@@ -43,6 +43,9 @@ NR = 14
 # local quantities ξ at a point: (ρ, ρ', ρ'', z, z', z'', ψ, ψ', γ); field and derivative order
 XI_FIELD = (0, 0, 0, 1, 1, 1, 2, 2, 3)
 XI_DERIV = (0, 1, 2, 0, 1, 2, 0, 1, 0)
+# field f's derivatives sit at ξ[XI_START[f] : XI_START[f] + XI_COUNT[f]] (k_band by field)
+XI_START = wp.constant(wp.vec4i(*[XI_FIELD.index(f) for f in range(4)]))
+XI_COUNT = wp.constant(wp.vec4i(*[XI_FIELD.count(f) for f in range(4)]))
 NXI = 9
 NH = NXI * (NXI + 1) // 2
 BAND = wp.constant(19)   # half-bandwidth: 15 from cubic support, +4 fill-in of the projected z ties
@@ -496,27 +499,6 @@ def build(dtype, features: Features):
         return f
 
     @wp.func
-    def xi_start(f: int):
-        # first index in ξ of field f's derivatives (XI_FIELD: ρ 0-2, z 3-5, ψ 6-7, γ 8)
-        a = 8
-        if f == 0:
-            a = 0
-        elif f == 1:
-            a = 3
-        elif f == 2:
-            a = 6
-        return a
-
-    @wp.func
-    def xi_count(f: int):
-        n = 1
-        if f < 2:
-            n = 3
-        elif f == 2:
-            n = 2
-        return n
-
-    @wp.func
     def deriv_of(a: int):
         d = 0
         if a < 3:
@@ -711,86 +693,68 @@ def build(dtype, features: Features):
                     k = b * (b + 1) // 2 + a
                     hxi[c, q, k] = hxi[c, q, k] + f64(0.5) * col
 
-    @wp.kernel(enable_backward=False, module="unique")
-    def k_band(mask: wp.array(dtype=wp.int32), n_el: int, ng: int, Nb: wp.array3d(dtype=dtype),
-               hxi: wp.array3d(dtype=f64), band: wp.array3d(dtype=f64)):
-        """Row i of the lower band of Σ_q Bᵀ ∇²f B (B: ξ from control points)."""
-        c, i = wp.tid()
-        if mask[c] == 0:
-            return
-        I = i // 4
-        fi = i % 4
-        for k in range(wp.static(NBAND)):
-            band[c, i, k] = f64(0.0)
-        # The k, e and q loops have runtime bounds and only the 9×9 (a, b) nest is unrolled
-        # (a, b, the ξ-derivative and the packed index fold to constants): unrolling k too
-        # (16×81 bodies) took NVRTC ~4 minutes per variant; runtime a, b loops were 3.7×
-        # slower on the CPU. The accumulation order is that of the masked 0..8 loops.
-        kmax = wp.min(16, i + 1)
-        for k in range(kmax):
-            j = i - k
-            J = j // 4
-            fj = j % 4
-            if I - J <= 3:
-                acc = f64(0.0)
-                e0 = wp.max(I - 3, 0)
-                e1 = wp.min(J, n_el - 1)
-                for e in range(e0, e1 + 1):
-                    for gq in range(ng):
-                        q = e * ng + gq
-                        for a in range(9):
-                            if field_of(a) == fi:
-                                na = f64(Nb[q, I - e, deriv_of(a)])
-                                for b in range(9):
-                                    if field_of(b) == fj:
-                                        nb = f64(Nb[q, J - e, deriv_of(b)])
-                                        kk = wp.max(a, b) * (wp.max(a, b) + 1) // 2 + wp.min(a, b)
-                                        acc += na * hxi[c, q, kk] * nb
-                    band[c, i, k] = acc
+    def band_kernel(by_field: bool):
+        @wp.kernel(enable_backward=False, module="unique")
+        def k_band(mask: wp.array(dtype=wp.int32), n_el: int, ng: int,
+                   Nb: wp.array3d(dtype=dtype), hxi: wp.array3d(dtype=f64),
+                   band: wp.array3d(dtype=f64)):
+            """Row i of the lower band of Σ_q Bᵀ ∇²f B (B: ξ from control points)."""
+            c, i = wp.tid()
+            if mask[c] == 0:
+                return
+            I = i // 4
+            fi = i % 4
+            for k in range(wp.static(NBAND)):
+                band[c, i, k] = f64(0.0)
+            # The k, e and q loops have runtime bounds. Inside, by default, the 9×9 (a, b)
+            # nest is unrolled and masked by field (a, b, the ξ-derivative and the packed
+            # index fold to constants): unrolling k too (16×81 bodies) took NVRTC ~4 minutes
+            # per variant; runtime a, b loops were 3.7× slower on the CPU. ``by_field``
+            # (k_band_fields) visits only row i's and column j's field offsets instead, a
+            # 3×3 masked nest: on a GPU a warp's lanes hold rows of all four fields, so the
+            # 9×9 nest diverges ~4-way; on the CPU it is 20–50 % slower (runtime packed
+            # indices). Both accumulate in the order of the masked 0..8 loops (a, then b
+            # ascending): the band is bit-identical. Chosen by WARP_METABOLY_BAND
+            # (solver.band_kernel) until a GPU profile decides.
+            kmax = wp.min(16, i + 1)
+            for k in range(kmax):
+                j = i - k
+                J = j // 4
+                fj = j % 4
+                if I - J <= 3:
+                    acc = f64(0.0)
+                    e0 = wp.max(I - 3, 0)
+                    e1 = wp.min(J, n_el - 1)
+                    for e in range(e0, e1 + 1):
+                        for gq in range(ng):
+                            q = e * ng + gq
+                            if wp.static(by_field):
+                                for da in range(wp.static(3)):
+                                    if da < XI_COUNT[fi]:
+                                        a = XI_START[fi] + da
+                                        na = f64(Nb[q, I - e, da])
+                                        for db in range(wp.static(3)):
+                                            if db < XI_COUNT[fj]:
+                                                b = XI_START[fj] + db
+                                                nb = f64(Nb[q, J - e, db])
+                                                kk = wp.max(a, b) * (wp.max(a, b) + 1) // 2 \
+                                                    + wp.min(a, b)
+                                                acc += na * hxi[c, q, kk] * nb
+                            else:
+                                for a in range(9):
+                                    if field_of(a) == fi:
+                                        na = f64(Nb[q, I - e, deriv_of(a)])
+                                        for b in range(9):
+                                            if field_of(b) == fj:
+                                                nb = f64(Nb[q, J - e, deriv_of(b)])
+                                                kk = wp.max(a, b) * (wp.max(a, b) + 1) // 2 \
+                                                    + wp.min(a, b)
+                                                acc += na * hxi[c, q, kk] * nb
+                        band[c, i, k] = acc
+        return k_band
 
-    @wp.kernel(enable_backward=False, module="unique")
-    def k_band_fields(mask: wp.array(dtype=wp.int32), n_el: int, ng: int,
-                      Nb: wp.array3d(dtype=dtype), hxi: wp.array3d(dtype=f64),
-                      band: wp.array3d(dtype=f64)):
-        """k_band visiting only row i's and column j's field offsets (a 3 × 3 masked nest
-        instead of the 9 × 9 one): the same products in the same order, bit-identical. On a
-        GPU a warp's lanes hold rows of all four fields, so the 9 × 9 nest diverges ~4-way;
-        on the CPU this one is 20–50 % slower (runtime packed indices). Chosen by
-        ``WARP_METABOLY_BAND=fields`` (solver.band_kernel) until a GPU profile decides."""
-        c, i = wp.tid()
-        if mask[c] == 0:
-            return
-        I = i // 4
-        fi = i % 4
-        for k in range(wp.static(NBAND)):
-            band[c, i, k] = f64(0.0)
-        ai0 = xi_start(fi)
-        na_n = xi_count(fi)
-        kmax = wp.min(16, i + 1)
-        for k in range(kmax):
-            j = i - k
-            J = j // 4
-            fj = j % 4
-            bj0 = xi_start(fj)
-            nb_n = xi_count(fj)
-            if I - J <= 3:
-                acc = f64(0.0)
-                e0 = wp.max(I - 3, 0)
-                e1 = wp.min(J, n_el - 1)
-                for e in range(e0, e1 + 1):
-                    for gq in range(ng):
-                        q = e * ng + gq
-                        for da in range(wp.static(3)):
-                            if da < na_n:
-                                a = ai0 + da
-                                na = f64(Nb[q, I - e, da])
-                                for db in range(wp.static(3)):
-                                    if db < nb_n:
-                                        b = bj0 + db
-                                        nb = f64(Nb[q, J - e, db])
-                                        kk = wp.max(a, b) * (wp.max(a, b) + 1) // 2 + wp.min(a, b)
-                                        acc += na * hxi[c, q, kk] * nb
-                    band[c, i, k] = acc
+    k_band = band_kernel(False)
+    k_band_fields = band_kernel(True)
 
     return dict(k_set_time=k_set_time, k_set_time_arr=k_set_time_arr, k_beta=k_beta, k_v0=k_v0, k_old_values=k_old_values, k_kappa=k_kappa,
                 k_gauge=k_gauge, k_point=k_point, k_observe=k_observe, k_reduce=k_reduce, k_gather_grad=k_gather_grad,

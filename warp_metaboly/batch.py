@@ -7,6 +7,7 @@ depend on the other cells of its batch: every kernel reads and writes only its o
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -25,7 +26,6 @@ def cell_minor(device) -> bool:
     :func:`per_cell_zeros`): on CUDA by default, never on the CPU, where one thread walks one
     cell's row and wants it contiguous. ``WARP_METABOLY_LAYOUT=cell|row`` overrides it (for
     measuring the two side by side; results are bit-identical, only addresses move)."""
-    import os
     forced = os.environ.get("WARP_METABOLY_LAYOUT", "")
     if forced not in ("", "cell", "row"):
         raise ValueError(f"WARP_METABOLY_LAYOUT={forced!r}: allowed 'cell' or 'row'")

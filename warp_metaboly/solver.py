@@ -15,6 +15,7 @@ every control point and below ``translation_rtol`` of the step's rigid translati
 """
 
 import functools
+import os
 
 import numpy as np
 import warp as wp
@@ -28,7 +29,6 @@ def band_kernel() -> str:
     """Which band assembly runs: ``k_band`` (the masked 9 × 9 nest, the default) or
     ``k_band_fields`` (``WARP_METABOLY_BAND=fields``; bit-identical, kernels/assemble.py says
     why both exist)."""
-    import os
     v = os.environ.get("WARP_METABOLY_BAND", "masked")
     if v not in ("masked", "fields"):
         raise ValueError(f"WARP_METABOLY_BAND={v!r}: allowed 'masked' or 'fields'")
@@ -61,7 +61,6 @@ def default_loop(device) -> str:
     """The iteration loop a solver uses on ``device``: "graph" on the CPU and on CUDA with
     conditional graph nodes (CUDA ≥ 12.4), "host" otherwise; the environment variable
     WARP_METABOLY_LOOP (host, device, graph) overrides it."""
-    import os
     env = os.environ.get("WARP_METABOLY_LOOP")
     if env:
         if env not in ("host", "device", "graph"):
