@@ -217,13 +217,12 @@ def build(dtype):
             vi = v[c, vs, i]
             dot = dot + wp.vec4d(U[c, 0, i] * vi, U[c, 1, i] * vi, U[c, 2, i] * vi,
                                  U[c, 3, i] * vi)
-        sd = wp.vec4d()
-        for k in range(NW):
-            sd[k] = S[c, k] * dot[k]
+        sk = wp.vec4d(S[c, 0], S[c, 1], S[c, 2], S[c, 3])
+        sd = wp.cw_mul(sk, dot)
         for i in range(n):
             o = out[c, os, i]
             for k in range(NW):
-                if S[c, k] != f64(0.0):
+                if sk[k] != f64(0.0):
                     o = o + sd[k] * U[c, k, i]
             out[c, os, i] = o
 
