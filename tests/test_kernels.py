@@ -204,13 +204,18 @@ def test_sphere_bending_energy_is_8_pi_D():
 
 def test_poles_stay_finite_and_converge():
     """[D2] No clamp at the poles: energy and gradient finite as the end spans shrink, and
-    the energy of the rest state converges under refinement."""
+    the energy of a smooth state converges under refinement. The state is Γ with the uniform
+    γ₀ (smooth, every term active, stretch ≈ 6.5e6 nN·µm); not X⁰, whose compatible image is
+    clipped at the poles (z′ = 0 there), a kink that converges only slowly."""
+    from warp_metaboly.geometry import GAMMA
     energies = {}
     for grading in (0.0, 0.6, 0.95):
         for n_el in (16, 32, 64):
             cell = Cell()
             b, s, _ = pair([cell], numerics(n_el=n_el, pole_grading=grading))
-            x = b.initial_state()
+            x = np.array(b.refs[0].ctrl, dtype=float, copy=True)
+            x[:, GAMMA] = cell.rest_shear
+            x = x.reshape(1, -1)
             E, g = s.value_and_grad(x, x, STEP)
             assert np.isfinite(E).all() and np.isfinite(g).all()
             energies[grading, n_el] = E[0]

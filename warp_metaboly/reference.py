@@ -360,8 +360,7 @@ class ReferenceModel:
 
     # ------------------------------------------------------------------ public API
     def initial_state(self) -> np.ndarray:
-        """X⁰: (ρ₀, z₀, 0, γ₀) for a uniform resting shear, else Γ's compatible image under
-        γ₀·e(σ) (``batch.rest_state_controls``) [D10]."""
+        """X⁰: Γ's compatible image under γ₀·e(σ) (``batch.rest_state_controls``) [D10]."""
         from .batch import rest_state_controls
         return rest_state_controls(self.quad, self.ref, self.cell)
 

@@ -48,7 +48,7 @@ class Frames:
 
 def prep_protocol(numerics: Numerics) -> dict:
     """[D9] The preparation, as recorded in the store."""
-    return {"rest_shape": "Gamma with rest_shear*sin(pi sigma)^rest_shear_envelope (its compatible image for an envelope > 0), 20 Newton steps of dt = T/100 (whatever the run's dt) with "
+    return {"rest_shape": "the compatible image of Gamma under rest_shear*sin(pi sigma)^rest_shear_envelope, 20 Newton steps of dt = T/100 (whatever the run's dt) with "
                           "K = 0, no wall, no activation; its volume is the target [D10]",
             "squeeze_cycles": numerics.squeeze_cycles, "ramp_cycles": numerics.ramp_cycles,
             "squeeze": "wall radius from max(r, 1.02 max rest radius) to r by smoothstep, "
