@@ -297,3 +297,56 @@ def test_float32_cells_that_fail_get_the_step_in_float64(rescue):
         assert FAILED not in codes and RECOVERED in codes, codes
     else:
         assert FAILED in codes, codes
+
+
+@pytest.mark.parametrize("cap", [(12, 3), (8, 1)])
+def test_deferred_status_reads_give_the_per_step_reads_numbers(cap):
+    """check_mode "segment" (the CUDA default): the steps between output times run with no
+    host read and a segment where a cell needed the recovery is re-run from its start with a
+    read per step; frames, statuses and iteration counts equal the per-step reads' bit for
+    bit. Iteration cap 12 with 3 sub-step levels: cells converge or recover, 3 of 5 segments pass
+    and 2 re-run (measured); cap 8 with 1 level: cells 2 and 3 are frozen at steps 3 and 15,
+    after which every step reads back."""
+    from warp_metaboly.params import Numerics
+    from warp_metaboly.simulate import Simulation
+    from warp_metaboly.solver import FAILED, RECOVERED
+    num = Numerics(n_el=8, steps_per_cycle=20, cycles=1.0, squeeze_cycles=0.1, ramp_cycles=0.1,
+                   max_iter=cap[0], substeps=cap[1], output_every=5)
+    cells = [Cell(confinement=0.7), Cell(confinement=1.0), Cell(), Cell(confinement=0.9, D=0.05)]
+    out, calls = {}, {}
+    for mode in ("step", "segment"):
+        sim = Simulation(cells, num, device="cpu")
+        sim.solver.check = mode
+        seen = {"deferred": 0, "rerun": 0}
+        end = sim.solver.end_segment
+
+        def spy(end=end, seen=seen):
+            r = end()
+            seen["deferred"] += 1
+            seen["rerun"] += r is None
+            return r
+        sim.solver.end_segment = spy
+        frames = []
+        sim.run(lambda j, obs, f, st, it: frames.append((f["rho"].copy(), st.copy(), it.copy())))
+        out[mode], calls[mode] = frames, seen
+    assert calls["step"]["deferred"] == 0
+    assert calls["segment"]["rerun"] > 0, calls
+    assert len(out["step"]) == len(out["segment"])
+    for (ra, sa, ia), (rb, sb, ib) in zip(out["step"], out["segment"]):
+        assert np.array_equal(ra, rb) and np.array_equal(sa, sb) and np.array_equal(ia, ib)
+    codes = set(np.concatenate([s for _, s, _ in out["step"]]).tolist())
+    if cap == (12, 3):
+        assert calls["segment"]["deferred"] > calls["segment"]["rerun"], calls  # some passed
+        assert RECOVERED in codes and FAILED not in codes
+    else:
+        assert FAILED in codes
+
+
+def test_check_mode_is_validated(monkeypatch):
+    from warp_metaboly.solver import check_mode
+    assert check_mode("cpu") == "step"
+    monkeypatch.setenv("WARP_METABOLY_CHECK", "segment")
+    assert check_mode("cpu") == "segment"
+    monkeypatch.setenv("WARP_METABOLY_CHECK", "often")
+    with pytest.raises(ValueError, match="WARP_METABOLY_CHECK"):
+        check_mode("cpu")

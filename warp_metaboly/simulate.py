@@ -1,7 +1,9 @@
 """The time loop: preparation [D9], backward-Euler steps, observables at output times, store.
 
-``simulate`` is the one entry point used by the CLI, the demo and sweeps. Host reads happen
-at output times only (and, for now, once per Newton iteration to count active cells).
+``simulate`` is the one entry point used by the CLI, the demo and sweeps. With the graph
+loop and check mode "segment" (the CUDA default, ``solver.check_mode``) the host reads back
+only at output times; otherwise the status once per step (the host loop: once per Newton
+iteration too).
 """
 from __future__ import annotations
 
@@ -213,17 +215,39 @@ class Simulation:
         if self.n_prep == 0 and start is None:
             obs, fields = self.initial_observation()
             on_frame(0, obs, fields, np.full(C, CONVERGED, dtype=np.int32), iters.copy())
-        for k in range(first, total):
-            xold = self.batch.state() if on_step is not None else None
-            self.solver.step(k)
-            if on_step is not None:
-                on_step(k, xold)
-            st = self.solver.status.numpy()
-            worst = np.maximum(worst, st)
-            iters = np.maximum(iters, self.solver.iters.numpy())
-            done = k + 1
-            if done >= self.n_prep and (done - self.n_prep) % self.numerics.output_every == 0:
-                j = (done - self.n_prep) // self.numerics.output_every
+        oe = self.numerics.output_every
+        k = first
+        while k < total:
+            # a segment ends at the next output time (or, in the preparation, after oe steps
+            # or at its end): its steps run without a host read where the solver allows it,
+            # and again with one per step if any cell needs the recovery (solver.check_mode)
+            end = (min(self.n_prep, k + oe) if k < self.n_prep
+                   else min(total, self.n_prep + ((k - self.n_prep) // oe + 1) * oe))
+            tally = None
+            if on_step is None and end - k > 1 and self.solver.can_defer():
+                self.solver.begin_segment()
+                for j in range(k, end):
+                    self.solver.step_deferred(j)
+                tally = self.solver.end_segment()
+            if tally is not None:
+                np.maximum(worst, tally[0], out=worst)
+                np.maximum(iters, tally[1], out=iters)
+                if on_progress is not None:
+                    for j in range(k + 1, end):
+                        on_progress(j, total)
+            else:
+                for j in range(k, end):
+                    xold = self.batch.state() if on_step is not None else None
+                    self.solver.step(j)
+                    if on_step is not None:
+                        on_step(j, xold)
+                    np.maximum(worst, self.solver.status.numpy(), out=worst)
+                    np.maximum(iters, self.solver.iters.numpy(), out=iters)
+                    if on_progress is not None and j + 1 < end:
+                        on_progress(j + 1, total)
+            done = end
+            if done >= self.n_prep and (done - self.n_prep) % oe == 0:
+                j = (done - self.n_prep) // oe
                 if j < self.n_times:
                     obs, fields = self.observe()
                     on_frame(j, obs, fields, worst.copy(), iters.copy())
@@ -231,6 +255,7 @@ class Simulation:
                 iters[:] = 0
             if on_progress is not None:
                 on_progress(done, total)
+            k = end
 
 
 def run_attrs(config_raw: dict | None, cells, numerics: Numerics, device: str) -> dict:

@@ -72,6 +72,34 @@ def default_loop(device) -> str:
     return "graph" if wp.is_conditional_graph_supported() else "host"
 
 
+def check_mode(device) -> str:
+    """When the host reads a step's status: "segment" (the default on CUDA) — the steps
+    between output times run as graph replays with no host read, their worst status and
+    iteration count kept on the device, and a segment in which any cell did not converge is
+    re-run from its start with a read after every step (the sub-step recovery, as before),
+    so the numbers are the same bit for bit (tests/test_solver.py); "step" (the default on
+    the CPU, where a read stalls no device queue and the segment's copies would only cost) —
+    a read after every step. The environment variable WARP_METABOLY_CHECK overrides it.
+    Only the graph loop defers (the others read back every iteration anyway)."""
+    default = "step" if wp.get_device(device).is_cpu else "segment"
+    v = os.environ.get("WARP_METABOLY_CHECK", default)
+    if v not in ("segment", "step"):
+        raise ValueError(f"WARP_METABOLY_CHECK={v!r}: allowed 'segment' or 'step'")
+    return v
+
+
+@functools.cache
+def _track_kernel():
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_track(status: wp.array(dtype=wp.int32), iters: wp.array(dtype=wp.int32),
+                worst: wp.array(dtype=wp.int32), itmax: wp.array(dtype=wp.int32)):
+        """A segment's worst status and largest iteration count per cell, on the device."""
+        c = wp.tid()
+        worst[c] = wp.max(worst[c], status[c])
+        itmax[c] = wp.max(itmax[c], iters[c])
+    return k_track
+
+
 @functools.cache
 def _step_kernels(dtype):
     @wp.kernel(enable_backward=False, module="unique")
@@ -274,6 +302,10 @@ class StepSolver:
         self._lscond = wp.zeros(1, dtype=wp.int32, device=dev)
         self._step = wp.zeros(1, dtype=wp.int32, device=dev)
         self._graphs: dict = {}
+        self.check = check_mode(dev)             # resolved (and checked) before any compute
+        self.seg_worst = z(wp.int32)
+        self.seg_iters = z(wp.int32)
+        self._snap: dict | None = None
         self.info = per_cell_zeros((C, L.NI), wp.float64, dev)
         n = batch.n_dof
         self.Z = per_cell_zeros((C, 4, n), wp.float64, dev)
@@ -415,6 +447,40 @@ class StepSolver:
             self.factor(self.mask)
             self._launch(self.LK["k_newton_dir"], b.n_cells, [self.mask, b.n_dof, b.n_ctrl]
                          + common + tail)
+
+    # -- steps without a host read (check_mode "segment") ----------------------------------
+    def can_defer(self) -> bool:
+        """Whether the next steps may run as :meth:`step_deferred` (graph loop, no frozen
+        cell, check mode "segment")."""
+        return self.loop == "graph" and self.check == "segment" and not self.failed.any()
+
+    def begin_segment(self) -> None:
+        """Keep the step state (the arrays the sub-step recovery restores) on the device, so
+        that a segment with a failed step can be re-run from its start."""
+        b = self.b
+        if self._snap is None:
+            self._snap = {k: wp.empty_like(b[k]) for k in _STEP_ARRAYS}
+        for k, a in self._snap.items():
+            wp.copy(a, b[k])
+        self.seg_worst.zero_()
+        self.seg_iters.zero_()
+
+    def step_deferred(self, step: int) -> None:
+        """:meth:`step` without its host read: one graph replay and the device-side tally."""
+        self._solve_graph(step, None)
+        self._launch(_track_kernel(), self.b.n_cells, [self.status, self.iters,
+                                                        self.seg_worst, self.seg_iters])
+
+    def end_segment(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The segment's (worst status, max iterations) per cell — the one host read of the
+        segment — or None, with the state put back to the segment's start, where a cell did
+        not converge at some step and the recovery has to run (``recover``)."""
+        worst = self.seg_worst.numpy()
+        if self.recover and np.any(worst != CONVERGED):
+            for k, a in self._snap.items():
+                wp.copy(self.b[k], a)
+            return None
+        return worst, self.seg_iters.numpy()
 
     def step(self, step: int, max_iter: int | None = None) -> None:
         """Solve X^{n+1} = argmin R_Δt(X; Xⁿ) from X = Xⁿ; leaves ``status`` and ``iters``.
