@@ -8,7 +8,7 @@ Warp names a module by a hash of its generated code, which does not depend on th
 the cubin (sm_90: H100 and H200) and PTX (Warp's default PTX arch, used when the driver is
 older than Warp's NVRTC) built here are the files `Module.load` looks for there. Every
 variant the package can build is compiled: assemble.build over both dtypes and all feature
-sets (wall / friction / plug / activity / wall profile), linalg.build and the solver's step kernels.
+sets (wall / friction / plug / activity / wall profile), linalg.build, the solver's step kernels and its segment tally.
 """
 from __future__ import annotations
 
@@ -42,6 +42,7 @@ def main(argv: list[str]) -> int:
                                                     activity=activity, profile=profile))
         linalg.build(dtype)
         solver._step_kernels(dtype)
+    solver._track_kernel()
     mods = [m for name, m in ctx.user_modules.items() if name not in before and m.kernels]
     ptx_arch = ctx.runtime.default_ptx_arch
     t0 = time.perf_counter()
