@@ -1,6 +1,9 @@
 """Short CPU/GPU agreement check of the current kernels (Newton and L-BFGS, f64 and f32; on
 the GPU both the host loop and the captured-graph loop): two cells, 10 steps from a
-stress-free start, states compared with the CPU host loop.
+stress-free start, states compared with the CPU host loop. Then the default cell's rest
+relaxation (D10; its start was rounding-sensitive until stop 12) on both devices, and a short
+run on CUDA with the host reads deferred to output times (check mode "segment", the CUDA
+default) against per-step reads.
 
     python benchmarks/gpu_smoke.py OUT.json
 """
@@ -36,6 +39,24 @@ def run(device, solver, precision, loop=None):
     return sim.batch.state(), max(st), time.perf_counter() - t
 
 
+def rest(device):
+    sim = Simulation([Cell(confinement=1.0), Cell()], Numerics(), device=device)
+    sim.relax_rest_shape()
+    return sim.rest_volume, sim.batch.state()
+
+
+def frames(device, check):
+    num = Numerics(n_el=12, steps_per_cycle=20, cycles=0.5, squeeze_cycles=0.1,
+                   ramp_cycles=0.1, output_every=5)
+    sim = Simulation([Cell(confinement=0.875), Cell(confinement=1.0)], num, device=device)
+    sim.solver.check = check
+    out = []
+    t = time.perf_counter()
+    sim.run(lambda j, obs, f, st, it: out.append((f["rho"], st, it)))
+    wp.synchronize_device(device)
+    return out, time.perf_counter() - t
+
+
 def main(out):
     res = {"device_name": wp.get_device("cuda:0").name}
     res["conditional_graphs"] = bool(wp.is_conditional_graph_supported())
@@ -51,6 +72,20 @@ def main(out):
                         "wall_s_gpu_incl_compile": tg, "wall_s_cpu_incl_compile": tc}
             print(key, res[key], flush=True)
             json.dump(res, open(out, "w"), indent=1)
+    vc, xc = rest("cpu")
+    vg, xg = rest("cuda:0")
+    res["rest_f64"] = {"rest_volume_cpu": vc.tolist(), "rest_volume_gpu": vg.tolist(),
+                       "max_state_diff_um": float(np.abs(xg - xc).max())}
+    print("rest_f64", res["rest_f64"], flush=True)
+    if res["conditional_graphs"]:
+        fs, ts = frames("cuda:0", "step")
+        fd, td = frames("cuda:0", "segment")
+        same = all(np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+                   and np.array_equal(a[2], b[2]) for a, b in zip(fs, fd)) and len(fs) == len(fd)
+        res["segment_vs_step"] = {"identical": bool(same), "frames": len(fs),
+                                  "wall_s_step": ts, "wall_s_segment": td}
+        print("segment_vs_step", res["segment_vs_step"], flush=True)
+    json.dump(res, open(out, "w"), indent=1)
 
 
 if __name__ == "__main__":
