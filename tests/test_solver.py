@@ -344,6 +344,7 @@ def test_deferred_status_reads_give_the_per_step_reads_numbers(cap):
 
 def test_check_mode_is_validated(monkeypatch):
     from warp_metaboly.solver import check_mode
+    monkeypatch.delenv("WARP_METABOLY_CHECK", raising=False)
     assert check_mode("cpu") == "step"
     monkeypatch.setenv("WARP_METABOLY_CHECK", "segment")
     assert check_mode("cpu") == "segment"
