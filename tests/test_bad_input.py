@@ -364,3 +364,13 @@ def test_cli_bad_config_leaves_existing_store_unchanged(complete_store, tmp_path
     assert main(["run", str(cfg), "--out", str(complete_store), "--device", "cpu"] + flags) == 2
     assert field in capsys.readouterr().err
     assert _snapshot(complete_store) == before
+
+
+def test_bench_work_precision_refuses_a_bad_confinement_before_compute(tmp_path, capsys):
+    from warp_metaboly.cli import main
+    out = tmp_path / "wp"
+    assert main(["bench", "work-precision", "--confinement", "20", "--out", str(out),
+                 "--device", "cpu"]) == 2
+    err = capsys.readouterr().err
+    assert "cell.confinement = 20.0" in err and "<= 10" in err
+    assert not out.exists()

@@ -28,6 +28,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     w.add_argument("--subset", choices=("full", "ci"), default="full",
                    help="full: n_el, dt, tolerance, solver and precision at the default "
                         "scene (default); ci: a few coarse runs")
+    w.add_argument("--confinement", type=float, default=1.0,
+                   help="d_cap/d_cell of the scene (default 1.0, the standard scene)")
     w.add_argument("--out", default="bench_work_precision", help="output directory")
     w.add_argument("--device", default=None)
     w.set_defaults(func=run_wp_cmd)
@@ -97,9 +99,16 @@ def run_tp_cmd(args) -> int:
 
 def run_wp_cmd(args) -> int:
     from .cli import _device, _quiet_warp
+    from .params import Cell, ConfigError
+    try:                                        # checked before anything is computed
+        Cell(confinement=args.confinement).validate()
+    except ConfigError as e:
+        print(f"warp-metaboly bench work-precision: --confinement: {e}", file=sys.stderr)
+        return 2
     _quiet_warp()
     from .workprecision import run_work_precision
-    rep = run_work_precision(args.subset, args.out, _device(args.device))
+    rep = run_work_precision(args.subset, args.out, _device(args.device),
+                             confinement=args.confinement)
     o = rep["observed_order"]
     print(f"observed order: in h {o['h']:.2f}, in dt {o['dt']:.2f}")
     c = rep["default_choice"]

@@ -135,11 +135,14 @@ def observed_order(x: np.ndarray, err: np.ndarray, floor: float = 0.0) -> float:
 
 
 def run_work_precision(subset: str = "full", out_dir: str | None = None, device: str = "cpu",
-                       log=print) -> dict:
-    """Run the plan; returns the report (and writes work_precision.json / .png)."""
+                       log=print, confinement: float = 1.0) -> dict:
+    """Run the plan; returns the report (and writes work_precision.json / .png).
+    ``confinement``: d_cap/d_cell of the scene (1.0, the standard scene that sets the default
+    resolution; another value checks that resolution for another scene, e.g. 1.8, whose
+    marginal contact converges more slowly: docs/status.md)."""
     import warp as wp
     from . import __version__
-    cell = Cell(confinement=1.0).validate()
+    cell = Cell(confinement=confinement).validate()
     base = base_numerics(subset)
     ref_num = reference_numerics(base, subset).validate()
     warm: set = set()
@@ -172,7 +175,8 @@ def run_work_precision(subset: str = "full", out_dir: str | None = None, device:
     choice = min(good, key=lambda r: r["wall_time"]) if good else None
     report = {"device": str(wp.get_device(device)), "subset": subset,
               "package_version": __version__, "warp_version": wp.config.version,
-              "scene": {"confinement": 1.0, "activation": "default", "cycles": base.cycles},
+              "scene": {"confinement": confinement, "activation": "default",
+                        "cycles": base.cycles},
               "base": dataclasses.asdict(base), "reference": dataclasses.asdict(ref_num),
               "reference_wall_time": ref["wall_time"],
               "reference_speeds": _cycle_speeds(ref, period).tolist(),
@@ -203,7 +207,8 @@ def _figure(report: dict, path: str) -> str:
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=7)
     o = report["observed_order"]
-    fig.suptitle(f"work-precision, d = 1.0, {report['device']}: order in h {o['h']:.2f}, "
+    d = report.get("scene", {}).get("confinement", 1.0)
+    fig.suptitle(f"work-precision, d = {d:g}, {report['device']}: order in h {o['h']:.2f}, "
                  f"in Δt {o['dt']:.2f}", fontsize=9)
     fig.subplots_adjust(left=0.08, right=0.98, bottom=0.13, top=0.88, wspace=0.25)
     fig.savefig(path, dpi=120)
