@@ -99,16 +99,15 @@ def run_tp_cmd(args) -> int:
 
 def run_wp_cmd(args) -> int:
     from .cli import _device, _quiet_warp
-    from .params import Cell, ConfigError
-    try:                                        # checked before anything is computed
-        Cell(confinement=args.confinement).validate()
+    from .params import ConfigError
+    _quiet_warp()
+    from .workprecision import run_work_precision
+    try:                # run_work_precision validates its scene before computing anything
+        rep = run_work_precision(args.subset, args.out, _device(args.device),
+                                 confinement=args.confinement)
     except ConfigError as e:
         print(f"warp-metaboly bench work-precision: --confinement: {e}", file=sys.stderr)
         return 2
-    _quiet_warp()
-    from .workprecision import run_work_precision
-    rep = run_work_precision(args.subset, args.out, _device(args.device),
-                             confinement=args.confinement)
     o = rep["observed_order"]
     print(f"observed order: in h {o['h']:.2f}, in dt {o['dt']:.2f}")
     c = rep["default_choice"]

@@ -207,8 +207,7 @@ def _figure(report: dict, path: str) -> str:
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=7)
     o = report["observed_order"]
-    d = report.get("scene", {}).get("confinement", 1.0)
-    fig.suptitle(f"work-precision, d = {d:g}, {report['device']}: order in h {o['h']:.2f}, "
+    fig.suptitle(f"work-precision, d = {report['scene']['confinement']:g}, {report['device']}: order in h {o['h']:.2f}, "
                  f"in Δt {o['dt']:.2f}", fontsize=9)
     fig.subplots_adjust(left=0.08, right=0.98, bottom=0.13, top=0.88, wspace=0.25)
     fig.savefig(path, dpi=120)
