@@ -20,6 +20,7 @@
 #   stress      bench stress, the full 245-scene matrix on cuda:0 (Robustness issue)
 #   sweep       sweeps/phase_confinement_friction.toml (2223 points) on cuda:0 and its phase
 #               figure (Sweeps issue)
+#   sweep_resume  the same sweep with --resume (a later call completes a sweep cut by its limit)
 #   wp          bench work-precision on cuda:0
 #   limits      the SI's limits at the default resolution (benchmarks/gpu_limits.py)
 #   share2      sweeps/quick.toml with 2 Dask workers sharing the GPU and with none (Multi-GPU)
@@ -57,6 +58,11 @@ stage() {
       { time $WM sweep sweeps/phase_confinement_friction.toml \
           --out /tmp/phase.zarr --overwrite --device ${DEV%%:*}; } 2>&1 | tail -8
       $WM plot /tmp/phase.zarr --kind phase --out "$OUT" ;;
+    sweep_resume)   # a later call completes a sweep cut by its stage limit (the store keeps every point)
+      { time $WM sweep sweeps/phase_confinement_friction.toml \
+          --out /tmp/phase.zarr --resume --device ${DEV%%:*}; } 2>&1 | tail -8
+      $WM plot /tmp/phase.zarr --kind phase --out "$OUT"
+      python -c "import zarr; g = zarr.open_group('/tmp/phase.zarr', mode='r'); print('complete', g.attrs.get('complete'), 'sessions', g.attrs.get('sessions'))" ;;
     wp) $WM bench work-precision --out "$OUT" --device $DEV ;;
     limits) python benchmarks/gpu_limits.py "$OUT/limits.json" --device $DEV ;;
     share2)

@@ -43,3 +43,18 @@ def test_layout_view_and_override(monkeypatch):
     monkeypatch.setenv("WARP_METABOLY_BAND", "dense")
     with pytest.raises(ValueError, match="WARP_METABOLY_BAND"):
         band_kernel()
+
+
+@pytest.mark.parametrize("name", ["WARP_METABOLY_BAND", "WARP_METABOLY_LAYOUT",
+                                  "WARP_METABOLY_LOOP", "WARP_METABOLY_CHECK"])
+def test_switches_read_alike(monkeypatch, name):
+    """Every switch: empty is unset (the default), an unknown value names the variable and
+    the allowed values."""
+    from warp_metaboly.envopts import SWITCHES, env_choice
+    monkeypatch.setenv(name, "")
+    assert env_choice(name) is None
+    monkeypatch.setenv(name, SWITCHES[name][-1])
+    assert env_choice(name) == SWITCHES[name][-1]
+    monkeypatch.setenv(name, "bogus")
+    with pytest.raises(ValueError, match=f"{name}='bogus': allowed .*'{SWITCHES[name][0]}'"):
+        env_choice(name)

@@ -7,7 +7,6 @@ depend on the other cells of its batch: every kernel reads and writes only its o
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -15,6 +14,7 @@ import warp as wp
 
 from . import geometry
 from .params import Cell, Numerics
+from .envopts import env_choice
 from .kernels import assemble as A
 from .kernels.assemble import Features
 
@@ -26,9 +26,7 @@ def cell_minor(device) -> bool:
     :func:`per_cell_zeros`): on CUDA by default, never on the CPU, where one thread walks one
     cell's row and wants it contiguous. ``WARP_METABOLY_LAYOUT=cell|row`` overrides it (for
     measuring the two side by side; results are bit-identical, only addresses move)."""
-    forced = os.environ.get("WARP_METABOLY_LAYOUT", "")
-    if forced not in ("", "cell", "row"):
-        raise ValueError(f"WARP_METABOLY_LAYOUT={forced!r}: allowed 'cell' or 'row'")
+    forced = env_choice("WARP_METABOLY_LAYOUT")
     if forced:
         return forced == "cell"
     return wp.get_device(device).is_cuda

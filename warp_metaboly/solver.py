@@ -15,12 +15,12 @@ every control point and below ``translation_rtol`` of the step's rigid translati
 """
 
 import functools
-import os
 
 import numpy as np
 import warp as wp
 
 from .batch import Batch, per_cell_zeros
+from .envopts import env_choice
 from .kernels import assemble as A
 from .kernels import linalg as L
 from .kernels.terms import wall_profile_offset
@@ -29,10 +29,7 @@ def band_kernel() -> str:
     """Which band assembly runs: ``k_band`` (the masked 9 × 9 nest, the default) or
     ``k_band_fields`` (``WARP_METABOLY_BAND=fields``; bit-identical, kernels/assemble.py says
     why both exist)."""
-    v = os.environ.get("WARP_METABOLY_BAND", "masked")
-    if v not in ("masked", "fields"):
-        raise ValueError(f"WARP_METABOLY_BAND={v!r}: allowed 'masked' or 'fields'")
-    return "k_band_fields" if v == "fields" else "k_band"
+    return "k_band_fields" if env_choice("WARP_METABOLY_BAND") == "fields" else "k_band"
 
 
 RUNNING, CONVERGED, MAX_ITER, LINESEARCH_FAILED, NONFINITE, RECOVERED, FAILED, PENETRATED = \
@@ -61,10 +58,8 @@ def default_loop(device) -> str:
     """The iteration loop a solver uses on ``device``: "graph" on the CPU and on CUDA with
     conditional graph nodes (CUDA ≥ 12.4), "host" otherwise; the environment variable
     WARP_METABOLY_LOOP (host, device, graph) overrides it."""
-    env = os.environ.get("WARP_METABOLY_LOOP")
+    env = env_choice("WARP_METABOLY_LOOP")
     if env:
-        if env not in ("host", "device", "graph"):
-            raise ValueError(f"WARP_METABOLY_LOOP = {env!r}: must be host, device or graph")
         return env
     dev = wp.get_device(device)
     if dev.is_cpu:
@@ -81,11 +76,10 @@ def check_mode(device) -> str:
     the CPU, where a read stalls no device queue and the segment's copies would only cost) —
     a read after every step. The environment variable WARP_METABOLY_CHECK overrides it.
     Only the graph loop defers (the others read back every iteration anyway)."""
-    default = "step" if wp.get_device(device).is_cpu else "segment"
-    v = os.environ.get("WARP_METABOLY_CHECK", default)
-    if v not in ("segment", "step"):
-        raise ValueError(f"WARP_METABOLY_CHECK={v!r}: allowed 'segment' or 'step'")
-    return v
+    v = env_choice("WARP_METABOLY_CHECK")
+    if v:
+        return v
+    return "step" if wp.get_device(device).is_cpu else "segment"
 
 
 @functools.cache
