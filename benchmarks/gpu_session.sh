@@ -34,6 +34,7 @@ WM="python -P -m warp_metaboly"
 export PYTHONUNBUFFERED=1   # stages cut by their time limit still leave their progress lines
 DEV="${DEV:-cuda:0}"
 SCALE_PREC="${SCALE_PREC:-f64 f32}"
+TP_SIZES="${TP_SIZES:-1 10 100 1000 10000 100000}"   # bench throughput's batch sizes
 if [ -f .wpcache.tar.xz ] && [ ! -d /tmp/.wpcache ]; then tar -xJf .wpcache.tar.xz -C /tmp; fi
 [ -d /tmp/.wpcache ] && export WARP_CACHE_PATH=/tmp/.wpcache
 ncubin() { find /tmp/.wpcache -name '*.cubin' -o -name '*.ptx' 2>/dev/null | wc -l; }
@@ -49,7 +50,7 @@ stage() {
     scale) $WM bench scale --device $DEV --cells 10000 --cycles 3 --out "$OUT" \
              --precision $SCALE_PREC ;;
     throughput) $WM bench throughput --out "$OUT" --device $DEV \
-                  --sizes 1 10 100 1000 10000 100000 ;;
+                  --sizes ${TP_SIZES:-1 10 100 1000 10000 100000} ;;
     demo)
       rm -rf /tmp/demo_gpu /tmp/demo_cpu; { time $WM demo --out /tmp/demo_gpu --device $DEV; } 2>&1 | tail -14
       { time $WM demo --out /tmp/demo_cpu --device cpu; } 2>&1 | tail -14 ;;
@@ -76,7 +77,7 @@ for arg in "$@"; do
   name="${arg%%=*}"; limit="${STAGE_LIMIT:-240}"
   [ "$name" != "$arg" ] && limit="${arg#*=}"
   t0=$(date +%s)
-  ( export -f stage; export OUT WM DEV SCALE_PREC; timeout -k 5 "$limit" bash -c "stage $name" ) 2>&1 \
+  ( export -f stage; export OUT WM DEV SCALE_PREC TP_SIZES; timeout -k 5 "$limit" bash -c "stage $name" ) 2>&1 \
     | grep -v "^Warp CUDA warning" | tee "$OUT/$name.txt"
   rc=${PIPESTATUS[0]}
   echo "$name rc=$rc $(( $(date +%s) - t0 )) s" | tee -a "$OUT/stages.txt"
