@@ -6,7 +6,10 @@ red forwards, blue backwards). Left: x = d_cap/d_cell, y = the point's measured 
 (``sweep_store.SUMMARIES["xi"]``, log axis) — ξ is an outcome, not a grid axis, so the
 points are drawn as squares where they fall. Right: x = d_cap/d_cell, y = the activation
 shear amplitude; cells of the (confinement, amplitude) grid show the median over the other
-swept parameters, with the number of points aggregated in the title. Points without a valid
+swept parameters, with the number of points aggregated in the title. A sweep of one amplitude
+has no second axis to map, so the right panel is then the speed against confinement: per
+confinement the median over the other swept parameters (line) and their range (band,
+:func:`confinement_profile`). Points without a valid
 gait (failed, unconverged, or no full cycle) are red crosses; free cells (no wall) are
 counted in the title, not drawn; the SI's Movie S13 confinements 0.875, 1.0, 1.375, 1.8 are
 ringed in black where the sweep has them.
@@ -19,7 +22,7 @@ import numpy as np
 from matplotlib.colors import TwoSlopeNorm
 from matplotlib.figure import Figure
 
-__all__ = ["MOVIE_S13_CONFINEMENTS", "phase_diagram"]
+__all__ = ["MOVIE_S13_CONFINEMENTS", "confinement_profile", "phase_diagram"]
 
 MOVIE_S13_CONFINEMENTS = (0.875, 1.0, 1.375, 1.8)
 
@@ -46,6 +49,83 @@ def _ring_s13(ax, x, y, keep):
         ax.plot(x[hit], y[hit], "o", mfc="none", mec="k", ms=5, mew=0.8,
                 label="Movie S13 confinement")
     return hit.any()
+
+
+def confinement_profile(conf, value, valid) -> dict[str, np.ndarray]:
+    """Per distinct confinement (``x``, ascending): the median, minimum and maximum of
+    ``value`` over the ``valid`` points there (NaN where none is valid), the number of points
+    (``n``) and whether any point there is not valid (``failed``). Non-finite confinements
+    (free cells) are left out."""
+    conf, value, valid = (np.asarray(a) for a in (conf, value, valid))
+    keep = np.isfinite(conf)
+    xs = np.unique(conf[keep])
+    out = {k: np.full(xs.size, np.nan) for k in ("median", "min", "max")}
+    out["n"] = np.zeros(xs.size, dtype=int)
+    out["failed"] = np.zeros(xs.size, dtype=bool)
+    for j, x in enumerate(xs):
+        sel = keep & (conf == x)
+        good = sel & valid.astype(bool) & np.isfinite(value)
+        out["n"][j] = int(sel.sum())
+        out["failed"][j] = bool((sel & ~valid.astype(bool)).any())
+        if good.any():
+            v = value[good]
+            out["median"][j], out["min"][j], out["max"][j] = np.median(v), v.min(), v.max()
+    out["x"] = xs
+    return out
+
+
+def _speed_against_confinement(ax, conf, bl, valid, walled, shear):
+    prof = confinement_profile(np.where(walled, conf, np.nan), bl, valid)
+    xs = prof["x"]
+    ax.fill_between(xs, prof["min"], prof["max"], color="C3", alpha=0.2, lw=0,
+                    label="range over the other swept parameters")
+    ax.plot(xs, prof["median"], "-o", color="C3", ms=3, lw=1.2, label="median")
+    ax.axhline(0.0, color="0.5", lw=0.6)
+    f = prof["failed"]
+    if f.any():
+        ax.plot(xs[f], np.nan_to_num(prof["median"][f]), "x", color="red", ms=9, mew=2,
+                label="has failed / unconverged points")
+    _ring_s13(ax, xs, prof["median"], np.isfinite(prof["median"]))
+    ax.set_xlabel("confinement d_cap / d_cell")
+    ax.set_ylabel("body lengths per cycle")
+    amp = np.unique(shear[walled])
+    ax.set_title(f"speed against confinement (A = {amp[0]:g}; up to {int(prof['n'].max())} "
+                 "points per confinement)", fontsize=9)
+
+
+def _amplitude_map(ax2, conf, bl, valid, walled, shear, xs, ys, norm):
+    """The (confinement, amplitude) heat map: each cell the median over the other swept
+    parameters."""
+    grid = np.full((len(ys), len(xs)), np.nan)
+    counts = np.zeros_like(grid, dtype=int)
+    failed = np.zeros_like(grid, dtype=bool)
+    for i, y in enumerate(ys):
+        for j, x in enumerate(xs):
+            sel = walled & (conf == x) & (shear == y)
+            counts[i, j] = int(sel.sum())
+            good = sel & valid
+            if good.any():
+                grid[i, j] = float(np.median(bl[good]))
+            failed[i, j] = bool((sel & ~valid).any())
+    if xs.size and ys.size:
+        def edges(v):
+            if v.size == 1:
+                return np.array([v[0] - 0.5 * max(abs(v[0]), 1) * 0.1,
+                                 v[0] + 0.5 * max(abs(v[0]), 1) * 0.1])
+            mid = 0.5 * (v[1:] + v[:-1])
+            return np.concatenate([[2 * v[0] - mid[0]], mid, [2 * v[-1] - mid[-1]]])
+        ax2.pcolormesh(edges(xs), edges(ys), np.ma.masked_invalid(grid), cmap="RdBu_r",
+                       norm=norm, shading="flat", edgecolors="0.6", linewidth=0.3)
+        fi, fj = np.nonzero(failed)
+        if fi.size:
+            ax2.plot(xs[fj], ys[fi], "x", color="red", ms=9, mew=2,
+                     label="has failed / unconverged points")
+        X, Y = np.meshgrid(xs, ys)
+        _ring_s13(ax2, X.ravel(), Y.ravel(), np.isfinite(grid.ravel()))
+    agg = int(counts.max()) if counts.size else 0
+    ax2.set_xlabel("confinement d_cap / d_cell")
+    ax2.set_ylabel("activation shear amplitude A")
+    ax2.set_title(f"confinement × amplitude (median of {agg} points per cell)", fontsize=9)
 
 
 def phase_diagram(store, path) -> str:
@@ -92,44 +172,24 @@ def phase_diagram(store, path) -> str:
                   fontsize=9)
 
     xs, ys = np.unique(conf[walled]), np.unique(shear[walled])
-    grid = np.full((len(ys), len(xs)), np.nan)
-    counts = np.zeros_like(grid, dtype=int)
-    failed = np.zeros_like(grid, dtype=bool)
-    for i, y in enumerate(ys):
-        for j, x in enumerate(xs):
-            sel = walled & (conf == x) & (shear == y)
-            counts[i, j] = int(sel.sum())
-            good = sel & valid
-            if good.any():
-                grid[i, j] = float(np.median(bl[good]))
-            failed[i, j] = bool((sel & ~valid).any())
-    if xs.size and ys.size:
-        def edges(v):
-            if v.size == 1:
-                return np.array([v[0] - 0.5 * max(abs(v[0]), 1) * 0.1,
-                                 v[0] + 0.5 * max(abs(v[0]), 1) * 0.1])
-            mid = 0.5 * (v[1:] + v[:-1])
-            return np.concatenate([[2 * v[0] - mid[0]], mid, [2 * v[-1] - mid[-1]]])
-        ax2.pcolormesh(edges(xs), edges(ys), np.ma.masked_invalid(grid), cmap="RdBu_r",
-                       norm=norm, shading="flat", edgecolors="0.6", linewidth=0.3)
-        fi, fj = np.nonzero(failed)
-        if fi.size:
-            ax2.plot(xs[fj], ys[fi], "x", color="red", ms=9, mew=2,
-                     label="has failed / unconverged points")
-        X, Y = np.meshgrid(xs, ys)
-        _ring_s13(ax2, X.ravel(), Y.ravel(), np.isfinite(grid.ravel()))
-    agg = int(counts.max()) if counts.size else 0
-    ax2.set_xlabel("confinement d_cap / d_cell")
-    ax2.set_ylabel("activation shear amplitude A")
-    ax2.set_title(f"confinement × amplitude (median of {agg} points per cell"
-                  + ("; one amplitude in this sweep" if ys.size == 1 else "") + ")", fontsize=9)
+    if ys.size == 1:
+        _speed_against_confinement(ax2, conf, bl, valid, walled, shear)
+    else:
+        _amplitude_map(ax2, conf, bl, valid, walled, shear, xs, ys, norm)
     for ax in (ax1, ax2):
         ax.grid(alpha=0.3)
         handles, labels = ax.get_legend_handles_labels()
         if handles:
-            ax.legend(fontsize=7, loc="best", framealpha=0.7)
-    fig.subplots_adjust(left=0.07, right=0.89, bottom=0.12, top=0.86, wspace=0.25)
-    cb = fig.colorbar(sc, cax=fig.add_axes([0.91, 0.12, 0.015, 0.74]))
+            line_panel = ax is ax2 and ys.size == 1      # empty beyond the wall's reach
+            ax.legend(fontsize=7, loc="center right" if line_panel else "best", framealpha=0.7)
+    if ys.size == 1:    # the colours are the left panel's only: its colour bar beside it
+        fig.subplots_adjust(left=0.07, right=0.97, bottom=0.12, top=0.86, wspace=0.42)
+        p1 = ax1.get_position()
+        cax = fig.add_axes([p1.x1 + 0.01, p1.y0, 0.012, p1.height])
+    else:
+        fig.subplots_adjust(left=0.07, right=0.89, bottom=0.12, top=0.86, wspace=0.25)
+        cax = fig.add_axes([0.91, 0.12, 0.015, 0.74])
+    cb = fig.colorbar(sc, cax=cax)
     cb.set_label("body lengths per cycle")
     desc = d["attrs"].get("description") or os.path.basename(os.path.normpath(str(store)))
     fig.suptitle(f"{desc}: {int(done.sum())}/{len(conf)} points done"
