@@ -35,6 +35,7 @@ export PYTHONUNBUFFERED=1   # stages cut by their time limit still leave their p
 DEV="${DEV:-cuda:0}"
 SCALE_PREC="${SCALE_PREC:-f64 f32}"
 TP_SIZES="${TP_SIZES:-1 10 100 1000 10000 100000}"   # bench throughput's batch sizes
+SWEEP_BS="${SWEEP_BS:-}"   # the sweep stage's --batch-size (empty: "auto", one batch of 2223 on a GPU)
 if [ -f .wpcache.tar.xz ] && [ ! -d /tmp/.wpcache ]; then tar -xJf .wpcache.tar.xz -C /tmp; fi
 [ -d /tmp/.wpcache ] && export WARP_CACHE_PATH=/tmp/.wpcache
 ncubin() { find /tmp/.wpcache -name '*.cubin' -o -name '*.ptx' 2>/dev/null | wc -l; }
@@ -56,7 +57,7 @@ stage() {
       { time $WM demo --out /tmp/demo_cpu --device cpu; } 2>&1 | tail -14 ;;
     stress) $WM bench stress --out "$OUT" --device $DEV ;;
     sweep)
-      { time $WM sweep sweeps/phase_confinement_friction.toml \
+      { time $WM sweep sweeps/phase_confinement_friction.toml ${SWEEP_BS:+--batch-size $SWEEP_BS} \
           --out /tmp/phase.zarr --overwrite --device ${DEV%%:*}; } 2>&1 | tail -8
       $WM plot /tmp/phase.zarr --kind phase --out "$OUT" ;;
     sweep_resume)   # a later call completes a sweep cut by its stage limit (the store keeps every point)
@@ -77,7 +78,7 @@ for arg in "$@"; do
   name="${arg%%=*}"; limit="${STAGE_LIMIT:-240}"
   [ "$name" != "$arg" ] && limit="${arg#*=}"
   t0=$(date +%s)
-  ( export -f stage; export OUT WM DEV SCALE_PREC TP_SIZES; timeout -k 5 "$limit" bash -c "stage $name" ) 2>&1 \
+  ( export -f stage; export OUT WM DEV SCALE_PREC TP_SIZES SWEEP_BS; timeout -k 5 "$limit" bash -c "stage $name" ) 2>&1 \
     | grep -v "^Warp CUDA warning" | tee "$OUT/$name.txt"
   rc=${PIPESTATUS[0]}
   echo "$name rc=$rc $(( $(date +%s) - t0 )) s" | tee -a "$OUT/stages.txt"

@@ -351,3 +351,49 @@ def test_check_mode_is_validated(monkeypatch):
     monkeypatch.setenv("WARP_METABOLY_CHECK", "often")
     with pytest.raises(ValueError, match="WARP_METABOLY_CHECK"):
         check_mode("cpu")
+
+
+def test_cells_recovered_at_different_levels_keep_the_steps_clock_and_rates():
+    """Two cells fail one step; one recovers with 2 sub-steps, the other needs 4. The first
+    must leave the step with the step's own clock and data (not the later level's, which
+    prepared every cell: τ = (4n + 4)·Δt, a frame time periods ahead), and both recovered
+    cells' observables must be those of the full step from Xⁿ to the state reached."""
+    from warp_metaboly.kernels.assemble import P_DT, P_TRAMP, P_TSQ, S_T
+    from warp_metaboly.params import Numerics
+    from warp_metaboly.simulate import Simulation
+    from warp_metaboly.solver import MAX_ITER, RECOVERED
+    num = Numerics(n_el=8, steps_per_cycle=20, cycles=0.5, squeeze_cycles=0.1,
+                   ramp_cycles=0.1, substeps=3)
+    sim = Simulation([Cell(confinement=0.9), Cell(confinement=1.0)], num, device="cpu")
+    sim.relax_rest_shape()
+    s, b = sim.solver, sim.batch
+    k0 = sim.n_prep + 2
+    for k in range(k0):
+        s.step(k)
+    real, calls = s._solve, []
+
+    def forced(step, max_iter=None, active=None):
+        real(step, max_iter, active)
+        calls.append(step)
+        st = s.status.numpy()
+        if len(calls) == 1:
+            st[:] = MAX_ITER                 # the full step: both fail
+        elif len(calls) <= 3:
+            st[1] = MAX_ITER                 # 2 sub-steps: cell 1 fails again
+        s.status.assign(st)
+    s._solve = forced
+    xn = b.state().copy()
+    s.step(k0)
+    s._solve = real
+    assert list(s.status.numpy()) == [RECOVERED, RECOVERED]
+    assert calls[:3] == [k0, 2 * k0, 2 * k0 + 1] and calls[3:] == [4 * k0 + j for j in range(4)]
+    cp, sv = b["cellp"].numpy(), b["stepv"].numpy()
+    t_step = (k0 + 1) * cp[:, P_DT] - cp[:, P_TSQ] - cp[:, P_TRAMP]
+    np.testing.assert_allclose(sv[:, S_T], t_step, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(b["xold"].numpy(), xn)
+    # the observables' inputs equal a fresh preparation of the full step at the final state
+    got = {k: b[k].numpy().copy() for k in ("stepv", "oldq", "v0q", "red", "g")}
+    s.prepare(k0)
+    s.evaluate()
+    for k, v in got.items():
+        np.testing.assert_array_equal(v, b[k].numpy(), err_msg=k)

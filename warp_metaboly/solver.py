@@ -532,17 +532,28 @@ class StepSolver:
             remaining &= ~ok64
         keep = ~(recovered | remaining)            # cells that had converged: their numbers
         frozen = remaining                         # failed every level: back to Xⁿ
+        x = b["x"].numpy().copy()
+        x[keep] = snap["x"][keep]
+        x[frozen] = xn[frozen]
+        if rescued_x is not None:
+            sel = np.isfinite(rescued_x[:, 0]) & recovered
+            x[sel] = rescued_x[sel]
+        b["x"].assign(x)
+        b["xold"].assign(xn)
+        # The sub-steps left every cell's step data (clock, wall, activation, Xⁿ at the
+        # points, κ; prepared for all cells, masked or not) at some sub-step: a cell recovered
+        # at one level then carried a later level's clock (Δt undivided, τ = (step·m+j+1)·Δt,
+        # frames periods ahead) and rates over the last sub-step only. Prepared again for the
+        # whole step from Xⁿ and evaluated at X^{n+1}, a recovered step's observables are those
+        # of a full step that converged there (tests/test_solver.py).
+        self.prepare(step)
+        self.evaluate()
         for k in _STEP_ARRAYS:
+            if k in ("x", "xold"):
+                continue
             now = b[k].numpy().copy()
             now[keep] = snap[k][keep]
-            if k in ("x", "xold"):
-                now[frozen] = xn[frozen]
-            if k == "x" and rescued_x is not None:
-                sel = np.isfinite(rescued_x[:, 0]) & recovered
-                now[sel] = rescued_x[sel]
             b[k].assign(now)
-        if rescued_x is not None and np.any(np.isfinite(rescued_x[:, 0]) & recovered):
-            self.evaluate()                        # g, red of the rescued states
         self.fail_reason[frozen] = first_status[frozen]
         self.fail_step[frozen] = step
         st = first_status
