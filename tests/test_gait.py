@@ -227,3 +227,18 @@ def test_a_tapered_capillary_run_end_to_end(tmp_path):
     out = tmp_path / "figs"
     assert main(["plot", store, "--out", str(out)]) == 0
     assert len(list(out.glob("*.png"))) >= 5 and len(list(out.glob("*.gif"))) == 2
+
+
+def test_a_cell_with_broken_frame_times_is_invalid_not_fatal(store):
+    """A cell whose frame times do not increase gets gait_valid False and a warning; the
+    other cells of the store are measured as before (a sweep batch is not lost)."""
+    d = dict(read_store(store))
+    good = gait.measure(d)
+    t = np.array(d["t"], dtype=float)
+    t[1, 5] = t[1, 4]
+    d["t"] = t
+    with pytest.warns(UserWarning, match="cell 1: need at least two increasing frame times"):
+        m = gait.measure(d)
+    assert not m["gait_valid"][1]
+    assert m["gait_valid"][0] == good["gait_valid"][0]
+    np.testing.assert_array_equal(m["speed"][0], good["speed"][0])

@@ -264,7 +264,11 @@ def measure(store, tol: float = DEFAULT_TOL) -> dict[str, np.ndarray]:
         if not np.isfinite(period[c]):        # no period coordinate: from the config attrs
             period[c] = float(d["attrs"]["config"]["cell"][c].get("activation", {})
                               .get("period", 16.7))
-        F[c] = frames_per_cycle(t[c], period[c])
+        try:
+            F[c] = frames_per_cycle(t[c], period[c])
+        except ValueError as e:   # one cell's record, not the batch's: that cell is invalid
+            warnings.warn(f"cell {c}: {e}; its gait is not measured", stacklevel=2)
+            F[c] = NT             # no whole cycle: gait_valid False below
     n_cyc = int(max(((NT - 1) // F).max(), 0))
 
     names_scalar = [k for k in SUMMARY_META if k not in ("frames_per_cycle", "gait_valid",
