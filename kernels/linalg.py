@@ -75,8 +75,10 @@ def band_cholesky(L: wp.array3d(dtype=f64), c: int, n: int):
     strict (BAND × BAND) triangle below it, 171 independent updates per column instead of a
     chain of dependent dot products; each entry receives them in the left-looking form's order
     (ascending column). The pivot is the left-looking dot product (descending column), as
-    before: the result is bit-identical to the left-looking loops this replaced, which
-    matters because the rest-shape relaxation (D10) amplifies rounding differences."""
+    before: the result is bit-identical to the left-looking loops this replaced, so stores
+    made before the change reproduce. (The rest-shape relaxation (D10) once amplified such
+    rounding differences; since its start is Γ's compatible image it propagates them
+    linearly, docs/status.md.)"""
     ok = int(1)
     dmax = f64(0.0)
     for j in range(n):
