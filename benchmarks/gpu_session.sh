@@ -51,20 +51,16 @@ stage() {
     scale) $WM bench scale --device $DEV --cells 10000 --cycles 3 --out "$OUT" \
              --precision $SCALE_PREC ;;
     throughput) $WM bench throughput --out "$OUT" --device $DEV \
-                  --sizes ${TP_SIZES:-1 10 100 1000 10000 100000} ;;
+                  --sizes $TP_SIZES ;;
     demo)
       rm -rf /tmp/demo_gpu /tmp/demo_cpu; { time $WM demo --out /tmp/demo_gpu --device $DEV; } 2>&1 | tail -14
       { time $WM demo --out /tmp/demo_cpu --device cpu; } 2>&1 | tail -14 ;;
     stress) $WM bench stress --out "$OUT" --device $DEV ;;
-    sweep)
+    sweep|sweep_resume)   # sweep_resume completes a store cut by a stage limit
+      mode=--overwrite; [ "$1" = sweep_resume ] && mode=--resume
       { time $WM sweep sweeps/phase_confinement_friction.toml ${SWEEP_BS:+--batch-size $SWEEP_BS} \
-          --out /tmp/phase.zarr --overwrite --device ${DEV%%:*}; } 2>&1 | tail -8
+          --out /tmp/phase.zarr $mode --device ${DEV%%:*}; } 2>&1 | tail -8
       $WM plot /tmp/phase.zarr --kind phase --out "$OUT" ;;
-    sweep_resume)   # a later call completes a sweep cut by its stage limit (the store keeps every point)
-      { time $WM sweep sweeps/phase_confinement_friction.toml \
-          --out /tmp/phase.zarr --resume --device ${DEV%%:*}; } 2>&1 | tail -8
-      $WM plot /tmp/phase.zarr --kind phase --out "$OUT"
-      python -c "import zarr; g = zarr.open_group('/tmp/phase.zarr', mode='r'); print('complete', g.attrs.get('complete'), 'sessions', g.attrs.get('sessions'))" ;;
     wp) $WM bench work-precision --out "$OUT" --device $DEV ;;
     limits) python benchmarks/gpu_limits.py "$OUT/limits.json" --device $DEV ;;
     share2)

@@ -9,6 +9,16 @@ from warp_metaboly.solver import StepSolver
 
 STEP = 7    # step index used for comparisons: t_new = (STEP+1)·Δt (no preparation)
 
+# The [numerics] table of the tests' tiny sweep specs: one short cycle at n_el 6.
+TINY_SWEEP_NUMERICS = """[numerics]
+n_el = 6
+steps_per_cycle = 20
+cycles = 1.0
+output_every = 2
+squeeze_cycles = 0.25
+ramp_cycles = 0.25
+"""
+
 
 def numerics(**kw):
     base = dict(n_el=8, n_gauss=4, steps_per_cycle=50, squeeze_cycles=0.0, ramp_cycles=0.0)

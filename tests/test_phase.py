@@ -6,16 +6,11 @@ import pytest
 from warp_metaboly import phase
 from warp_metaboly.sweep import load_sweep, run_sweep
 
+from helpers import TINY_SWEEP_NUMERICS
+
 TINY = """
 description = "tiny sweep over two amplitudes"
-[numerics]
-n_el = 6
-steps_per_cycle = 20
-cycles = 1.0
-output_every = 2
-squeeze_cycles = 0.25
-ramp_cycles = 0.25
-[sweep]
+""" + TINY_SWEEP_NUMERICS + """[sweep]
 batch_size = 2
 trajectories = "none"
 [grid]

@@ -12,16 +12,11 @@ import pytest
 from warp_metaboly.params import ConfigError
 from warp_metaboly.sweep import load_sweep, plan_batches, point_coords, run_sweep
 
+from helpers import TINY_SWEEP_NUMERICS
+
 TINY = """
 description = "tiny sweep for the tests"
-[numerics]
-n_el = 6
-steps_per_cycle = 20
-cycles = 1.0
-output_every = 2
-squeeze_cycles = 0.25
-ramp_cycles = 0.25
-[sweep]
+""" + TINY_SWEEP_NUMERICS + """[sweep]
 batch_size = 1
 trajectories = "centroid"
 [grid]

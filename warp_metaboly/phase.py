@@ -99,14 +99,10 @@ def _amplitude_map(ax2, conf, bl, valid, walled, shear, xs, ys, norm):
     grid = np.full((len(ys), len(xs)), np.nan)
     counts = np.zeros_like(grid, dtype=int)
     failed = np.zeros_like(grid, dtype=bool)
-    for i, y in enumerate(ys):
-        for j, x in enumerate(xs):
-            sel = walled & (conf == x) & (shear == y)
-            counts[i, j] = int(sel.sum())
-            good = sel & valid
-            if good.any():
-                grid[i, j] = float(np.median(bl[good]))
-            failed[i, j] = bool((sel & ~valid).any())
+    for i, y in enumerate(ys):      # each row: the profile over the confinements it holds
+        prof = confinement_profile(np.where(walled & (shear == y), conf, np.nan), bl, valid)
+        j = np.searchsorted(xs, prof["x"])
+        grid[i, j], counts[i, j], failed[i, j] = prof["median"], prof["n"], prof["failed"]
     if xs.size and ys.size:
         def edges(v):
             if v.size == 1:
@@ -172,7 +168,8 @@ def phase_diagram(store, path) -> str:
                   fontsize=9)
 
     xs, ys = np.unique(conf[walled]), np.unique(shear[walled])
-    if ys.size == 1:
+    line_panel = ys.size == 1       # one amplitude: no second axis to map
+    if line_panel:
         _speed_against_confinement(ax2, conf, bl, valid, walled, shear)
     else:
         _amplitude_map(ax2, conf, bl, valid, walled, shear, xs, ys, norm)
@@ -180,9 +177,9 @@ def phase_diagram(store, path) -> str:
         ax.grid(alpha=0.3)
         handles, labels = ax.get_legend_handles_labels()
         if handles:
-            line_panel = ax is ax2 and ys.size == 1      # empty beyond the wall's reach
-            ax.legend(fontsize=7, loc="center right" if line_panel else "best", framealpha=0.7)
-    if ys.size == 1:    # the colours are the left panel's only: its colour bar beside it
+            right = line_panel and ax is ax2      # the line panel is empty beyond the wall's reach
+            ax.legend(fontsize=7, loc="center right" if right else "best", framealpha=0.7)
+    if line_panel:      # the colours are the left panel's only: its colour bar beside it
         fig.subplots_adjust(left=0.07, right=0.97, bottom=0.12, top=0.86, wspace=0.42)
         p1 = ax1.get_position()
         cax = fig.add_axes([p1.x1 + 0.01, p1.y0, 0.012, p1.height])
