@@ -9,7 +9,7 @@
 #   later:  source /root/.warp-stage/env.sh && bash benchmarks/gpu_session.sh STAGE …
 # The kernel cache built on a CPU machine (benchmarks/precompile_cuda.py) is unpacked to
 # /tmp/.wpcache and used through WARP_CACHE_PATH: NVRTC then runs only for what it lacks (the
-# count is printed at the end). Stages (outputs under $OUT; stores go to /tmp on the device):
+# count is printed at the end). Stages (outputs under $OUT, i.e. $WORK; stores go to /tmp on the device):
 #   smoke       CPU/GPU agreement, host and graph loops (benchmarks/gpu_smoke.py)
 #   profile     per-kernel GPU time of 5 steps of 1e4 cells, f64 and f32 (gpu_profile.py), f64
 #               also with the row layout of the per-cell work arrays (batch.per_cell_zeros)
@@ -27,8 +27,14 @@
 # STAGE_LIMIT (seconds, default 240) caps each stage; NAME=SECONDS overrides one, e.g.
 # `bash benchmarks/gpu_session.sh smoke=60 scale=200`.
 set -uo pipefail
+# A device call brings back at most 8 files from $OUT: the stages write into $WORK, packed
+# after every stage (so a call cut at its limit still brings back the stages before) into
+# $OUT/gpu_session.tar.gz, and the sweep's store into $OUT/phase_gpu.zarr.tar.gz (compared
+# here with the CPU store by benchmarks/compare_stores.py).
 OUT="${OUT:-/tmp/gpu_out}"
-mkdir -p "$OUT"
+WORK="${WORK:-/tmp/gpu_work}"
+mkdir -p "$OUT" "$WORK"
+pack() { tar -czf "$OUT/gpu_session.tar.gz.tmp" -C "$WORK" . && mv "$OUT/gpu_session.tar.gz.tmp" "$OUT/gpu_session.tar.gz"; }
 # -P: the source tree's warp_metaboly/ (cwd) must not shadow the installed wheel, which maps kernels/
 WM="python -P -m warp_metaboly"
 export PYTHONUNBUFFERED=1   # stages cut by their time limit still leave their progress lines
@@ -40,7 +46,7 @@ if [ -f .wpcache.tar.xz ] && [ ! -d /tmp/.wpcache ]; then tar -xJf .wpcache.tar.
 [ -d /tmp/.wpcache ] && export WARP_CACHE_PATH=/tmp/.wpcache
 ncubin() { find /tmp/.wpcache -name '*.cubin' -o -name '*.ptx' 2>/dev/null | wc -l; }
 n0=$(ncubin)
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > "$OUT/device.txt" 2>&1 || true
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > "$WORK/device.txt" 2>&1 || true
 stage() {
   case "$1" in
     smoke) python benchmarks/gpu_smoke.py "$OUT/smoke.json" ;;
@@ -60,6 +66,7 @@ stage() {
       mode=--overwrite; [ "$1" = sweep_resume ] && mode=--resume
       { time $WM sweep sweeps/phase_confinement_friction.toml ${SWEEP_BS:+--batch-size $SWEEP_BS} \
           --out /tmp/phase.zarr $mode --device ${DEV%%:*}; } 2>&1 | tail -8
+      tar -czf "$RET/phase_gpu.zarr.tar.gz" -C /tmp phase.zarr
       $WM plot /tmp/phase.zarr --kind phase --out "$OUT" ;;
     wp) $WM bench work-precision --out "$OUT" --device $DEV ;;
     limits) python benchmarks/gpu_limits.py "$OUT/limits.json" --device $DEV ;;
@@ -74,9 +81,11 @@ for arg in "$@"; do
   name="${arg%%=*}"; limit="${STAGE_LIMIT:-240}"
   [ "$name" != "$arg" ] && limit="${arg#*=}"
   t0=$(date +%s)
-  ( export -f stage; export OUT WM DEV SCALE_PREC TP_SIZES SWEEP_BS; timeout -k 5 "$limit" bash -c "stage $name" ) 2>&1 \
-    | grep -v "^Warp CUDA warning" | tee "$OUT/$name.txt"
+  ( export -f stage; export RET="$OUT" OUT="$WORK" WM DEV SCALE_PREC TP_SIZES SWEEP_BS; timeout -k 5 "$limit" bash -c "stage $name" ) 2>&1 \
+    | grep -v "^Warp CUDA warning" | tee "$WORK/$name.txt"
   rc=${PIPESTATUS[0]}
-  echo "$name rc=$rc $(( $(date +%s) - t0 )) s" | tee -a "$OUT/stages.txt"
+  echo "$name rc=$rc $(( $(date +%s) - t0 )) s" | tee -a "$WORK/stages.txt"
+  pack
 done
-echo "kernel cache: $n0 binaries carried, $(( $(ncubin) - n0 )) compiled on this machine" | tee -a "$OUT/stages.txt"
+echo "kernel cache: $n0 binaries carried, $(( $(ncubin) - n0 )) compiled on this machine" | tee -a "$WORK/stages.txt"
+pack
