@@ -60,3 +60,42 @@ def test_right_panel_follows_the_number_of_amplitudes(two_amplitudes, tmp_path, 
     png = phase.phase_diagram(two_amplitudes, tmp_path / "p.png")
     assert called == [panel]
     assert (tmp_path / "p.png").stat().st_size > 10_000 and png.endswith("p.png")
+
+
+def test_still_changing_judges_the_last_two_cycles_against_a_floor():
+    T, L = 10.0, 50.0                     # s, µm: 1 µm/s is 0.2 body lengths per cycle
+    sc = np.array([[1.00, 1.00],          # settled
+                   [1.00, 1.10],          # 10 % change: still changing
+                   [1.00, 1.04],          # 4 %: within 5 %
+                   [0.001, 0.003],        # 0.0004 body lengths per cycle, change ×3: below the floor
+                   [0.02, 0.08],          # 0.016 body lengths, change 0.012 > 5 % of the floor 0.02
+                   [np.nan, 1.0]])        # a cycle missing: not judged
+    got = phase.still_changing(sc, T, L)
+    np.testing.assert_array_equal(got, [False, True, False, False, True, False])
+    assert not phase.still_changing(sc[:, :1], T, L).any()        # one cycle: nothing to judge
+    np.testing.assert_array_equal(phase.still_changing(sc, T, L, rtol=0.03),
+                                  [False, True, True, False, True, False])
+
+
+def test_points_still_changing_are_marked(two_amplitudes, monkeypatch):
+    load = phase._load
+
+    def changing_first_point(store):       # the tiny sweep runs one cycle: add one before it
+        d = load(store)
+        last = d["speed_cycle"][:, -1]
+        prev = last.copy()
+        prev[0] = 2.0 * last[0] if abs(last[0]) > 0 else 1.0
+        d["speed_cycle"] = np.stack([prev, last], axis=1)
+        return d
+
+    def labels(fig):
+        return [t.get_text() for ax in fig.axes if ax.get_legend()
+                for t in ax.get_legend().get_texts()]
+
+    fig = phase._figure(two_amplitudes)
+    assert not any("still changing" in x for x in labels(fig))
+    assert "still changing" not in fig._suptitle.get_text()
+    monkeypatch.setattr(phase, "_load", changing_first_point)
+    fig = phase._figure(two_amplitudes)
+    assert sum("still changing" in x for x in labels(fig)) == 2       # both panels
+    assert "1 still changing" in fig._suptitle.get_text()

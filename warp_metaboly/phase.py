@@ -12,7 +12,10 @@ confinement the median over the other swept parameters (line) and their range (b
 :func:`confinement_profile`). Points without a valid
 gait (failed, unconverged, or no full cycle) are red crosses; free cells (no wall) are
 counted in the title, not drawn; the SI's Movie S13 confinements 0.875, 1.0, 1.375, 1.8 are
-ringed in black where the sweep has them.
+ringed in black where the sweep has them. Points whose speed is still changing between the
+last two cycles (:func:`still_changing`: not yet on the limit cycle, so the colour is a
+transient's speed) are outlined by orange diamonds, and a confinement or grid cell that holds
+one is marked the same way on the right.
 """
 from __future__ import annotations
 
@@ -22,9 +25,38 @@ import numpy as np
 from matplotlib.colors import TwoSlopeNorm
 from matplotlib.figure import Figure
 
-__all__ = ["MOVIE_S13_CONFINEMENTS", "confinement_profile", "phase_diagram"]
+__all__ = ["MOVIE_S13_CONFINEMENTS", "SETTLE_RTOL", "SETTLE_FLOOR", "confinement_profile",
+           "phase_diagram", "still_changing"]
 
 MOVIE_S13_CONFINEMENTS = (0.875, 1.0, 1.375, 1.8)
+
+#: A point's speed is "still changing" where its displacement per cycle differs between the
+#: last two cycles by more than SETTLE_RTOL of the last one's ...
+SETTLE_RTOL = 0.05
+#: ... or, for a cell that barely moves, of SETTLE_FLOOR body lengths per cycle: below that
+#: a change is the free cell's drift through the gauge drag (D6; measured in the phase spec
+#: on CPU at d ≥ 1.85, no contact: 0.0008 body lengths per cycle, changing by 0.001), not a
+#: gait that has yet to settle.
+SETTLE_FLOOR = 0.02
+_CHANGING = dict(marker="D", mfc="none", mec="darkorange", ms=8, mew=1.4, ls="none")
+
+
+def still_changing(speed_cycle, period, body_length, rtol: float = SETTLE_RTOL,
+                   floor: float = SETTLE_FLOOR) -> np.ndarray:
+    """(point,) bool: True where the last two full cycles' displacements, in body lengths,
+    differ by more than ``rtol · max(|last|, floor)``. ``speed_cycle`` (point, cycle) in µm/s
+    (the sweep store's array), ``period`` in s, ``body_length`` in µm. Points with fewer than
+    two finite cycle speeds are not judged (False): one cycle says nothing about the next."""
+    s = np.atleast_2d(np.asarray(speed_cycle, dtype=float))
+    out = np.zeros(s.shape[0], dtype=bool)
+    if s.shape[1] < 2:
+        return out
+    with np.errstate(invalid="ignore", divide="ignore"):
+        scale = np.asarray(period, dtype=float) / np.asarray(body_length, dtype=float)
+        last, prev = s[:, -1] * scale, s[:, -2] * scale
+        judged = np.isfinite(last) & np.isfinite(prev)
+        out[judged] = (np.abs(last - prev) > rtol * np.maximum(np.abs(last), floor))[judged]
+    return out
 
 
 def _load(store) -> dict:
@@ -32,6 +64,7 @@ def _load(store) -> dict:
     g = open_sweep(store)
     out = {k: np.asarray(a[...]) for k, a in g.arrays()
            if a.ndim == 1 and a.shape[0] == g.attrs["n_points"]}
+    out["speed_cycle"] = np.asarray(g["speed_cycle"][...])
     out["attrs"] = dict(g.attrs)
     return out
 
@@ -74,7 +107,7 @@ def confinement_profile(conf, value, valid) -> dict[str, np.ndarray]:
     return out
 
 
-def _speed_against_confinement(ax, conf, bl, valid, walled, shear):
+def _speed_against_confinement(ax, conf, bl, valid, walled, shear, changing):
     prof = confinement_profile(np.where(walled, conf, np.nan), bl, valid)
     xs = prof["x"]
     ax.fill_between(xs, prof["min"], prof["max"], color="C3", alpha=0.2, lw=0,
@@ -85,6 +118,10 @@ def _speed_against_confinement(ax, conf, bl, valid, walled, shear):
     if f.any():
         ax.plot(xs[f], np.nan_to_num(prof["median"][f]), "x", color="red", ms=9, mew=2,
                 label="has failed / unconverged points")
+    ch = confinement_profile(np.where(walled, conf, np.nan), bl, ~changing)["failed"]
+    if ch.any():
+        ax.plot(xs[ch], np.nan_to_num(prof["median"][ch]), **_CHANGING,
+                label=f"speed still changing (> {SETTLE_RTOL:.0%} between the last 2 cycles)")
     _ring_s13(ax, xs, prof["median"], np.isfinite(prof["median"]))
     ax.set_xlabel("confinement d_cap / d_cell")
     ax.set_ylabel("body lengths per cycle")
@@ -93,16 +130,19 @@ def _speed_against_confinement(ax, conf, bl, valid, walled, shear):
                  "points per confinement)", fontsize=9)
 
 
-def _amplitude_map(ax2, conf, bl, valid, walled, shear, xs, ys, norm):
+def _amplitude_map(ax2, conf, bl, valid, walled, shear, xs, ys, norm, changing):
     """The (confinement, amplitude) heat map: each cell the median over the other swept
     parameters."""
     grid = np.full((len(ys), len(xs)), np.nan)
     counts = np.zeros_like(grid, dtype=int)
     failed = np.zeros_like(grid, dtype=bool)
+    moving = np.zeros_like(grid, dtype=bool)
     for i, y in enumerate(ys):      # each row: the profile over the confinements it holds
-        prof = confinement_profile(np.where(walled & (shear == y), conf, np.nan), bl, valid)
+        row = np.where(walled & (shear == y), conf, np.nan)
+        prof = confinement_profile(row, bl, valid)
         j = np.searchsorted(xs, prof["x"])
         grid[i, j], counts[i, j], failed[i, j] = prof["median"], prof["n"], prof["failed"]
+        moving[i, j] = confinement_profile(row, bl, ~changing)["failed"]
     if xs.size and ys.size:
         def edges(v):
             if v.size == 1:
@@ -116,6 +156,10 @@ def _amplitude_map(ax2, conf, bl, valid, walled, shear, xs, ys, norm):
         if fi.size:
             ax2.plot(xs[fj], ys[fi], "x", color="red", ms=9, mew=2,
                      label="has failed / unconverged points")
+        mi, mj = np.nonzero(moving)
+        if mi.size:
+            ax2.plot(xs[mj], ys[mi], **_CHANGING,
+                     label=f"speed still changing (> {SETTLE_RTOL:.0%} between the last 2 cycles)")
         X, Y = np.meshgrid(xs, ys)
         _ring_s13(ax2, X.ravel(), Y.ravel(), np.isfinite(grid.ravel()))
     agg = int(counts.max()) if counts.size else 0
@@ -126,6 +170,13 @@ def _amplitude_map(ax2, conf, bl, valid, walled, shear, xs, ys, norm):
 
 def phase_diagram(store, path) -> str:
     """The two-panel phase diagram of a sweep store as a PNG at ``path``; returns the path."""
+    fig = _figure(store)
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fig.savefig(path, dpi=130)
+    return os.fspath(path)
+
+
+def _figure(store) -> Figure:
     d = _load(store)
     conf = d["confinement"].astype(float)
     bl = d["body_lengths_per_cycle"].astype(float)
@@ -135,6 +186,8 @@ def phase_diagram(store, path) -> str:
     valid = d["gait_valid"].astype(bool) & (status >= 0)
     done = status >= 0
     walled = np.isfinite(conf) & done
+    changing = valid & walled & still_changing(d["speed_cycle"], d["activation_period"],
+                                               d["body_length"])
     n_free = int(np.sum(~np.isfinite(conf)))
     norm = _norm(bl[valid & walled])
     fig = Figure(figsize=(11, 4.6))
@@ -148,6 +201,9 @@ def phase_diagram(store, path) -> str:
         ybad = np.where(np.isfinite(xi[bad]) & (xi[bad] > 0), xi[bad],
                         np.nanmin(xi[ok]) if ok.any() else 1.0)
         ax1.plot(conf[bad], ybad, "x", color="red", ms=9, mew=2, label="failed / unconverged")
+    if (changing & ok).any():
+        ax1.plot(conf[changing & ok], xi[changing & ok], **_CHANGING,
+                 label=f"speed still changing (> {SETTLE_RTOL:.0%} between the last 2 cycles)")
     _ring_s13(ax1, conf, xi, ok)
     nox = valid & walled & ~(np.isfinite(xi) & (xi > 0))
     no_xi = int(np.sum(nox))
@@ -170,9 +226,9 @@ def phase_diagram(store, path) -> str:
     xs, ys = np.unique(conf[walled]), np.unique(shear[walled])
     line_panel = ys.size == 1       # one amplitude: no second axis to map
     if line_panel:
-        _speed_against_confinement(ax2, conf, bl, valid, walled, shear)
+        _speed_against_confinement(ax2, conf, bl, valid, walled, shear, changing)
     else:
-        _amplitude_map(ax2, conf, bl, valid, walled, shear, xs, ys, norm)
+        _amplitude_map(ax2, conf, bl, valid, walled, shear, xs, ys, norm, changing)
     for ax in (ax1, ax2):
         ax.grid(alpha=0.3)
         handles, labels = ax.get_legend_handles_labels()
@@ -190,7 +246,7 @@ def phase_diagram(store, path) -> str:
     cb.set_label("body lengths per cycle")
     desc = d["attrs"].get("description") or os.path.basename(os.path.normpath(str(store)))
     fig.suptitle(f"{desc}: {int(done.sum())}/{len(conf)} points done"
-                 + (f", {n_free} unconfined not drawn" if n_free else ""), fontsize=10)
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    fig.savefig(path, dpi=130)
-    return os.fspath(path)
+                 + (f", {n_free} unconfined not drawn" if n_free else "")
+                 + (f", {int(changing.sum())} still changing" if changing.any() else ""),
+                 fontsize=10)
+    return fig
