@@ -401,3 +401,19 @@ def test_task_device_per_worker(monkeypatch):
     assert S._task_device("cuda") == "cuda:2"
     monkeypatch.setenv("WM_DASK_CUDA", "1")
     assert S._task_device("cuda") == "cuda:0"
+
+
+def test_cli_counts_points_still_changing(spec_file, reference_store, tmp_path, capsys,
+                                          monkeypatch):
+    import shutil
+    from warp_metaboly import phase
+    from warp_metaboly.cli import main
+    out = str(tmp_path / "copy.zarr")
+    shutil.copytree(reference_store, out)
+    assert main(["sweep", spec_file, "--out", out, "--resume", "--device", "cpu"]) == 0
+    assert "still changing" not in capsys.readouterr().out      # one cycle: nothing judged
+    monkeypatch.setattr(phase, "still_changing", lambda sc, *a, **k: np.ones(len(sc), bool))
+    assert main(["sweep", spec_file, "--out", out, "--resume", "--device", "cpu"]) == 0
+    n_walled = phase.changing_points(out).size
+    assert n_walled > 0
+    assert f"{n_walled} points have a speed still changing" in capsys.readouterr().out

@@ -99,4 +99,10 @@ def run(args) -> int:
     print(f"store: {res.store}: {res.computed} points computed, {res.skipped} already done, "
           f"{res.failed} without a valid gait; batch size {res.batch_size}; "
           f"{res.wall_time:.1f} s on {res.device}")
+    from .phase import SETTLE_RTOL, changing_points
+    n = changing_points(res.store).size
+    if n:
+        print(f"{n} points have a speed still changing by more than {SETTLE_RTOL:.0%} between "
+              "the last two cycles (phase.still_changing): not on the limit cycle yet, more "
+              "cycles would settle them")
     return 0

@@ -26,7 +26,7 @@ from matplotlib.colors import TwoSlopeNorm
 from matplotlib.figure import Figure
 
 __all__ = ["MOVIE_S13_CONFINEMENTS", "SETTLE_RTOL", "SETTLE_FLOOR", "confinement_profile",
-           "phase_diagram", "still_changing"]
+           "changing_points", "phase_diagram", "still_changing"]
 
 MOVIE_S13_CONFINEMENTS = (0.875, 1.0, 1.375, 1.8)
 
@@ -107,6 +107,24 @@ def confinement_profile(conf, value, valid) -> dict[str, np.ndarray]:
     return out
 
 
+def _masks(d: dict):
+    """(valid, done, walled, changing) of a loaded store: a valid gait, computed, in a wall,
+    and valid in a wall with a speed still changing."""
+    conf, status = d["confinement"].astype(float), d["status"]
+    valid = d["gait_valid"].astype(bool) & (status >= 0)
+    done = status >= 0
+    walled = np.isfinite(conf) & done
+    changing = valid & walled & still_changing(d["speed_cycle"], d["activation_period"],
+                                               d["body_length"])
+    return valid, done, walled, changing
+
+
+def changing_points(store) -> np.ndarray:
+    """Indices of the points of a sweep store, in a wall with a valid gait, whose speed is
+    still changing between the last two cycles (:func:`still_changing`)."""
+    return np.flatnonzero(_masks(_load(store))[3])
+
+
 def _speed_against_confinement(ax, conf, bl, valid, walled, shear, changing):
     prof = confinement_profile(np.where(walled, conf, np.nan), bl, valid)
     xs = prof["x"]
@@ -182,12 +200,7 @@ def _figure(store) -> Figure:
     bl = d["body_lengths_per_cycle"].astype(float)
     xi = d["xi"].astype(float)
     shear = d["activation_shear"].astype(float)
-    status = d["status"]
-    valid = d["gait_valid"].astype(bool) & (status >= 0)
-    done = status >= 0
-    walled = np.isfinite(conf) & done
-    changing = valid & walled & still_changing(d["speed_cycle"], d["activation_period"],
-                                               d["body_length"])
+    valid, done, walled, changing = _masks(d)
     n_free = int(np.sum(~np.isfinite(conf)))
     norm = _norm(bl[valid & walled])
     fig = Figure(figsize=(11, 4.6))
