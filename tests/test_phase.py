@@ -32,6 +32,10 @@ def test_confinement_profile_median_range_and_failures():
     assert np.isnan(p["median"][2])                                    # nothing valid at 1.2
     np.testing.assert_array_equal(p["n"], [2, 3, 1])
     np.testing.assert_array_equal(p["failed"], [False, True, True])
+    assert not p["flagged"].any()
+    flag = np.array([False, False, True, False, False, True, False])     # the free cell's flag left out
+    np.testing.assert_array_equal(phase.confinement_profile(conf, val, valid, flag)["flagged"],
+                                  [False, True, False])
 
 
 @pytest.fixture(scope="module")
@@ -77,11 +81,15 @@ def test_still_changing_judges_the_last_two_cycles_against_a_floor():
                                   [False, True, True, False, True, False])
 
 
-def test_points_still_changing_are_marked(two_amplitudes, monkeypatch):
+@pytest.mark.parametrize("amplitudes", [2, 1])      # right panel: heat map, speed line
+def test_points_still_changing_are_marked(two_amplitudes, monkeypatch, amplitudes):
     load = phase._load
 
     def changing_first_point(store):       # the tiny sweep runs one cycle: add one before it
         d = load(store)
+        if amplitudes == 1:
+            keep = d["activation_shear"] == d["activation_shear"].min()
+            d = {k: (v[keep] if isinstance(v, np.ndarray) else v) for k, v in d.items()}
         last = d["speed_cycle"][:, -1]
         prev = last.copy()
         prev[0] = 2.0 * last[0] if abs(last[0]) > 0 else 1.0

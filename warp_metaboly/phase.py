@@ -38,7 +38,8 @@ SETTLE_RTOL = 0.05
 #: on CPU at d ≥ 1.85, no contact: 0.0008 body lengths per cycle, changing by 0.001), not a
 #: gait that has yet to settle.
 SETTLE_FLOOR = 0.02
-_CHANGING = dict(marker="D", mfc="none", mec="darkorange", ms=8, mew=1.4, ls="none")
+_CHANGING = dict(marker="D", mfc="none", mec="darkorange", ms=8, mew=1.4, ls="none",
+                 label=f"speed still changing (> {SETTLE_RTOL:.0%} between the last 2 cycles)")
 
 
 def still_changing(speed_cycle, period, body_length, rtol: float = SETTLE_RTOL,
@@ -84,22 +85,26 @@ def _ring_s13(ax, x, y, keep):
     return hit.any()
 
 
-def confinement_profile(conf, value, valid) -> dict[str, np.ndarray]:
+def confinement_profile(conf, value, valid, flag=None) -> dict[str, np.ndarray]:
     """Per distinct confinement (``x``, ascending): the median, minimum and maximum of
     ``value`` over the ``valid`` points there (NaN where none is valid), the number of points
-    (``n``) and whether any point there is not valid (``failed``). Non-finite confinements
+    (``n``), whether any point there is not valid (``failed``) and, given a boolean ``flag``
+    per point, whether any point there is flagged (``flagged``). Non-finite confinements
     (free cells) are left out."""
     conf, value, valid = (np.asarray(a) for a in (conf, value, valid))
+    flag = np.zeros(conf.shape, dtype=bool) if flag is None else np.asarray(flag, dtype=bool)
     keep = np.isfinite(conf)
     xs = np.unique(conf[keep])
     out = {k: np.full(xs.size, np.nan) for k in ("median", "min", "max")}
     out["n"] = np.zeros(xs.size, dtype=int)
     out["failed"] = np.zeros(xs.size, dtype=bool)
+    out["flagged"] = np.zeros(xs.size, dtype=bool)
     for j, x in enumerate(xs):
         sel = keep & (conf == x)
         good = sel & valid.astype(bool) & np.isfinite(value)
         out["n"][j] = int(sel.sum())
         out["failed"][j] = bool((sel & ~valid.astype(bool)).any())
+        out["flagged"][j] = bool((sel & flag).any())
         if good.any():
             v = value[good]
             out["median"][j], out["min"][j], out["max"][j] = np.median(v), v.min(), v.max()
@@ -126,7 +131,7 @@ def changing_points(store) -> np.ndarray:
 
 
 def _speed_against_confinement(ax, conf, bl, valid, walled, shear, changing):
-    prof = confinement_profile(np.where(walled, conf, np.nan), bl, valid)
+    prof = confinement_profile(np.where(walled, conf, np.nan), bl, valid, changing)
     xs = prof["x"]
     ax.fill_between(xs, prof["min"], prof["max"], color="C3", alpha=0.2, lw=0,
                     label="range over the other swept parameters")
@@ -136,10 +141,9 @@ def _speed_against_confinement(ax, conf, bl, valid, walled, shear, changing):
     if f.any():
         ax.plot(xs[f], np.nan_to_num(prof["median"][f]), "x", color="red", ms=9, mew=2,
                 label="has failed / unconverged points")
-    ch = confinement_profile(np.where(walled, conf, np.nan), bl, ~changing)["failed"]
+    ch = prof["flagged"]
     if ch.any():
-        ax.plot(xs[ch], np.nan_to_num(prof["median"][ch]), **_CHANGING,
-                label=f"speed still changing (> {SETTLE_RTOL:.0%} between the last 2 cycles)")
+        ax.plot(xs[ch], np.nan_to_num(prof["median"][ch]), **_CHANGING)
     _ring_s13(ax, xs, prof["median"], np.isfinite(prof["median"]))
     ax.set_xlabel("confinement d_cap / d_cell")
     ax.set_ylabel("body lengths per cycle")
@@ -156,11 +160,11 @@ def _amplitude_map(ax2, conf, bl, valid, walled, shear, xs, ys, norm, changing):
     failed = np.zeros_like(grid, dtype=bool)
     moving = np.zeros_like(grid, dtype=bool)
     for i, y in enumerate(ys):      # each row: the profile over the confinements it holds
-        row = np.where(walled & (shear == y), conf, np.nan)
-        prof = confinement_profile(row, bl, valid)
+        prof = confinement_profile(np.where(walled & (shear == y), conf, np.nan), bl, valid,
+                                   changing)
         j = np.searchsorted(xs, prof["x"])
         grid[i, j], counts[i, j], failed[i, j] = prof["median"], prof["n"], prof["failed"]
-        moving[i, j] = confinement_profile(row, bl, ~changing)["failed"]
+        moving[i, j] = prof["flagged"]
     if xs.size and ys.size:
         def edges(v):
             if v.size == 1:
@@ -176,8 +180,7 @@ def _amplitude_map(ax2, conf, bl, valid, walled, shear, xs, ys, norm, changing):
                      label="has failed / unconverged points")
         mi, mj = np.nonzero(moving)
         if mi.size:
-            ax2.plot(xs[mj], ys[mi], **_CHANGING,
-                     label=f"speed still changing (> {SETTLE_RTOL:.0%} between the last 2 cycles)")
+            ax2.plot(xs[mj], ys[mi], **_CHANGING)
         X, Y = np.meshgrid(xs, ys)
         _ring_s13(ax2, X.ravel(), Y.ravel(), np.isfinite(grid.ravel()))
     agg = int(counts.max()) if counts.size else 0
@@ -215,8 +218,7 @@ def _figure(store) -> Figure:
                         np.nanmin(xi[ok]) if ok.any() else 1.0)
         ax1.plot(conf[bad], ybad, "x", color="red", ms=9, mew=2, label="failed / unconverged")
     if (changing & ok).any():
-        ax1.plot(conf[changing & ok], xi[changing & ok], **_CHANGING,
-                 label=f"speed still changing (> {SETTLE_RTOL:.0%} between the last 2 cycles)")
+        ax1.plot(conf[changing & ok], xi[changing & ok], **_CHANGING)
     _ring_s13(ax1, conf, xi, ok)
     nox = valid & walled & ~(np.isfinite(xi) & (xi > 0))
     no_xi = int(np.sum(nox))
