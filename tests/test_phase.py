@@ -72,13 +72,14 @@ def test_still_changing_judges_the_last_two_cycles_against_a_floor():
                    [1.00, 1.10],          # 10 % change: still changing
                    [1.00, 1.04],          # 4 %: within 5 %
                    [0.001, 0.003],        # 0.0004 body lengths per cycle, change ×3: below the floor
-                   [0.02, 0.08],          # 0.016 body lengths, change 0.012 > 5 % of the floor 0.02
+                   [0.02, 0.08],          # 0.016 body lengths, change 0.012 > 5 % of the floor 0.05
+                   [0.02, 0.025],         # change 0.001 body lengths < 5 % of the floor
                    [np.nan, 1.0]])        # a cycle missing: not judged
     got = phase.still_changing(sc, T, L)
-    np.testing.assert_array_equal(got, [False, True, False, False, True, False])
+    np.testing.assert_array_equal(got, [False, True, False, False, True, False, False])
     assert not phase.still_changing(sc[:, :1], T, L).any()        # one cycle: nothing to judge
     np.testing.assert_array_equal(phase.still_changing(sc, T, L, rtol=0.03),
-                                  [False, True, True, False, True, False])
+                                  [False, True, True, False, True, False, False])
 
 
 @pytest.mark.parametrize("amplitudes", [2, 1])      # right panel: heat map, speed line

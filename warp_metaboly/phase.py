@@ -33,11 +33,14 @@ MOVIE_S13_CONFINEMENTS = (0.875, 1.0, 1.375, 1.8)
 #: A point's speed is "still changing" where its displacement per cycle differs between the
 #: last two cycles by more than SETTLE_RTOL of the last one's ...
 SETTLE_RTOL = 0.05
-#: ... or, for a cell that barely moves, of SETTLE_FLOOR body lengths per cycle: below that
-#: a change is the free cell's drift through the gauge drag (D6; measured in the phase spec
-#: on CPU at d ≥ 1.85, no contact: 0.0008 body lengths per cycle, changing by 0.001), not a
-#: gait that has yet to settle.
-SETTLE_FLOOR = 0.02
+#: ... or, for a cell that barely moves, of SETTLE_FLOOR body lengths per cycle (a change
+#: of 0.0025 body lengths, 0.15 µm per cycle for the 60 µm cell): below that a change is the
+#: drift of a cell out of contact through the gauge drag (D6), not a gait that has yet to
+#: settle. Measured in the phase spec on CPU beyond the wall's reach (d ≥ 1.875): 0.0008
+#: body lengths per cycle changing by 0.001 between cycles 2 and 3 at n_el 20; 0.0013,
+#: changing by 0.0012–0.0015, at n_el 32–48. Where the bulge first touches (d = 1.85, n_el
+#: 32) cycles 3 and 4 differ by 0.0066: flagged.
+SETTLE_FLOOR = 0.05
 _CHANGING = dict(marker="D", mfc="none", mec="darkorange", ms=8, mew=1.4, ls="none",
                  label=f"speed still changing (> {SETTLE_RTOL:.0%} between the last 2 cycles)")
 
