@@ -20,6 +20,11 @@ shear = [3.0, 4.0]
 """
 
 
+def _points(d, keep):
+    """The loaded store ``d`` (phase._load) restricted to the points ``keep``."""
+    return {k: (v[keep] if isinstance(v, np.ndarray) else v) for k, v in d.items()}
+
+
 def test_confinement_profile_median_range_and_failures():
     conf = np.array([1.0, 1.0, 1.0, 0.9, 0.9, np.nan, 1.2])
     val = np.array([0.1, 0.3, 9.0, 0.2, np.nan, 5.0, 0.4])
@@ -58,8 +63,7 @@ def test_right_panel_follows_the_number_of_amplitudes(two_amplitudes, tmp_path, 
 
         def one_amplitude(store):
             d = load(store)
-            keep = d["activation_shear"] == d["activation_shear"].max()
-            return {k: (v[keep] if isinstance(v, np.ndarray) else v) for k, v in d.items()}
+            return _points(d, d["activation_shear"] == d["activation_shear"].max())
         monkeypatch.setattr(phase, "_load", one_amplitude)
     png = phase.phase_diagram(two_amplitudes, tmp_path / "p.png")
     assert called == [panel]
@@ -89,8 +93,7 @@ def test_points_still_changing_are_marked(two_amplitudes, monkeypatch, amplitude
     def changing_first_point(store):       # the tiny sweep runs one cycle: add one before it
         d = load(store)
         if amplitudes == 1:
-            keep = d["activation_shear"] == d["activation_shear"].min()
-            d = {k: (v[keep] if isinstance(v, np.ndarray) else v) for k, v in d.items()}
+            d = _points(d, d["activation_shear"] == d["activation_shear"].min())
         last = d["speed_cycle"][:, -1]
         prev = last.copy()
         prev[0] = 2.0 * last[0] if abs(last[0]) > 0 else 1.0

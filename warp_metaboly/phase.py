@@ -52,15 +52,12 @@ def still_changing(speed_cycle, period, body_length, rtol: float = SETTLE_RTOL,
     (the sweep store's array), ``period`` in s, ``body_length`` in µm. Points with fewer than
     two finite cycle speeds are not judged (False): one cycle says nothing about the next."""
     s = np.atleast_2d(np.asarray(speed_cycle, dtype=float))
-    out = np.zeros(s.shape[0], dtype=bool)
     if s.shape[1] < 2:
-        return out
-    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.zeros(s.shape[0], dtype=bool)
+    with np.errstate(invalid="ignore", divide="ignore"):   # NaN compares False: not judged
         scale = np.asarray(period, dtype=float) / np.asarray(body_length, dtype=float)
         last, prev = s[:, -1] * scale, s[:, -2] * scale
-        judged = np.isfinite(last) & np.isfinite(prev)
-        out[judged] = (np.abs(last - prev) > rtol * np.maximum(np.abs(last), floor))[judged]
-    return out
+        return np.abs(last - prev) > rtol * np.maximum(np.abs(last), floor)
 
 
 def _load(store) -> dict:
@@ -220,8 +217,9 @@ def _figure(store) -> Figure:
         ybad = np.where(np.isfinite(xi[bad]) & (xi[bad] > 0), xi[bad],
                         np.nanmin(xi[ok]) if ok.any() else 1.0)
         ax1.plot(conf[bad], ybad, "x", color="red", ms=9, mew=2, label="failed / unconverged")
-    if (changing & ok).any():
-        ax1.plot(conf[changing & ok], xi[changing & ok], **_CHANGING)
+    mark = changing & ok
+    if mark.any():
+        ax1.plot(conf[mark], xi[mark], **_CHANGING)
     _ring_s13(ax1, conf, xi, ok)
     nox = valid & walled & ~(np.isfinite(xi) & (xi > 0))
     no_xi = int(np.sum(nox))
