@@ -72,6 +72,7 @@ def cmd_run(args) -> int:
         return 2
     if refuse_existing("run", args):
         return 2
+    _edge_note(cfg.cells, numerics)
     _quiet_warp()
     device = _device(args.device or cfg.device)
     from .simulate import ResumeError, simulate
@@ -88,6 +89,13 @@ def cmd_run(args) -> int:
     _summary(fr, cfg.names)
     print(f"store: {args.out} ({fr.wall_time:.1f} s on {device})")
     return 0
+
+
+def _edge_note(cells, numerics) -> None:
+    from .resolution import cells_note
+    note = cells_note(cells, numerics)
+    if note:
+        print(note, file=sys.stderr, flush=True)
 
 
 def _summary(fr, names) -> None:
@@ -116,6 +124,7 @@ def cmd_demo(args) -> int:
     print(f"warp-metaboly demo: {cfg.n_cells} cells ({', '.join(cfg.names)}), "
           f"{cfg.numerics.cycles:g} cycles after preparation, n_el = {cfg.numerics.n_el}, "
           f"on {device}")
+    _edge_note(cfg.cells, cfg.numerics)
     fr = simulate(cfg.cells, cfg.numerics, names=cfg.names, store=store, device=device,
                   config_raw=cfg.raw, overwrite=True, on_progress=_progress("demo"))
     _summary(fr, cfg.names)

@@ -84,6 +84,10 @@ def run(args) -> int:
     from .cli import _quiet_warp, refuse_existing
     if refuse_existing("sweep", args):
         return 2
+    from .resolution import spec_note
+    note = spec_note(spec)
+    if note:
+        print(note, file=sys.stderr, flush=True)
     _quiet_warp()
     print(f"warp-metaboly sweep: {spec.n_points} points from {args.spec}"
           + (f", {args.workers} workers" if args.workers else "")

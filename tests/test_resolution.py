@@ -1,0 +1,44 @@
+"""The note that a wall near contact onset needs more than the default resolution."""
+import os
+
+from warp_metaboly.resolution import EDGE_MIN_N_EL, edge_note, edge_points, spec_note
+from warp_metaboly.sweep import load_sweep
+
+HERE = os.path.dirname(__file__)
+SWEEPS = os.path.join(HERE, os.pardir, "sweeps")
+
+
+def test_edge_points_are_the_coarse_walls_near_contact_only():
+    ds = [1.0, 1.6, 1.6, None, 2.2, 1.45, 1.95]
+    n = [20, 20, EDGE_MIN_N_EL, 20, 20, 24, 16]
+    assert edge_points(ds, n) == [1, 5, 6]
+    assert edge_note([1.0, None, 2.2], [20] * 3) is None
+
+
+def test_note_names_the_points_and_the_remedy():
+    note = edge_note([1.6, 1.8, 1.6], [20, 20, 24])
+    assert "3 point(s)" in note and "1.6, 1.8" in note and "20/24" in note
+    assert f"n_el = {EDGE_MIN_N_EL}" in note
+
+
+def test_spec_note_reads_per_block_numerics():
+    spec = load_sweep("[[cell]]\nconfinement = 1.6\n[[cell]]\nconfinement = 1.0\n"
+                      "[grid.numerics]\nn_el = [20, 32]\n")
+    note = spec_note(spec)
+    assert note is not None and "1 point(s)" in note and "n_el 20" in note
+
+
+def test_shipped_specs():
+    assert spec_note(load_sweep(os.path.join(SWEEPS, "phase_confinement_friction.toml"))) is None
+    # the quick survey runs d = 1.8 at the default n_el on purpose, and is told so
+    assert "1.8" in spec_note(load_sweep(os.path.join(SWEEPS, "quick.toml")))
+
+
+def test_run_prints_the_note(tmp_path, capsys):
+    from warp_metaboly.cli import main
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[numerics]\nn_el = 6\nsteps_per_cycle = 4\ncycles = 0.5\noutput_every = 1\n"
+                   "[[cell]]\nconfinement = 1.6\n[[cell]]\nconfinement = 1.0\n")
+    assert main(["run", str(cfg), "--out", str(tmp_path / "x.zarr"), "--device", "cpu"]) == 0
+    err = capsys.readouterr().err
+    assert "note: 1 point(s) at d_cap/d_cell 1.6 run at n_el 6" in err

@@ -1,0 +1,68 @@
+"""Where the default resolution is known to be too coarse, said before a run starts.
+
+The default ``n_el`` (20) was chosen by ``bench work-precision`` at d_cap/d_cell = 1.0, where
+it gives ≤ 1 % speed error. It is not enough where the bulge only just reaches the wall: the
+contact edge moves with the resolution. Measured on the CPU (stop 14; default activation,
+µ̄ 1e-5, ζ 5e-5, body lengths per cycle at n_el 20 / 32 / 48 / 64):
+
+=====  =====  =====  =====  =====
+d      20     32     48     64
+=====  =====  =====  =====  =====
+1.55   0.558  0.590  0.590  0.588
+1.6    0.295  0.591  0.588  0.587
+1.65   0.165  0.581  0.483  0.574
+1.7    0.064  0.151  0.193  0.249
+1.85   0.0004 0.046  0.060  0.065
+=====  =====  =====  =====  =====
+
+and ``bench work-precision --confinement 1.6``: speed error 50 % at n_el 20, 2 % from 24.
+So a wall with d in :data:`EDGE_CONFINEMENT` at n_el < :data:`EDGE_MIN_N_EL` gets a note;
+beyond d ≈ 1.65 even 64 is not converged, which the note says too. It is advice, not a
+refusal: a coarse survey is a legitimate thing to run.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+#: d_cap/d_cell where the default activation's bulge is near the wall (the edge is at 1.55–1.6
+#: at n_el 20, at 1.65–1.7 from n_el 32)
+EDGE_CONFINEMENT = (1.45, 1.95)
+#: the n_el from which d ≤ 1.6 is converged to 0.5 % (table above)
+EDGE_MIN_N_EL = 32
+
+
+def edge_points(confinements: Sequence[float | None], n_el: Sequence[int]) -> list[int]:
+    """Indices of the points whose wall is near contact onset and whose n_el is too coarse."""
+    lo, hi = EDGE_CONFINEMENT
+    return [i for i, (d, n) in enumerate(zip(confinements, n_el))
+            if d is not None and lo <= d <= hi and n < EDGE_MIN_N_EL]
+
+
+def edge_note(confinements: Sequence[float | None], n_el: Sequence[int]) -> str | None:
+    """A one-paragraph note for the points :func:`edge_points` finds, or None."""
+    idx = edge_points(confinements, n_el)
+    if not idx:
+        return None
+    ds = sorted({round(float(confinements[i]), 4) for i in idx})
+    ns = sorted({int(n_el[i]) for i in idx})
+    shown = ", ".join(f"{d:g}" for d in ds[:6]) + (", …" if len(ds) > 6 else "")
+    return (f"note: {len(idx)} point(s) at d_cap/d_cell {shown} run at n_el "
+            f"{'/'.join(map(str, ns))}; near contact onset (d {EDGE_CONFINEMENT[0]:g}–"
+            f"{EDGE_CONFINEMENT[1]:g}) the speed is resolution-limited below n_el "
+            f"{EDGE_MIN_N_EL} (default activation at d = 1.6: 0.30 body lengths/cycle at "
+            f"n_el 20 against 0.59 converged; beyond d ≈ 1.65 not converged even at 64). "
+            f"Set [numerics] n_el = {EDGE_MIN_N_EL} or more for these points "
+            f"(warp_metaboly.resolution).")
+
+
+def cells_note(cells, numerics) -> str | None:
+    """:func:`edge_note` for a batch of cells sharing one ``numerics``."""
+    return edge_note([c.wall_confinement for c in cells], [numerics.n_el] * len(cells))
+
+
+def spec_note(spec) -> str | None:
+    """:func:`edge_note` for every point of a sweep spec (per-block numerics included)."""
+    cells = spec.config.cells
+    n = spec.n_cells
+    ds = [cells[p % n].wall_confinement for p in range(spec.n_points)]
+    return edge_note(ds, [spec.numerics_of(p).n_el for p in range(spec.n_points)])
