@@ -8,7 +8,8 @@ import time
 
 
 def _device(arg: str | None) -> str:
-    import warp as wp
+    from .warpinit import init_warp
+    wp = init_warp(quiet=False)
     if arg:
         return arg
     return "cuda:0" if wp.is_cuda_available() else "cpu"
@@ -46,11 +47,8 @@ def refuse_existing(command: str, args) -> bool:
 
 
 def _quiet_warp():
-    import logging
-    import warp as wp
-    wp.config.quiet = True
-    wp.config.log_level = logging.WARNING   # no per-module load lines
-    return wp
+    from .warpinit import init_warp
+    return init_warp()
 
 
 def cmd_run(args) -> int:

@@ -415,10 +415,8 @@ def run_batch(store: str, spec_text: str, lo: int, hi: int, device: str,
               session: int, batch: int = 0, on_step=None) -> dict:
     """Simulate points lo..hi−1 of the spec and write them (status last). Returns
     ``{"lo", "hi", "failed", "wall_time", "device"}``. Runs in any process."""
-    import logging
-    import warp as wp
-    wp.config.quiet = True
-    wp.config.log_level = logging.WARNING
+    from .warpinit import init_warp
+    init_warp()
     from .simulate import simulate
     from .sweep_store import write_batch
     spec = _spec_from_text(spec_text)

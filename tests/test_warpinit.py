@@ -1,0 +1,32 @@
+"""Warp starts without the no-driver warning and passes any other native output on."""
+import subprocess
+import sys
+
+CODE = """
+import warp_metaboly.warpinit as wi
+{patch}
+wp = wi.init_warp()
+print("devices", [str(d) for d in wp.get_devices()])
+"""
+
+
+def _run(patch=""):
+    r = subprocess.run([sys.executable, "-c", CODE.format(patch=patch)], capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    return r
+
+
+def test_no_driver_warning_and_cpu_still_there():
+    r = _run()
+    assert "Could not find or load the NVIDIA CUDA driver" not in r.stderr
+    assert "'cpu'" in r.stdout
+
+
+def test_other_native_lines_are_kept():
+    # with nothing dropped, whatever native init printed must come through: on a machine
+    # without a driver that is the warning itself; with a GPU, init prints nothing to fd 2
+    r = _run("wi.DROPPED = ()")
+    import warp as wp
+    if not wp.is_cuda_available():
+        assert "Could not find or load the NVIDIA CUDA driver" in r.stderr

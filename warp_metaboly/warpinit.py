@@ -1,0 +1,44 @@
+"""Start Warp without its driver warning on a machine that has no GPU.
+
+On a laptop without an NVIDIA driver, ``wp.init()`` prints "Warp CUDA warning: Could not find
+or load the NVIDIA CUDA driver" from native code, straight to file descriptor 2, whatever
+``wp.config.quiet`` says. CPU is a first-class device here, so that line is noise: the
+commands already say which device they run on, and asking for ``cuda`` without one still
+fails with Warp's own error. Everything else native init prints is passed on unchanged.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import sys
+import tempfile
+
+#: the native lines dropped (exact text, Warp 1.19); any other output is re-emitted
+DROPPED = ("Warp CUDA warning: Could not find or load the NVIDIA CUDA driver. "
+           "GPU execution will not be available.",)
+
+
+def init_warp(quiet: bool = True):
+    """``wp.init()`` (idempotent) with :data:`DROPPED` filtered from its native stderr."""
+    import warp as wp
+    if quiet:
+        wp.config.quiet = True
+        wp.config.log_level = logging.WARNING   # no per-module load lines
+    from warp._src import context
+    if getattr(context, "runtime", None) is not None:
+        return wp
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile(mode="w+b") as tmp:
+        os.dup2(tmp.fileno(), 2)
+        try:
+            wp.init()
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            tmp.seek(0)
+            text = tmp.read().decode(errors="replace")
+    kept = [ln for ln in text.splitlines() if ln.strip() not in DROPPED]
+    if any(ln.strip() for ln in kept):
+        print("\n".join(kept), file=sys.stderr, flush=True)
+    return wp
