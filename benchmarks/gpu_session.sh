@@ -66,7 +66,6 @@ stage() {
       mode=--overwrite; [ "$1" = sweep_resume ] && mode=--resume
       { time $WM sweep sweeps/phase_confinement_friction.toml ${SWEEP_BS:+--batch-size $SWEEP_BS} \
           --out /tmp/phase.zarr $mode --device ${DEV%%:*}; } 2>&1 | tail -8
-      tar -czf "$RET/phase_gpu.zarr.tar.gz" -C /tmp phase.zarr
       $WM plot /tmp/phase.zarr --kind phase --out "$OUT" ;;
     wp) $WM bench work-precision --out "$OUT" --device $DEV ;;
     limits) python benchmarks/gpu_limits.py "$OUT/limits.json" --device $DEV ;;
@@ -85,6 +84,8 @@ for arg in "$@"; do
     | grep -v "^Warp CUDA warning" | tee "$WORK/$name.txt"
   rc=${PIPESTATUS[0]}
   echo "$name rc=$rc $(( $(date +%s) - t0 )) s" | tee -a "$WORK/stages.txt"
+  # the store, finished or cut by the limit (with SWEEP_BS its finished batches survive)
+  case "$name" in sweep*) [ -d /tmp/phase.zarr ] && tar -czf "$OUT/phase_gpu.zarr.tar.gz" -C /tmp phase.zarr ;; esac
   pack
 done
 echo "kernel cache: $n0 binaries carried, $(( $(ncubin) - n0 )) compiled on this machine" | tee -a "$WORK/stages.txt"
