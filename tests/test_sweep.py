@@ -417,3 +417,44 @@ def test_cli_counts_points_still_changing(spec_file, reference_store, tmp_path, 
     n_walled = phase.changing_points(out).size
     assert n_walled > 0
     assert f"{n_walled} points have a speed still changing" in capsys.readouterr().out
+
+
+# ---------------------------------------------------------------------------------------
+# --dry-run
+
+def test_dry_run_plans_a_new_store_without_writing(spec_file, tmp_path, capsys):
+    from warp_metaboly.cli import main
+    out = tmp_path / "new.zarr"
+    assert main(["sweep", spec_file, "--out", str(out), "--dry-run", "--device", "cpu"]) == 0
+    text = capsys.readouterr().out
+    assert "points: 4 = confinement 2 × mu_bar 2" in text
+    assert "batches: 4 of ≤ 1 points (given, on cpu)" in text
+    assert f"store: {out}: new" in text and not out.exists()
+
+
+def test_dry_run_reads_a_partial_store_and_its_measured_rate(spec_file, reference_store,
+                                                             tmp_path, capsys):
+    import shutil
+    import zarr
+    from warp_metaboly.cli import main
+    from warp_metaboly.sweep_store import NOT_COMPUTED
+    out = str(tmp_path / "part.zarr")
+    shutil.copytree(reference_store, out)
+    g = zarr.open_group(out, mode="r+", zarr_format=3)
+    g["status"][2:] = NOT_COMPUTED            # as a sweep killed after two batches leaves it
+    per_point = float(np.mean(g["wall_time"][:2]))
+    snap = _snapshot(out)
+    assert main(["sweep", spec_file, "--out", out, "--dry-run", "--device", "cpu"]) == 0
+    text = capsys.readouterr().out
+    assert "exists, 2 of 4 points done; --resume computes the 2 left" in text
+    assert f"at its measured {per_point:.3g} s per point, the 2 left take ≈ " \
+           f"{2 * per_point:.0f} s" in text
+    assert _snapshot(out) == snap
+    assert main(["sweep", spec_file, "--out", reference_store, "--dry-run",
+                 "--device", "cpu"]) == 0
+    assert "4 of 4 points done; complete" in capsys.readouterr().out
+    other = TINY.replace("mu_bar = [1e-5, 1e-4]", "mu_bar = [1e-5, 2e-4]")
+    p = tmp_path / "other.toml"
+    p.write_text(other)
+    assert main(["sweep", str(p), "--out", out, "--dry-run", "--device", "cpu"]) == 0
+    assert "--resume would refuse it: " in capsys.readouterr().out

@@ -27,6 +27,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                                                   "else cuda when present)")
     p.add_argument("--batch-size", type=int, default=None,
                    help="points per batch (new stores only; default: the spec's or auto)")
+    p.add_argument("--dry-run", action="store_true",
+                   help="print the plan (points, axes, steps, batches, the store's progress "
+                        "and measured rate) and stop: nothing is computed or written")
     p.set_defaults(func=run)
     return p
 
@@ -82,6 +85,17 @@ def run(args) -> int:
               file=sys.stderr)
         return 2
     from .cli import _quiet_warp, refuse_existing
+    if args.dry_run:
+        from .cli import _device
+        from .sweep_plan import describe
+        _quiet_warp()
+        try:
+            print(describe(spec, args.out, _device(args.device or spec.config.device),
+                           args.workers, args.batch_size, source=args.spec))
+        except (SweepSpecError, ValueError, OSError) as e:
+            print(f"warp-metaboly sweep: {e}", file=sys.stderr)
+            return 2
+        return 0
     if refuse_existing("sweep", args):
         return 2
     from .resolution import spec_note

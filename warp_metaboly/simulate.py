@@ -22,6 +22,8 @@ from .solver import StepSolver, STATUS_NAMES, CONVERGED
 
 #: [D10] the rest-shape relaxation takes steps of T / REST_STEPS_PER_CYCLE, whatever the run's Δt
 REST_STEPS_PER_CYCLE = 100
+#: [D10] … and that many of them
+REST_STEPS = 20
 
 OBS_NAMES = ("energy", "volume", "area", "centroid_z", "contact_length", "flow_rate",
              "friction_force", "hydraulic_force")
@@ -75,7 +77,7 @@ class Simulation:
         b = self.batch
         self._obs = wp.zeros((b.n_cells, 14), dtype=wp.float64, device=b.device)
 
-    def relax_rest_shape(self, n_steps: int = 20) -> int:
+    def relax_rest_shape(self, n_steps: int = REST_STEPS) -> int:
         """[D10] Preparation stage 0: the resting cell.
 
         From X⁰ (Γ with the resting shear γ₀·e(σ), ``batch.rest_state_controls``): ``n_steps`` steps of

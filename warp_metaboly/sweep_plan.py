@@ -1,0 +1,135 @@
+"""What a sweep would do, before it does it: ``warp-metaboly sweep SPEC --out STORE --dry-run``.
+
+A phase diagram of thousands of points is planned before it is run: how many points along
+which axes, how many steps each, how the points fall into batches on the chosen device, and,
+for a store already there, how many points are done and what the rest should cost at the
+rate that store measured. Nothing is computed or written; a store is only read.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from .batch import prep_steps, run_steps
+from .simulate import REST_STEPS, REST_STEPS_PER_CYCLE
+
+
+@dataclass(frozen=True)
+class StoreProgress:
+    """A store's state as :func:`store_progress` reads it."""
+    done: int                      # points with a status (computed, valid gait or not)
+    total: int
+    resumable: bool                # same spec and version: ``--resume`` would complete it
+    reason: str                    # why not, when not resumable
+    point_seconds: float           # measured wall time per point (NaN: none done)
+
+
+def grid_axes(spec) -> list[tuple[str, int]]:
+    """(axis, length) of the spec's [grid] product in expansion order (first slowest),
+    [grid.numerics] first (its blocks are the slowest axis of all)."""
+    out = [(f"numerics.{k}", len(v)) for k, v in spec.numerics_axes]
+    grid = spec.document.get("grid", {})
+
+    def walk(tbl, prefix):
+        for k, v in tbl.items():
+            if isinstance(v, dict):
+                if prefix == "" and k == "numerics":
+                    continue
+                walk(v, f"{prefix}{k}.")
+            elif isinstance(v, list):
+                out.append((f"{prefix}{k}", len(v)))
+    if isinstance(grid, dict):
+        walk(grid, "")
+    return out
+
+
+def steps_per_point(numerics) -> tuple[int, int, int]:
+    """(rest-relaxation steps, preparation steps, run steps) of one point."""
+    return REST_STEPS, prep_steps(numerics), run_steps(numerics)
+
+
+def store_progress(spec, store: str) -> StoreProgress | None:
+    """The progress of an existing sweep store (None: no store there)."""
+    if not os.path.exists(store):
+        return None
+    from .sweep import SweepSpecError, _check_resumable
+    from .sweep_store import open_sweep, point_status
+    g = open_sweep(store, "r")
+    try:
+        _check_resumable(g, spec, store)
+        ok, why = True, ""
+    except SweepSpecError as e:
+        ok, why = False, str(e)
+    bs = int(g.attrs.get("batch_size", 1))
+    status = point_status(g, bs)
+    done = status >= 0
+    total = int(status.size)
+    sec = float("nan")
+    if done.any() and "wall_time" in g:
+        w = np.asarray(g["wall_time"][:], dtype=float)[done]
+        w = w[np.isfinite(w)]
+        if w.size:
+            sec = float(w.mean())
+    return StoreProgress(int(done.sum()), total, ok, why, sec)
+
+
+def describe(spec, store: str, device: str, workers: int | None = None,
+             batch_size: int | None = None, source: str = "") -> str:
+    """The plan, as the lines ``--dry-run`` prints."""
+    from .sweep import auto_batch_size, block_batch_size, plan_batches
+    from .resolution import spec_note
+    lines = []
+    desc = spec.document.get("description", "")
+    lines.append(f"spec: {source}" + (f" ({desc})" if desc else ""))
+    axes = grid_axes(spec)
+    prod = " × ".join(f"{k} {n}" for k, n in axes)
+    lines.append(f"points: {spec.n_points}" + (f" = {prod}" if axes else "")
+                 + (f" (× {spec.n_points // max(1, int(np.prod([n for _, n in axes])))}"
+                    " cell entries)" if axes and spec.n_points != int(np.prod(
+                        [n for _, n in axes])) else ""))
+    cell_steps = 0
+    for b, num in enumerate(spec.all_numerics):
+        rest, prep, run = steps_per_point(num)
+        per = rest + prep + run
+        n_pts = spec.n_cells
+        cell_steps += per * n_pts
+        tag = f"block {b}: " if spec.blocks else ""
+        lines.append(
+            f"{tag}n_el {num.n_el}, Δt = T/{num.steps_per_cycle}, {num.precision}, "
+            f"{num.solver}: {rest} rest-relaxation steps (T/{REST_STEPS_PER_CYCLE}) + {prep} "
+            f"preparation + {run} run ({num.cycles:g} cycles) = {per} steps per point")
+    lines.append(f"work: {cell_steps:.3g} cell-steps, trajectories \"{spec.trajectories}\"")
+    requested = batch_size or spec.batch_size
+    try:
+        bs = block_batch_size(spec, requested or auto_batch_size(spec, device, workers or 1))
+        how = "given" if requested else "auto"
+        nb = len(plan_batches(spec.n_points, bs))
+        lines.append(f"batches: {nb} of ≤ {bs} points ({how}, on {device}"
+                     + (f", {workers} workers" if workers else "") + ")")
+    except Exception as e:  # noqa: BLE001 - e.g. no such CUDA device: say so, plan the rest
+        lines.append(f"batches: not planned for {device}: {e}")
+    prog = store_progress(spec, store)
+    if prog is None:
+        lines.append(f"store: {store}: new")
+    else:
+        left = prog.total - prog.done
+        head = f"store: {store}: exists, {prog.done} of {prog.total} points done"
+        if not prog.resumable:
+            lines.append(f"{head}; --resume would refuse it: {prog.reason}")
+        elif left == 0:
+            lines.append(f"{head}; complete")
+        else:
+            eta = ""
+            if np.isfinite(prog.point_seconds):
+                t = left * prog.point_seconds / max(1, workers or 1)
+                eta = (f"; at its measured {prog.point_seconds:.3g} s per point, the "
+                       f"{left} left take ≈ {t:.0f} s" + (f" on {workers} workers" if workers
+                                                         else ""))
+            lines.append(f"{head}; --resume computes the {left} left" + eta)
+    note = spec_note(spec)
+    if note:
+        lines.append(note)
+    lines.append("nothing was computed or written (--dry-run)")
+    return "\n".join(lines)
