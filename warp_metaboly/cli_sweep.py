@@ -1,8 +1,9 @@
-"""``warp-metaboly sweep SPEC --out STORE [--resume] [--workers N | --scheduler ADDRESS]``.
+"""``warp-metaboly sweep SPEC --out STORE [--resume] [--workers N | --scheduler ADDRESS] [--dry-run]``.
 
 Validates the spec before anything is computed or written (exit 2 with the field named),
 refuses an existing store without ``--resume``/``--overwrite``, and prints a progress line
-per batch: points done, points/s, ETA and points without a valid gait so far.
+per batch: points done, points/s, ETA and points without a valid gait so far. ``--dry-run``
+prints the plan (:mod:`warp_metaboly.sweep_plan`) and stops.
 """
 from __future__ import annotations
 
