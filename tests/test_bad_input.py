@@ -374,3 +374,24 @@ def test_bench_work_precision_refuses_a_bad_confinement_before_compute(tmp_path,
     err = capsys.readouterr().err
     assert "cell.confinement = 20.0" in err and "<= 10" in err
     assert not out.exists()
+
+
+@pytest.mark.parametrize("command", ["run", "sweep", "demo", "dry-run"])
+@pytest.mark.parametrize("device", ["cuda:99", "gpu"])
+def test_a_device_this_machine_lacks_is_refused_before_anything_is_written(
+        command, device, tmp_path, capsys):
+    from warp_metaboly.cli import main
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[[cell]]\nconfinement = 1.0\n")
+    out = tmp_path / "out.zarr"
+    argv = {"run": ["run", str(cfg), "--out", str(out)],
+            "sweep": ["sweep", str(cfg), "--out", str(out)],
+            "dry-run": ["sweep", str(cfg), "--out", str(out), "--dry-run"],
+            "demo": ["demo", "--out", str(out)]}[command] + ["--device", device]
+    try:
+        rc = main(argv)
+    except SystemExit as e:
+        rc = e.code
+    err = capsys.readouterr().err
+    assert rc == 2 and f"device = {device!r}" in err and "allowed here: cpu" in err
+    assert not out.exists()

@@ -8,11 +8,14 @@ import time
 
 
 def _device(arg: str | None) -> str:
-    from .warpinit import init_warp
-    wp = init_warp(quiet=False)
-    if arg:
-        return arg
-    return "cuda:0" if wp.is_cuda_available() else "cpu"
+    """The device to run on (default: cuda:0 when present); a device this machine lacks
+    stops the command here with exit code 2, before anything is computed or written."""
+    from .warpinit import resolve_device
+    try:
+        return resolve_device(arg)
+    except ValueError as e:
+        print(f"warp-metaboly: --device: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
 
 
 def _progress(label: str):

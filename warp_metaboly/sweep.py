@@ -457,10 +457,12 @@ class SweepResult:
 
 
 def _default_device(device: str | None) -> str:
-    import warp as wp
+    """"cuda" (every GPU, shared out by :func:`_task_device`) when present, else "cpu"; a
+    named device is checked against this machine (ValueError)."""
+    from .warpinit import resolve_device
     if device in (None, "auto"):
-        return "cuda" if wp.is_cuda_available() else "cpu"
-    return device
+        return "cuda" if resolve_device(None) != "cpu" else "cpu"
+    return resolve_device(device)
 
 
 def _store_attrs(spec: SweepSpec, device: str, batch_size: int) -> dict:

@@ -42,3 +42,24 @@ def init_warp(quiet: bool = True):
     if any(ln.strip() for ln in kept):
         print("\n".join(kept), file=sys.stderr, flush=True)
     return wp
+
+
+def resolve_device(device: str | None) -> str:
+    """``None``/"auto" → "cuda:0" when Warp sees a GPU, else "cpu"; "cpu", "cuda" and "cuda:N"
+    are checked against this machine before anything is computed (ValueError naming what
+    there is), instead of Warp's RuntimeError from deep inside the first allocation."""
+    wp = init_warp()
+    if device in (None, "auto"):
+        return "cuda:0" if wp.is_cuda_available() else "cpu"
+    n = wp.get_cuda_device_count() if wp.is_cuda_available() else 0
+    have = ["cpu"] + [f"cuda:{k}" for k in range(n)]
+    ok = device == "cpu" or (device == "cuda" and n > 0)
+    if device.startswith("cuda:") and device[5:].isdigit():
+        ok = int(device[5:]) < n
+    if not ok:
+        if device == "cuda" or device.startswith("cuda:"):
+            why = "no CUDA device here" if n == 0 else f"this machine has {n} CUDA device(s)"
+        else:
+            why = "not a device name ('cpu', 'cuda' or 'cuda:N')"
+        raise ValueError(f"device = {device!r}: {why}; allowed here: {', '.join(have)}")
+    return device
