@@ -458,3 +458,18 @@ def test_dry_run_reads_a_partial_store_and_its_measured_rate(spec_file, referenc
     p.write_text(other)
     assert main(["sweep", str(p), "--out", out, "--dry-run", "--device", "cpu"]) == 0
     assert "--resume would refuse it: " in capsys.readouterr().out
+
+
+def test_dry_run_lists_each_numerics_block_and_the_resolution_note(tmp_path, capsys):
+    from warp_metaboly.cli import main
+    p = tmp_path / "conv.toml"
+    p.write_text("[numerics]\ncycles = 2.0\n[grid]\nconfinement = [1.0, 1.6]\n"
+                 "[grid.numerics]\nn_el = [20, 32]\n")
+    assert main(["sweep", str(p), "--out", str(tmp_path / "c.zarr"), "--dry-run",
+                 "--device", "cpu"]) == 0
+    text = capsys.readouterr().out
+    assert "points: 4 = numerics.n_el 2 × confinement 2" in text
+    # 20 rest steps + 1.5 preparation cycles + 2 cycles at T/100
+    assert "block 0: n_el 20" in text and "block 1: n_el 32" in text
+    assert text.count("= 370 steps per point") == 2 and "work: 1.48e+03 cell-steps" in text
+    assert "note: 1 point(s) at d_cap/d_cell 1.6 run at n_el 20" in text
