@@ -6,8 +6,9 @@ all cells), ``kymograph``, ``activation``, ``animation`` (one file per cell: ``-
 every cell when omitted), ``speed`` (``figures.speed_vs_confinement``, all cells), ``local``
 (``figures.speed_vs_local_confinement``: per-cycle speed against the local d_cap/d_cell,
 made by ``all`` only when some cell's wall is not uniform); ``all``
-(default) makes every kind. A sweep store (``warp-metaboly sweep``) has one kind, ``phase``
-(``phase.phase_diagram``). Prints each path written; returns 0, or 2 with a one-line
+(default) makes every kind. A sweep store (``warp-metaboly sweep``) has ``phase``
+(``phase.phase_diagram``) and, when its spec has a ``[grid.numerics]`` table, ``convergence``
+(``convergence.convergence_figure``, its table printed too). Prints each path written; returns 0, or 2 with a one-line
 message on stderr when the store does not exist or ``--cell`` is out of range. The store is
 only read.
 """
@@ -19,7 +20,7 @@ import sys
 from typing import Sequence
 
 KINDS = ("shapes", "kymograph", "activation", "speed", "local", "animation")
-SWEEP_KINDS = ("phase",)
+SWEEP_KINDS = ("phase", "convergence")
 PER_CELL = ("kymograph", "activation", "animation")
 
 
@@ -31,8 +32,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--cell", type=int, default=None,
                    help="cell index for the per-cell figures (default: every cell)")
     p.add_argument("--kind", choices=("all",) + KINDS + SWEEP_KINDS, default="all",
-                   help="figure kind (a sweep store has 'phase' only; 'all': every kind the "
-                        "store has)")
+                   help="figure kind (a sweep store has 'phase' and, with [grid.numerics], "
+                        "'convergence'; 'all': every kind the store has)")
     p.set_defaults(func=run)
     return p
 
@@ -48,14 +49,25 @@ def run(args) -> int:
         return _fail(f"no store at {store!r} (expected a zarr store written by "
                      f"warp-metaboly run or demo)")
     from .sweep_store import is_sweep_store
+    from .phase import phase_diagram
     stem = os.path.splitext(os.path.basename(os.path.normpath(store)))[0]
     if is_sweep_store(store):
-        if args.kind not in ("all", "phase"):
+        if args.kind not in ("all",) + SWEEP_KINDS:
             return _fail(f"--kind {args.kind} needs a run store; {store!r} is a sweep store "
-                         f"(kinds: phase)")
-        from .phase import phase_diagram
+                         f"(kinds: {', '.join(SWEEP_KINDS)})")
+        from .convergence import convergence_figure, convergence_table, format_table, \
+            numerics_keys
+        from .sweep_store import open_sweep
+        varied = bool(numerics_keys(dict(open_sweep(store).attrs)))
+        if args.kind == "convergence" and not varied:
+            return _fail(f"--kind convergence needs a sweep with a [grid.numerics] table; "
+                         f"{store!r} has one numerics")
         os.makedirs(args.out, exist_ok=True)
-        print(phase_diagram(store, os.path.join(args.out, f"{stem}_phase.png")))
+        if args.kind in ("all", "phase"):
+            print(phase_diagram(store, os.path.join(args.out, f"{stem}_phase.png")))
+        if varied and args.kind in ("all", "convergence"):
+            print(format_table(convergence_table(store)))
+            print(convergence_figure(store, os.path.join(args.out, f"{stem}_convergence.png")))
         return 0
     if args.kind in SWEEP_KINDS:
         return _fail(f"--kind {args.kind} needs a sweep store (warp-metaboly sweep); "

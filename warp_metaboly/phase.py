@@ -261,8 +261,12 @@ def _figure(store) -> Figure:
     cb = fig.colorbar(sc, cax=cax)
     cb.set_label("body lengths per cycle")
     desc = d["attrs"].get("description") or os.path.basename(os.path.normpath(str(store)))
+    from .convergence import numerics_keys
+    mixed = numerics_keys(d["attrs"])      # the medians then run over resolutions too
     fig.suptitle(f"{desc}: {int(done.sum())}/{len(conf)} points done"
                  + (f", {n_free} unconfined not drawn" if n_free else "")
-                 + (f", {int(changing.sum())} still changing" if changing.any() else ""),
+                 + (f", {int(changing.sum())} still changing" if changing.any() else "")
+                 + (f"; all {', '.join(mixed)} blocks together (see --kind convergence)"
+                    if mixed else ""),
                  fontsize=10)
     return fig
