@@ -196,11 +196,26 @@ def test_sigkill_one_worker_the_sweep_still_completes(spec_file, reference_store
                             start_new_session=True, cwd=tmp_path)
     try:
         def workers():
-            return [p for p in psutil.Process(proc.pid).children(recursive=True)
-                    if "spawn_main" in " ".join(p.cmdline())]
+            # a child may exit between the listing and its cmdline (Dask and Warp start
+            # short-lived helpers): skip it rather than fail the enumeration
+            found = []
+            try:
+                children = psutil.Process(proc.pid).children(recursive=True)
+            except psutil.Error:
+                return found
+            for p in children:
+                try:
+                    if "spawn_main" in " ".join(p.cmdline()):
+                        found.append(p)
+                except psutil.Error:
+                    pass
+            return found
         _wait_for(lambda: len(workers()) >= 2 and _done_points(out) >= 1, proc)
         victim = workers()[0]
-        victim.send_signal(signal.SIGKILL)
+        try:
+            victim.send_signal(signal.SIGKILL)
+        except psutil.NoSuchProcess:
+            pytest.fail("the worker chosen to be killed had already exited")
         rc = proc.wait(timeout=600)
     finally:
         if proc.poll() is None:
