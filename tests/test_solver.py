@@ -397,3 +397,27 @@ def test_cells_recovered_at_different_levels_keep_the_steps_clock_and_rates():
     s.evaluate()
     for k, v in got.items():
         np.testing.assert_array_equal(v, b[k].numpy(), err_msg=k)
+
+
+def test_float32_recoveries_go_to_float64_first_and_track_float64(monkeypatch):
+    """In contact float32 steps stall at the gradient's rounding noise. Recovered through
+    float32 sub-steps (the old order) they take another time discretization for those steps
+    and drift from the float64 run (0.61 µm here, measured); given the float64 step at once,
+    the run tracks float64 to float32 rounding (9e-4 µm) and costs less (1.05 s against
+    1.64 s on the CPU)."""
+    import warp_metaboly.solver as S
+    from warp_metaboly.params import Numerics
+    from warp_metaboly.simulate import simulate
+    from warp_metaboly.solver import RECOVERED
+    cells = [Cell(confinement=d, mu_bar=1e-5, zeta=5e-5) for d in (1.55, 1.6)]
+    z = {}
+    for name, prec, first in [("f64", "f64", True), ("first", "f32", True),
+                              ("ladder", "f32", False)]:
+        monkeypatch.setattr(S, "_F32_RESCUE_FIRST", first)
+        fr = simulate(cells, Numerics(n_el=20, steps_per_cycle=100, cycles=0.5,
+                                      precision=prec), device="cpu")
+        z[name] = fr["centroid_z"]
+        if prec == "f32":
+            assert (fr.status == RECOVERED).any(), name     # the scene does need recoveries
+    assert np.abs(z["first"] - z["f64"]).max() < 1e-2
+    assert np.abs(z["ladder"] - z["f64"]).max() > 0.1

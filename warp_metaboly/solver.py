@@ -262,6 +262,10 @@ def _step_kernels(dtype):
                 k_loop=k_loop, k_start=k_start, k_finish=k_finish, k_penetration=k_penetration)
 
 
+#: float32 recovery order (tests compare both): True = float64 rescue at once
+_F32_RESCUE_FIRST = True
+
+
 class StepSolver:
     """Advances a :class:`Batch` by one backward-Euler step per call of :meth:`step`."""
 
@@ -503,7 +507,11 @@ class StepSolver:
         iters = self.iters.numpy().copy()
         xn = snap["xold"]
         remaining, recovered = bad.copy(), np.zeros_like(bad)
-        for level in range(1, b.numerics.substeps + 1):
+        # float32 cells go to the float64 rescue first: their failures are mostly stalls at
+        # the gradient's rounding noise, which float32 sub-steps do not cure, and the rescue
+        # has its own sub-step levels (measured, docs/status.md "float32 recoveries")
+        direct = b.dtype == wp.float32 and self.rescue_f64 and _F32_RESCUE_FIRST
+        for level in range(1, 0 if direct else b.numerics.substeps + 1):
             m = 2 ** level
             x = b["x"].numpy().copy()
             x[remaining] = xn[remaining]
