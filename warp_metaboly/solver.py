@@ -12,6 +12,12 @@ coarse correction (kernels/linalg.py), (c) the line search accepts on the direct
 derivative when function values are below their rounding (c), and (d) a cell converges when
 its Newton correction — the error estimate of the current iterate — is below ``xtol`` for
 every control point and below ``translation_rtol`` of the step's rigid translation.
+
+A step that fails is redone: a float64 cell from Xⁿ as 2, 4, 8 sub-steps
+(``numerics.substeps``); a float32 cell as the same step in float64 at once (which
+sub-steps in turn if it must). Float32 failures are stalls at the gradient's rounding noise,
+which float32 sub-steps do not cure; taking them anyway changed those steps' time
+discretization and moved a contact run 0.6 µm off the float64 one (tests/test_solver.py).
 """
 
 import functools
