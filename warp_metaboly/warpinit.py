@@ -48,7 +48,7 @@ def resolve_device(device: str | None) -> str:
     """``None``/"auto" → "cuda:0" when Warp sees a GPU, else "cpu"; "cpu", "cuda" and "cuda:N"
     are checked against this machine before anything is computed (ValueError naming what
     there is), instead of Warp's RuntimeError from deep inside the first allocation."""
-    wp = init_warp()
+    wp = init_warp(quiet=False)     # the caller's Warp settings stay as they are
     if device in (None, "auto"):
         return "cuda:0" if wp.is_cuda_available() else "cpu"
     n = wp.get_cuda_device_count() if wp.is_cuda_available() else 0
