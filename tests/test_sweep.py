@@ -488,3 +488,16 @@ def test_dry_run_lists_each_numerics_block_and_the_resolution_note(tmp_path, cap
     assert "block 0: n_el 20" in text and "block 1: n_el 32" in text
     assert text.count("= 370 steps per point") == 2 and "work: 1.48e+03 cell-steps" in text
     assert "note: 1 point(s) at d_cap/d_cell 1.6 run at n_el 20" in text
+
+
+def test_cpu_hint_only_where_other_cores_would_help():
+    from warp_metaboly.sweep_plan import cpu_hint
+    spec = load_sweep(TINY)                     # 4 points, batch_size 1: 4 batches
+    assert "--workers 4 runs 4 of the 4 batches" in cpu_hint(spec, "cpu", None, cores=8)
+    assert "--workers 2 runs 2 of the 4" in cpu_hint(spec, "cpu", None, cores=2)
+    assert cpu_hint(spec, "cpu", 2, cores=8) is None           # workers already
+    assert cpu_hint(spec, "cpu", None, "tcp://x:8786", cores=8) is None
+    assert cpu_hint(spec, "cuda", None, cores=8) is None
+    assert cpu_hint(spec, "cpu", None, cores=1) is None
+    one = load_sweep(TINY.replace("batch_size = 1", "batch_size = 4"))
+    assert cpu_hint(one, "cpu", None, cores=8) is None          # one batch: nothing to share

@@ -107,6 +107,15 @@ def run(args) -> int:
     print(f"warp-metaboly sweep: {spec.n_points} points from {args.spec}"
           + (f", {args.workers} workers" if args.workers else "")
           + (f", scheduler {args.scheduler}" if args.scheduler else ""), flush=True)
+    from .sweep import _default_device
+    from .sweep_plan import cpu_hint
+    try:
+        hint = cpu_hint(spec, _default_device(args.device or spec.config.device),
+                        args.workers, args.scheduler)
+    except ValueError:
+        hint = None             # a bad device: run_sweep says so below
+    if hint:
+        print(hint, file=sys.stderr, flush=True)
     try:
         res = run_sweep(spec, args.out, resume=args.resume, overwrite=args.overwrite,
                         workers=args.workers, scheduler=args.scheduler, device=args.device,

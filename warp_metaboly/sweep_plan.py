@@ -75,6 +75,23 @@ def store_progress(spec, store: str) -> StoreProgress | None:
     return StoreProgress(int(done.sum()), total, ok, why, sec)
 
 
+def cpu_hint(spec, device: str, workers: int | None, scheduler: str | None = None,
+               cores: int | None = None) -> str | None:
+    """A hint to use the other cores: Warp's CPU backend runs a launch on one thread, so a
+    CPU sweep in this process uses one core however many the machine has; ``--workers N``
+    runs N batches at once, with the same numbers (tests/test_sweep.py)."""
+    from .sweep import AUTO_BATCH_CPU
+    cores = cores if cores is not None else (os.cpu_count() or 1)
+    if device != "cpu" or workers or scheduler or cores < 2:
+        return None
+    batches = -(-spec.n_points // (spec.batch_size or AUTO_BATCH_CPU))
+    if batches < 2:
+        return None
+    n = min(cores, batches)
+    return (f"hint: Warp's CPU backend uses one core per process; this machine has {cores}: "
+            f"--workers {n} runs {n} of the {batches} batches at once (same numbers)")
+
+
 def describe(spec, store: str, device: str, workers: int | None = None,
              batch_size: int | None = None, source: str = "") -> str:
     """The plan, as the lines ``--dry-run`` prints."""
@@ -131,5 +148,8 @@ def describe(spec, store: str, device: str, workers: int | None = None,
     note = spec_note(spec)
     if note:
         lines.append(note)
+    hint = cpu_hint(spec, device, workers)
+    if hint:
+        lines.append(hint)
     lines.append("nothing was computed or written (--dry-run)")
     return "\n".join(lines)
