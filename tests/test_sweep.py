@@ -501,3 +501,12 @@ def test_cpu_hint_only_where_other_cores_would_help():
     assert cpu_hint(spec, "cpu", None, cores=1) is None
     one = load_sweep(TINY.replace("batch_size = 1", "batch_size = 4"))
     assert cpu_hint(one, "cpu", None, cores=8) is None          # one batch: nothing to share
+
+
+def test_the_device_is_checked_here_only_when_the_batches_run_here():
+    from warp_metaboly.sweep import _default_device
+    with pytest.raises(ValueError, match="cuda:99"):
+        _default_device("cuda:99")
+    # --scheduler: the workers' GPUs, not the submitting machine's (a login node)
+    assert _default_device("cuda:99", local=False) == "cuda:99"
+    assert _default_device("cpu") == "cpu"

@@ -87,12 +87,14 @@ def run(args) -> int:
         return 2
     from .cli import _quiet_warp, refuse_existing
     if args.dry_run:
-        from .cli import _device
+        from .sweep import _default_device
         from .sweep_plan import describe
         _quiet_warp()
         try:
-            print(describe(spec, args.out, _device(args.device or spec.config.device),
-                           args.workers, args.batch_size, source=args.spec))
+            dev = _default_device(args.device or spec.config.device,
+                                  local=args.scheduler is None)
+            print(describe(spec, args.out, dev, args.workers, args.batch_size,
+                           source=args.spec))
         except (SweepSpecError, ValueError, OSError) as e:
             print(f"warp-metaboly sweep: {e}", file=sys.stderr)
             return 2
@@ -110,7 +112,8 @@ def run(args) -> int:
     from .sweep import _default_device
     from .sweep_plan import cpu_hint
     try:
-        hint = cpu_hint(spec, _default_device(args.device or spec.config.device),
+        hint = cpu_hint(spec, _default_device(args.device or spec.config.device,
+                                             local=args.scheduler is None),
                         args.workers, args.scheduler)
     except ValueError:
         hint = None             # a bad device: run_sweep says so below

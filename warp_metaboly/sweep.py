@@ -456,13 +456,15 @@ class SweepResult:
     device: str
 
 
-def _default_device(device: str | None) -> str:
+def _default_device(device: str | None, local: bool = True) -> str:
     """"cuda" (every GPU, shared out by :func:`_task_device`) when present, else "cpu"; a
-    named device is checked against this machine (ValueError)."""
+    named device is checked against this machine (ValueError) when the batches run here
+    (``local``): with ``--scheduler`` they run on the cluster's workers, which may have GPUs
+    that the submitting machine (a login node) lacks."""
     from .warpinit import resolve_device
     if device in (None, "auto"):
         return "cuda" if resolve_device(None) != "cpu" else "cpu"
-    return resolve_device(device)
+    return resolve_device(device) if local else device
 
 
 def _store_attrs(spec: SweepSpec, device: str, batch_size: int) -> dict:
@@ -511,7 +513,7 @@ def run_sweep(spec: SweepSpec, store: str, *, resume: bool = False, overwrite: b
     from . import geometry
     from .batch import run_steps
     store = os.fspath(store)
-    device = _default_device(device or spec.config.device)
+    device = _default_device(device or spec.config.device, local=scheduler is None)
     n = spec.n_points
     exists = os.path.exists(store)
     if exists and not (resume or overwrite):
