@@ -421,3 +421,39 @@ def test_float32_recoveries_go_to_float64_first_and_track_float64(monkeypatch):
             assert (fr.status == RECOVERED).any(), name     # the scene does need recoveries
     assert np.abs(z["first"] - z["f64"]).max() < 1e-2
     assert np.abs(z["ladder"] - z["f64"]).max() > 0.1
+
+
+def test_kept_rescue_batches_give_the_numbers_of_fresh_ones(monkeypatch):
+    """The float64 rescue keeps its batch per set of rescued cells (solver.RESCUE_CACHE);
+    reused, it must give what a batch built anew gives, bit for bit."""
+    import warp_metaboly.batch as B
+    import warp_metaboly.solver as S
+    from warp_metaboly.params import Numerics
+    from warp_metaboly.simulate import simulate
+    cells = [Cell(confinement=d, mu_bar=1e-5, zeta=5e-5) for d in (1.55, 1.6)]
+    num = Numerics(n_el=20, steps_per_cycle=100, cycles=0.5, precision="f32")
+    built = {"n": 0}
+    make = B.make_batch
+
+    def counting(cells_, numerics, *a, **k):
+        built["n"] += numerics.precision == "f64" and len(cells_) < len(cells)
+        return make(cells_, numerics, *a, **k)
+    monkeypatch.setattr(B, "make_batch", counting)
+    res = {}
+    for keep in (0, 16):
+        monkeypatch.setattr(S, "RESCUE_CACHE", keep)
+        calls = {"n": 0}
+        orig = S.StepSolver._rescue_in_f64
+
+        def rescue(self, *a, _orig=orig, _calls=calls):
+            _calls["n"] += 1
+            return _orig(self, *a)
+        monkeypatch.setattr(S.StepSolver, "_rescue_in_f64", rescue)
+        built["n"] = 0
+        fr = simulate(cells, num, device="cpu")
+        monkeypatch.setattr(S.StepSolver, "_rescue_in_f64", orig)
+        res[keep] = (fr["centroid_z"], fr.fields["rho"], fr.iterations, calls["n"], built["n"])
+    assert res[0][3] == res[0][4] >= 2                     # fresh: one batch per rescue
+    assert res[16][4] < res[16][3] == res[0][3]            # kept: fewer builds, same rescues
+    for k in range(3):
+        np.testing.assert_array_equal(res[0][k], res[16][k])

@@ -20,6 +20,7 @@ which float32 sub-steps do not cure; taking them anyway changed those steps' tim
 discretization and moved a contact run 0.6 µm off the float64 one (tests/test_solver.py).
 """
 
+import collections
 import functools
 
 import numpy as np
@@ -270,6 +271,8 @@ def _step_kernels(dtype):
 
 #: float32 recovery order (tests compare both): True = float64 rescue at once
 _F32_RESCUE_FIRST = True
+#: float64 rescue batches kept per solver (by the set of cells rescued; least recent dropped)
+RESCUE_CACHE = 16
 
 
 class StepSolver:
@@ -320,6 +323,7 @@ class StepSolver:
         self.recover = batch.numerics.substeps > 0
         # a float32 cell that fails every sub-step level gets the step in float64 (_recover)
         self.rescue_f64 = True
+        self._rescue_cache: collections.OrderedDict = collections.OrderedDict()
         self.failed = np.zeros(C, dtype=bool)
         # why and when a FAILED cell failed: the status of its first failed attempt at the
         # step (MAX_ITER, LINESEARCH_FAILED, NONFINITE) and the step index; 0 / -1 if never
@@ -583,16 +587,10 @@ class StepSolver:
         copied, its own sub-stepping). Returns (x (C, n) with NaN rows where not rescued,
         rescued mask). In float32 the Newton corrections in contact stall at the gradient's
         rounding noise (docs/status.md, stress matrix); float64 resolves the step."""
-        import dataclasses
-        from .batch import make_batch
         b = self.b
         idx = np.flatnonzero(cells_mask)
-        num64 = dataclasses.replace(b.numerics, precision="f64")
-        rb = make_batch([b.cells[i] for i in idx], num64, b.device)
+        rb, rs = self._rescue_solver(tuple(int(i) for i in idx))
         rb["cellp"].assign(cellp[idx].astype(np.float64))
-        rs = StepSolver(rb)
-        rs.loop = "host"
-        rs.rescue_f64 = False
         x0 = xn[idx].astype(np.float64)
         rb.set_state(x0, "x")
         rb.set_state(x0, "xold")
@@ -604,6 +602,33 @@ class StepSolver:
         ok = np.zeros(b.n_cells, dtype=bool)
         ok[idx[ok_local]] = True
         return out, ok
+
+    def _rescue_solver(self, key: tuple):
+        """The float64 batch and solver of the cells ``key``, kept for reuse: in contact the
+        same few cells need the rescue again and again, and building the batch was ~90 % of a
+        rescue's cost (45 of 52 ms on the CPU). A kept one is as new once its cell
+        parameters and state are set: every other array is derived in ``prepare`` or is
+        fixed by the cells (bit-identical, tests/test_solver.py)."""
+        entry = self._rescue_cache.get(key)
+        if entry is not None:
+            self._rescue_cache.move_to_end(key)
+            rb, rs = entry
+            rs.failed[:] = False
+            rs.fail_reason[:] = 0
+            rs.fail_step[:] = -1
+            return rb, rs
+        import dataclasses
+        from .batch import make_batch
+        b = self.b
+        num64 = dataclasses.replace(b.numerics, precision="f64")
+        rb = make_batch([b.cells[i] for i in key], num64, b.device)
+        rs = StepSolver(rb)
+        rs.loop = "host"
+        rs.rescue_f64 = False
+        self._rescue_cache[key] = (rb, rs)
+        while len(self._rescue_cache) > RESCUE_CACHE:
+            self._rescue_cache.popitem(last=False)
+        return rb, rs
 
     def _solve(self, step: int, max_iter: int | None = None, active=None) -> None:
         """One backward-Euler step for the ``active`` cells (all by default)."""
