@@ -457,3 +457,34 @@ def test_kept_rescue_batches_give_the_numbers_of_fresh_ones(monkeypatch):
     assert res[16][4] < res[16][3] == res[0][3]            # kept: fewer builds, same rescues
     for k in range(3):
         np.testing.assert_array_equal(res[0][k], res[16][k])
+
+
+def test_float32_newton_first_attempts_are_capped_before_the_rescue(monkeypatch):
+    """A float32 Newton step that stalls at the rounding noise goes to the float64 rescue
+    after F32_NEWTON_MAX_ITER iterations, not numerics.max_iter; the rescue starts from Xⁿ,
+    so where every converged step takes fewer iterations the numbers do not change."""
+    import warp_metaboly.solver as S
+    from warp_metaboly.params import Numerics
+    from warp_metaboly.simulate import Simulation, simulate
+    num32 = Numerics(n_el=8, steps_per_cycle=20, cycles=0.25, precision="f32")
+    caps = {}
+    for name, num in [("f32", num32),
+                      ("f64", Numerics(n_el=8, steps_per_cycle=20, cycles=0.25)),
+                      ("lbfgs", Numerics(n_el=8, steps_per_cycle=20, cycles=0.25,
+                                         precision="f32", solver="lbfgs"))]:
+        sim = Simulation([Cell(confinement=1.0)], num, device="cpu")
+        caps[name] = sim.solver._first_cap(None)
+        if name == "f32":
+            sim.solver.rescue_f64 = False
+            caps["f32, no rescue"] = sim.solver._first_cap(None)
+    assert caps == {"f32": S.F32_NEWTON_MAX_ITER, "f64": None, "lbfgs": None,
+                    "f32, no rescue": None}
+    cells = [Cell(confinement=d, mu_bar=1e-5, zeta=5e-5) for d in (1.55, 1.6)]
+    num = Numerics(n_el=20, steps_per_cycle=100, cycles=0.5, precision="f32")
+    z = {}
+    for cap in (50, S.F32_NEWTON_MAX_ITER):
+        monkeypatch.setattr(S, "F32_NEWTON_MAX_ITER", cap)
+        fr = simulate(cells, num, device="cpu")
+        z[cap] = (fr["centroid_z"], fr.fields["rho"])
+    for a, b in zip(*z.values()):
+        np.testing.assert_array_equal(a, b)

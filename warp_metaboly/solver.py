@@ -271,6 +271,8 @@ def _step_kernels(dtype):
 
 #: float32 recovery order (tests compare both): True = float64 rescue at once
 _F32_RESCUE_FIRST = True
+#: first-attempt iteration cap of float32 Newton steps (then the float64 rescue; _first_cap)
+F32_NEWTON_MAX_ITER = 20
 #: float64 rescue batches kept per solver (by the set of cells rescued; least recent dropped)
 RESCUE_CACHE = 16
 
@@ -475,7 +477,7 @@ class StepSolver:
 
     def step_deferred(self, step: int) -> None:
         """:meth:`step` without its host read: one graph replay and the device-side tally."""
-        self._solve_graph(step, None)
+        self._solve_graph(step, self._first_cap(None))
         self._launch(_track_kernel(), self.b.n_cells, [self.status, self.iters,
                                                         self.seg_worst, self.seg_iters])
 
@@ -498,7 +500,7 @@ class StepSolver:
         step fails are retried with sub-steps (see RECOVERED, FAILED).
         """
         active = None if not self.failed.any() else ~self.failed
-        self._solve(step, max_iter, active)
+        self._solve(step, self._first_cap(max_iter), active)
         if self.recover:
             st = self.status.numpy()
             bad = (st != CONVERGED) & ~self.failed
@@ -602,6 +604,17 @@ class StepSolver:
         ok = np.zeros(b.n_cells, dtype=bool)
         ok[idx[ok_local]] = True
         return out, ok
+
+    def _first_cap(self, max_iter: int | None) -> int | None:
+        """The iteration cap of a step's first attempt: ``max_iter``, except for a float32
+        Newton batch whose failures go to the float64 rescue (:data:`F32_NEWTON_MAX_ITER`).
+        Its converged steps take ≤ 12 iterations on the contact edge; a step that stalls at
+        the float32 rounding noise ran to the cap (6 of 23 failures there) and held a whole
+        batch's loop, on a GPU every cell's, for the 30 iterations more."""
+        if (self.b.dtype == wp.float32 and not self.lbfgs and self.recover
+                and self.rescue_f64 and _F32_RESCUE_FIRST):
+            return min(int(max_iter or self.b.numerics.max_iter), F32_NEWTON_MAX_ITER)
+        return max_iter
 
     def _rescue_solver(self, key: tuple):
         """The float64 batch and solver of the cells ``key``, kept for reuse: in contact the
