@@ -101,11 +101,13 @@ def describe(spec, store: str, device: str, workers: int | None = None,
     desc = spec.document.get("description", "")
     lines.append(f"spec: {source}" + (f" ({desc})" if desc else ""))
     axes = grid_axes(spec)
-    prod = " × ".join(f"{k} {n}" for k, n in axes)
-    lines.append(f"points: {spec.n_points}" + (f" = {prod}" if axes else "")
-                 + (f" (× {spec.n_points // max(1, int(np.prod([n for _, n in axes])))}"
-                    " cell entries)" if axes and spec.n_points != int(np.prod(
-                        [n for _, n in axes])) else ""))
+    line = f"points: {spec.n_points}"
+    if axes:
+        grid = int(np.prod([n for _, n in axes]))
+        line += " = " + " × ".join(f"{k} {n}" for k, n in axes)
+        if grid != spec.n_points:      # [[cell]] entries or replicates multiply the grid
+            line += f" × {spec.n_points // grid} cells ([[cell]] entries, replicates included)"
+    lines.append(line)
     cell_steps = 0
     for b, num in enumerate(spec.all_numerics):
         rest, prep, run = steps_per_point(num)
