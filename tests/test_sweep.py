@@ -510,3 +510,11 @@ def test_the_device_is_checked_here_only_when_the_batches_run_here():
     # --scheduler: the workers' GPUs, not the submitting machine's (a login node)
     assert _default_device("cuda:99", local=False) == "cuda:99"
     assert _default_device("cpu") == "cpu"
+
+
+def test_dry_run_counts_cell_entries_and_replicates(tmp_path):
+    from warp_metaboly.sweep_plan import describe
+    spec = load_sweep("[[cell]]\nconfinement = 1.0\n[[cell]]\nconfinement = 1.375\n"
+                      "replicates = 2\n[grid]\nmu_bar = [1e-5, 1e-4]\n")
+    text = describe(spec, str(tmp_path / "r.zarr"), "cpu")
+    assert "points: 6 = mu_bar 2 × 3 cells ([[cell]] entries, replicates included)" in text
