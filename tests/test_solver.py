@@ -488,3 +488,35 @@ def test_float32_newton_first_attempts_are_capped_before_the_rescue(monkeypatch)
         z[cap] = (fr["centroid_z"], fr.fields["rho"])
     for a, b in zip(*z.values()):
         np.testing.assert_array_equal(a, b)
+
+
+def test_deferral_backs_off_after_failed_segments():
+    """After a failed deferred segment the next 1, 2, 4 … segments read per step (up to
+    DEFER_BACKOFF_MAX); a segment that passes resets the backoff."""
+    from warp_metaboly.params import Numerics
+    from warp_metaboly.simulate import Simulation
+    from warp_metaboly.solver import CONVERGED, DEFER_BACKOFF_MAX, MAX_ITER
+    sim = Simulation([Cell(confinement=1.0)], Numerics(n_el=8, steps_per_cycle=20), device="cpu")
+    sv = sim.solver
+    sv.loop, sv.check = "graph", "segment"
+
+    def segment(status):
+        assert sv.can_defer()
+        sv.begin_segment()
+        sv.seg_worst.assign(np.array([status], dtype=np.int32))
+        return sv.end_segment()
+
+    def skipped():
+        n = 0
+        while not sv.can_defer():
+            n += 1
+        return n
+    runs = []
+    for status in (MAX_ITER, MAX_ITER, MAX_ITER, CONVERGED, MAX_ITER):
+        assert (segment(status) is None) == (status != CONVERGED)
+        runs.append(skipped())
+    assert runs == [1, 2, 4, 0, 1]
+    for _ in range(8):
+        segment(MAX_ITER)
+        last = skipped()
+    assert last == DEFER_BACKOFF_MAX

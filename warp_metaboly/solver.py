@@ -273,6 +273,8 @@ def _step_kernels(dtype):
 _F32_RESCUE_FIRST = True
 #: first-attempt iteration cap of float32 Newton steps (then the float64 rescue; _first_cap)
 F32_NEWTON_MAX_ITER = 20
+#: most segments read per step after failed deferred ones (StepSolver.can_defer)
+DEFER_BACKOFF_MAX = 16
 #: float64 rescue batches kept per solver (by the set of cells rescued; least recent dropped)
 RESCUE_CACHE = 16
 
@@ -315,6 +317,8 @@ class StepSolver:
         self.seg_worst = z(wp.int32)
         self.seg_iters = z(wp.int32)
         self._snap: dict | None = None
+        self._defer_skip = 0        # segments still to read per step (can_defer)
+        self._defer_backoff = 1
         self.info = per_cell_zeros((C, L.NI), wp.float64, dev)
         n = batch.n_dof
         self.Z = per_cell_zeros((C, 4, n), wp.float64, dev)
@@ -460,9 +464,21 @@ class StepSolver:
 
     # -- steps without a host read (check_mode "segment") ----------------------------------
     def can_defer(self) -> bool:
-        """Whether the next steps may run as :meth:`step_deferred` (graph loop, no frozen
-        cell, check mode "segment")."""
-        return self.loop == "graph" and self.check == "segment" and not self.failed.any()
+        """Whether the next segment runs as :meth:`step_deferred` (graph loop, no frozen
+        cell, check mode "segment", and not backing off); call once per segment.
+
+        Backing off: a deferred segment in which some cell fails is run again, step by step,
+        so where failures are frequent (float32 in contact, a large batch near the wall: one
+        failing cell in the batch is enough) deferring doubles the work. After a failed
+        segment the next ``backoff`` segments read per step, ``backoff`` doubling on each
+        failed deferred segment up to :data:`DEFER_BACKOFF_MAX` and back to 1 when one passes.
+        Both ways give the same numbers (tests/test_solver.py)."""
+        if not (self.loop == "graph" and self.check == "segment" and not self.failed.any()):
+            return False
+        if self._defer_skip > 0:
+            self._defer_skip -= 1
+            return False
+        return True
 
     def begin_segment(self) -> None:
         """Keep the step state (the arrays the sub-step recovery restores) on the device, so
@@ -489,7 +505,10 @@ class StepSolver:
         if self.recover and np.any(worst != CONVERGED):
             for k, a in self._snap.items():
                 wp.copy(self.b[k], a)
+            self._defer_skip = self._defer_backoff
+            self._defer_backoff = min(2 * self._defer_backoff, DEFER_BACKOFF_MAX)
             return None
+        self._defer_backoff = 1
         return worst, self.seg_iters.numpy()
 
     def step(self, step: int, max_iter: int | None = None) -> None:
