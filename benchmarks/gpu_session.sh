@@ -22,6 +22,7 @@
 #               figure (Sweeps issue)
 #   sweep_resume  the same sweep with --resume (a later call completes a sweep cut by its limit)
 #   wp          bench work-precision on cuda:0
+#   precision   the phase spec's d-slice in float32 and float64 (one sweep; the convergence table)
 #   limits      the SI's limits at the default resolution (benchmarks/gpu_limits.py)
 #   share2      sweeps/quick.toml with 2 Dask workers sharing the GPU and with none (Multi-GPU)
 # STAGE_LIMIT (seconds, default 240) caps each stage; NAME=SECONDS overrides one, e.g.
@@ -68,6 +69,28 @@ stage() {
           --out /tmp/phase.zarr $mode --device ${DEV%%:*}; } 2>&1 | tail -8
       $WM plot /tmp/phase.zarr --kind phase --out "$OUT" ;;
     wp) $WM bench work-precision --out "$OUT" --device $DEV ;;
+    precision)   # the phase spec's d-slice (µ̄ 1e-5, ζ 5e-5) in float32 and float64, one sweep
+      python - <<'PY' > /tmp/slice.toml
+import tomllib
+d = tomllib.load(open("sweeps/phase_confinement_friction.toml", "rb"))
+print(f"""description = "phase spec d-slice, f32 vs f64"
+[numerics]
+n_el = {d['numerics']['n_el']}
+steps_per_cycle = {d['numerics']['steps_per_cycle']}
+cycles = {d['numerics']['cycles']}
+output_every = {d['numerics']['output_every']}
+[sweep]
+trajectories = "none"
+[[cell]]
+mu_bar = 1e-5
+zeta = 5e-5
+[grid]
+confinement = {d['grid']['confinement']}
+[grid.numerics]
+precision = ["f32", "f64"]""")
+PY
+      { time $WM sweep /tmp/slice.toml --out /tmp/slice.zarr --overwrite --device ${DEV%%:*}; } 2>&1 | tail -6
+      $WM plot /tmp/slice.zarr --out "$OUT" --kind convergence ;;
     limits) python benchmarks/gpu_limits.py "$OUT/limits.json" --device $DEV ;;
     share2)
       { time $WM sweep sweeps/quick.toml --out /tmp/q1.zarr --overwrite --device ${DEV%%:*}; } 2>&1 | tail -4
