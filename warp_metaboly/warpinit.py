@@ -28,7 +28,11 @@ def init_warp(quiet: bool = True):
     if getattr(context, "runtime", None) is not None:
         return wp
     sys.stderr.flush()
-    saved = os.dup(2)
+    try:
+        saved = os.dup(2)
+    except OSError:             # no fd 2 (a detached process): nothing to filter
+        wp.init()
+        return wp
     with tempfile.TemporaryFile(mode="w+b") as tmp:
         os.dup2(tmp.fileno(), 2)
         try:
