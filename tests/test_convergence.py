@@ -8,14 +8,9 @@ from warp_metaboly.convergence import convergence_table, format_table, numerics_
 from warp_metaboly.phase import SETTLE_FLOOR
 from warp_metaboly.sweep import load_sweep, run_sweep
 
-SPEC = """
-[numerics]
-steps_per_cycle = 20
-cycles = 1.0
-output_every = 2
-squeeze_cycles = 0.25
-ramp_cycles = 0.25
-[sweep]
+from helpers import TINY_SWEEP_NUMERICS
+
+SPEC = TINY_SWEEP_NUMERICS + """[sweep]
 trajectories = "none"
 [grid]
 confinement = [0.875, 1.0]
