@@ -327,7 +327,7 @@ class StepSolver:
         self.work = per_cell_zeros((C, L.NWORK, n), wp.float64, dev)
         self.lbfgs = batch.numerics.solver == "lbfgs"
         self.recover = batch.numerics.substeps > 0
-        # a float32 cell that fails every sub-step level gets the step in float64 (_recover)
+        # a float32 cell whose step fails gets it in float64 (_recover, _rescue_first)
         self.rescue_f64 = True
         self._rescue_cache: collections.OrderedDict = collections.OrderedDict()
         self.failed = np.zeros(C, dtype=bool)
@@ -541,8 +541,7 @@ class StepSolver:
         # float32 cells go to the float64 rescue first: their failures are mostly stalls at
         # the gradient's rounding noise, which float32 sub-steps do not cure, and the rescue
         # has its own sub-step levels (measured, docs/status.md "float32 recoveries")
-        direct = b.dtype == wp.float32 and self.rescue_f64 and _F32_RESCUE_FIRST
-        for level in range(1, 0 if direct else b.numerics.substeps + 1):
+        for level in range(1, 0 if self._rescue_first else b.numerics.substeps + 1):
             m = 2 ** level
             x = b["x"].numpy().copy()
             x[remaining] = xn[remaining]
@@ -603,9 +602,9 @@ class StepSolver:
         self.failed |= frozen
 
     def _rescue_in_f64(self, step, cells_mask, xn, cellp, max_iter):
-        """float32 cells that failed every sub-step level: the same step from Xⁿ in float64
-        (a one-off batch of just those cells, their parameters and preparation outputs
-        copied, its own sub-stepping). Returns (x (C, n) with NaN rows where not rescued,
+        """float32 cells whose step failed (at once, :attr:`_rescue_first`; else after every
+        float32 sub-step level): the same step from Xⁿ in float64 (a batch of just those cells,
+        kept by :meth:`_rescue_solver`, their parameters copied, its own sub-stepping). Returns (x (C, n) with NaN rows where not rescued,
         rescued mask). In float32 the Newton corrections in contact stall at the gradient's
         rounding noise (docs/status.md, stress matrix); float64 resolves the step."""
         b = self.b
@@ -624,14 +623,18 @@ class StepSolver:
         ok[idx[ok_local]] = True
         return out, ok
 
+    @property
+    def _rescue_first(self) -> bool:
+        """Whether this batch's failed steps go to the float64 rescue at once (float32)."""
+        return self.b.dtype == wp.float32 and self.rescue_f64 and _F32_RESCUE_FIRST
+
     def _first_cap(self, max_iter: int | None) -> int | None:
         """The iteration cap of a step's first attempt: ``max_iter``, except for a float32
         Newton batch whose failures go to the float64 rescue (:data:`F32_NEWTON_MAX_ITER`).
         Its converged steps take ≤ 12 iterations on the contact edge; a step that stalls at
         the float32 rounding noise ran to the cap (6 of 23 failures there) and held a whole
         batch's loop, on a GPU every cell's, for the 30 iterations more."""
-        if (self.b.dtype == wp.float32 and not self.lbfgs and self.recover
-                and self.rescue_f64 and _F32_RESCUE_FIRST):
+        if self._rescue_first and not self.lbfgs and self.recover:
             return min(int(max_iter or self.b.numerics.max_iter), F32_NEWTON_MAX_ITER)
         return max_iter
 
