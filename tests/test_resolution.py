@@ -47,12 +47,13 @@ def test_run_prints_the_note(tmp_path, capsys):
 def test_run_of_many_cells_on_a_multicore_cpu_hints_at_sweep_workers(tmp_path, capsys,
                                                                      monkeypatch):
     import warp_metaboly.cli as cli
+    import warp_metaboly.sweep_plan as plan
     cfg = tmp_path / "c.toml"
     cfg.write_text("[numerics]\nn_el = 6\nsteps_per_cycle = 4\ncycles = 0.5\noutput_every = 1\n"
                    "[grid]\nconfinement = [0.9, 1.0]\n")
-    monkeypatch.setattr(cli, "RUN_HINT_CELLS", 2)
+    monkeypatch.setattr(plan, "RUN_HINT_CELLS", 2)
     for cores, hinted in ((4, True), (1, False)):
-        monkeypatch.setattr(cli.os, "cpu_count", lambda: cores)
+        monkeypatch.setattr(plan.os, "cpu_count", lambda: cores)
         out = tmp_path / f"r{cores}.zarr"
         assert cli.main(["run", str(cfg), "--out", str(out), "--device", "cpu"]) == 0
         err = capsys.readouterr().err

@@ -76,12 +76,10 @@ def cmd_run(args) -> int:
     _edge_note(cfg.cells, numerics)
     _quiet_warp()
     device = _device(args.device or cfg.device)
-    cores = os.cpu_count() or 1
-    if device == "cpu" and cores > 1 and cfg.n_cells >= RUN_HINT_CELLS:
-        print(f"hint: Warp's CPU backend uses one core per process; this machine has {cores}: "
-              f"'warp-metaboly sweep {args.config} --out STORE --workers {cores}' runs these "
-              f"{cfg.n_cells} cells in {cores} processes (a sweep store; [sweep] trajectories "
-              f"= \"frames\" keeps the fields)", file=sys.stderr, flush=True)
+    from .sweep_plan import run_hint
+    hint = run_hint(args.config, cfg.n_cells, device)
+    if hint:
+        print(hint, file=sys.stderr, flush=True)
     from .simulate import ResumeError, simulate
     from .store import StoreLockedError
     raw = dict(cfg.raw)
@@ -96,10 +94,6 @@ def cmd_run(args) -> int:
     _summary(fr, cfg.names)
     print(f"store: {args.out} ({fr.wall_time:.1f} s on {device})")
     return 0
-
-
-#: a run of this many cells or more on a multi-core CPU gets the --workers hint
-RUN_HINT_CELLS = 32
 
 
 def _edge_note(cells, numerics) -> None:

@@ -330,6 +330,14 @@ def block_batch_size(spec: SweepSpec, requested: int) -> int:
     return max(d for d in range(1, min(requested, n) + 1) if n % d == 0)
 
 
+def batch_size_for(spec: SweepSpec, device: str, workers: int | None = None,
+                   requested: int | None = None) -> int:
+    """The batch size of a new store: ``requested`` (``--batch-size``), else the spec's, else
+    :func:`auto_batch_size`; cut to a divisor of a numerics block (:func:`block_batch_size`)."""
+    return block_batch_size(spec, requested or spec.batch_size
+                            or auto_batch_size(spec, device, workers or 1))
+
+
 def auto_batch_size(spec: SweepSpec, device: str, n_workers: int = 1) -> int:
     """The ``"auto"`` batch size of the module doc for ``device``."""
     n = spec.n_points
@@ -527,8 +535,7 @@ def run_sweep(spec: SweepSpec, store: str, *, resume: bool = False, overwrite: b
         else:
             if exists:
                 shutil.rmtree(store)
-            bs = block_batch_size(spec, batch_size or spec.batch_size or auto_batch_size(
-                spec, device, workers or 1))
+            bs = batch_size_for(spec, device, workers, batch_size)
             # with [grid.numerics] the time and cycle axes hold the longest block (NaN after
             # a shorter block's end)
             times = [run_steps(m) // m.output_every + 1 for m in spec.all_numerics]

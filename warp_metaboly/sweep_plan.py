@@ -75,27 +75,44 @@ def store_progress(spec, store: str) -> StoreProgress | None:
     return StoreProgress(int(done.sum()), total, ok, why, sec)
 
 
+#: a run of this many cells or more on a multi-core CPU gets :func:`run_hint`
+RUN_HINT_CELLS = 32
+_ONE_CORE = "hint: Warp's CPU backend uses one core per process; this machine has {cores}"
+
+
 def cpu_hint(spec, device: str, workers: int | None, scheduler: str | None = None,
                cores: int | None = None) -> str | None:
     """A hint to use the other cores: Warp's CPU backend runs a launch on one thread, so a
     CPU sweep in this process uses one core however many the machine has; ``--workers N``
     runs N batches at once, with the same numbers (tests/test_sweep.py)."""
-    from .sweep import AUTO_BATCH_CPU
+    from .sweep import batch_size_for, plan_batches
     cores = cores if cores is not None else (os.cpu_count() or 1)
     if device != "cpu" or workers or scheduler or cores < 2:
         return None
-    batches = -(-spec.n_points // (spec.batch_size or AUTO_BATCH_CPU))
+    batches = len(plan_batches(spec.n_points, batch_size_for(spec, device)))
     if batches < 2:
         return None
     n = min(cores, batches)
-    return (f"hint: Warp's CPU backend uses one core per process; this machine has {cores}: "
-            f"--workers {n} runs {n} of the {batches} batches at once (same numbers)")
+    return (f"{_ONE_CORE.format(cores=cores)}: --workers {n} runs {n} of the {batches} "
+            f"batches at once (same numbers)")
+
+
+def run_hint(config: str, n_cells: int, device: str, cores: int | None = None) -> str | None:
+    """:func:`cpu_hint` for ``warp-metaboly run``: a run is one batch in one process, so a
+    config of :data:`RUN_HINT_CELLS` cells or more on a multi-core CPU is pointed to
+    ``sweep --workers`` (a sweep store; any run config is a sweep spec)."""
+    cores = cores if cores is not None else (os.cpu_count() or 1)
+    if device != "cpu" or cores < 2 or n_cells < RUN_HINT_CELLS:
+        return None
+    return (f"{_ONE_CORE.format(cores=cores)}: 'warp-metaboly sweep {config} --out STORE "
+            f"--workers {cores}' runs these {n_cells} cells in {cores} processes (a sweep "
+            f"store; [sweep] trajectories = \"frames\" keeps the fields)")
 
 
 def describe(spec, store: str, device: str, workers: int | None = None,
              batch_size: int | None = None, source: str = "") -> str:
     """The plan, as the lines ``--dry-run`` prints."""
-    from .sweep import auto_batch_size, block_batch_size, plan_batches
+    from .sweep import batch_size_for, plan_batches
     from .resolution import spec_note
     lines = []
     desc = spec.document.get("description", "")
@@ -120,10 +137,9 @@ def describe(spec, store: str, device: str, workers: int | None = None,
             f"{num.solver}: {rest} rest-relaxation steps (T/{REST_STEPS_PER_CYCLE}) + {prep} "
             f"preparation + {run} run ({num.cycles:g} cycles) = {per} steps per point")
     lines.append(f"work: {cell_steps:.3g} cell-steps, trajectories \"{spec.trajectories}\"")
-    requested = batch_size or spec.batch_size
     try:
-        bs = block_batch_size(spec, requested or auto_batch_size(spec, device, workers or 1))
-        how = "given" if requested else "auto"
+        bs = batch_size_for(spec, device, workers, batch_size)
+        how = "given" if batch_size or spec.batch_size else "auto"
         nb = len(plan_batches(spec.n_points, bs))
         lines.append(f"batches: {nb} of ≤ {bs} points ({how}, on {device}"
                      + (f", {workers} workers" if workers else "") + ")")
