@@ -86,14 +86,18 @@ def run(args) -> int:
               file=sys.stderr)
         return 2
     from .cli import _quiet_warp, refuse_existing
+    from .sweep import _default_device
+    _quiet_warp()
+    try:        # the device the batches run on, checked here unless the cluster's workers
+        device = _default_device(args.device or spec.config.device,
+                                 local=args.scheduler is None)
+    except ValueError as e:
+        print(f"warp-metaboly sweep: {e}", file=sys.stderr)
+        return 2
     if args.dry_run:
-        from .sweep import _default_device
         from .sweep_plan import describe
-        _quiet_warp()
         try:
-            dev = _default_device(args.device or spec.config.device,
-                                  local=args.scheduler is None)
-            print(describe(spec, args.out, dev, args.workers, args.batch_size,
+            print(describe(spec, args.out, device, args.workers, args.batch_size,
                            source=args.spec))
         except (SweepSpecError, ValueError, OSError) as e:
             print(f"warp-metaboly sweep: {e}", file=sys.stderr)
@@ -105,18 +109,11 @@ def run(args) -> int:
     note = spec_note(spec)
     if note:
         print(note, file=sys.stderr, flush=True)
-    _quiet_warp()
     print(f"warp-metaboly sweep: {spec.n_points} points from {args.spec}"
           + (f", {args.workers} workers" if args.workers else "")
           + (f", scheduler {args.scheduler}" if args.scheduler else ""), flush=True)
-    from .sweep import _default_device
     from .sweep_plan import cpu_hint
-    try:
-        hint = cpu_hint(spec, _default_device(args.device or spec.config.device,
-                                             local=args.scheduler is None),
-                        args.workers, args.scheduler)
-    except ValueError:
-        hint = None             # a bad device: run_sweep says so below
+    hint = cpu_hint(spec, device, args.workers, args.scheduler)
     if hint:
         print(hint, file=sys.stderr, flush=True)
     try:

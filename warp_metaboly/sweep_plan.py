@@ -28,20 +28,13 @@ class StoreProgress:
 
 def grid_axes(spec) -> list[tuple[str, int]]:
     """(axis, length) of the spec's [grid] product in expansion order (first slowest),
-    [grid.numerics] first (its blocks are the slowest axis of all)."""
+    [grid.numerics] first (its blocks are the slowest axis of all); the axes as the config
+    parser reads them (``config._convert_grid``)."""
+    from .config import _convert_grid
     out = [(f"numerics.{k}", len(v)) for k, v in spec.numerics_axes]
-    grid = spec.document.get("grid", {})
-
-    def walk(tbl, prefix):
-        for k, v in tbl.items():
-            if isinstance(v, dict):
-                if prefix == "" and k == "numerics":
-                    continue
-                walk(v, f"{prefix}{k}.")
-            elif isinstance(v, list):
-                out.append((f"{prefix}{k}", len(v)))
-    if isinstance(grid, dict):
-        walk(grid, "")
+    grid = {k: v for k, v in (spec.document.get("grid") or {}).items() if k != "numerics"}
+    if grid:
+        out += [(key, len(values)) for key, values, _ in _convert_grid(grid)]
     return out
 
 
