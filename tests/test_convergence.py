@@ -74,3 +74,10 @@ def test_numerics_keys_follow_the_spec():
         == ["n_el", "precision"]
     assert numerics_keys({"spec": {"grid": {"confinement": [1.0]}}}) == []
     assert numerics_keys({}) == []
+
+
+def test_string_numerics_axes_label_their_blocks(tmp_path):
+    out = str(tmp_path / "prec.zarr")
+    run_sweep(load_sweep(SPEC.replace("n_el = [6, 8]", 'precision = ["f32", "f64"]')
+                         .replace("mu_bar = [1e-5, 1e-4]", "mu_bar = [1e-5]")), out, device="cpu")
+    assert convergence_table(out)["labels"] == ["precision f32", "precision f64"]

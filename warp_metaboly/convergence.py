@@ -44,20 +44,17 @@ def convergence_table(store) -> dict:
     valid, done, walled, changing = _masks(d)
     conf = d["confinement"].astype(float)
     bl = d["body_lengths_per_cycle"].astype(float)
-    cols = [d[k] for k in keys]
-    seen: list[tuple] = []
-    for vals in zip(*cols):
-        t = tuple(v.item() if hasattr(v, "item") else v for v in vals)
-        if t not in seen:
-            seen.append(t)          # points are ordered block by block (slowest axis)
+    # the points run block by block, the numerics the slowest axis (sweep.SweepSpec.blocks)
+    num = d["attrs"]["spec"]["grid"]["numerics"]
+    n_blocks = int(np.prod([len(v) for v in num.values()]))
+    block = np.arange(conf.size) // (conf.size // n_blocks)
+    firsts = [int(np.argmax(block == b)) for b in range(n_blocks)]
     xs = np.unique(conf[walled])
-    med = np.full((len(seen), xs.size), np.nan)
-    failed = np.zeros(len(seen), dtype=int)
-    n_changing = np.zeros(len(seen), dtype=int)
-    for b, t in enumerate(seen):
-        sel = np.ones(conf.size, dtype=bool)
-        for col, v in zip(cols, t):
-            sel &= col == v
+    med = np.full((n_blocks, xs.size), np.nan)
+    failed = np.zeros(n_blocks, dtype=int)
+    n_changing = np.zeros(n_blocks, dtype=int)
+    for b in range(n_blocks):
+        sel = block == b
         prof = confinement_profile(np.where(sel & walled, conf, np.inf), bl, valid)
         idx = np.searchsorted(xs, prof["x"])
         med[b, idx] = prof["median"]
@@ -66,9 +63,13 @@ def convergence_table(store) -> dict:
     ref = med[-1]
     rel = np.abs(med - ref) / np.maximum(np.abs(ref), SETTLE_FLOOR)
     rel[-1] = np.nan
-    labels = [", ".join(f"{k} {_fmt(v)}" for k, v in zip(keys, t)) for t in seen]
+    labels = [", ".join(f"{k} {_fmt(_scalar(d[k][i]))}" for k in keys) for i in firsts]
     return {"keys": keys, "labels": labels, "x": xs, "median": med, "rel": rel,
             "failed": failed, "changing": n_changing}
+
+
+def _scalar(v):
+    return v.item() if hasattr(v, "item") else v        # string coordinates come as str
 
 
 def _fmt(v) -> str:
