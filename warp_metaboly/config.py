@@ -239,8 +239,12 @@ def _convert_grid(tbl: Any) -> list[tuple[str, list, list[str]]]:
     return axes
 
 
+#: the device names a config (and ``--device``) may give; "auto" is the default's choice
+DEVICE_PATTERN = r"auto|cpu|cuda(:\d+)?"
+
+
 def _parse_device(value: Any) -> str | None:
-    if not isinstance(value, str) or not re.fullmatch(r"auto|cpu|cuda(:\d+)?", value):
+    if not isinstance(value, str) or not re.fullmatch(DEVICE_PATTERN, value):
         raise ConfigError("device", value, "must be 'auto', 'cpu', 'cuda' or 'cuda:N'")
     return None if value == "auto" else value
 

@@ -55,15 +55,14 @@ def resolve_device(device: str | None) -> str:
     wp = init_warp(quiet=False)     # the caller's Warp settings stay as they are
     if device in (None, "auto"):
         return "cuda:0" if wp.is_cuda_available() else "cpu"
+    import re
+    from .config import DEVICE_PATTERN
     n = wp.get_cuda_device_count() if wp.is_cuda_available() else 0
     have = ["cpu"] + [f"cuda:{k}" for k in range(n)]
-    ok = device == "cpu" or (device == "cuda" and n > 0)
-    if device.startswith("cuda:") and device[5:].isdigit():
-        ok = int(device[5:]) < n
-    if not ok:
-        if device == "cuda" or device.startswith("cuda:"):
-            why = "no CUDA device here" if n == 0 else f"this machine has {n} CUDA device(s)"
-        else:
-            why = "not a device name ('cpu', 'cuda' or 'cuda:N')"
-        raise ValueError(f"device = {device!r}: {why}; allowed here: {', '.join(have)}")
-    return device
+    if not re.fullmatch(DEVICE_PATTERN, device):
+        why = "not a device name ('cpu', 'cuda' or 'cuda:N')"
+    elif device == "cpu" or (n > 0 and (device == "cuda" or int(device[5:]) < n)):
+        return device
+    else:
+        why = "no CUDA device here" if n == 0 else f"this machine has {n} CUDA device(s)"
+    raise ValueError(f"device = {device!r}: {why}; allowed here: {', '.join(have)}")
