@@ -70,24 +70,15 @@ stage() {
       $WM plot /tmp/phase.zarr --kind phase --out "$OUT" ;;
     wp) $WM bench work-precision --out "$OUT" --device $DEV ;;
     precision)   # the phase spec's d-slice (µ̄ 1e-5, ζ 5e-5) in float32 and float64, one sweep
-      python - <<'PY' > /tmp/slice.toml
+      python -P - <<'PY' > /tmp/slice.toml
 import tomllib
-d = tomllib.load(open("sweeps/phase_confinement_friction.toml", "rb"))
-print(f"""description = "phase spec d-slice, f32 vs f64"
-[numerics]
-n_el = {d['numerics']['n_el']}
-steps_per_cycle = {d['numerics']['steps_per_cycle']}
-cycles = {d['numerics']['cycles']}
-output_every = {d['numerics']['output_every']}
-[sweep]
-trajectories = "none"
-[[cell]]
-mu_bar = 1e-5
-zeta = 5e-5
-[grid]
-confinement = {d['grid']['confinement']}
-[grid.numerics]
-precision = ["f32", "f64"]""")
+from warp_metaboly.config import dump_toml
+d = tomllib.load(open("sweeps/phase_confinement_friction.toml", "rb"))   # its numerics
+d.update(description="phase spec d-slice, f32 vs f64", sweep={"trajectories": "none"},
+         cell=[{"mu_bar": 1e-5, "zeta": 5e-5}],
+         grid={"confinement": d["grid"]["confinement"],
+               "numerics": {"precision": ["f32", "f64"]}})
+print(dump_toml(d))
 PY
       { time $WM sweep /tmp/slice.toml --out /tmp/slice.zarr --overwrite --device ${DEV%%:*}; } 2>&1 | tail -6
       $WM plot /tmp/slice.zarr --out "$OUT" --kind convergence ;;
