@@ -488,6 +488,14 @@ def test_dry_run_lists_each_numerics_block_and_the_resolution_note(tmp_path, cap
     assert "block 0: n_el 20" in text and "block 1: n_el 32" in text
     assert text.count("= 370 steps per point") == 2 and "work: 1.48e+03 cell-steps" in text
     assert "note: 1 point(s) at d_cap/d_cell 1.6 run at n_el 20" in text
+    q = tmp_path / "quad.toml"
+    q.write_text("[numerics]\ncycles = 2.0\n[grid]\nconfinement = [1.6]\n"
+                 "[grid.numerics]\nn_el = [32]\nn_gauss = [4, 8]\n")
+    assert main(["sweep", str(q), "--out", str(tmp_path / "q.zarr"), "--dry-run",
+                 "--device", "cpu"]) == 0
+    text = capsys.readouterr().out     # blocks that differ only in n_gauss say so
+    assert "block 0: n_el 32, Δt = T/100, f64, newton, n_gauss 4:" in text
+    assert "block 1: n_el 32, Δt = T/100, f64, newton, n_gauss 8:" in text
 
 
 def test_cpu_hint_only_where_other_cores_would_help():

@@ -50,7 +50,7 @@ def edge_note(confinements: Sequence[float | None], n_el: Sequence[int]) -> str 
             f"{'/'.join(map(str, ns))}; near contact onset (d {EDGE_CONFINEMENT[0]:g}–"
             f"{EDGE_CONFINEMENT[1]:g}) the speed is resolution-limited below n_el "
             f"{EDGE_MIN_N_EL} (default activation at d = 1.6: 0.30 body lengths/cycle at "
-            f"n_el 20 against 0.59 converged; beyond d ≈ 1.65 not converged even at 64). "
+            f"n_el 20 against 0.59 converged; beyond d ≈ 1.65 not converged even at 128). "
             f"Set [numerics] n_el = {EDGE_MIN_N_EL} or more for these points "
             f"(warp_metaboly.resolution).")
 

@@ -102,6 +102,10 @@ def run_hint(config: str, n_cells: int, device: str, cores: int | None = None) -
             f"store; [sweep] trajectories = \"frames\" keeps the fields)")
 
 
+#: numerics every block line of :func:`describe` shows
+_BLOCK_SHOWN = ("n_el", "steps_per_cycle", "precision", "solver", "cycles")
+
+
 def describe(spec, store: str, device: str, workers: int | None = None,
              batch_size: int | None = None, source: str = "") -> str:
     """The plan, as the lines ``--dry-run`` prints."""
@@ -125,10 +129,13 @@ def describe(spec, store: str, device: str, workers: int | None = None,
         n_pts = spec.n_cells
         cell_steps += per * n_pts
         tag = f"block {b}: " if spec.blocks else ""
+        # the other swept numerics (n_gauss, tolerances …), else two blocks read the same
+        other = "".join(f", {k} {getattr(num, k)}" for k, _ in spec.numerics_axes
+                        if k not in _BLOCK_SHOWN)
         lines.append(
             f"{tag}n_el {num.n_el}, Δt = T/{num.steps_per_cycle}, {num.precision}, "
-            f"{num.solver}: {rest} rest-relaxation steps (T/{REST_STEPS_PER_CYCLE}) + {prep} "
-            f"preparation + {run} run ({num.cycles:g} cycles) = {per} steps per point")
+            f"{num.solver}{other}: {rest} rest-relaxation steps (T/{REST_STEPS_PER_CYCLE}) + "
+            f"{prep} preparation + {run} run ({num.cycles:g} cycles) = {per} steps per point")
     lines.append(f"work: {cell_steps:.3g} cell-steps, trajectories \"{spec.trajectories}\"")
     try:
         bs = batch_size_for(spec, device, workers, batch_size)
