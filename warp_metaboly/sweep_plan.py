@@ -109,7 +109,7 @@ _BLOCK_SHOWN = ("n_el", "steps_per_cycle", "precision", "solver", "cycles")
 def describe(spec, store: str, device: str, workers: int | None = None,
              batch_size: int | None = None, source: str = "") -> str:
     """The plan, as the lines ``--dry-run`` prints."""
-    from .sweep import batch_size_for, plan_batches
+    from .sweep import _num_label, batch_size_for, plan_batches
     from .resolution import spec_note
     lines = []
     desc = spec.document.get("description", "")
@@ -130,7 +130,7 @@ def describe(spec, store: str, device: str, workers: int | None = None,
         cell_steps += per * n_pts
         tag = f"block {b}: " if spec.blocks else ""
         # the other swept numerics (n_gauss, tolerances …), else two blocks read the same
-        other = "".join(f", {k} {getattr(num, k)}" for k, _ in spec.numerics_axes
+        other = "".join(f", {k} {_num_label(getattr(num, k))}" for k, _ in spec.numerics_axes
                         if k not in _BLOCK_SHOWN)
         lines.append(
             f"{tag}n_el {num.n_el}, Δt = T/{num.steps_per_cycle}, {num.precision}, "
