@@ -95,9 +95,36 @@ def test_speed_matches_independent_centroid(analyzed):
             v = (zc[c, b] - zc[c, a]) / (t[c, b] - t[c, a])
             assert res["speed"][c, k] == pytest.approx(v, rel=1e-12, abs=1e-15)
         assert res["speed_last"][c] == res["speed"][c, -1]
-        L = np.ptp(before["z"][c, 0])
+        L = np.mean([np.ptp(before["z"][c, j]) for j in range(F, 2 * F)])   # last cycle
+        assert res["body_length"][c] == pytest.approx(L, rel=1e-12)
         assert res["body_lengths_per_cycle"][c] == pytest.approx(
             (zc[c, 2 * F] - zc[c, F]) / L, rel=1e-12)
+
+
+def test_mean_body_length_synthetic():
+    z = np.array([[0.0, 2.0], [0.0, 4.0], [1.0, 4.0], [0.0, 6.0], [0.0, 9.0]])  # lengths 2 4 3 6 9
+    assert gait.mean_body_length(z, 2) == pytest.approx(4.5)    # last whole cycle: frames 2, 3
+    assert gait.mean_body_length(z, 4) == pytest.approx(3.75)    # frames 0 … 3
+    assert gait.mean_body_length(z, 5) == pytest.approx(4.8)    # no whole cycle: every frame
+
+
+def test_body_lengths_per_cycle_do_not_depend_on_the_start_phase(device):
+    """One limit cycle entered at two phases of the pattern: the same speed, the same body
+    length and the same body lengths per cycle, although the cells' lengths at t = 0 (the
+    old body length) differ by more than 10 %."""
+    from warp_metaboly.params import Activation
+    from warp_metaboly.simulate import simulate
+    num = Numerics(n_el=8, steps_per_cycle=20, cycles=4, output_every=2,
+                   squeeze_cycles=0.25, ramp_cycles=0.5)
+    cells = [Cell(confinement=1.0, activation=Activation(phase=p)) for p in (0.0, 0.5)]
+    fr = simulate(cells, num, device=device)
+    res = gait.measure(gait.frames_dict(fr, cells))
+    z0 = [np.ptp(fr.fields["z"][c, 0]) for c in range(2)]
+    assert abs(z0[1] - z0[0]) > 0.1 * z0[0]
+    assert res["speed_last"][1] == pytest.approx(res["speed_last"][0], rel=1e-3)
+    assert res["body_length"][1] == pytest.approx(res["body_length"][0], rel=1e-3)
+    assert res["body_lengths_per_cycle"][1] == pytest.approx(
+        res["body_lengths_per_cycle"][0], rel=2e-3)
 
 
 def test_direction_and_validity(analyzed):

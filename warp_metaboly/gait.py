@@ -34,7 +34,13 @@ Quantities (the keys of the returned dict):
 ``speed_last`` [µm/s]
     ``speed`` of the last cycle.
 ``body_length`` [µm]
-    L = max z − min z over the node grid at t = 0.
+    L, the mean over the last cycle's F frames of max z − min z over the node grid (all
+    frames where the run holds no whole cycle): the limit cycle's mean length, so that it
+    does not depend on where in the activation cycle the run starts. (The length at t = 0
+    would: it is the length at the pattern's phase at the end of the preparation, with the
+    default pattern 47.5 µm at ``Activation.phase`` 0 and 64.0 µm at 0.5 for one and the
+    same limit cycle, so body lengths per cycle would move by up to 35 % with the start
+    phase; ``tests/test_gait.py``.)
 ``body_lengths_per_cycle`` [1]
     displacement of the centroid over the last cycle / L (= speed_last · T / L).
 ``contact_length_mean`` [µm]
@@ -85,7 +91,7 @@ from typing import Mapping
 import numpy as np
 
 __all__ = ["OK_STATUS", "CONTACT_FACTOR", "SPEED_ZERO", "DEFAULT_TOL", "analyze", "measure",
-           "shape_errors", "cycles_to_limit", "cycle_speeds", "wall_sliding",
+           "shape_errors", "mean_body_length", "cycles_to_limit", "cycle_speeds", "wall_sliding",
            "frames_per_cycle", "speed_vs_local_confinement", "frames_dict", "SUMMARY_META",
            "CYCLE_META"]
 
@@ -104,7 +110,7 @@ SUMMARY_META: dict[str, tuple[str, str]] = {
     "cycles_to_limit": ("1", "first cycle k whose shape at kT and (k+1)T agree within "
                              "gait_tol * body length (NaN: never)"),
     "speed_last": ("um/s", "mean axial centroid speed over the last full cycle"),
-    "body_length": ("um", "body length max z - min z at t = 0"),
+    "body_length": ("um", "body length: mean of max z - min z over the last cycle"),
     "body_lengths_per_cycle": ("1", "centroid displacement over the last cycle / body length"),
     "contact_length_mean": ("um", "mean wall contact length over the last cycle"),
     "wall_sliding_velocity": ("um/s", "mean lab-frame axial velocity of nodes in wall contact "
@@ -152,10 +158,19 @@ def frames_per_cycle(t: np.ndarray, period: float) -> int:
     return F
 
 
+def mean_body_length(z: np.ndarray, F: int) -> float:
+    """The mean of max z − min z over the last whole cycle's F frames (its end point once),
+    over every frame where ``z`` (time, node) holds no whole cycle of F frames."""
+    z = np.asarray(z, dtype=float)
+    n_cycles = (z.shape[0] - 1) // F if F >= 1 else 0
+    frames = z[(n_cycles - 1) * F:n_cycles * F] if n_cycles >= 1 else z
+    return float(np.mean(np.ptp(frames, axis=1)))
+
+
 def shape_errors(rho: np.ndarray, z: np.ndarray, centroid: np.ndarray, F: int,
                  body_length: float | None = None) -> np.ndarray:
     """Per cycle k = 0 … n_cycles−1: max over nodes of max(|Δρ|, |Δ(z − centroid)|) between
-    frames kF and (k+1)F, divided by ``body_length`` (default: max z − min z of frame 0).
+    frames kF and (k+1)F, divided by ``body_length`` (default: :func:`mean_body_length`).
 
     ``rho``, ``z``: (time, node); ``centroid``: (time,) (any translation reference, e.g. the
     volume centroid, or z.mean(axis=1)).
@@ -165,7 +180,7 @@ def shape_errors(rho: np.ndarray, z: np.ndarray, centroid: np.ndarray, F: int,
     if rho.shape != z.shape or rho.ndim != 2 or zc.shape != rho.shape[:1]:
         raise ValueError(f"rho {rho.shape}, z {z.shape} must be (time, node) and centroid "
                          f"{zc.shape} (time,)")
-    L = float(np.ptp(z[0])) if body_length is None else float(body_length)
+    L = mean_body_length(z, F) if body_length is None else float(body_length)
     n_cycles = (rho.shape[0] - 1) // F
     rel = z - zc[:, None]
     err = np.empty(n_cycles)
@@ -282,7 +297,7 @@ def measure(store, tol: float = DEFAULT_TOL) -> dict[str, np.ndarray]:
     for c in range(C):
         Fc = int(F[c])
         nc = (NT - 1) // Fc
-        L = float(np.ptp(z[c, 0]))
+        L = mean_body_length(z[c], Fc)
         out["body_length"][c] = L
         if nc < 1 or not np.all(np.isfinite(t[c])):
             valid[c] = False

@@ -47,7 +47,7 @@ SUMMARIES: dict[str, tuple[Any, str, str]] = {
     "speed": (np.float64, "um/s", "mean axial centroid speed over the last full cycle"),
     "body_lengths_per_cycle": (np.float64, "1", "centroid displacement over the last cycle / "
                                                 "body length"),
-    "body_length": (np.float64, "um", "body length max z - min z at t = 0"),
+    "body_length": (np.float64, "um", "body length: mean of max z - min z over the last cycle"),
     "cycles_to_limit": (np.float64, "1", "first cycle k whose shape at kT and (k+1)T agree "
                                          "within gait_tol * body length (NaN: never)"),
     "contact_length": (np.float64, "um", "mean wall contact length over the last cycle"),
