@@ -526,3 +526,21 @@ def test_dry_run_counts_cell_entries_and_replicates(tmp_path):
                       "replicates = 2\n[grid]\nmu_bar = [1e-5, 1e-4]\n")
     text = describe(spec, str(tmp_path / "r.zarr"), "cpu")
     assert "points: 6 = mu_bar 2 × 3 cells ([[cell]] entries, replicates included)" in text
+
+
+def test_every_shipped_spec_loads_and_plans_as_its_table_row_says():
+    """Each spec in sweeps/ parses, plans on the CPU without computing, and has the point
+    count that sweeps/README.md's table gives for it."""
+    import re
+    from warp_metaboly.sweep_plan import describe
+    here = os.path.join(os.path.dirname(__file__), os.pardir, "sweeps")
+    table = open(os.path.join(here, "README.md"), encoding="utf-8").read()
+    specs = sorted(f for f in os.listdir(here) if f.endswith(".toml"))
+    assert "start_phase.toml" in specs and len(specs) >= 7
+    for name in specs:
+        spec = load_sweep(os.path.join(here, name))
+        row = re.search(r"^\| `" + re.escape(name) + r"` \| (\d+)", table, re.M)
+        assert row, f"{name} has no row in sweeps/README.md"
+        assert spec.n_points == int(row.group(1)), name
+        text = describe(spec, os.path.join(here, "no-such-store.zarr"), "cpu")
+        assert f"points: {spec.n_points}" in text
