@@ -2,17 +2,18 @@
 
 The default ``n_el`` (20) was chosen by ``bench work-precision`` at d_cap/d_cell = 1.0, where
 it gives ≤ 1 % speed error. It is not enough where the bulge only just reaches the wall: the
-contact edge moves with the resolution. Measured on the CPU (stop 14; default activation,
-µ̄ 1e-5, ζ 5e-5, body lengths per cycle at n_el 20 / 32 / 48 / 64):
+contact edge moves with the resolution. Measured on the CPU (``sweeps/edge_resolution.toml``,
+2026-12-17; default activation, µ̄ 1e-5, ζ 5e-5, body lengths per cycle at n_el 20 / 32 / 48 /
+64, the body length the cell's mean length over the last cycle):
 
 =====  =====  =====  =====  =====
 d      20     32     48     64
 =====  =====  =====  =====  =====
-1.55   0.558  0.590  0.590  0.588
-1.6    0.295  0.591  0.588  0.587
-1.65   0.165  0.581  0.483  0.574
-1.7    0.064  0.151  0.193  0.249
-1.85   0.0004 0.046  0.060  0.065
+1.55   0.483  0.516  0.515  0.514
+1.6    0.256  0.523  0.521  0.520
+1.65   0.146  0.527  0.439  0.522
+1.7    0.057  0.138  0.176  0.229
+1.85   0.0003 0.043  0.055  0.059
 =====  =====  =====  =====  =====
 
 and ``bench work-precision --confinement 1.6``: speed error 50 % at n_el 20, 2 % from 24.
@@ -49,8 +50,8 @@ def edge_note(confinements: Sequence[float | None], n_el: Sequence[int]) -> str 
     return (f"note: {len(idx)} point(s) at d_cap/d_cell {shown} run at n_el "
             f"{'/'.join(map(str, ns))}; near contact onset (d {EDGE_CONFINEMENT[0]:g}–"
             f"{EDGE_CONFINEMENT[1]:g}) the speed is resolution-limited below n_el "
-            f"{EDGE_MIN_N_EL} (default activation at d = 1.6: 0.30 body lengths/cycle at "
-            f"n_el 20 against 0.59 converged; beyond d ≈ 1.65 not converged even at 128). "
+            f"{EDGE_MIN_N_EL} (default activation at d = 1.6: 0.26 body lengths/cycle at "
+            f"n_el 20 against 0.52 converged; beyond d ≈ 1.65 not converged even at 128). "
             f"Set [numerics] n_el = {EDGE_MIN_N_EL} or more for these points "
             f"(warp_metaboly.resolution).")
 
