@@ -1,2 +1,2 @@
 """warp_metaboly: batched simulation of euglenid metaboly in capillaries (SI Note 5)."""
-__version__ = "0.1.0"
+__version__ = "0.2.0"
