@@ -199,6 +199,13 @@ def test_speed_against_the_local_confinement_along_a_taper(tmp_path):
     assert np.allclose(s["speed"], g["speed"], equal_nan=True)
     d = read_store(store)
     assert np.allclose(d["local_confinement"], s["local_confinement"])
+    # each cycle in its own length: the mean of max z - min z over that cycle's frames
+    F = int(g["frames_per_cycle"][0])
+    own = [np.mean(np.ptp(d["z"][0, k * F:(k + 1) * F], axis=1)) for k in range(2)]
+    assert np.allclose(s["cycle_length"][0], own, rtol=1e-12)
+    assert np.allclose(d["cycle_length"][0], own, rtol=1e-12)
+    assert g["body_length"][0] == pytest.approx(own[-1], rel=1e-12)
+    assert np.allclose(s["body_lengths_per_cycle"][0], s["speed"][0] * g["period"][0] / own)
     assert abs(np.mean(s["speed"])) > 0.01                       # it moves along the wall
     out = tmp_path / "figs"
     assert main(["plot", store, "--out", str(out), "--kind", "local"]) == 0

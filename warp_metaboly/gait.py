@@ -71,6 +71,8 @@ Quantities (the keys of the returned dict):
     the largest status code in the cell's frames (or −1 if any frame is not computed).
 ``cycle_centroid`` (cell, cycle) [µm]
     mean centroid_z over cycle k's F frames: where the cell was during the cycle.
+``cycle_length`` (cell, cycle) [µm]
+    mean of max z − min z over cycle k's F frames (``body_length`` is the last cycle's).
 ``local_confinement`` (cell, cycle) [1]
     the wall's local d_cap/d_cell during cycle k, 2 r(z̄_k)/d_cell = r(z̄_k)/b with z̄_k
     its ``cycle_centroid`` and r(z) the cell's wall (uniform: the confinement; a taper or
@@ -135,6 +137,7 @@ CYCLE_META: dict[str, tuple[str, str]] = {
     "shape_error": ("1", "max node difference of (rho, z - centroid_z) between t = kT and "
                          "(k+1)T, over the body length"),
     "cycle_centroid": ("um", "mean centroid_z over cycle k"),
+    "cycle_length": ("um", "mean of max z - min z over cycle k (the body length of that cycle)"),
     "local_confinement": ("1", "local d_cap/d_cell of cycle k: r(mean centroid_z) / b, r(z) "
                                "the wall (NaN: no wall)"),
 }
@@ -292,6 +295,7 @@ def measure(store, tol: float = DEFAULT_TOL) -> dict[str, np.ndarray]:
     out["speed"] = np.full((C, n_cyc), np.nan)
     out["shape_error"] = np.full((C, n_cyc), np.nan)
     out["cycle_centroid"] = np.full((C, n_cyc), np.nan)
+    out["cycle_length"] = np.full((C, n_cyc), np.nan)
     out["local_confinement"] = np.full((C, n_cyc), np.nan)
     valid = ok_status & np.all(np.isfinite(t), axis=1)
     for c in range(C):
@@ -306,6 +310,7 @@ def measure(store, tol: float = DEFAULT_TOL) -> dict[str, np.ndarray]:
         out["shape_error"][c, :nc] = shape_errors(rho[c], z[c], zc[c], Fc, L)
         zbar = zc[c, :nc * Fc].reshape(nc, Fc).mean(axis=1)
         out["cycle_centroid"][c, :nc] = zbar
+        out["cycle_length"][c, :nc] = np.ptp(z[c, :nc * Fc], axis=1).reshape(nc, Fc).mean(axis=1)
         out["local_confinement"][c, :nc] = walls[c](zbar) / half[c]
         hit = np.nonzero(out["shape_error"][c, :nc] <= tol)[0]
         out["cycles_to_limit"][c] = float(hit[0]) if hit.size else math.nan
@@ -361,7 +366,8 @@ def speed_vs_local_confinement(source, cells=None, tol: float = DEFAULT_TOL) -> 
     ``speed`` [µm/s] (:func:`cycle_speeds`), ``cycle_centroid`` [µm] (mean centroid z over
     the cycle), ``local_confinement`` [1] (2 r(z̄)/d_cell = r(z̄)/b at that centroid, r(z)
     the cell's wall, NaN without a wall), ``local_radius`` [µm] (r(z̄)),
-    ``body_lengths_per_cycle`` [1] (speed·T / L); and per cell ``gait_valid`` (bool) and
+    ``cycle_length`` [µm] (the cell's mean length over the cycle), ``body_lengths_per_cycle``
+    [1] (speed·T / cycle_length); and per cell ``gait_valid`` (bool) and
     ``period`` [s]. Cells with a solver failure (``gait_valid`` False) get NaN. The speed of
     a cycle is the mean over one period, so it is attributed to the confinement at the
     cycle's mean position; the confinement changes over a cycle by speed·T·dr/dz/b.
@@ -371,10 +377,12 @@ def speed_vs_local_confinement(source, cells=None, tol: float = DEFAULT_TOL) -> 
     m = measure(source, tol=tol)
     half = _half_widths(_load(source), len(m["period"]))
     out = {"speed": m["speed"].copy(), "cycle_centroid": m["cycle_centroid"].copy(),
-           "local_confinement": m["local_confinement"].copy()}
+           "local_confinement": m["local_confinement"].copy(),
+           "cycle_length": m["cycle_length"].copy()}
     out["local_radius"] = out["local_confinement"] * half[:, None]
-    L = m["body_length"][:, None]
-    out["body_lengths_per_cycle"] = out["speed"] * m["period"][:, None] / L
+    # each cycle over its own mean length: along a taper the cell's length follows the local
+    # confinement (a squeezed cell is longer), so one length for every cycle would not do
+    out["body_lengths_per_cycle"] = out["speed"] * m["period"][:, None] / out["cycle_length"]
     bad = ~m["gait_valid"]
     for v in out.values():
         v[bad] = np.nan
