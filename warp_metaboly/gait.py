@@ -93,9 +93,9 @@ from typing import Mapping
 import numpy as np
 
 __all__ = ["OK_STATUS", "CONTACT_FACTOR", "SPEED_ZERO", "DEFAULT_TOL", "analyze", "measure",
-           "shape_errors", "mean_body_length", "cycles_to_limit", "cycle_speeds", "wall_sliding",
-           "frames_per_cycle", "speed_vs_local_confinement", "frames_dict", "SUMMARY_META",
-           "CYCLE_META"]
+           "shape_errors", "cycle_lengths", "mean_body_length", "cycles_to_limit",
+           "cycle_speeds", "wall_sliding", "frames_per_cycle", "speed_vs_local_confinement",
+           "frames_dict", "SUMMARY_META", "CYCLE_META"]
 
 #: solver status codes that are not failures: converged, recovered
 OK_STATUS = (1, 5)
@@ -161,13 +161,19 @@ def frames_per_cycle(t: np.ndarray, period: float) -> int:
     return F
 
 
-def mean_body_length(z: np.ndarray, F: int) -> float:
-    """The mean of max z − min z over the last whole cycle's F frames (its end point once),
-    over every frame where ``z`` (time, node) holds no whole cycle of F frames."""
+def cycle_lengths(z: np.ndarray, F: int) -> np.ndarray:
+    """Per whole cycle k of ``z`` (time, node): the mean of max z − min z over its F frames
+    kF … (k+1)F − 1 (the end point once); empty where ``z`` holds no whole cycle."""
     z = np.asarray(z, dtype=float)
-    n_cycles = (z.shape[0] - 1) // F if F >= 1 else 0
-    frames = z[(n_cycles - 1) * F:n_cycles * F] if n_cycles >= 1 else z
-    return float(np.mean(np.ptp(frames, axis=1)))
+    n_cycles = (z.shape[0] - 1) // F
+    return np.ptp(z[:n_cycles * F], axis=1).reshape(n_cycles, F).mean(axis=1)
+
+
+def mean_body_length(z: np.ndarray, F: int) -> float:
+    """The last whole cycle's :func:`cycle_lengths`; the mean of max z − min z over every
+    frame where ``z`` (time, node) holds no whole cycle of F frames."""
+    lengths = cycle_lengths(z, F)
+    return float(lengths[-1]) if lengths.size else float(np.mean(np.ptp(np.asarray(z), axis=1)))
 
 
 def shape_errors(rho: np.ndarray, z: np.ndarray, centroid: np.ndarray, F: int,
@@ -301,7 +307,8 @@ def measure(store, tol: float = DEFAULT_TOL) -> dict[str, np.ndarray]:
     for c in range(C):
         Fc = int(F[c])
         nc = (NT - 1) // Fc
-        L = mean_body_length(z[c], Fc)
+        lengths = cycle_lengths(z[c], Fc)
+        L = float(lengths[-1]) if nc >= 1 else mean_body_length(z[c], Fc)
         out["body_length"][c] = L
         if nc < 1 or not np.all(np.isfinite(t[c])):
             valid[c] = False
@@ -310,7 +317,7 @@ def measure(store, tol: float = DEFAULT_TOL) -> dict[str, np.ndarray]:
         out["shape_error"][c, :nc] = shape_errors(rho[c], z[c], zc[c], Fc, L)
         zbar = zc[c, :nc * Fc].reshape(nc, Fc).mean(axis=1)
         out["cycle_centroid"][c, :nc] = zbar
-        out["cycle_length"][c, :nc] = np.ptp(z[c, :nc * Fc], axis=1).reshape(nc, Fc).mean(axis=1)
+        out["cycle_length"][c, :nc] = lengths
         out["local_confinement"][c, :nc] = walls[c](zbar) / half[c]
         hit = np.nonzero(out["shape_error"][c, :nc] <= tol)[0]
         out["cycles_to_limit"][c] = float(hit[0]) if hit.size else math.nan
