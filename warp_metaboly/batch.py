@@ -205,8 +205,20 @@ class Batch:
         return self.arrays[name]
 
     def initial_state(self) -> np.ndarray:
-        """X⁰: each cell's start of the rest-shape relaxation [D10] (``rest_state_controls``)."""
-        x = np.stack([rest_state_controls(self.quad, r, c) for c, r in zip(self.cells, self.refs)])
+        """X⁰: each cell's start of the rest-shape relaxation [D10] (``rest_state_controls``),
+        computed once per distinct (reference shape, rest shear, envelope)."""
+        done: dict = {}
+        rows = []
+        for c, r in zip(self.cells, self.refs):
+            key = _host_key(c.rest_shear, c.rest_shear_envelope, r)
+            if key is None or key not in done:
+                x = rest_state_controls(self.quad, r, c)
+                if key is None:
+                    rows.append(x)
+                    continue
+                done[key] = x
+            rows.append(done[key])
+        x = np.stack(rows)
         return x.reshape(len(self.cells), -1).astype(self.np_dtype)
 
     def set_state(self, x: np.ndarray, name: str = "x") -> None:
@@ -214,6 +226,18 @@ class Batch:
 
     def state(self, name: str = "x") -> np.ndarray:
         return self.arrays[name].numpy().astype(np.float64)
+
+
+def _host_key(*parts):
+    """A dict key for per-cell host work that depends only on ``parts``; references
+    (``geometry.reference`` is cached, so equal arguments give the same object) count by
+    identity. None when a part is unhashable (then the work is done per cell)."""
+    key = tuple(("ref", id(p)) if isinstance(p, geometry.Reference) else p for p in parts)
+    try:
+        hash(key)
+    except TypeError:
+        return None
+    return key
 
 
 def pattern_table(cells: list[Cell], refs) -> np.ndarray:
@@ -265,9 +289,17 @@ def make_batch(cells: list[Cell], numerics: Numerics, device: str | None = None,
     refs = [geometry.reference(numerics.n_el, numerics.n_gauss, numerics.pole_grading,
                                *c.reference_shape) for c in cells]
     from .activation import check_compensable
+    checked = set()
     for i, (c, r) in enumerate(zip(cells, refs)):
+        # a sweep's cells mostly share one pattern and rest shape: check each distinct one
+        # once (0.2 s each; 1e4 cells took minutes of host time before the first step)
+        key = _host_key(c.activation, c.rest_shear, c.rest_shear_envelope, r)
+        if key is not None and key in checked:
+            continue
         check_compensable(c.activation, r.sigma, r.volume_weight, c.rest_shear,
                           prefix=f"cell[{i}].activation", envelope_p=c.rest_shear_envelope)
+        if key is not None:
+            checked.add(key)
     b = Batch(cells, numerics, device, features, quad, refs)
     C, nq, n = len(cells), quad.nq, b.n_dof
     dt, npdt = b.dtype, b.np_dtype
