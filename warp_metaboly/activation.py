@@ -207,30 +207,30 @@ def check_compensable(act: Activation, sigma, weights, rest_shear: float, n_time
         return
     env = envelope(sigma, envelope_p)
     target = np.sum(weights * np.sqrt(1.0 + (rest_shear * env) ** 2))
+    # all n_times at once (one row each): per time in a Python loop this took 0.2 s a pattern
+    B = np.stack([bulge(sigma, t, act)[0]
+                  for t in np.linspace(0.0, act.period, n_times, endpoint=False)])
 
     def slope(beta):
-        g = B + beta * env
-        return np.sum(weights * env * g / np.sqrt(1 + g * g))
+        g = B + beta[:, None] * env
+        return np.sum(weights * env * g / np.sqrt(1 + g * g), axis=1)
 
-    for t in np.linspace(0.0, act.period, n_times, endpoint=False):
-        B, _ = bulge(sigma, t, act)
-        lo, hi = -B.max() - 1.0, 1.0          # Σ W h e is increasing in β: bisect its root
-        while slope(lo) > 0:
-            lo *= 2.0
-        while slope(hi) < 0:
-            hi *= 2.0
-        for _ in range(100):
-            mid = 0.5 * (lo + hi)
-            if slope(mid) > 0:
-                hi = mid
-            else:
-                lo = mid
-        g = B + 0.5 * (lo + hi) * env
-        if np.sum(weights * np.sqrt(1 + g * g)) >= target * (1.0 - 1e-9):
-            raise ConfigError(f"{prefix}.shear", act.shear,
-                              f"too large for rest_shear = {rest_shear:g}: no offset beta*e keeps "
-                              "the pattern volume-neutral (raise rest_shear, lower shear, or set "
-                              "compensate = false)")
+    lo, hi = -B.max(axis=1) - 1.0, np.ones(n_times)   # Σ W h e is increasing in β: bisect its root
+    while np.any(m := slope(lo) > 0):
+        lo = np.where(m, 2.0 * lo, lo)
+    while np.any(m := slope(hi) < 0):
+        hi = np.where(m, 2.0 * hi, hi)
+    for _ in range(100):
+        mid = 0.5 * (lo + hi)
+        up = slope(mid) > 0
+        hi = np.where(up, mid, hi)
+        lo = np.where(up, lo, mid)
+    g = B + (0.5 * (lo + hi))[:, None] * env
+    if np.any(np.sum(weights * np.sqrt(1 + g * g), axis=1) >= target * (1.0 - 1e-9)):
+        raise ConfigError(f"{prefix}.shear", act.shear,
+                          f"too large for rest_shear = {rest_shear:g}: no offset beta*e keeps "
+                          "the pattern volume-neutral (raise rest_shear, lower shear, or set "
+                          "compensate = false)")
 
 
 def free_shear(sigma, t, act: Activation, weights=None, rest_shear: float = 0.0,
