@@ -72,3 +72,18 @@ def test_host_key_separates_references_by_identity():
     assert batch_mod._host_key(1.0, r1) == batch_mod._host_key(1.0, r1)
     assert batch_mod._host_key(1.0, r1) != batch_mod._host_key(1.0, r2)
     assert batch_mod._host_key(np.zeros(3)) is None       # unhashable: per cell
+
+
+def test_equal_cells_are_validated_once_and_a_bad_one_is_still_named(monkeypatch):
+    from warp_metaboly.params import Cell as C
+    calls = []
+    real = C.validate
+    monkeypatch.setattr(C, "validate", lambda self, prefix="cell": (calls.append(prefix),
+                                                                    real(self, prefix))[1])
+    cells = [C(confinement=1.0)] * 4 + [C(confinement=1.375)] * 3
+    make_batch(cells, numerics(n_el=6), device="cpu")
+    assert calls == ["cell[0]", "cell[4]"]
+    bad = dataclasses.replace(C(confinement=1.0), Y=-1.0)    # refused by validate, not built
+    with pytest.raises(ConfigError) as e:
+        make_batch(cells + [bad, bad], numerics(n_el=6), device="cpu")
+    assert e.value.field.startswith("cell[7]")

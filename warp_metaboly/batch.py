@@ -280,8 +280,14 @@ def make_batch(cells: list[Cell], numerics: Numerics, device: str | None = None,
     """Validate the cells and lay out their arrays on ``device`` (default: Warp's default)."""
     if not cells:
         raise ValueError("a batch needs at least one cell")
+    valid = set()
     for i, c in enumerate(cells):
+        key = _host_key(c)           # equal cells validate alike: the first of them is named
+        if key is not None and key in valid:
+            continue
         c.validate(f"cell[{i}]")
+        if key is not None:
+            valid.add(key)
     numerics.validate()
     device = str(wp.get_device(device))
     features = features or features_for(cells)
