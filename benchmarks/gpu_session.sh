@@ -21,6 +21,8 @@
 #   sweep       sweeps/phase_confinement_friction.toml (2223 points) on cuda:0 and its phase
 #               figure (Sweeps issue)
 #   sweep_resume  the same sweep with --resume (a later call completes a sweep cut by its limit)
+#   slice       the phase spec at the confinements $SLICE_D (default 0.75 0.775: 78 points, some
+#               recovered by sub-steps), a short probe of the sweep and its recovery on CUDA
 #   wp          bench work-precision on cuda:0
 #   precision   the phase spec's d-slice in float32 and float64 (one sweep; the convergence table)
 #   limits      the SI's limits at the default resolution (benchmarks/gpu_limits.py)
@@ -43,6 +45,7 @@ DEV="${DEV:-cuda:0}"
 SCALE_PREC="${SCALE_PREC:-f64 f32}"
 TP_SIZES="${TP_SIZES:-1 10 100 1000 10000 100000}"   # bench throughput's batch sizes
 SWEEP_BS="${SWEEP_BS:-}"   # the sweep stage's --batch-size (empty: "auto", one batch of 2223 on a GPU)
+SLICE_D="${SLICE_D:-0.75 0.775}"   # the slice stage's confinements
 if [ -f .wpcache.tar.xz ] && [ ! -d /tmp/.wpcache ]; then tar -xJf .wpcache.tar.xz -C /tmp; fi
 [ -d /tmp/.wpcache ] && export WARP_CACHE_PATH=/tmp/.wpcache
 ncubin() { find /tmp/.wpcache -name '*.cubin' -o -name '*.ptx' 2>/dev/null | wc -l; }
@@ -68,6 +71,20 @@ stage() {
       { time $WM sweep sweeps/phase_confinement_friction.toml ${SWEEP_BS:+--batch-size $SWEEP_BS} \
           --out /tmp/phase.zarr $mode --device ${DEV%%:*}; } 2>&1 | tail -8
       $WM plot /tmp/phase.zarr --kind phase --out "$OUT" ;;
+    slice)   # the phase spec at the confinements $SLICE_D only (default 0.75 and 0.775: 78
+             # points, one batch, 5 of them recovered by sub-steps on the CPU): a short probe of
+             # the sweep's GPU work and of the recovery path on CUDA, never run there before
+             # (stops 16-17: all three sweep calls were taken back about when their first batch
+             # would have reached the GPU)
+      python -P - <<'PY' > /tmp/slice_d.toml
+import os, tomllib
+from warp_metaboly.config import dump_toml
+d = tomllib.load(open("sweeps/phase_confinement_friction.toml", "rb"))
+d["grid"]["confinement"] = [float(x) for x in os.environ["SLICE_D"].split()]
+d["description"] = "phase spec slice d = " + os.environ["SLICE_D"]
+print(dump_toml(d))
+PY
+      { time $WM sweep /tmp/slice_d.toml --out /tmp/slice_d.zarr --overwrite --device ${DEV%%:*}; } 2>&1 | tail -6 ;;
     wp) $WM bench work-precision --out "$OUT" --device $DEV ;;
     precision)   # the phase spec's d-slice (µ̄ 1e-5, ζ 5e-5) in float32 and float64, one sweep
       python -P - <<'PY' > /tmp/slice.toml
@@ -94,12 +111,15 @@ for arg in "$@"; do
   name="${arg%%=*}"; limit="${STAGE_LIMIT:-240}"
   [ "$name" != "$arg" ] && limit="${arg#*=}"
   t0=$(date +%s)
-  ( export -f stage; export RET="$OUT" OUT="$WORK" WM DEV SCALE_PREC TP_SIZES SWEEP_BS; timeout -k 5 "$limit" bash -c "stage $name" ) 2>&1 \
+  ( export -f stage; export RET="$OUT" OUT="$WORK" WM DEV SCALE_PREC TP_SIZES SWEEP_BS SLICE_D; timeout -k 5 "$limit" bash -c "stage $name" ) 2>&1 \
     | grep -v "^Warp CUDA warning" | tee "$WORK/$name.txt"
   rc=${PIPESTATUS[0]}
   echo "$name rc=$rc $(( $(date +%s) - t0 )) s" | tee -a "$WORK/stages.txt"
   # the store, finished or cut by the limit (with SWEEP_BS its finished batches survive)
-  case "$name" in sweep*) [ -d /tmp/phase.zarr ] && tar -czf "$OUT/phase_gpu.zarr.tar.gz" -C /tmp phase.zarr ;; esac
+  case "$name" in
+    sweep*) [ -d /tmp/phase.zarr ] && tar -czf "$OUT/phase_gpu.zarr.tar.gz" -C /tmp phase.zarr ;;
+    slice) [ -d /tmp/slice_d.zarr ] && tar -czf "$WORK/slice_d.zarr.tar.gz" -C /tmp slice_d.zarr ;;
+  esac
   pack
 done
 echo "kernel cache: $n0 binaries carried, $(( $(ncubin) - n0 )) compiled on this machine" | tee -a "$WORK/stages.txt"
