@@ -247,15 +247,19 @@ def build(dtype):
         # the rank-one gauge holds them); the sweeps of ``precondition`` use the unshifted H
         mu = f64(1e-9) * scale
         ok = int(0)
-        for attempt in range(14):
+        # a while loop, not range(14): Warp unrolls constant ranges up to max_unroll (16), and
+        # 14 inlined copies of the factorization made k_factor a 521 KB cubin (the same
+        # attempts and arithmetic; only the code is rolled)
+        attempt = int(0)
+        while ok == 0 and attempt < 14:
+            for i in range(n):
+                for k in range(NBAND):
+                    fact[c, i, k] = band[c, i, k]
+                fact[c, i, 0] = fact[c, i, 0] + mu
+            ok = band_cholesky(fact, c, n)
             if ok == 0:
-                for i in range(n):
-                    for k in range(NBAND):
-                        fact[c, i, k] = band[c, i, k]
-                    fact[c, i, 0] = fact[c, i, 0] + mu
-                ok = band_cholesky(fact, c, n)
-                if ok == 0:
-                    mu = mu * f64(10.0)
+                mu = mu * f64(10.0)
+            attempt += 1
         pre[c, F_MU] = mu
         pre[c, F_SCALE] = scale
         pre[c, F_OK] = f64(ok)
