@@ -2,6 +2,10 @@
 worker counts): every per-point array except timings and session ids.
 
     python benchmarks/compare_stores.py A.zarr B.zarr
+
+When A holds fewer points than B (a slice of B's spec, e.g. the GPU session's ``slice``
+stage against the CPU phase store), A's points are found in B by their swept coordinates
+and compared there; the per-point device is then skipped too.
 """
 import sys
 
@@ -11,8 +15,48 @@ import zarr
 SKIP = {"wall_time", "session", "batch"}   # timings, ids, and the batch split itself
 
 
+def subset(a, b):
+    """A's points inside B, matched on the coordinates of the point dimension."""
+    import xarray as xr
+    A, B = xr.open_zarr(a), xr.open_zarr(b)
+    names = [k for k, v in A.coords.items() if v.dims == ("point",) and k != "point"
+             and v.dtype.kind in "fiub"]          # the swept values, not the point labels
+    keys = lambda ds: list(zip(*[ds[k].values.tolist() for k in names]))
+    where = {k: i for i, k in enumerate(keys(B))}
+    try:
+        idx = np.array([where[k] for k in keys(A)])
+    except KeyError as e:
+        raise SystemExit(f"compare_stores: point {dict(zip(names, e.args[0]))} of {a} is not in {b}")
+    worst, identical = 0.0, True
+    for name, v in A.data_vars.items():
+        if name in SKIP | {"device"} or name not in B or "point" not in v.dims:
+            continue
+        x = np.asarray(v.values)
+        y = np.take(np.asarray(B[name].values), idx, axis=v.dims.index("point"))
+        if x.dtype.kind in "fc":
+            same = np.array_equal(x, y, equal_nan=True)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                d = np.nanmax(np.abs(x - y) / np.maximum(np.abs(x), 1e-300)) if x.size else 0.0
+            d = 0.0 if not np.isfinite(d) and same else float(d)
+        else:
+            same = np.array_equal(x, y)
+            d = 0.0 if same else np.inf
+        identical &= bool(same)
+        worst = max(worst, d)
+        if not same:
+            print(f"{name}: differs, max relative difference {d:.3e}")
+    print(f"compare_stores: {A.sizes['point']} points of {a} found in {b} by {names}: "
+          f"{'bit-identical' if identical else 'not identical'} (max relative difference "
+          f"{worst:.3e}) over every per-point variable but {sorted(SKIP | {'device'})}")
+    return 0
+
+
 def main(a, b):
     ga, gb = zarr.open_group(a, mode="r"), zarr.open_group(b, mode="r")
+    na = np.asarray(ga["status"]).shape[0] if "status" in ga else None
+    nb = np.asarray(gb["status"]).shape[0] if "status" in gb else None
+    if na is not None and nb is not None and na < nb:
+        return subset(a, b)
     worst, identical = 0.0, True
     for name, arr in ga.arrays():
         if name in SKIP or name not in gb:

@@ -544,3 +544,30 @@ def test_every_shipped_spec_loads_and_plans_as_its_table_row_says():
         assert spec.n_points == int(row.group(1)), name
         text = describe(spec, os.path.join(here, "no-such-store.zarr"), "cpu")
         assert f"points: {spec.n_points}" in text
+
+
+def test_compare_stores_finds_a_slice_inside_its_full_store(reference_store, tmp_path, capsys):
+    """benchmarks/compare_stores.py (how a GPU store is checked against the CPU one) matches a
+    slice of the spec inside the full store by the swept values, and says where they differ."""
+    import importlib.util
+    import shutil
+    import zarr
+    path = os.path.join(os.path.dirname(__file__), "..", "benchmarks", "compare_stores.py")
+    spec = importlib.util.spec_from_file_location("compare_stores", path)
+    cs = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(cs)
+    sl = str(tmp_path / "slice.zarr")
+    run_sweep(load_sweep(TINY.replace("confinement = [0.875, 1.0]", "confinement = [1.0]")),
+              sl, device="cpu")
+    assert cs.main(sl, reference_store) == 0
+    out = capsys.readouterr().out
+    assert "2 points of" in out and "bit-identical" in out, out
+    bad = str(tmp_path / "bad.zarr")
+    shutil.copytree(sl, bad)
+    g = zarr.open_group(bad, mode="r+")
+    v = g["speed"][...]
+    v[1] *= 1.0 + 1e-6
+    g["speed"][...] = v
+    cs.main(bad, reference_store)
+    out = capsys.readouterr().out
+    assert "speed: differs, max relative difference 1.000e-06" in out and "not identical" in out, out
