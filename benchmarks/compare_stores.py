@@ -15,24 +15,11 @@ import zarr
 SKIP = {"wall_time", "session", "batch"}   # timings, ids, and the batch split itself
 
 
-def subset(a, b):
-    """A's points inside B, matched on the coordinates of the point dimension."""
-    import xarray as xr
-    A, B = xr.open_zarr(a), xr.open_zarr(b)
-    names = [k for k, v in A.coords.items() if v.dims == ("point",) and k != "point"
-             and v.dtype.kind in "fiub"]          # the swept values, not the point labels
-    keys = lambda ds: list(zip(*[ds[k].values.tolist() for k in names]))
-    where = {k: i for i, k in enumerate(keys(B))}
-    try:
-        idx = np.array([where[k] for k in keys(A)])
-    except KeyError as e:
-        raise SystemExit(f"compare_stores: point {dict(zip(names, e.args[0]))} of {a} is not in {b}")
+def _compare(pairs):
+    """(identical, worst relative difference) over ``pairs`` of (name, x, y); prints each
+    array that differs."""
     worst, identical = 0.0, True
-    for name, v in A.data_vars.items():
-        if name in SKIP | {"device"} or name not in B or "point" not in v.dims:
-            continue
-        x = np.asarray(v.values)
-        y = np.take(np.asarray(B[name].values), idx, axis=v.dims.index("point"))
+    for name, x, y in pairs:
         if x.dtype.kind in "fc":
             same = np.array_equal(x, y, equal_nan=True)
             with np.errstate(invalid="ignore", divide="ignore"):
@@ -45,34 +32,40 @@ def subset(a, b):
         worst = max(worst, d)
         if not same:
             print(f"{name}: differs, max relative difference {d:.3e}")
+    return identical, worst
+
+
+def subset(a, b):
+    """A's points inside B, matched on the coordinates of the point dimension."""
+    import xarray as xr
+    A, B = xr.open_zarr(a), xr.open_zarr(b)
+    names = [k for k, v in A.coords.items() if v.dims == ("point",) and k != "point"
+             and v.dtype.kind in "fiub"]          # the swept values, not the point labels
+    keys = lambda ds: list(zip(*[ds[k].values.tolist() for k in names]))
+    where = {k: i for i, k in enumerate(keys(B))}
+    try:
+        idx = np.array([where[k] for k in keys(A)])
+    except KeyError as e:
+        raise SystemExit(f"compare_stores: point {dict(zip(names, e.args[0]))} of {a} is not in {b}")
+    skip = SKIP | {"device"}
+    identical, worst = _compare(
+        (name, np.asarray(v.values),
+         np.take(np.asarray(B[name].values), idx, axis=v.dims.index("point")))
+        for name, v in A.data_vars.items()
+        if name not in skip and name in B and "point" in v.dims)
     print(f"compare_stores: {A.sizes['point']} points of {a} found in {b} by {names}: "
           f"{'bit-identical' if identical else 'not identical'} (max relative difference "
-          f"{worst:.3e}) over every per-point variable but {sorted(SKIP | {'device'})}")
+          f"{worst:.3e}) over every per-point variable but {sorted(skip)}")
     return 0
 
 
 def main(a, b):
     ga, gb = zarr.open_group(a, mode="r"), zarr.open_group(b, mode="r")
-    na = np.asarray(ga["status"]).shape[0] if "status" in ga else None
-    nb = np.asarray(gb["status"]).shape[0] if "status" in gb else None
-    if na is not None and nb is not None and na < nb:
+    if "status" in ga and "status" in gb and ga["status"].shape[0] < gb["status"].shape[0]:
         return subset(a, b)
-    worst, identical = 0.0, True
-    for name, arr in ga.arrays():
-        if name in SKIP or name not in gb:
-            continue
-        x, y = np.asarray(arr[...]), np.asarray(gb[name][...])
-        if x.dtype.kind in "fc":
-            same = np.array_equal(x, y, equal_nan=True)
-            d = np.nanmax(np.abs(x - y) / np.maximum(np.abs(x), 1e-300)) if x.size else 0.0
-            d = 0.0 if not np.isfinite(d) and same else d
-        else:
-            same = np.array_equal(x, y)
-            d = 0.0 if same else np.inf
-        identical &= bool(same)
-        worst = max(worst, float(d))
-        if not same:
-            print(f"{name}: differs, max relative difference {d:.3e}")
+    identical, worst = _compare((name, np.asarray(arr[...]), np.asarray(gb[name][...]))
+                                for name, arr in ga.arrays()
+                                if name not in SKIP and name in gb)
     print(f"compare_stores: {'bit-identical' if identical else 'not identical'} "
           f"(max relative difference {worst:.3e}) over every per-point array but {sorted(SKIP)}")
     return 0

@@ -1,10 +1,10 @@
 """The host-side work of ``make_batch`` is done once per distinct pattern and shape, with the
 same results and the same errors as per cell.
 
-Why it matters: the compensability check takes ≈ 0.2 s a cell on the host (64 activation times,
-a bisection each). Done per cell, a 1e4-cell GPU batch spent ≈ 30 min of host time before its
-first step, and the 2223-point phase sweep ≈ 7 min (stop 17, measured on CPU: 64 cells
-9.4 s → 0.16 s to build).
+Why it matters: the compensability check took ≈ 75 ms a cell on the host (64 activation
+times, a bisection each). Done per cell, a 1e4-cell GPU batch spent ≈ 12 min of host time
+before its first step, and the 2223-point phase sweep ≈ 165 s (stop 17, measured on CPU:
+64 cells 4.7–5.0 s → 0.03 s to build).
 """
 import dataclasses
 

@@ -207,7 +207,7 @@ def check_compensable(act: Activation, sigma, weights, rest_shear: float, n_time
         return
     env = envelope(sigma, envelope_p)
     target = np.sum(weights * np.sqrt(1.0 + (rest_shear * env) ** 2))
-    # all n_times at once (one row each): per time in a Python loop this took 0.2 s a pattern
+    # all n_times at once (one row each): per time in a Python loop this took ≈ 65 ms a pattern
     B = np.stack([bulge(sigma, t, act)[0]
                   for t in np.linspace(0.0, act.period, n_times, endpoint=False)])
 

@@ -207,18 +207,11 @@ class Batch:
     def initial_state(self) -> np.ndarray:
         """X⁰: each cell's start of the rest-shape relaxation [D10] (``rest_state_controls``),
         computed once per distinct (reference shape, rest shear, envelope)."""
-        done: dict = {}
-        rows = []
-        for c, r in zip(self.cells, self.refs):
-            key = _host_key(c.rest_shear, c.rest_shear_envelope, r)
-            if key is None or key not in done:
-                x = rest_state_controls(self.quad, r, c)
-                if key is None:
-                    rows.append(x)
-                    continue
-                done[key] = x
-            rows.append(done[key])
-        x = np.stack(rows)
+        rep = _representatives([_host_key(c.rest_shear, c.rest_shear_envelope, r)
+                                for c, r in zip(self.cells, self.refs)])
+        first = {i: rest_state_controls(self.quad, self.refs[i], self.cells[i])
+                 for i in sorted(set(rep))}
+        x = np.stack([first[i] for i in rep])
         return x.reshape(len(self.cells), -1).astype(self.np_dtype)
 
     def set_state(self, x: np.ndarray, name: str = "x") -> None:
@@ -238,6 +231,14 @@ def _host_key(*parts):
     except TypeError:
         return None
     return key
+
+
+def _representatives(keys) -> list[int]:
+    """For each position, the first position with an equal key (itself for the first of
+    its kind and for a None key): per-cell host work is then done at ``set(result)`` only,
+    in cell order, so an error names the first cell that has it."""
+    first: dict = {}
+    return [i if k is None else first.setdefault(k, i) for i, k in enumerate(keys)]
 
 
 def pattern_table(cells: list[Cell], refs) -> np.ndarray:
@@ -280,14 +281,10 @@ def make_batch(cells: list[Cell], numerics: Numerics, device: str | None = None,
     """Validate the cells and lay out their arrays on ``device`` (default: Warp's default)."""
     if not cells:
         raise ValueError("a batch needs at least one cell")
-    valid = set()
-    for i, c in enumerate(cells):
-        key = _host_key(c)           # equal cells validate alike: the first of them is named
-        if key is not None and key in valid:
-            continue
-        c.validate(f"cell[{i}]")
-        if key is not None:
-            valid.add(key)
+    # equal cells validate alike: each distinct one once, the first of them named
+    for i, r in enumerate(_representatives([_host_key(c) for c in cells])):
+        if r == i:
+            cells[i].validate(f"cell[{i}]")
     numerics.validate()
     device = str(wp.get_device(device))
     features = features or features_for(cells)
@@ -295,17 +292,15 @@ def make_batch(cells: list[Cell], numerics: Numerics, device: str | None = None,
     refs = [geometry.reference(numerics.n_el, numerics.n_gauss, numerics.pole_grading,
                                *c.reference_shape) for c in cells]
     from .activation import check_compensable
-    checked = set()
+    # a sweep's cells mostly share one pattern and rest shape: check each distinct one once
+    # (per cell, ≈ 75 ms each before the check was vectorized, 1e4 cells spent ≈ 12 min of
+    # host time before their first step)
+    rep = _representatives([_host_key(c.activation, c.rest_shear, c.rest_shear_envelope, r)
+                            for c, r in zip(cells, refs)])
     for i, (c, r) in enumerate(zip(cells, refs)):
-        # a sweep's cells mostly share one pattern and rest shape: check each distinct one
-        # once (0.2 s each; 1e4 cells took minutes of host time before the first step)
-        key = _host_key(c.activation, c.rest_shear, c.rest_shear_envelope, r)
-        if key is not None and key in checked:
-            continue
-        check_compensable(c.activation, r.sigma, r.volume_weight, c.rest_shear,
-                          prefix=f"cell[{i}].activation", envelope_p=c.rest_shear_envelope)
-        if key is not None:
-            checked.add(key)
+        if rep[i] == i:
+            check_compensable(c.activation, r.sigma, r.volume_weight, c.rest_shear,
+                              prefix=f"cell[{i}].activation", envelope_p=c.rest_shear_envelope)
     b = Batch(cells, numerics, device, features, quad, refs)
     C, nq, n = len(cells), quad.nq, b.n_dof
     dt, npdt = b.dtype, b.np_dtype
