@@ -20,7 +20,8 @@
 #   stress      bench stress, the full 245-scene matrix on cuda:0 (Robustness issue)
 #   sweep       sweeps/phase_confinement_friction.toml (2223 points) on cuda:0 and its phase
 #               figure (Sweeps issue)
-#   sweep_resume  the same sweep with --resume (a later call completes a sweep cut by its limit)
+#   sweep_resume  the same sweep with --resume (a later call completes a sweep cut by its limit;
+#               on a fresh machine it resumes phase_gpu.zarr.tar.gz when the call carries one)
 #   slice       the phase spec at the confinements $SLICE_D (default 0.75 0.775: 78 points, some
 #               recovered by sub-steps), a short probe of the sweep and its recovery on CUDA
 #   wp          bench work-precision on cuda:0
@@ -68,6 +69,10 @@ stage() {
     stress) $WM bench stress --out "$OUT" --device $DEV ;;
     sweep|sweep_resume)   # sweep_resume completes a store cut by a stage limit
       mode=--overwrite; [ "$1" = sweep_resume ] && mode=--resume
+      # a store brought back by an earlier call (a fresh machine after a take-back) and
+      # carried as phase_gpu.zarr.tar.gz: resume it rather than start again
+      if [ "$mode" = --resume ] && [ ! -d /tmp/phase.zarr ] && [ -f phase_gpu.zarr.tar.gz ]; then
+        tar -xzf phase_gpu.zarr.tar.gz -C /tmp; echo "resuming the carried store"; fi
       { time $WM sweep sweeps/phase_confinement_friction.toml ${SWEEP_BS:+--batch-size $SWEEP_BS} \
           --out /tmp/phase.zarr $mode --device ${DEV%%:*}; } 2>&1 | tail -8
       $WM plot /tmp/phase.zarr --kind phase --out "$OUT" ;;
