@@ -106,6 +106,73 @@ def band_cholesky(L: wp.array3d(dtype=f64), c: int, n: int):
     return ok
 
 
+# Lane-parallel factorization (``WARP_METABOLY_FACTOR=lanes``): one thread block per cell
+# instead of one thread. On a GPU one thread walks a cell's whole factorization, so a batch
+# of 10⁴ cells is ~300 warps on 132 SMs, too few to hide memory latency, and a small batch
+# waits on one thread's chain of ~n·(BAND+1)(BAND+2)/2 dependent-issue updates per attempt.
+@wp.func_native("WP_TILE_SYNC();")
+def block_sync():
+    """Barrier of the thread block (a no-op for one lane, the CPU's default block)."""
+    ...
+
+
+NPAIR = wp.constant(BAND * (BAND - 1) // 2)   # the strict triangle updated per column
+# lanes per cell of k_factor_lanes: one warp (Warp runs one lane per CPU block unless
+# wp.config.enable_cpu_blocks is on, which the tests use to run the lanes on the CPU)
+FACTOR_LANES = 32
+
+
+@wp.func
+def pair_of(p: int):
+    """(a, b) with b < a of the p-th strict-triangle entry, p = a(a−1)/2 + b."""
+    a = int(wp.floor((f64(1.0) + wp.sqrt(f64(1 + 8 * p))) / f64(2.0)))
+    # exact for these p, the two tests only guard the rounding of the square root
+    if a * (a - 1) // 2 > p:
+        a -= 1
+    if (a + 1) * a // 2 <= p:
+        a += 1
+    return wp.vec2i(a, p - a * (a - 1) // 2)
+
+
+@wp.func
+def band_cholesky_lanes(L: wp.array3d(dtype=f64), c: int, n: int, lane: int, nb: int):
+    """:func:`band_cholesky` shared by the ``nb`` lanes of a block, bit-identical to it.
+
+    Per column j every lane computes the pivot itself (the same reads, finished before the
+    last barrier, in the same order: the same value, so ``ok`` and the control flow are
+    uniform over the block); lanes 0…BAND−1 scale one entry of column j each, in place, which
+    no other lane reads before the barrier; then the lanes share the 171 outer-product
+    updates, which write only columns > j, one entry per update, as the serial loop does."""
+    ok = int(1)
+    dmax = f64(0.0)
+    for j in range(n):
+        dmax = wp.max(dmax, wp.abs(L[c, j, 0]))
+    for j in range(n):
+        if ok == 1:
+            s = L[c, j, 0]
+            for k in range(1, wp.static(NBAND)):
+                s -= L[c, j, k] * L[c, j, k]
+            if not (s > f64(1e-14) * dmax):
+                ok = 0
+            else:
+                ljj = wp.sqrt(s)
+                for d in range(lane, BAND, nb):
+                    if j + d + 1 < n:
+                        L[c, j + d + 1, d + 1] = L[c, j + d + 1, d + 1] / ljj
+                block_sync()
+                if lane == 0:
+                    L[c, j, 0] = ljj      # every lane has read the pivot (barrier above)
+                for p in range(lane, NPAIR, nb):
+                    ab = pair_of(p)
+                    a = ab[0]
+                    b = ab[1]
+                    if j + a + 1 < n:
+                        L[c, j + a + 1, a - b] = (L[c, j + a + 1, a - b]
+                                                  - L[c, j + a + 1, a + 1] * L[c, j + b + 1, b + 1])
+                block_sync()
+    return ok
+
+
 @wp.func
 def band_solve(L: wp.array3d(dtype=f64), c: int, n: int, b: wp.array3d(dtype=f64), s: int):
     """Solve L Lᵀ x = b in place (slot s of b)."""
@@ -228,38 +295,14 @@ def build(dtype):
                     o = o + sd[k] * U[c, k, i]
             out[c, os, i] = o
 
-    @wp.kernel(enable_backward=False, module="unique")
-    def k_factor(mask: wp.array(dtype=wp.int32), n: int, nc: int,
-                 band: wp.array3d(dtype=f64), fact: wp.array3d(dtype=f64),
-                 U: wp.array3d(dtype=f64), S: wp.array2d(dtype=f64), Z: wp.array3d(dtype=f64),
-                 Ainv: wp.array(dtype=wp.mat44d), work: wp.array3d(dtype=f64),
-                 pre: wp.array2d(dtype=f64)):
-        """Project the band on the BC subspace, factorize B̃ = B + µI (Cholesky; µ grows where
-        B is not positive definite), Z = B̃⁻¹U and (I + UᵀZ S)⁻¹ for Woodbury, and the 2×2
-        matrix of H on the rigid modes (translation in z, rotation in ψ)."""
-        c = wp.tid()
-        if mask[c] == 0:
-            return
-        for k in range(NW):
-            project_vec(U, c, k, nc)
-        scale = project_band(band, c, n, nc)
-        # a tiny shift always: B alone is singular along the rigid modes off the wall (only
-        # the rank-one gauge holds them); the sweeps of ``precondition`` use the unshifted H
-        mu = f64(1e-9) * scale
-        ok = int(0)
-        # a while loop, not range(14): Warp unrolls constant ranges up to max_unroll (16), and
-        # 14 inlined copies of the factorization made k_factor a 521 KB cubin (the same
-        # attempts and arithmetic; only the code is rolled)
-        attempt = int(0)
-        while ok == 0 and attempt < 14:
-            for i in range(n):
-                for k in range(NBAND):
-                    fact[c, i, k] = band[c, i, k]
-                fact[c, i, 0] = fact[c, i, 0] + mu
-            ok = band_cholesky(fact, c, n)
-            if ok == 0:
-                mu = mu * f64(10.0)
-            attempt += 1
+    @wp.func
+    def factor_tail(c: int, n: int, mu: f64, scale: f64, ok: int,
+                    band: wp.array3d(dtype=f64), fact: wp.array3d(dtype=f64),
+                    U: wp.array3d(dtype=f64), S: wp.array2d(dtype=f64), Z: wp.array3d(dtype=f64),
+                    Ainv: wp.array(dtype=wp.mat44d), work: wp.array3d(dtype=f64),
+                    pre: wp.array2d(dtype=f64)):
+        """After the factorization: record it, Z = B̃⁻¹U and (I + UᵀZ S)⁻¹ for Woodbury, and
+        the 2×2 matrix of H on the rigid modes (translation in z, rotation in ψ)."""
         pre[c, F_MU] = mu
         pre[c, F_SCALE] = scale
         pre[c, F_OK] = f64(ok)
@@ -301,6 +344,76 @@ def build(dtype):
         pre[c, F_A01] = a01
         pre[c, F_A11] = a11
         pre[c, F_DET] = a00 * a11 - a01 * a01
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_factor(mask: wp.array(dtype=wp.int32), n: int, nc: int,
+                 band: wp.array3d(dtype=f64), fact: wp.array3d(dtype=f64),
+                 U: wp.array3d(dtype=f64), S: wp.array2d(dtype=f64), Z: wp.array3d(dtype=f64),
+                 Ainv: wp.array(dtype=wp.mat44d), work: wp.array3d(dtype=f64),
+                 pre: wp.array2d(dtype=f64)):
+        """Project the band on the BC subspace, factorize B̃ = B + µI (Cholesky; µ grows where
+        B is not positive definite), then :func:`factor_tail`."""
+        c = wp.tid()
+        if mask[c] == 0:
+            return
+        for k in range(NW):
+            project_vec(U, c, k, nc)
+        scale = project_band(band, c, n, nc)
+        # a tiny shift always: B alone is singular along the rigid modes off the wall (only
+        # the rank-one gauge holds them); the sweeps of ``precondition`` use the unshifted H
+        mu = f64(1e-9) * scale
+        ok = int(0)
+        # a while loop, not range(14): Warp unrolls constant ranges up to max_unroll (16), and
+        # 14 inlined copies of the factorization made k_factor a 521 KB cubin (the same
+        # attempts and arithmetic; only the code is rolled)
+        attempt = int(0)
+        while ok == 0 and attempt < 14:
+            for i in range(n):
+                for k in range(NBAND):
+                    fact[c, i, k] = band[c, i, k]
+                fact[c, i, 0] = fact[c, i, 0] + mu
+            ok = band_cholesky(fact, c, n)
+            if ok == 0:
+                mu = mu * f64(10.0)
+            attempt += 1
+        factor_tail(c, n, mu, scale, ok, band, fact, U, S, Z, Ainv, work, pre)
+
+    # the module is compiled for its launch's block (the precompiled cache holds that one)
+    @wp.kernel(enable_backward=False, module="unique", module_options={"block_dim": FACTOR_LANES})
+    def k_factor_lanes(mask: wp.array(dtype=wp.int32), n: int, nc: int,
+                       band: wp.array3d(dtype=f64), fact: wp.array3d(dtype=f64),
+                       U: wp.array3d(dtype=f64), S: wp.array2d(dtype=f64),
+                       Z: wp.array3d(dtype=f64), Ainv: wp.array(dtype=wp.mat44d),
+                       work: wp.array3d(dtype=f64), pre: wp.array2d(dtype=f64)):
+        """:func:`k_factor` with one block per cell (``wp.launch_tiled``): the copies and
+        the Cholesky shared by the lanes (:func:`band_cholesky_lanes`), the rest on lane 0;
+        the same numbers bit for bit."""
+        c, lane = wp.tid()
+        if mask[c] == 0:
+            return                     # the whole block: c is the block's
+        nb = wp.block_dim()
+        if lane == 0:
+            for k in range(NW):
+                project_vec(U, c, k, nc)
+            pre[c, F_SCALE] = project_band(band, c, n, nc)   # read by every lane below
+        block_sync()
+        scale = pre[c, F_SCALE]
+        mu = f64(1e-9) * scale
+        ok = int(0)
+        attempt = int(0)
+        while ok == 0 and attempt < 14:
+            block_sync()               # every lane is done with the last attempt's fact
+            for i in range(lane, n, nb):
+                for k in range(NBAND):
+                    fact[c, i, k] = band[c, i, k]
+                fact[c, i, 0] = fact[c, i, 0] + mu
+            block_sync()
+            ok = band_cholesky_lanes(fact, c, n, lane, nb)
+            if ok == 0:
+                mu = mu * f64(10.0)
+            attempt += 1
+        if lane == 0:
+            factor_tail(c, n, mu, scale, ok, band, fact, U, S, Z, Ainv, work, pre)
 
     @wp.func
     def precondition(c: int, n: int, band: wp.array3d(dtype=f64), fact: wp.array3d(dtype=f64),
@@ -526,5 +639,5 @@ def build(dtype):
             xprev[c, i] = f64(x[c, i])
             gprev[c, i] = f64(g[c, i])
 
-    return dict(k_factor=k_factor, k_newton_dir=k_newton_dir, k_lbfgs_dir=k_lbfgs_dir,
+    return dict(k_factor=k_factor, k_factor_lanes=k_factor_lanes, k_newton_dir=k_newton_dir, k_lbfgs_dir=k_lbfgs_dir,
                 k_lbfgs_update=k_lbfgs_update, k_lbfgs_reset=k_lbfgs_reset)

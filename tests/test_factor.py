@@ -50,3 +50,55 @@ def test_the_shift_grows_tenfold_until_the_factorization_succeeds():
     # cell 1 is the step Hessian as assembled: at this unrelaxed start it is indefinite too
     # (8 retries here), so the retry path is common, not a corner
     assert tries[0] == 0 and 1 <= tries[1] < tries[2] <= 13, tries   # here 0, 8, 10
+
+
+def _factor_outputs(sv, b):
+    return {k: a.numpy().copy() for k, a in
+            dict(fact=b["fact"], band=b["band"], U=b["U"], pre=sv.pre, Z=sv.Z, Ainv=sv.Ainv,
+                 work=sv.work).items()}
+
+
+def test_lane_parallel_factorization_is_bit_identical(monkeypatch):
+    """k_factor_lanes (WARP_METABOLY_FACTOR=lanes) on 32 lanes per cell — run as CPU fibers
+    with wp.config.enable_cpu_blocks, so the barriers are exercised — and on one lane gives
+    k_factor's numbers bit for bit, retries included (the three bands of the test above)."""
+    import warp as wp
+    outs = {}
+    for variant, cpu_blocks in [("thread", False), ("lanes", True), ("lanes", False)]:
+        monkeypatch.setenv("WARP_METABOLY_FACTOR", variant)
+        monkeypatch.setattr(wp.config, "enable_cpu_blocks", cpu_blocks)
+        b, sv, _ = pair([Cell(confinement=1.0)] * 3, numerics(n_el=6))
+        assert sv.factor_lanes == (variant == "lanes")
+        sv.mask.assign(np.ones(b.n_cells, dtype=np.int32))
+        sv.evaluate()
+        sv.hessian(sv.mask)
+        band = b["band"].numpy()
+        dmax = np.abs(band[:, :, 0]).max()
+        band[0, :, 0] += 10.0 * dmax
+        band[2, :, 0] -= 3.0 * dmax
+        b["band"].assign(band)
+        sv.factor(sv.mask)
+        outs[variant, cpu_blocks] = _factor_outputs(sv, b)
+    ref = outs["thread", False]
+    assert ref["pre"][:, F_OK].tolist() == [1.0, 1.0, 1.0]
+    for key in [("lanes", True), ("lanes", False)]:
+        for name, a in ref.items():
+            np.testing.assert_array_equal(outs[key][name], a, err_msg=f"{key} {name}")
+
+
+def test_lane_parallel_factorization_runs_a_simulation_bit_identically(monkeypatch):
+    """Whole steps (contact, the free cell, retries on the way) with the lanes' factorization
+    on 32 CPU fibers per cell: the same frames bit for bit."""
+    import warp as wp
+    from warp_metaboly.params import Numerics
+    from warp_metaboly.simulate import simulate
+    num = Numerics(n_el=8, steps_per_cycle=40, cycles=0.25, output_every=5)
+    cells = [Cell(confinement=0.875), Cell(confinement=1.0), Cell()]
+    runs = []
+    for variant, cpu_blocks in [("thread", False), ("lanes", True)]:
+        monkeypatch.setenv("WARP_METABOLY_FACTOR", variant)
+        monkeypatch.setattr(wp.config, "enable_cpu_blocks", cpu_blocks)
+        fr = simulate(cells, num, device="cpu")
+        runs.append(np.stack([fr["centroid_z"], fr["area"], fr["max_radius"]]))
+    assert np.isfinite(runs[0]).all()
+    np.testing.assert_array_equal(runs[1], runs[0])

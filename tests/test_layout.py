@@ -46,7 +46,8 @@ def test_layout_view_and_override(monkeypatch):
 
 
 @pytest.mark.parametrize("name", ["WARP_METABOLY_BAND", "WARP_METABOLY_LAYOUT",
-                                  "WARP_METABOLY_LOOP", "WARP_METABOLY_CHECK"])
+                                  "WARP_METABOLY_LOOP", "WARP_METABOLY_CHECK",
+                                  "WARP_METABOLY_FACTOR"])
 def test_switches_read_alike(monkeypatch, name):
     """Every switch: empty is unset (the default), an unknown value names the variable and
     the allowed values."""

@@ -39,6 +39,13 @@ def band_kernel() -> str:
     return "k_band_fields" if env_choice("WARP_METABOLY_BAND") == "fields" else "k_band"
 
 
+def factor_lanes() -> bool:
+    """Whether the Cholesky runs on a block of lanes per cell (``WARP_METABOLY_FACTOR=lanes``,
+    ``k_factor_lanes``, bit-identical) instead of one thread per cell (``k_factor``, the
+    default): kernels/linalg.py says why both exist."""
+    return env_choice("WARP_METABOLY_FACTOR") == "lanes"
+
+
 RUNNING, CONVERGED, MAX_ITER, LINESEARCH_FAILED, NONFINITE, RECOVERED, FAILED, PENETRATED = \
     range(8)
 STATUS_NAMES = {-1: "not computed", RUNNING: "running", CONVERGED: "converged",
@@ -287,6 +294,7 @@ class StepSolver:
         dt = batch.dtype
         self.K = A.build(dt, batch.features)
         self.band_name = band_kernel()          # resolved (and checked) before any compute
+        self.factor_lanes = factor_lanes()
         self.LK = L.build(dt)
         self.SK = _step_kernels(dt)
         C, dev = batch.n_cells, batch.device
@@ -433,8 +441,13 @@ class StepSolver:
 
     def factor(self, mask) -> None:
         b = self.b
-        self._launch(self.LK["k_factor"], b.n_cells, [mask, b.n_dof, b.n_ctrl, b["band"],
-                     b["fact"], b["U"], b["S"], self.Z, self.Ainv, self.work, self.pre])
+        args = [mask, b.n_dof, b.n_ctrl, b["band"], b["fact"], b["U"], b["S"], self.Z,
+                self.Ainv, self.work, self.pre]
+        if self.factor_lanes:
+            wp.launch_tiled(self.LK["k_factor_lanes"], dim=[b.n_cells], inputs=args,
+                            block_dim=L.FACTOR_LANES, device=b.device)
+        else:
+            self._launch(self.LK["k_factor"], b.n_cells, args)
 
     def _direction(self, host_test: bool = True) -> None:
         b = self.b
