@@ -48,6 +48,19 @@ def main():
         tot[name][0] += 1
         tot[name][1] += r.elapsed
     rows = sorted(([n, c, ms] for n, (c, ms) in tot.items()), key=lambda x: -x[2])
+    # The step's launches skip converged cells, so their time per launch is not that of C
+    # cells' work: for the roofline, the evaluation (energy + gradient) of every cell, timed
+    # alone (20 launches at the last state)
+    wp.synchronize_device(a.device)
+    wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
+    for _ in range(20):
+        sim.solver.evaluate()
+    wp.synchronize_device(a.device)
+    all_cells = collections.defaultdict(lambda: [0, 0.0])
+    for r in wp.timing_end():
+        name = r.name.split("__locals__")[-1].rsplit("_", 1)[0] if "__locals__" in r.name else r.name
+        all_cells[name][0] += 1
+        all_cells[name][1] += r.elapsed
     gpu_ms = sum(r[2] for r in rows)
     arrays = {k: v.capacity for k, v in sim.batch.arrays.items()} \
         if hasattr(sim.batch, "arrays") else {}
@@ -57,13 +70,19 @@ def main():
            "precision": a.precision, "wall_s": wall, "gpu_ms": gpu_ms,
            "cell_steps_per_s": a.cells * a.steps / wall,
            "iters_max": int(sim.solver.iters.numpy().max()),
+           "factor": "lanes" if sim.solver.factor_lanes else "thread",
            "kernels": [{"name": n, "launches": c, "ms": ms, "share": ms / gpu_ms}
-                       for n, c, ms in rows], "array_bytes": arrays}
+                       for n, c, ms in rows],
+           "evaluation_all_cells": [{"name": n, "launches": c, "ms": ms}
+                                    for n, (c, ms) in all_cells.items()],
+           "array_bytes": arrays}
     json.dump(rep, open(a.out, "w"), indent=1)
-    print(f"profile: {a.cells} cells x {a.steps} steps {a.precision} {rep['layout']} layout, {rep['band']}: wall {wall:.3f} s, GPU "
+    print(f"profile: {a.cells} cells x {a.steps} steps {a.precision} {rep['layout']} layout, {rep['band']}, factor {rep['factor']}: wall {wall:.3f} s, GPU "
           f"activity {gpu_ms:.1f} ms, {rep['cell_steps_per_s']:.0f} cell-steps/s")
     for n, c, ms in rows[:20]:
         print(f"  {n:34s} {c:6d} launches {ms:9.2f} ms {100 * ms / gpu_ms:5.1f} %")
+    for r in rep["evaluation_all_cells"]:
+        print(f"  all {a.cells} cells: {r['name']:28s} {r['ms'] / r['launches']:.3f} ms a launch")
 
 
 if __name__ == "__main__":

@@ -135,7 +135,10 @@ def with_profile(rep: dict, prof: dict) -> dict:
     C = prof["cells"]
     f64 = prof["precision"] == "f64"
     out = []
-    for kr in prof["kernels"]:
+    # the evaluation timed on every cell (gpu_profile's evaluation_all_cells) replaces the
+    # step's launches of the same kernels, which skip converged cells
+    every = {kr["name"]: kr for kr in prof.get("evaluation_all_cells", [])}
+    for kr in [every.get(k["name"], k) for k in prof["kernels"]]:
         k = kr["name"]
         if k not in rep["kernels"] or not kr["launches"]:
             continue
@@ -143,7 +146,8 @@ def with_profile(rep: dict, prof: dict) -> dict:
         row = rep["kernels"][k]
         fl = row["flops_per_cell"] * C / t
         by = (row.get("bytes_per_cell") or 0) * C / t
-        r = {"kernel": k, "ms_per_launch": t * 1e3, "gflop_s": fl / 1e9, "gb_s": by / 1e9}
+        r = {"kernel": k, "ms_per_launch": t * 1e3, "gflop_s": fl / 1e9, "gb_s": by / 1e9,
+             "all_cells": k in every}
         if peak:
             r["flop_fraction"] = fl / (peak[0] if f64 else peak[1])
             r["bandwidth_fraction"] = by / peak[2]
