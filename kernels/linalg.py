@@ -123,18 +123,6 @@ FACTOR_LANES = 32
 
 
 @wp.func
-def pair_of(p: int):
-    """(a, b) with b < a of the p-th strict-triangle entry, p = a(a−1)/2 + b."""
-    a = int(wp.floor((f64(1.0) + wp.sqrt(f64(1 + 8 * p))) / f64(2.0)))
-    # exact for these p, the two tests only guard the rounding of the square root
-    if a * (a - 1) // 2 > p:
-        a -= 1
-    if (a + 1) * a // 2 <= p:
-        a += 1
-    return wp.vec2i(a, p - a * (a - 1) // 2)
-
-
-@wp.func
 def band_cholesky_lanes(L: wp.array3d(dtype=f64), c: int, n: int, lane: int, nb: int):
     """:func:`band_cholesky` shared by the ``nb`` lanes of a block, bit-identical to it.
 
@@ -162,13 +150,21 @@ def band_cholesky_lanes(L: wp.array3d(dtype=f64), c: int, n: int, lane: int, nb:
                 block_sync()
                 if lane == 0:
                     L[c, j, 0] = ljj      # every lane has read the pivot (barrier above)
+                # the lane's pairs p = lane, lane + nb, … as (a, b), p = a(a − 1)/2 + b, b < a,
+                # stepped in integers (no table, no square root)
+                a = int(1)
+                b = lane
+                while b >= a:
+                    b -= a
+                    a += 1
                 for p in range(lane, NPAIR, nb):
-                    ab = pair_of(p)
-                    a = ab[0]
-                    b = ab[1]
                     if j + a + 1 < n:
                         L[c, j + a + 1, a - b] = (L[c, j + a + 1, a - b]
                                                   - L[c, j + a + 1, a + 1] * L[c, j + b + 1, b + 1])
+                    b += nb
+                    while b >= a:
+                        b -= a
+                        a += 1
                 block_sync()
     return ok
 
