@@ -56,11 +56,12 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > 
 stage() {
   case "$1" in
     smoke) python benchmarks/gpu_smoke.py "$OUT/smoke.json" ;;
-    profile) python benchmarks/gpu_profile.py "$OUT/profile_f64.json" --device $DEV
-             WARP_METABOLY_LAYOUT=row python benchmarks/gpu_profile.py "$OUT/profile_f64_row.json" --device $DEV
-             WARP_METABOLY_BAND=fields python benchmarks/gpu_profile.py "$OUT/profile_f64_fields.json" --device $DEV
+    profile) # the default and the lanes' factorization first (a stage cut by its limit keeps those)
+             python benchmarks/gpu_profile.py "$OUT/profile_f64.json" --device $DEV
              WARP_METABOLY_FACTOR=lanes python benchmarks/gpu_profile.py "$OUT/profile_f64_lanes.json" --device $DEV
-             python benchmarks/gpu_profile.py "$OUT/profile_f32.json" --device $DEV --precision f32 ;;
+             python benchmarks/gpu_profile.py "$OUT/profile_f32.json" --device $DEV --precision f32
+             WARP_METABOLY_LAYOUT=row python benchmarks/gpu_profile.py "$OUT/profile_f64_row.json" --device $DEV
+             WARP_METABOLY_BAND=fields python benchmarks/gpu_profile.py "$OUT/profile_f64_fields.json" --device $DEV ;;
     scale) $WM bench scale --device $DEV --cells 10000 --cycles 3 --out "$OUT" \
              --precision $SCALE_PREC ;;
     throughput) $WM bench throughput --out "$OUT" --device $DEV \
