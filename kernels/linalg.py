@@ -68,6 +68,25 @@ def band_matvec(A: wp.array3d(dtype=f64), c: int, n: int, shift: f64, v: wp.arra
 
 
 @wp.func
+def band_dmax(L: wp.array3d(dtype=f64), c: int, n: int):
+    """The largest |diagonal entry|: the scale of the pivot test."""
+    dmax = f64(0.0)
+    for j in range(n):
+        dmax = wp.max(dmax, wp.abs(L[c, j, 0]))
+    return dmax
+
+
+@wp.func
+def pivot_sum(L: wp.array3d(dtype=f64), c: int, j: int):
+    """Row j's pivot before its square root, the left-looking dot product (descending
+    column): B̃_jj − Σ_k L_{j,j−k}²."""
+    s = L[c, j, 0]
+    for k in range(1, wp.static(NBAND)):
+        s -= L[c, j, k] * L[c, j, k]
+    return s
+
+
+@wp.func
 def band_cholesky(L: wp.array3d(dtype=f64), c: int, n: int):
     """In-place L Lᵀ of the lower band; returns 0 where a pivot is not positive.
 
@@ -80,14 +99,10 @@ def band_cholesky(L: wp.array3d(dtype=f64), c: int, n: int):
     rounding differences; since its start is Γ's compatible image it propagates them
     linearly, docs/status.md.)"""
     ok = int(1)
-    dmax = f64(0.0)
-    for j in range(n):
-        dmax = wp.max(dmax, wp.abs(L[c, j, 0]))
+    dmax = band_dmax(L, c, n)
     for j in range(n):
         if ok == 1:
-            s = L[c, j, 0]
-            for k in range(1, wp.static(NBAND)):
-                s -= L[c, j, k] * L[c, j, k]
+            s = pivot_sum(L, c, j)
             if not (s > f64(1e-14) * dmax):
                 ok = 0
             else:
@@ -132,14 +147,10 @@ def band_cholesky_lanes(L: wp.array3d(dtype=f64), c: int, n: int, lane: int, nb:
     no other lane reads before the barrier; then the lanes share the 171 outer-product
     updates, which write only columns > j, one entry per update, as the serial loop does."""
     ok = int(1)
-    dmax = f64(0.0)
-    for j in range(n):
-        dmax = wp.max(dmax, wp.abs(L[c, j, 0]))
+    dmax = band_dmax(L, c, n)
     for j in range(n):
         if ok == 1:
-            s = L[c, j, 0]
-            for k in range(1, wp.static(NBAND)):
-                s -= L[c, j, k] * L[c, j, k]
+            s = pivot_sum(L, c, j)
             if not (s > f64(1e-14) * dmax):
                 ok = 0
             else:
