@@ -46,6 +46,7 @@ export PYTHONUNBUFFERED=1   # stages cut by their time limit still leave their p
 DEV="${DEV:-cuda:0}"
 SCALE_PREC="${SCALE_PREC:-f64 f32}"
 TP_SIZES="${TP_SIZES:-1 10 100 1000 10000 100000}"   # bench throughput's batch sizes
+SWEEP_SPEC="${SWEEP_SPEC:-sweeps/phase_confinement_friction.toml}"   # the sweep stages' spec
 SWEEP_BS="${SWEEP_BS:-}"   # the sweep stage's --batch-size (empty: "auto", one batch of 2223 on a GPU)
 SLICE_D="${SLICE_D:-0.75 0.775}"   # the slice stage's confinements
 if [ -f .wpcache.tar.xz ] && [ ! -d /tmp/.wpcache ]; then tar -xJf .wpcache.tar.xz -C /tmp; fi
@@ -76,7 +77,7 @@ stage() {
       # carried as phase_gpu.zarr.tar.gz: resume it rather than start again
       if [ "$mode" = --resume ] && [ ! -d /tmp/phase.zarr ] && [ -f phase_gpu.zarr.tar.gz ]; then
         tar -xzf phase_gpu.zarr.tar.gz -C /tmp; echo "resuming the carried store"; fi
-      { time $WM sweep sweeps/phase_confinement_friction.toml ${SWEEP_BS:+--batch-size $SWEEP_BS} \
+      { time $WM sweep "$SWEEP_SPEC" ${SWEEP_BS:+--batch-size $SWEEP_BS} \
           --out /tmp/phase.zarr $mode --device ${DEV%%:*}; } 2>&1 | tail -8
       $WM plot /tmp/phase.zarr --kind phase --out "$OUT" ;;
     slice)   # the phase spec at the confinements $SLICE_D only (default 0.75 and 0.775: 78
@@ -119,7 +120,7 @@ for arg in "$@"; do
   name="${arg%%=*}"; limit="${STAGE_LIMIT:-240}"
   [ "$name" != "$arg" ] && limit="${arg#*=}"
   t0=$(date +%s)
-  ( export -f stage; export RET="$OUT" OUT="$WORK" WM DEV SCALE_PREC TP_SIZES SWEEP_BS SLICE_D; timeout -k 5 "$limit" bash -c "stage $name" ) 2>&1 \
+  ( export -f stage; export RET="$OUT" OUT="$WORK" WM DEV SCALE_PREC TP_SIZES SWEEP_SPEC SWEEP_BS SLICE_D; timeout -k 5 "$limit" bash -c "stage $name" ) 2>&1 \
     | grep -v "^Warp CUDA warning" | tee "$WORK/$name.txt"
   rc=${PIPESTATUS[0]}
   echo "$name rc=$rc $(( $(date +%s) - t0 )) s" | tee -a "$WORK/stages.txt"
