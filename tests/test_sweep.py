@@ -571,3 +571,15 @@ def test_compare_stores_finds_a_slice_inside_its_full_store(reference_store, tmp
     cs.main(bad, reference_store)
     out = capsys.readouterr().out
     assert "speed: differs, max relative difference 1.000e-06" in out and "not identical" in out, out
+
+
+def test_progress_line_of_a_resumed_store_has_no_nan(capsys):
+    """The first report of a resumed sweep (points already stored, none new yet) gives no
+    rate and no ETA rather than nan; later reports give both."""
+    from warp_metaboly.cli_sweep import _progress
+    report = _progress()
+    report(5, 8, 0, 0.0)
+    report(8, 8, 1, 2.0)
+    lines = capsys.readouterr().out.splitlines()
+    assert "nan" not in lines[0] and "- points/s, ETA       - s" in lines[0], lines[0]
+    assert "1.50 points/s, ETA     0.0 s, 1 failed" in lines[1], lines[1]

@@ -48,10 +48,12 @@ def _progress():
             return
         state["last"] = now
         new = done - state["first"]
-        rate = new / elapsed if elapsed > 0 else float("nan")
-        eta = (total - done) / rate if rate > 0 else float("nan")
+        rate = new / elapsed if elapsed > 0 else 0.0
+        # before the first new point (a resumed store reports what it holds) there is no rate
+        rate_s = f"{rate:6.2f}" if rate > 0 else f"{'-':>6}"
+        eta_s = f"{(total - done) / rate:7.1f}" if rate > 0 else f"{'-':>7}"
         line = (f"sweep: {done}/{total} points ({100 * done / max(total, 1):3.0f} %), "
-                f"{rate:6.2f} points/s, ETA {eta:7.1f} s, {failed} failed")
+                f"{rate_s} points/s, ETA {eta_s} s, {failed} failed")
         print(("\r" + line) if tty else line, end="\n" if (done == total or not tty) else "",
               flush=True)
     return report
