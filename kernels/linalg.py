@@ -87,6 +87,16 @@ def pivot_sum(L: wp.array3d(dtype=f64), c: int, j: int):
 
 
 @wp.func
+def shifted_copy(band: wp.array3d(dtype=f64), fact: wp.array3d(dtype=f64), c: int, n: int,
+                 mu: f64, first: int, stride: int):
+    """fact ← band + µI on rows first, first + stride, … (a lane's share; 0, 1: all rows)."""
+    for i in range(first, n, stride):
+        for k in range(NBAND):
+            fact[c, i, k] = band[c, i, k]
+        fact[c, i, 0] = fact[c, i, 0] + mu
+
+
+@wp.func
 def band_cholesky(L: wp.array3d(dtype=f64), c: int, n: int):
     """In-place L Lᵀ of the lower band; returns 0 where a pivot is not positive.
 
@@ -375,10 +385,7 @@ def build(dtype):
         # attempts and arithmetic; only the code is rolled)
         attempt = int(0)
         while ok == 0 and attempt < 14:
-            for i in range(n):
-                for k in range(NBAND):
-                    fact[c, i, k] = band[c, i, k]
-                fact[c, i, 0] = fact[c, i, 0] + mu
+            shifted_copy(band, fact, c, n, mu, 0, 1)
             ok = band_cholesky(fact, c, n)
             if ok == 0:
                 mu = mu * f64(10.0)
@@ -410,10 +417,7 @@ def build(dtype):
         attempt = int(0)
         while ok == 0 and attempt < 14:
             block_sync()               # every lane is done with the last attempt's fact
-            for i in range(lane, n, nb):
-                for k in range(NBAND):
-                    fact[c, i, k] = band[c, i, k]
-                fact[c, i, 0] = fact[c, i, 0] + mu
+            shifted_copy(band, fact, c, n, mu, lane, nb)
             block_sync()
             ok = band_cholesky_lanes(fact, c, n, lane, nb)
             if ok == 0:
@@ -646,5 +650,6 @@ def build(dtype):
             xprev[c, i] = f64(x[c, i])
             gprev[c, i] = f64(g[c, i])
 
-    return dict(k_factor=k_factor, k_factor_lanes=k_factor_lanes, k_newton_dir=k_newton_dir, k_lbfgs_dir=k_lbfgs_dir,
-                k_lbfgs_update=k_lbfgs_update, k_lbfgs_reset=k_lbfgs_reset)
+    return dict(k_factor=k_factor, k_factor_lanes=k_factor_lanes, k_newton_dir=k_newton_dir,
+                k_lbfgs_dir=k_lbfgs_dir, k_lbfgs_update=k_lbfgs_update,
+                k_lbfgs_reset=k_lbfgs_reset)
