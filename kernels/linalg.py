@@ -87,6 +87,16 @@ def pivot_sum(L: wp.array3d(dtype=f64), c: int, j: int):
 
 
 @wp.func
+def column_pivot(L: wp.array3d(dtype=f64), c: int, j: int, dmax: f64):
+    """L_jj, or 0 where the pivot is not positive relative to ``dmax`` (the one acceptance
+    rule of both factorizations, so their ``ok`` cannot drift apart)."""
+    s = pivot_sum(L, c, j)
+    if not (s > f64(1e-14) * dmax):
+        return f64(0.0)
+    return wp.sqrt(s)     # > 0: s is positive here
+
+
+@wp.func
 def shifted_copy(band: wp.array3d(dtype=f64), fact: wp.array3d(dtype=f64), c: int, n: int,
                  mu: f64, first: int, stride: int):
     """fact ← band + µI on rows first, first + stride, … (a lane's share; 0, 1: all rows)."""
@@ -112,11 +122,10 @@ def band_cholesky(L: wp.array3d(dtype=f64), c: int, n: int):
     dmax = band_dmax(L, c, n)
     for j in range(n):
         if ok == 1:
-            s = pivot_sum(L, c, j)
-            if not (s > f64(1e-14) * dmax):
+            ljj = column_pivot(L, c, j, dmax)
+            if ljj == f64(0.0):
                 ok = 0
             else:
-                ljj = wp.sqrt(s)
                 L[c, j, 0] = ljj
                 col = vecband()
                 for d in range(wp.static(BAND)):
@@ -160,11 +169,10 @@ def band_cholesky_lanes(L: wp.array3d(dtype=f64), c: int, n: int, lane: int, nb:
     dmax = band_dmax(L, c, n)
     for j in range(n):
         if ok == 1:
-            s = pivot_sum(L, c, j)
-            if not (s > f64(1e-14) * dmax):
+            ljj = column_pivot(L, c, j, dmax)
+            if ljj == f64(0.0):
                 ok = 0
             else:
-                ljj = wp.sqrt(s)
                 for d in range(lane, BAND, nb):
                     if j + d + 1 < n:
                         L[c, j + d + 1, d + 1] = L[c, j + d + 1, d + 1] / ljj
