@@ -43,3 +43,22 @@ def test_ci_subset_writes_json_and_png(tmp_path):
     assert base[0]["speed_error"] == base[1]["speed_error"]
     assert json.loads((tmp_path / "work_precision.json").read_text())["subset"] == "ci"
     assert (tmp_path / "work_precision.png").stat().st_size > 10_000
+
+
+def test_shape_error_is_over_the_gaits_body_length_not_the_first_frames():
+    from warp_metaboly.workprecision import _errors
+    # a synthetic reference: 2 cycles of 4 frames each; the first frame (the squeezed start)
+    # 10 µm long, every later frame 40 µm, so the gait's L (last cycle's mean) is 40
+    period, F = 1.0, 4
+    t = np.arange(2 * F + 1) / F * period
+    zc = 0.5 * t
+    u = np.linspace(0, 1, 5)
+    z = zc[:, None] + 40.0 * (u - 0.5)[None, :]
+    z[0] = zc[0] + 10.0 * (u - 0.5)
+    rho = np.ones_like(z)
+    ref = {"t": t, "zc": zc, "z": z, "rho": rho}
+    run = {k: v.copy() for k, v in ref.items()}
+    run["rho"][-1, 2] += 0.4          # the final shape off by 0.4 µm at one node
+    e = _errors(run, ref, period)
+    assert math.isclose(e["shape_error"], 0.4 / 40.0, rel_tol=1e-12)
+    assert e["speed_error"] == 0.0

@@ -11,7 +11,9 @@ L-BFGS, the precision) and every run is compared with the reference:
     k, ``gait.cycle_speeds``), relative.
 ``shape_error``
     max over the node grid of |ρ − ρ_ref| and |(z − z_c) − (z − z_c)_ref| at the final frame,
-    over the body length L (nodes are material points at fixed u, so the grids match).
+    over the reference's body length L (``gait.mean_body_length``: the mean of max z − min z
+    over its last whole cycle, the same L as the gait summaries; nodes are material points at
+    fixed u, so the grids match).
 
 Wall time is that of ``Simulation.run`` (preparation included, kernels compiled beforehand
 by a warm-up run of the same variant). The observed orders in h = 1/n_el and in Δt are the
@@ -116,7 +118,10 @@ def _errors(r: dict, ref: dict, period: float) -> dict:
     v, vr = _cycle_speeds(r, period), _cycle_speeds(ref, period)
     n = min(len(v), len(vr))
     speed_err = float(np.max(np.abs(v[:n] - vr[:n]) / np.maximum(np.abs(vr[:n]), 1e-12)))
-    L = float(np.ptp(ref["z"][0]))
+    from .gait import frames_per_cycle, mean_body_length
+    # the gait's L, not the first frame's: the first frame is the squeezed start, whose length
+    # differs from the crawling body's by the confinement
+    L = mean_body_length(ref["z"], frames_per_cycle(ref["t"], period))
     zr = ref["z"][-1] - ref["zc"][-1]
     zz = r["z"][-1] - r["zc"][-1]
     shape_err = float(max(np.max(np.abs(r["rho"][-1] - ref["rho"][-1])),
