@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from .gait import cycle_speeds, frames_per_cycle, mean_body_length
 from .params import Cell, Numerics
 
 __all__ = ["reference_numerics", "knob_points", "run_work_precision", "observed_order"]
@@ -109,16 +110,13 @@ def _run(cell: Cell, num: Numerics, device: str, warm: set) -> dict:
 
 
 def _cycle_speeds(r: dict, period: float) -> np.ndarray:
-    from .gait import cycle_speeds, frames_per_cycle
-    F = frames_per_cycle(r["t"], period)
-    return cycle_speeds(r["t"], r["zc"], F)
+    return cycle_speeds(r["t"], r["zc"], frames_per_cycle(r["t"], period))
 
 
 def _errors(r: dict, ref: dict, period: float) -> dict:
     v, vr = _cycle_speeds(r, period), _cycle_speeds(ref, period)
     n = min(len(v), len(vr))
     speed_err = float(np.max(np.abs(v[:n] - vr[:n]) / np.maximum(np.abs(vr[:n]), 1e-12)))
-    from .gait import frames_per_cycle, mean_body_length
     # the gait's L, not the first frame's: the first frame is the squeezed start, whose length
     # differs from the crawling body's by the confinement
     L = mean_body_length(ref["z"], frames_per_cycle(ref["t"], period))
