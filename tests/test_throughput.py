@@ -13,7 +13,8 @@ def test_small_throughput_run_matches_the_reference(tmp_path):
     assert ref["cells"] == 1 and ref["cell_steps_per_s"] > 0
     # same start states, same steps, same stopping tests: the same states to solver accuracy
     assert ref["max_state_difference"] < 1e-8
-    assert json.loads((tmp_path / "throughput.json").read_text())["device"] == "cpu"
+    saved = json.loads((tmp_path / "throughput.json").read_text())
+    assert saved["device"] == "cpu" and saved["complete"] is True and "features" in saved
     assert (tmp_path / "throughput.png").stat().st_size > 5_000
     assert [c.confinement for c in scene_cells(5)] == [0.875, 1.0, 1.375, None, 0.875]
     f = rep["features"]
@@ -30,4 +31,27 @@ def test_scale_run_times_each_stage_and_counts_statuses(tmp_path):
     assert row["wall_time"] >= row["rest_shape_s"] + row["squeeze_ramp_s"] + row["cycles_s"]
     assert sum(row["worst_status"].values()) == 2
     assert set(row["worst_status"]) <= {"converged", "recovered"}
-    assert json.loads((tmp_path / "scale.json").read_text())["rows"][0]["cells"] == 2
+    saved = json.loads((tmp_path / "scale.json").read_text())
+    assert saved["rows"][0]["cells"] == 2 and saved["complete"] is True
+
+
+class _Cut(Exception):
+    pass
+
+
+def test_a_throughput_run_cut_short_keeps_the_rows_it_finished(tmp_path):
+    # a GPU call's stage is killed at its time limit: the rows measured before stay on disk
+    def log(msg):
+        if msg.startswith("throughput: f64 batch      2"):
+            raise _Cut
+    try:
+        run_throughput(sizes=(1, 2, 4), precisions=("f64",), device="cpu", steps=1, warm=1,
+                       out_dir=str(tmp_path), ref_cells=1, log=log)
+    except _Cut:
+        pass
+    else:
+        raise AssertionError("the run was not cut")
+    rep = json.loads((tmp_path / "throughput.json").read_text())
+    assert rep["complete"] is False and [r["batch"] for r in rep["rows"]] == [1, 2]
+    assert rep["reference"]["cells"] == 1 and rep["device"] == "cpu"
+    assert not (tmp_path / "throughput.png").exists()

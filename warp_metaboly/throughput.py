@@ -99,9 +99,20 @@ def run_throughput(sizes=CPU_SIZES, precisions=("f64", "f32"), device: str = "cp
                    jax_steps: int = 3) -> dict:
     import warp as wp
     from . import __version__
+    from .benchio import save_report
     base = Numerics()
     rows = []
     ref = None
+    head = {"device": str(wp.get_device(device)), "package_version": __version__,
+            "warp_version": wp.config.version, "numerics": dataclasses.asdict(base),
+            "scene": "confinement 0.875, 1.0, 1.375, none, cycling"}
+
+    def partial():
+        # written after every row: a run cut by a time limit (a GPU call's stage) keeps the
+        # rows it finished, marked incomplete; the figure comes with the whole report only
+        save_report(out_dir, "throughput", {**head, "complete": False, "rows": rows,
+                                            "reference": ref})
+
     for prec in precisions:
         num = dataclasses.replace(base, precision=prec)
         _warp_rate(1, num, device, 1, 1)              # compile outside the timing
@@ -135,6 +146,7 @@ def run_throughput(sizes=CPU_SIZES, precisions=("f64", "f32"), device: str = "cp
                     f"cell-steps/s; states differ by {ref['max_state_difference']:.1e} "
                     f"µm from the kernels'")
             rows.append(row)
+            partial()
             log(f"throughput: {prec} batch {n:>6}: {rate:10.1f} cell-steps/s")
     for r in rows:
         r["speedup_vs_reference"] = r["cell_steps_per_s"] / ref["cell_steps_per_s"] \
@@ -150,13 +162,10 @@ def run_throughput(sizes=CPU_SIZES, precisions=("f64", "f32"), device: str = "cp
         rate = _warp_rate(n_cmp, num, device, warm, steps, confinements=conf, record=False)[0]
         features[name] = rate
         log(f"throughput: {precisions[0]} batch {n_cmp} {name}: {rate:10.1f} cell-steps/s")
-    report = {"device": str(wp.get_device(device)), "package_version": __version__,
-              "warp_version": wp.config.version, "numerics": dataclasses.asdict(base),
-              "scene": "confinement 0.875, 1.0, 1.375, none, cycling", "rows": rows,
+    report = {**head, "complete": True, "rows": rows,
               "reference": ref, "jax": "jax vmap + jax.scipy L-BFGS per row (f64)"
               if jax_available() else None,
               "features": {"batch": n_cmp, "precision": precisions[0], **features}}
-    from .benchio import save_report
     save_report(out_dir, "throughput", report, _figure)
     return report
 
@@ -197,8 +206,12 @@ def run_scale(n_cells: int = 10_000, cycles: float = 3.0, precisions=("f32", "f6
     import warp as wp
 
     from . import __version__
+    from .benchio import save_report
     from .simulate import Simulation
     from .solver import STATUS_NAMES
+    head = {"device": str(wp.get_device(device)), "package_version": __version__,
+            "warp_version": wp.config.version, "numerics": dataclasses.asdict(Numerics()),
+            "scene": "confinement 0.875, 1.0, 1.375, none, cycling"}
     rows = []
     for prec in precisions:
         num = dataclasses.replace(Numerics(), precision=prec, cycles=cycles)
@@ -236,14 +249,12 @@ def run_scale(n_cells: int = 10_000, cycles: float = 3.0, precisions=("f32", "f6
                "cycles_cell_steps_per_s": n_cells * sim.n_run / (t1 - stamps["cycles_start"]),
                "worst_status": counts}
         rows.append(row)
+        # after each precision, so a run cut by a time limit keeps the ones it finished
+        save_report(out_dir, "scale", {**head, "complete": len(rows) == len(precisions),
+                                       "rows": rows})
         log(f"scale: {prec} {n_cells} cells: {row['wall_time']:.1f} s in all (build "
             f"{t_build:.1f}, rest shape {row['rest_shape_s']:.1f}, squeeze+ramp "
             f"{row['squeeze_ramp_s']:.1f} s over {sim.n_prep} prep steps, {cycles:g} cycles "
             f"{row['cycles_s']:.1f} s = {row['cycles_cell_steps_per_s']:.0f} cell-steps/s); "
             f"worst status {counts}")
-    report = {"device": str(wp.get_device(device)), "package_version": __version__,
-              "warp_version": wp.config.version, "numerics": dataclasses.asdict(Numerics()),
-              "scene": "confinement 0.875, 1.0, 1.375, none, cycling", "rows": rows}
-    from .benchio import save_report
-    save_report(out_dir, "scale", report)
-    return report
+    return {**head, "complete": True, "rows": rows}
