@@ -3,6 +3,7 @@ import json
 import math
 
 import numpy as np
+import pytest
 
 from warp_metaboly.workprecision import (knob_points, observed_order, reference_numerics,
                                          base_numerics, run_work_precision)
@@ -41,7 +42,8 @@ def test_ci_subset_writes_json_and_png(tmp_path):
     # the same numerics give the same numbers (the base appears under several knobs)
     base = [r for r in rep["runs"] if r["knob"] in ("n_el", "precision")]
     assert base[0]["speed_error"] == base[1]["speed_error"]
-    assert json.loads((tmp_path / "work_precision.json").read_text())["subset"] == "ci"
+    saved = json.loads((tmp_path / "work_precision.json").read_text())
+    assert saved["subset"] == "ci" and saved["complete"] is True
     assert (tmp_path / "work_precision.png").stat().st_size > 10_000
 
 
@@ -62,3 +64,19 @@ def test_shape_error_is_over_the_gaits_body_length_not_the_first_frames():
     e = _errors(run, ref, period)
     assert math.isclose(e["shape_error"], 0.4 / 40.0, rel_tol=1e-12)
     assert e["speed_error"] == 0.0
+
+
+def test_a_run_cut_short_keeps_the_points_it_finished(tmp_path):
+    # a GPU call's stage is killed at its time limit: the points measured before stay on disk
+    class Cut(Exception):
+        pass
+
+    def log(msg):
+        if msg.lstrip().startswith("n_el"):
+            raise Cut
+    with pytest.raises(Cut):
+        run_work_precision("ci", str(tmp_path), "cpu", log=log)
+    saved = json.loads((tmp_path / "work_precision.json").read_text())
+    assert saved["complete"] is False and [r["knob"] for r in saved["runs"]] == ["n_el"]
+    assert saved["reference_speeds"] and "observed_order" not in saved
+    assert not (tmp_path / "work_precision.png").exists()

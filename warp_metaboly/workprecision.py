@@ -145,6 +145,7 @@ def run_work_precision(subset: str = "full", out_dir: str | None = None, device:
     marginal contact converges more slowly: docs/status.md)."""
     import warp as wp
     from . import __version__
+    from .benchio import save_report
     cell = Cell(confinement=confinement).validate()
     base = base_numerics(subset)
     ref_num = reference_numerics(base, subset).validate()
@@ -154,6 +155,13 @@ def run_work_precision(subset: str = "full", out_dir: str | None = None, device:
     log(f"work-precision: reference (n_el {ref_num.n_el}, T/{ref_num.steps_per_cycle}, "
         f"f64, rtol {ref_num.translation_rtol:g}) {ref['wall_time']:.1f} s")
     period = cell.activation.period
+    head = {"device": str(wp.get_device(device)), "subset": subset,
+            "package_version": __version__, "warp_version": wp.config.version,
+            "scene": {"confinement": confinement, "activation": "default",
+                      "cycles": base.cycles},
+            "base": dataclasses.asdict(base), "reference": dataclasses.asdict(ref_num),
+            "reference_wall_time": ref["wall_time"],
+            "reference_speeds": _cycle_speeds(ref, period).tolist()}
     rows = []
     done: dict = {}        # a knob value equal to the base is run once
     for knob, value, num in knob_points(subset):
@@ -166,6 +174,8 @@ def run_work_precision(subset: str = "full", out_dir: str | None = None, device:
                      "steps_per_cycle": num.steps_per_cycle, "solver": num.solver,
                      "precision": num.precision, "translation_rtol": num.translation_rtol,
                      "xtol": num.xtol, "wall_time": r["wall_time"], "all_converged": ok, **e})
+        # a run cut by a time limit (a GPU call's stage) keeps the points it finished
+        save_report(out_dir, "work_precision", {**head, "complete": False, "runs": rows})
         log(f"  {knob:>16} = {value!s:>6}: speed err {e['speed_error']:.2e}, shape err "
             f"{e['shape_error']:.2e}, {r['wall_time']:6.2f} s" + ("" if ok else " (failures)"))
     orders = {}
@@ -176,16 +186,8 @@ def run_work_precision(subset: str = "full", out_dir: str | None = None, device:
                                       floor=1e-6)
     good = [r for r in rows if r["speed_error"] <= 1e-2 and r["all_converged"]]
     choice = min(good, key=lambda r: r["wall_time"]) if good else None
-    report = {"device": str(wp.get_device(device)), "subset": subset,
-              "package_version": __version__, "warp_version": wp.config.version,
-              "scene": {"confinement": confinement, "activation": "default",
-                        "cycles": base.cycles},
-              "base": dataclasses.asdict(base), "reference": dataclasses.asdict(ref_num),
-              "reference_wall_time": ref["wall_time"],
-              "reference_speeds": _cycle_speeds(ref, period).tolist(),
-              "observed_order": orders, "default_choice": choice, "runs": rows,
-              "wall_time": time.perf_counter() - t0}
-    from .benchio import save_report
+    report = {**head, "complete": True, "observed_order": orders, "default_choice": choice,
+              "runs": rows, "wall_time": time.perf_counter() - t0}
     save_report(out_dir, "work_precision", report, _figure)
     return report
 
