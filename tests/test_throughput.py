@@ -1,6 +1,8 @@
 """bench throughput at CI size: the kernels and the NumPy reference step the same problems."""
 import json
 
+import pytest
+
 from warp_metaboly.throughput import run_throughput, scene_cells
 
 
@@ -35,22 +37,17 @@ def test_scale_run_times_each_stage_and_counts_statuses(tmp_path):
     assert saved["rows"][0]["cells"] == 2 and saved["complete"] is True
 
 
-class _Cut(Exception):
-    pass
-
-
 def test_a_throughput_run_cut_short_keeps_the_rows_it_finished(tmp_path):
     # a GPU call's stage is killed at its time limit: the rows measured before stay on disk
+    class Cut(Exception):
+        pass
+
     def log(msg):
         if msg.startswith("throughput: f64 batch      2"):
-            raise _Cut
-    try:
+            raise Cut
+    with pytest.raises(Cut):
         run_throughput(sizes=(1, 2, 4), precisions=("f64",), device="cpu", steps=1, warm=1,
                        out_dir=str(tmp_path), ref_cells=1, log=log)
-    except _Cut:
-        pass
-    else:
-        raise AssertionError("the run was not cut")
     rep = json.loads((tmp_path / "throughput.json").read_text())
     assert rep["complete"] is False and [r["batch"] for r in rep["rows"]] == [1, 2]
     assert rep["reference"]["cells"] == 1 and rep["device"] == "cpu"

@@ -93,19 +93,25 @@ def _jax_rate(n, num, x0, stepv, states, vbar, steps):
     return n * steps / wall, diffs
 
 
+def _report_head(device: str) -> dict:
+    """What every throughput and scale report starts with: device, versions, the default
+    numerics and the scene."""
+    import warp as wp
+    from . import __version__
+    return {"device": str(wp.get_device(device)), "package_version": __version__,
+            "warp_version": wp.config.version, "numerics": dataclasses.asdict(Numerics()),
+            "scene": "confinement 0.875, 1.0, 1.375, none, cycling"}
+
+
 def run_throughput(sizes=CPU_SIZES, precisions=("f64", "f32"), device: str = "cpu",
                    steps: int = 10, warm: int = 5, out_dir: str | None = None,
                    ref_cells: int = 4, log=print, jax_max_batch: int = 64,
                    jax_steps: int = 3) -> dict:
-    import warp as wp
-    from . import __version__
     from .benchio import save_report
     base = Numerics()
     rows = []
     ref = None
-    head = {"device": str(wp.get_device(device)), "package_version": __version__,
-            "warp_version": wp.config.version, "numerics": dataclasses.asdict(base),
-            "scene": "confinement 0.875, 1.0, 1.375, none, cycling"}
+    head = _report_head(device)
 
     def partial():
         # written after every row: a run cut by a time limit (a GPU call's stage) keeps the
@@ -205,13 +211,10 @@ def run_scale(n_cells: int = 10_000, cycles: float = 3.0, precisions=("f32", "f6
     cycles and the worst status each cell reached."""
     import warp as wp
 
-    from . import __version__
     from .benchio import save_report
     from .simulate import Simulation
     from .solver import STATUS_NAMES
-    head = {"device": str(wp.get_device(device)), "package_version": __version__,
-            "warp_version": wp.config.version, "numerics": dataclasses.asdict(Numerics()),
-            "scene": "confinement 0.875, 1.0, 1.375, none, cycling"}
+    head = _report_head(device)
     rows = []
     for prec in precisions:
         num = dataclasses.replace(Numerics(), precision=prec, cycles=cycles)
