@@ -8,6 +8,7 @@ overstate what a one-pass modified Cholesky could save: this replays each launch
 attempts in NumPy from the projected band and the final µ that the kernel recorded, and counts
 the columns they ran. On a GPU one thread factorizes one cell, so a launch lasts as long as its
 slowest cell: that is reported too (the launch's maximum over its cells)."""
+import dataclasses
 import os
 import sys
 
@@ -16,9 +17,9 @@ import numpy as np
 os.environ["WARP_METABOLY_LOOP"] = "host"   # one Python call per k_factor launch
 
 from warp_metaboly import solver as S                     # noqa: E402
+from warp_metaboly.config import demo_config              # noqa: E402
 from warp_metaboly.kernels.assemble import BAND           # noqa: E402
 from warp_metaboly.kernels.linalg import F_MU, F_SCALE    # noqa: E402
-from warp_metaboly.params import Cell, Numerics           # noqa: E402
 from warp_metaboly.simulate import Simulation             # noqa: E402
 
 
@@ -56,12 +57,15 @@ def main():
         m = mask.numpy().astype(bool)
         launches.append((self.b["band"].numpy()[m].copy(), self.pre.numpy()[m].copy()))
 
+    demo = demo_config()      # the demo's cells and numerics, for CYCLES cycles
+    num = dataclasses.replace(demo.numerics, cycles=cycles)
     S.StepSolver.factor = recording
-    cells = [Cell(confinement=d) for d in (0.875, 1.0, 1.375, 1.8)] + [Cell(confinement=None)]
-    sim = Simulation(cells, Numerics(n_el=20, steps_per_cycle=100, cycles=cycles))
-    sim.relax_rest_shape()
-    sim.run(lambda *a: None)
-    S.StepSolver.factor = factor
+    try:
+        sim = Simulation(demo.cells, num)
+        sim.relax_rest_shape()
+        sim.run(lambda *a: None)
+    finally:
+        S.StepSolver.factor = factor
 
     att, work, aborts, slow_att, slow_work = [], [], [], [], []
     for bands, pre in launches:
@@ -82,7 +86,8 @@ def main():
         slow_work.append(max(lw))
     a = np.array(aborts)
     print(f"{len(launches)} k_factor launches, {len(att)} factorizations "
-          f"(5 cells, n_el 20, T/100, {cycles:g} cycles, preparation included)")
+          f"(the demo's {len(demo.cells)} cells, n_el {num.n_el}, T/{num.steps_per_cycle}, "
+          f"{cycles:g} cycles, preparation included)")
     print(f"per factorization: {np.mean(att):.3f} attempts, {np.mean(work):.3f} full "
           "factorizations of column work")
     print(f"slowest cell per launch: {np.mean(slow_att):.3f} attempts, "
