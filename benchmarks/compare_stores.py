@@ -3,11 +3,22 @@ worker counts): every per-point array except timings and session ids.
 
     python benchmarks/compare_stores.py A.zarr B.zarr
 
+Either may be a packed store (``*.tar.gz`` of one ``*.zarr`` folder), as a GPU call returns
+it (``phase_gpu.zarr.tar.gz``) and as the CPU reference of the phase spec is committed
+(``benchmarks/results/phase_confinement_friction_cpu.zarr.tar.gz``, 2223 points, 30 min of
+two CPU workers to remake):
+
+    python benchmarks/compare_stores.py phase_gpu.zarr.tar.gz \
+        benchmarks/results/phase_confinement_friction_cpu.zarr.tar.gz
+
 When A holds fewer points than B (a slice of B's spec, e.g. the GPU session's ``slice``
 stage against the CPU phase store), A's points are found in B by their swept coordinates
 and compared there; the per-point device is then skipped too.
 """
 import sys
+import tarfile
+import tempfile
+from pathlib import Path
 
 import numpy as np
 import zarr
@@ -59,7 +70,26 @@ def subset(a, b):
     return 0
 
 
+def unpacked(path, into):
+    """A store's folder: ``path`` itself, or the one ``*.zarr`` folder a ``.tar.gz`` holds,
+    unpacked under ``into``."""
+    if not str(path).endswith((".tar.gz", ".tgz")):
+        return str(path)
+    dest = Path(tempfile.mkdtemp(dir=into))
+    with tarfile.open(path) as t:
+        t.extractall(dest, filter="data")
+    stores = [p for p in dest.iterdir() if p.is_dir() and p.suffix == ".zarr"]
+    if len(stores) != 1:
+        raise SystemExit(f"compare_stores: {path} holds {len(stores)} *.zarr folders, not one")
+    return str(stores[0])
+
+
 def main(a, b):
+    with tempfile.TemporaryDirectory() as tmp:
+        return _main(unpacked(a, tmp), unpacked(b, tmp))
+
+
+def _main(a, b):
     ga, gb = zarr.open_group(a, mode="r"), zarr.open_group(b, mode="r")
     if "status" in ga and "status" in gb and ga["status"].shape[0] < gb["status"].shape[0]:
         return subset(a, b)

@@ -35,7 +35,7 @@ set -uo pipefail
 # A device call brings back at most 8 files from $OUT: the stages write into $WORK, packed
 # after every stage (so a call cut at its limit still brings back the stages before) into
 # $OUT/gpu_session.tar.gz, and the sweep's store into $OUT/phase_gpu.zarr.tar.gz (compared
-# here with the CPU store by benchmarks/compare_stores.py).
+# with the committed CPU store by benchmarks/compare_stores.py, there and here).
 OUT="${OUT:-/tmp/gpu_out}"
 WORK="${WORK:-/tmp/gpu_work}"
 mkdir -p "$OUT" "$WORK"
@@ -79,7 +79,12 @@ stage() {
         tar -xzf phase_gpu.zarr.tar.gz -C /tmp; echo "resuming the carried store"; fi
       { time $WM sweep "$SWEEP_SPEC" ${SWEEP_BS:+--batch-size $SWEEP_BS} \
           --out /tmp/phase.zarr $mode --device ${DEV%%:*}; } 2>&1 | tail -8
-      $WM plot /tmp/phase.zarr --kind phase --out "$OUT" ;;
+      $WM plot /tmp/phase.zarr --kind phase --out "$OUT"
+      # a complete store against the committed CPU reference of the spec (tracked, so it
+      # travels with the working tree)
+      if python -P -c "import sys, zarr; sys.exit(not zarr.open_group('/tmp/phase.zarr', mode='r').attrs.get('complete'))"; then
+        python benchmarks/compare_stores.py /tmp/phase.zarr \
+          benchmarks/results/phase_confinement_friction_cpu.zarr.tar.gz; fi ;;
     slice)   # the phase spec at the confinements $SLICE_D only (default 0.75 and 0.775: 78
              # points, one batch, 5 of them recovered by sub-steps on the CPU): a short probe of
              # the sweep's GPU work and of the recovery path on CUDA, never run there before

@@ -571,6 +571,34 @@ def test_compare_stores_finds_a_slice_inside_its_full_store(reference_store, tmp
     cs.main(bad, reference_store)
     out = capsys.readouterr().out
     assert "speed: differs, max relative difference 1.000e-06" in out and "not identical" in out, out
+    # packed, as a GPU call returns a store: the same verdict
+    import tarfile
+    packed = str(tmp_path / "bad.zarr.tar.gz")
+    with tarfile.open(packed, "w:gz") as t:
+        t.add(bad, arcname="bad.zarr")
+    cs.main(packed, reference_store)
+    out = capsys.readouterr().out
+    assert "speed: differs, max relative difference 1.000e-06" in out and "not identical" in out, out
+
+
+def test_committed_cpu_phase_store_is_of_the_current_spec(tmp_path):
+    """The CPU reference of the phase spec (the store a GPU sweep is compared with) is a store
+    of the spec as it stands: same digest, every point stored, the spec's points in order.
+    A change of the spec must remake it (30 min on two CPU workers, docs/status.md)."""
+    import tarfile
+    import xarray as xr
+    here = os.path.join(os.path.dirname(__file__), "..")
+    spec = load_sweep(os.path.join(here, "sweeps", "phase_confinement_friction.toml"))
+    with tarfile.open(os.path.join(here, "benchmarks", "results",
+                                   "phase_confinement_friction_cpu.zarr.tar.gz")) as t:
+        t.extractall(tmp_path, filter="data")
+    ds = xr.open_zarr(tmp_path / "phase_confinement_friction_cpu.zarr", consolidated=False)
+    assert ds.attrs["spec_digest"] == spec.digest()
+    for name, (values, _, _) in point_coords(spec).items():
+        assert np.array_equal(ds[name].values.astype(values.dtype), values), name
+    assert ds.attrs["complete"] and ds.sizes["point"] == spec.n_points == 2223
+    assert (ds.status.values >= 0).all()
+    assert np.isfinite(ds.body_lengths_per_cycle.values).all()
 
 
 def test_progress_line_of_a_resumed_store_has_no_nan(capsys):
