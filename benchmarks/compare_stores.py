@@ -77,7 +77,8 @@ def unpacked(path, into):
         return str(path)
     dest = Path(tempfile.mkdtemp(dir=into))
     with tarfile.open(path) as t:
-        t.extractall(dest, filter="data")
+        # the "data" filter (no absolute paths, links out of dest) where Python has it (3.10.12+)
+        t.extractall(dest, **({"filter": "data"} if hasattr(tarfile, "data_filter") else {}))
     stores = [p for p in dest.iterdir() if p.is_dir() and p.suffix == ".zarr"]
     if len(stores) != 1:
         raise SystemExit(f"compare_stores: {path} holds {len(stores)} *.zarr folders, not one")

@@ -591,7 +591,7 @@ def test_committed_cpu_phase_store_is_of_the_current_spec(tmp_path):
     spec = load_sweep(os.path.join(here, "sweeps", "phase_confinement_friction.toml"))
     with tarfile.open(os.path.join(here, "benchmarks", "results",
                                    "phase_confinement_friction_cpu.zarr.tar.gz")) as t:
-        t.extractall(tmp_path, filter="data")
+        t.extractall(tmp_path, **({"filter": "data"} if hasattr(tarfile, "data_filter") else {}))
     ds = xr.open_zarr(tmp_path / "phase_confinement_friction_cpu.zarr", consolidated=False)
     assert ds.attrs["spec_digest"] == spec.digest()
     for name, (values, _, _) in point_coords(spec).items():
