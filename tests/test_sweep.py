@@ -546,16 +546,22 @@ def test_every_shipped_spec_loads_and_plans_as_its_table_row_says():
         assert f"points: {spec.n_points}" in text
 
 
-def test_compare_stores_finds_a_slice_inside_its_full_store(reference_store, tmp_path, capsys):
-    """benchmarks/compare_stores.py (how a GPU store is checked against the CPU one) matches a
-    slice of the spec inside the full store by the swept values, and says where they differ."""
+def _compare_stores():
+    """benchmarks/compare_stores.py as a module (a script, not part of the package)."""
     import importlib.util
-    import shutil
-    import zarr
     path = os.path.join(os.path.dirname(__file__), "..", "benchmarks", "compare_stores.py")
     spec = importlib.util.spec_from_file_location("compare_stores", path)
     cs = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(cs)
+    return cs
+
+
+def test_compare_stores_finds_a_slice_inside_its_full_store(reference_store, tmp_path, capsys):
+    """benchmarks/compare_stores.py (how a GPU store is checked against the CPU one) matches a
+    slice of the spec inside the full store by the swept values, and says where they differ."""
+    import shutil
+    import zarr
+    cs = _compare_stores()
     sl = str(tmp_path / "slice.zarr")
     run_sweep(load_sweep(TINY.replace("confinement = [0.875, 1.0]", "confinement = [1.0]")),
               sl, device="cpu")
@@ -585,14 +591,12 @@ def test_committed_cpu_phase_store_is_of_the_current_spec(tmp_path):
     """The CPU reference of the phase spec (the store a GPU sweep is compared with) is a store
     of the spec as it stands: same digest, every point stored, the spec's points in order.
     A change of the spec must remake it (30 min on two CPU workers, docs/status.md)."""
-    import tarfile
     import xarray as xr
     here = os.path.join(os.path.dirname(__file__), "..")
     spec = load_sweep(os.path.join(here, "sweeps", "phase_confinement_friction.toml"))
-    with tarfile.open(os.path.join(here, "benchmarks", "results",
-                                   "phase_confinement_friction_cpu.zarr.tar.gz")) as t:
-        t.extractall(tmp_path, **({"filter": "data"} if hasattr(tarfile, "data_filter") else {}))
-    ds = xr.open_zarr(tmp_path / "phase_confinement_friction_cpu.zarr", consolidated=False)
+    ds = xr.open_zarr(_compare_stores().unpacked(
+        os.path.join(here, "benchmarks", "results", "phase_confinement_friction_cpu.zarr.tar.gz"),
+        tmp_path))
     assert ds.attrs["spec_digest"] == spec.digest()
     for name, (values, _, _) in point_coords(spec).items():
         assert np.array_equal(ds[name].values.astype(values.dtype), values), name
