@@ -122,14 +122,19 @@ def test_dask_local_cluster_gives_identical_points(spec_file, reference_store, t
     assert_same_points(reference_store, out)
 
 
-def test_an_existing_scheduler_gives_identical_points(spec_file, reference_store, tmp_path):
+@pytest.mark.parametrize("threads", [1, 2])
+def test_an_existing_scheduler_gives_identical_points(spec_file, reference_store, tmp_path,
+                                                      threads, capsys):
+    # threads = 2 is `dask worker`'s default kind: two batches at once in one process, which
+    # before warpinit.device_lock recorded into each other's captured graphs
     distributed = pytest.importorskip("distributed")
-    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=threads, processes=True,
                                   dashboard_address=None, silence_logs=50) as cluster:
         out = str(tmp_path / "sched.zarr")
         res = run_sweep(load_sweep(spec_file), out, device="cpu",
                         scheduler=cluster.scheduler_address)
         assert res.computed == 4
+    assert ("--nthreads 1" in capsys.readouterr().err) == (threads > 1)
     import zarr
     assert zarr.open_group(out, mode="r").attrs["sessions"][0]["scheduler"].startswith("tcp://")
     assert_same_points(reference_store, out)

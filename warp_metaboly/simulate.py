@@ -62,7 +62,10 @@ def prep_protocol(numerics: Numerics) -> dict:
 
 
 class Simulation:
-    """A batch, its solver and the output sampling, advanced step by step."""
+    """A batch, its solver and the output sampling, advanced step by step.
+
+    Not for use from several threads on one device at once (its solver captures graphs,
+    which take in every launch on the device): :func:`simulate` serializes its runs."""
 
     def __init__(self, cells: Sequence[Cell], numerics: Numerics, device: str | None = None):
         self.cells = list(cells)
@@ -285,6 +288,9 @@ def simulate(cells: Sequence[Cell], numerics: Numerics, *, names: Sequence[str] 
     unfinished store of the same configuration is completed from its last complete frame
     (each frame keeps the solver state), giving the numbers of an uninterrupted run; a store
     of another configuration or package version is refused and left untouched.
+    Calls from several threads of one process take turns per device
+    (:func:`warp_metaboly.warpinit.device_lock`: Warp's graph capture is per device, not per
+    thread); for parallel runs on a CPU use processes (``sweep --workers N``).
     """
 
     cells = [c.validate(f"cell[{i}]") for i, c in enumerate(cells)]
@@ -300,13 +306,16 @@ def simulate(cells: Sequence[Cell], numerics: Numerics, *, names: Sequence[str] 
             raise ValueError(f"budget: cell[{i}] has a non-uniform wall (taper or "
                              f"wall_profile); the power budget is evaluated by the NumPy "
                              f"reference, which implements uniform capillaries only")
+    from .warpinit import device_lock
     if store is None:
-        return _simulate(cells, numerics, names, None, device, config_raw, overwrite, resume,
-                         on_progress, budget)
+        with device_lock(device):
+            return _simulate(cells, numerics, names, None, device, config_raw, overwrite,
+                             resume, on_progress, budget)
     from .store import store_lock
     with store_lock(store):     # one writer per store: a second one is refused, not mixed in
-        return _simulate(cells, numerics, names, store, device, config_raw, overwrite, resume,
-                         on_progress, budget)
+        with device_lock(device):   # runs on one device take turns (warpinit.device_lock)
+            return _simulate(cells, numerics, names, store, device, config_raw, overwrite,
+                             resume, on_progress, budget)
 
 
 def _simulate(cells, numerics, names, store, device, config_raw, overwrite, resume,

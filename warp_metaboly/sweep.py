@@ -41,6 +41,7 @@ import hashlib
 import json
 import math
 import os
+import sys
 import time
 import tomllib
 from dataclasses import dataclass
@@ -591,6 +592,10 @@ def _execute(todo, bs, store, text, device, session, workers, scheduler, on_step
     cluster = None
     if scheduler is not None:
         client = Client(scheduler)
+        from .sweep_plan import threads_note
+        note = threads_note(client.nthreads())
+        if note:
+            print(note, file=sys.stderr, flush=True)
     else:
         cluster = _local_cluster(workers, device)
         client = Client(cluster)

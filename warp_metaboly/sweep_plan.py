@@ -90,6 +90,20 @@ def cpu_hint(spec, device: str, workers: int | None, scheduler: str | None = Non
             f"batches at once (same numbers)")
 
 
+def threads_note(nthreads: dict) -> str | None:
+    """A note when a scheduler's workers have several threads (``dask worker``'s default is
+    one per core): a worker's batches then take turns on its device
+    (:func:`warp_metaboly.warpinit.device_lock`, since Warp's graph capture is per device),
+    so only processes add speed. ``nthreads``: ``Client.nthreads()``, worker → threads."""
+    many = sorted(n for n in nthreads.values() if n > 1)
+    if not many:
+        return None
+    return (f"note: {len(many)} of the scheduler's {len(nthreads)} workers have several "
+            f"threads (up to {many[-1]}); a worker runs one batch at a time per device (Warp's "
+            f"graph capture is per device), so its other threads only wait: start workers "
+            f"with --nthreads 1 (and more of them) to use more cores")
+
+
 def run_hint(config: str, n_cells: int, device: str, cores: int | None = None) -> str | None:
     """:func:`cpu_hint` for ``warp-metaboly run``: a run is one batch in one process, so a
     config of :data:`RUN_HINT_CELLS` cells or more on a multi-core CPU is pointed to

@@ -12,6 +12,7 @@ import logging
 import os
 import sys
 import tempfile
+import threading
 
 #: the native lines dropped (exact text, Warp 1.19); any other output is re-emitted
 DROPPED = ("Warp CUDA warning: Could not find or load the NVIDIA CUDA driver. "
@@ -66,3 +67,29 @@ def resolve_device(device: str | None) -> str:
     else:
         why = "no CUDA device here" if n == 0 else f"this machine has {n} CUDA device(s)"
     raise ValueError(f"device = {device!r}: {why}; allowed here: {', '.join(have)}")
+
+
+_DEVICE_LOCKS: dict[str, threading.RLock] = {}
+_DEVICE_LOCKS_GUARD = threading.Lock()
+
+
+def device_lock(device: str | None) -> threading.RLock:
+    """The process's lock of one Warp device ("cpu", "cuda:0", …; None is Warp's default).
+
+    Warp's graph capture is per device, not per thread: while one thread captures a solver
+    step, every launch, fill or copy on that device from any other thread goes into its
+    graph (the CPU's recorder; a CUDA stream capture takes in whatever is enqueued on the
+    captured stream). Two ``simulate`` calls on threads of one process — a Dask worker
+    with several threads, a thread pool in a notebook — then fail ("CPU graph replay
+    failed", "Graph capture already in progress") or, worse, give other numbers without an
+    error (both seen on this CPU, Warp 1.19, in 5 of 5 tries of two 2-cell runs). So
+    :func:`warp_metaboly.simulate.simulate` holds this lock for its whole run: runs on one
+    device take turns, runs on different devices do not wait for each other. Re-entrant,
+    so a run inside a run (the f32 preparation's f64 twin) does not deadlock."""
+    import warp as wp
+    key = str(wp.get_device(device))
+    with _DEVICE_LOCKS_GUARD:
+        lock = _DEVICE_LOCKS.get(key)
+        if lock is None:
+            lock = _DEVICE_LOCKS[key] = threading.RLock()
+    return lock
