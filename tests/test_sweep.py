@@ -620,3 +620,32 @@ def test_progress_line_of_a_resumed_store_has_no_nan(capsys):
     lines = capsys.readouterr().out.splitlines()
     assert "nan" not in lines[0] and "- points/s, ETA       - s" in lines[0], lines[0]
     assert "1.50 points/s, ETA     0.0 s, 1 failed" in lines[1], lines[1]
+
+
+def test_the_code_still_computes_the_committed_cpu_phase_store(tmp_path):
+    """Two points of the phase spec (d = 1.0 and, with wall contact, friction and plug, 1.6)
+    computed now equal the committed CPU reference: a kernel or solver change that moves the
+    phase numbers fails here, and the reference (docs/status.md) must then be remade.
+    Bit-identical on this machine; the bound is 1e-9 relative because Warp compiles CPU
+    kernels for the host (-march=native, FMA contraction), so another CPU model may round
+    differently, while a change of the numerics moves them by far more."""
+    import xarray as xr
+    here = os.path.join(os.path.dirname(__file__), "..")
+    text = open(os.path.join(here, "sweeps", "phase_confinement_friction.toml")).read()
+    two = text[:text.index("[grid]")] + ("[grid]\nconfinement = [1.0, 1.6]\n"
+                                         "mu_bar = [1e-05]\nzeta = [5e-05]\n")
+    (tmp_path / "two.toml").write_text(two)
+    out = str(tmp_path / "two.zarr")
+    res = run_sweep(load_sweep(str(tmp_path / "two.toml")), out, device="cpu")
+    assert res.computed == 2 and res.failed == 0
+    now = xr.open_zarr(out).load()
+    ref = xr.open_zarr(_compare_stores().unpacked(
+        os.path.join(here, "benchmarks", "results", "phase_confinement_friction_cpu.zarr.tar.gz"),
+        tmp_path)).load()
+    pick = [int(np.flatnonzero((ref.confinement.values == d) & (ref.mu_bar.values == 1e-5)
+                               & (ref.zeta.values == 5e-5))[0]) for d in (1.0, 1.6)]
+    old = ref.isel(point=pick)
+    assert np.array_equal(now.status.values, old.status.values)
+    assert np.all(old.body_lengths_per_cycle.values > 0.2)     # both crawl: a real check
+    for name in ("speed", "body_lengths_per_cycle", "xi", "contact_length", "speed_cycle"):
+        np.testing.assert_allclose(now[name].values, old[name].values, rtol=1e-9, err_msg=name)
