@@ -561,6 +561,17 @@ def _compare_stores():
     return cs
 
 
+HERE = os.path.join(os.path.dirname(__file__), "..")
+
+
+def _committed_phase_store(tmp_path):
+    """The committed CPU reference of the phase spec, unpacked under tmp_path, in xarray."""
+    import xarray as xr
+    return xr.open_zarr(_compare_stores().unpacked(
+        os.path.join(HERE, "benchmarks", "results", "phase_confinement_friction_cpu.zarr.tar.gz"),
+        tmp_path))
+
+
 def test_compare_stores_finds_a_slice_inside_its_full_store(reference_store, tmp_path, capsys):
     """benchmarks/compare_stores.py (how a GPU store is checked against the CPU one) matches a
     slice of the spec inside the full store by the swept values, and says where they differ."""
@@ -596,12 +607,8 @@ def test_committed_cpu_phase_store_is_of_the_current_spec(tmp_path):
     """The CPU reference of the phase spec (the store a GPU sweep is compared with) is a store
     of the spec as it stands: same digest, every point stored, the spec's points in order.
     A change of the spec must remake it (30 min on two CPU workers, docs/status.md)."""
-    import xarray as xr
-    here = os.path.join(os.path.dirname(__file__), "..")
-    spec = load_sweep(os.path.join(here, "sweeps", "phase_confinement_friction.toml"))
-    ds = xr.open_zarr(_compare_stores().unpacked(
-        os.path.join(here, "benchmarks", "results", "phase_confinement_friction_cpu.zarr.tar.gz"),
-        tmp_path))
+    spec = load_sweep(os.path.join(HERE, "sweeps", "phase_confinement_friction.toml"))
+    ds = _committed_phase_store(tmp_path)
     assert ds.attrs["spec_digest"] == spec.digest()
     for name, (values, _, _) in point_coords(spec).items():
         assert np.array_equal(ds[name].values.astype(values.dtype), values), name
@@ -630,8 +637,7 @@ def test_the_code_still_computes_the_committed_cpu_phase_store(tmp_path):
     kernels for the host (-march=native, FMA contraction), so another CPU model may round
     differently, while a change of the numerics moves them by far more."""
     import xarray as xr
-    here = os.path.join(os.path.dirname(__file__), "..")
-    text = open(os.path.join(here, "sweeps", "phase_confinement_friction.toml")).read()
+    text = open(os.path.join(HERE, "sweeps", "phase_confinement_friction.toml")).read()
     two = text[:text.index("[grid]")] + ("[grid]\nconfinement = [1.0, 1.6]\n"
                                          "mu_bar = [1e-05]\nzeta = [5e-05]\n")
     (tmp_path / "two.toml").write_text(two)
@@ -639,9 +645,7 @@ def test_the_code_still_computes_the_committed_cpu_phase_store(tmp_path):
     res = run_sweep(load_sweep(str(tmp_path / "two.toml")), out, device="cpu")
     assert res.computed == 2 and res.failed == 0
     now = xr.open_zarr(out).load()
-    ref = xr.open_zarr(_compare_stores().unpacked(
-        os.path.join(here, "benchmarks", "results", "phase_confinement_friction_cpu.zarr.tar.gz"),
-        tmp_path)).load()
+    ref = _committed_phase_store(tmp_path).load()
     pick = [int(np.flatnonzero((ref.confinement.values == d) & (ref.mu_bar.values == 1e-5)
                                & (ref.zeta.values == 5e-5))[0]) for d in (1.0, 1.6)]
     old = ref.isel(point=pick)

@@ -7,6 +7,7 @@ iteration too).
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import time
 from dataclasses import dataclass, field
@@ -306,16 +307,14 @@ def simulate(cells: Sequence[Cell], numerics: Numerics, *, names: Sequence[str] 
             raise ValueError(f"budget: cell[{i}] has a non-uniform wall (taper or "
                              f"wall_profile); the power budget is evaluated by the NumPy "
                              f"reference, which implements uniform capillaries only")
-    from .warpinit import device_lock
-    if store is None:
-        with device_lock(device):
-            return _simulate(cells, numerics, names, None, device, config_raw, overwrite,
-                             resume, on_progress, budget)
     from .store import store_lock
-    with store_lock(store):     # one writer per store: a second one is refused, not mixed in
-        with device_lock(device):   # runs on one device take turns (warpinit.device_lock)
-            return _simulate(cells, numerics, names, store, device, config_raw, overwrite,
-                             resume, on_progress, budget)
+    from .warpinit import device_lock
+    # one writer per store (a second one is refused, not mixed in), then one run at a time
+    # per device (warpinit.device_lock)
+    with store_lock(store) if store is not None else contextlib.nullcontext(), \
+            device_lock(device):
+        return _simulate(cells, numerics, names, store, device, config_raw, overwrite, resume,
+                         on_progress, budget)
 
 
 def _simulate(cells, numerics, names, store, device, config_raw, overwrite, resume,

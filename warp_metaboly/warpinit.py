@@ -84,8 +84,8 @@ def device_lock(device: str | None) -> threading.RLock:
     failed", "Graph capture already in progress") or, worse, give other numbers without an
     error (both seen on this CPU, Warp 1.19, in 5 of 5 tries of two 2-cell runs). So
     :func:`warp_metaboly.simulate.simulate` holds this lock for its whole run: runs on one
-    device take turns, runs on different devices do not wait for each other. Re-entrant,
-    so a run inside a run (the f32 preparation's f64 twin) does not deadlock."""
+    device take turns, runs on different devices do not wait for each other. Re-entrant:
+    a nested call in the same thread does not deadlock."""
     import warp as wp
     key = str(wp.get_device(device))
     with _DEVICE_LOCKS_GUARD:
