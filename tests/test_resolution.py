@@ -58,3 +58,23 @@ def test_run_of_many_cells_on_a_multicore_cpu_hints_at_sweep_workers(tmp_path, c
         assert cli.main(["run", str(cfg), "--out", str(out), "--device", "cpu"]) == 0
         err = capsys.readouterr().err
         assert (f"--workers {cores}' runs these 2 cells" in err) == hinted, err
+
+
+def test_a_small_batch_on_a_default_gpu_gets_a_note_and_an_explicit_device_does_not(
+        tmp_path, capsys, monkeypatch):
+    import warp_metaboly.cli as cli
+    from warp_metaboly.sweep_plan import GPU_SMALL_CELLS, gpu_small_note
+    assert gpu_small_note(5, "cpu") is None
+    assert gpu_small_note(GPU_SMALL_CELLS, "cuda:0") is None
+    note = gpu_small_note(GPU_SMALL_CELLS - 1, "cuda:1")
+    assert note and "--device cpu" in note and "cuda:1" in note
+    # the CLI's wiring: this CPU stands in for a GPU that "auto" picked; no kernel runs on
+    # a GPU, only the note's condition (device not given) is tested
+    seen = []
+    monkeypatch.setattr(cli, "_gpu_small_note", lambda n, dev: seen.append((n, dev)))
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[numerics]\nn_el = 6\nsteps_per_cycle = 4\ncycles = 0.5\noutput_every = 1\n"
+                   "[[cell]]\nconfinement = 1.0\n")
+    assert cli.main(["run", str(cfg), "--out", str(tmp_path / "a.zarr")]) == 0
+    assert cli.main(["run", str(cfg), "--out", str(tmp_path / "b.zarr"), "--device", "cpu"]) == 0
+    assert len(seen) == 1 and seen[0][0] == 1

@@ -80,6 +80,8 @@ def cmd_run(args) -> int:
     hint = run_hint(args.config, cfg.n_cells, device)
     if hint:
         print(hint, file=sys.stderr, flush=True)
+    if (args.device or cfg.device) in (None, "auto"):
+        _gpu_small_note(cfg.n_cells, device)
     from .simulate import ResumeError, simulate
     from .store import StoreLockedError
     raw = dict(cfg.raw)
@@ -94,6 +96,13 @@ def cmd_run(args) -> int:
     _summary(fr, cfg.names)
     print(f"store: {args.out} ({fr.wall_time:.1f} s on {device})")
     return 0
+
+
+def _gpu_small_note(n_cells: int, device: str) -> None:
+    from .sweep_plan import gpu_small_note
+    note = gpu_small_note(n_cells, device)
+    if note:
+        print(note, file=sys.stderr, flush=True)
 
 
 def _edge_note(cells, numerics) -> None:
@@ -130,6 +139,8 @@ def cmd_demo(args) -> int:
           f"{cfg.numerics.cycles:g} cycles after preparation, n_el = {cfg.numerics.n_el}, "
           f"on {device}")
     _edge_note(cfg.cells, cfg.numerics)
+    if args.device in (None, "auto"):
+        _gpu_small_note(cfg.n_cells, device)
     fr = simulate(cfg.cells, cfg.numerics, names=cfg.names, store=store, device=device,
                   config_raw=cfg.raw, overwrite=True, on_progress=_progress("demo"))
     _summary(fr, cfg.names)

@@ -104,6 +104,24 @@ def threads_note(nthreads: dict) -> str | None:
             f"with --nthreads 1 (and more of them) to use more cores")
 
 
+#: below this many cells a GPU run gets :func:`gpu_small_note`. Measured on an H200 (stop 16,
+#: docs/status.md "GPU"): 1 cell 51 cell-steps/s and 100 cells 1.7e3, against ≈ 1.3e3 on one
+#: core of the 2-core CPU at any batch size; the demo's 5 cells 17.6 s there, 5.1 s on that CPU.
+GPU_SMALL_CELLS = 100
+
+
+def gpu_small_note(n_cells: int, device: str) -> str | None:
+    """A note for a run of few cells on a GPU that was chosen by default (``--device``
+    not given): each cell's banded factorization and solves are one GPU thread's serial
+    chain, so a small batch waits on latency and a CPU core runs it faster."""
+    if not device.startswith("cuda") or n_cells >= GPU_SMALL_CELLS:
+        return None
+    return (f"note: {n_cells} cell(s) on {device} (the default when a GPU is present): a batch "
+            f"of fewer than {GPU_SMALL_CELLS} cells is latency-bound on a GPU (the demo's 5 "
+            f"cells took 17.6 s on an H200 against 5.1 s on a 2-core CPU); --device cpu may "
+            f"be faster, and the GPU pays off from a few hundred cells (a sweep)")
+
+
 def run_hint(config: str, n_cells: int, device: str, cores: int | None = None) -> str | None:
     """:func:`cpu_hint` for ``warp-metaboly run``: a run is one batch in one process, so a
     config of :data:`RUN_HINT_CELLS` cells or more on a multi-core CPU is pointed to
