@@ -104,9 +104,10 @@ def threads_note(nthreads: dict) -> str | None:
             f"with --nthreads 1 (and more of them) to use more cores")
 
 
-#: below this many cells a GPU run gets :func:`gpu_small_note`. Measured on an H200 (stop 16,
-#: docs/status.md "GPU (NVIDIA H200 …)"): 1 cell 51 cell-steps/s and 100 cells 1.7e3, against ≈ 1.3e3 on one
-#: core of the 2-core CPU at any batch size; the demo's 5 cells 17.6 s there, 5.1 s on that CPU.
+#: below this many cells a GPU run gets :func:`gpu_small_note`. Measured on an H200 on
+#: 2026-12-16 (docs/status.md, "GPU (NVIDIA H200, …)"): 1 cell 51 cell-steps/s, 100 cells
+#: 1.7e3, against ≈ 1.3e3 on one core of the 2-core CPU at any batch size; the demo's 5 cells
+#: 17.6 s there, 5.1 s on that CPU.
 GPU_SMALL_CELLS = 100
 
 
