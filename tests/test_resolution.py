@@ -78,3 +78,11 @@ def test_a_small_batch_on_a_default_gpu_gets_a_note_and_an_explicit_device_does_
     assert cli.main(["run", str(cfg), "--out", str(tmp_path / "a.zarr")]) == 0
     assert cli.main(["run", str(cfg), "--out", str(tmp_path / "b.zarr"), "--device", "cpu"]) == 0
     assert len(seen) == 1 and seen[0][0] == 1
+    # the sweep asks too, with its point count, and not with a device named
+    spec = tmp_path / "s.toml"
+    spec.write_text("[numerics]\nn_el = 6\nsteps_per_cycle = 4\ncycles = 0.5\noutput_every = 1\n"
+                    "[grid]\nconfinement = [0.9, 1.0]\n")
+    assert cli.main(["sweep", str(spec), "--out", str(tmp_path / "s1.zarr")]) == 0
+    assert cli.main(["sweep", str(spec), "--out", str(tmp_path / "s2.zarr"),
+                     "--device", "cpu"]) == 0
+    assert seen[1:] == [(2, "cpu")]

@@ -118,6 +118,9 @@ def run(args) -> int:
     hint = cpu_hint(spec, device, args.workers, args.scheduler)
     if hint:
         print(hint, file=sys.stderr, flush=True)
+    if (args.device or spec.config.device) in (None, "auto") and args.scheduler is None:
+        from .cli import _gpu_small_note      # a sweep's point is one cell of a batch
+        _gpu_small_note(spec.n_points, device)
     try:
         res = run_sweep(spec, args.out, resume=args.resume, overwrite=args.overwrite,
                         workers=args.workers, scheduler=args.scheduler, device=args.device,

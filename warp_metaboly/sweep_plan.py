@@ -112,9 +112,10 @@ GPU_SMALL_CELLS = 100
 
 
 def gpu_small_note(n_cells: int, device: str) -> str | None:
-    """A note for a run of few cells on a GPU that was chosen by default (``--device``
-    not given): each cell's banded factorization and solves are one GPU thread's serial
-    chain, so a small batch waits on latency and a CPU core runs it faster."""
+    """A note for a run (or a sweep: a point is a cell) of few cells on a GPU that was
+    chosen by default (``--device`` not given): each cell's banded factorization and solves
+    are one GPU thread's serial chain, so a small batch waits on latency and a CPU core runs
+    it faster."""
     if not device.startswith("cuda") or n_cells >= GPU_SMALL_CELLS:
         return None
     return (f"note: {n_cells} cell(s) on {device} (the default when a GPU is present): a batch "
