@@ -8,15 +8,13 @@ default) against per-step reads.
     python benchmarks/gpu_smoke.py OUT.json
 """
 import json
-import logging
 import sys
 import time
 
 import numpy as np
-import warp as wp
+from warp_metaboly.warpinit import init_warp
 
-wp.config.quiet = True
-wp.config.log_level = logging.WARNING
+wp = init_warp()   # Warp's log at WARNING: no per-module load lines
 
 from warp_metaboly.params import Activation, Cell, Numerics   # noqa: E402
 from warp_metaboly.simulate import Simulation                 # noqa: E402

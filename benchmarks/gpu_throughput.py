@@ -3,14 +3,12 @@
     python benchmarks/gpu_throughput.py OUT.json [sizes...]
 """
 import json
-import logging
 import sys
 import time
 
-import warp as wp
+from warp_metaboly.warpinit import init_warp
 
-wp.config.quiet = True
-wp.config.log_level = logging.WARNING
+wp = init_warp()   # Warp's log at WARNING: no per-module load lines
 
 from warp_metaboly.params import Cell, Numerics      # noqa: E402
 from warp_metaboly.simulate import Simulation         # noqa: E402

@@ -5,15 +5,13 @@ driven to a 1e-10 relative gradient (every 10th step, confined cells).
     python benchmarks/iterations.py [OUT.json]
 """
 import json
-import logging
 import sys
 import time
 
 import numpy as np
-import warp as wp
+from warp_metaboly.warpinit import init_warp
 
-wp.config.quiet = True
-wp.config.log_level = logging.WARNING
+wp = init_warp()   # Warp's log at WARNING: no per-module load lines
 
 from warp_metaboly.config import demo_config          # noqa: E402
 from warp_metaboly.reference import ReferenceModel    # noqa: E402

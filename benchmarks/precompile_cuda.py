@@ -23,10 +23,9 @@ def main(argv: list[str]) -> int:
     os.environ["WARP_CACHE_PATH"] = str(root)
     import itertools
 
-    import warp as wp
+    from warp_metaboly.warpinit import init_warp
 
-    wp.config.quiet = True
-    wp.init()
+    wp = init_warp()
     import warp._src.context as ctx
 
     from warp_metaboly import solver

@@ -80,9 +80,8 @@ def kernel_source(module, device="cpu") -> str:
 
 
 def analyze(n_cells: int = 10_000) -> dict:
-    import warp as wp
-    wp.config.quiet = True
-    wp.init()
+    from warp_metaboly.warpinit import init_warp
+    wp = init_warp()
     from warp_metaboly.params import Numerics
     from warp_metaboly.simulate import Simulation
     from warp_metaboly.throughput import scene_cells

@@ -30,3 +30,26 @@ def test_other_native_lines_are_kept():
     import warp as wp
     if not wp.is_cuda_available():
         assert "Could not find or load the NVIDIA CUDA driver" in r.stderr
+
+
+API = """
+import logging, warp as wp
+wp.config.log_level = logging.INFO      # the caller's choice, which the API must keep
+{call}
+print("level", wp.config.log_level)
+"""
+
+
+def test_the_python_api_starts_warp_through_the_filter_and_keeps_the_callers_log_level():
+    # simulate() takes its device lock first, a Simulation builds its batch first: the first
+    # Warp call of either goes through init_warp, so a laptop sees no driver warning there
+    calls = ["from warp_metaboly.warpinit import device_lock; device_lock('cpu')",
+             "from warp_metaboly.batch import make_batch\n"
+             "from warp_metaboly.params import Cell, Numerics\n"
+             "make_batch([Cell()], Numerics(n_el=6), 'cpu')"]
+    for call in calls:
+        r = subprocess.run([sys.executable, "-c", API.format(call=call)], capture_output=True,
+                           text=True, timeout=300)
+        assert r.returncode == 0, r.stderr
+        assert "Could not find or load the NVIDIA CUDA driver" not in r.stderr, call
+        assert "level 20" in r.stdout and "initialized" in r.stdout + r.stderr, call

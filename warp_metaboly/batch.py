@@ -15,6 +15,7 @@ import warp as wp
 from . import geometry
 from .params import Cell, Numerics
 from .envopts import env_choice
+from .warpinit import init_warp
 from .kernels import assemble as A
 from .kernels.assemble import Features
 
@@ -286,6 +287,7 @@ def make_batch(cells: list[Cell], numerics: Numerics, device: str | None = None,
         if r == i:
             cells[i].validate(f"cell[{i}]")
     numerics.validate()
+    init_warp(quiet=False)          # the driver warning filtered; the caller's log level kept
     device = str(wp.get_device(device))
     features = features or features_for(cells)
     quad = geometry.quadrature(numerics.n_el, numerics.n_gauss, numerics.pole_grading)

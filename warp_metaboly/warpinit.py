@@ -2,9 +2,12 @@
 
 On a laptop without an NVIDIA driver, ``wp.init()`` prints "Warp CUDA warning: Could not find
 or load the NVIDIA CUDA driver" from native code, straight to file descriptor 2, whatever
-``wp.config.quiet`` says. CPU is a first-class device here, so that line is noise: the
-commands already say which device they run on, and asking for ``cuda`` without one still
-fails with Warp's own error. Everything else native init prints is passed on unchanged.
+``wp.config.log_level`` says (Warp 1.19 has no ``wp.config.quiet``: setting it is a no-op).
+CPU is a first-class device here, so that line is noise: the commands already say which
+device they run on, and asking for ``cuda`` without one still fails with Warp's own error.
+Everything else native init prints is passed on unchanged. The Python API
+(:func:`warp_metaboly.simulate.simulate`, :func:`warp_metaboly.batch.make_batch`) starts Warp
+here too, with the caller's log level left as it is.
 """
 from __future__ import annotations
 
@@ -23,8 +26,7 @@ def init_warp(quiet: bool = True):
     """``wp.init()`` (idempotent) with :data:`DROPPED` filtered from its native stderr."""
     import warp as wp
     if quiet:
-        wp.config.quiet = True
-        wp.config.log_level = logging.WARNING   # no per-module load lines
+        wp.config.log_level = logging.WARNING   # no banner, no per-module load lines
     from warp._src import context
     if getattr(context, "runtime", None) is not None:
         return wp
@@ -86,8 +88,7 @@ def device_lock(device: str | None) -> threading.RLock:
     :func:`warp_metaboly.simulate.simulate` holds this lock for its whole run: runs on one
     device take turns, runs on different devices do not wait for each other. Re-entrant:
     a nested call in the same thread does not deadlock."""
-    import warp as wp
-    key = str(wp.get_device(device))
+    key = str(init_warp(quiet=False).get_device(device))
     with _DEVICE_LOCKS_GUARD:
         lock = _DEVICE_LOCKS.get(key)
         if lock is None:
