@@ -4,16 +4,14 @@ first throughput figure (cells × steps per second) at a few batch sizes.
     python benchmarks/gpu_check.py OUTDIR
 """
 import json
-import logging
 import os
 import sys
 import time
 
 import numpy as np
-import warp as wp
+from warp_metaboly.warpinit import init_warp
 
-wp.config.quiet = True
-wp.config.log_level = logging.WARNING
+wp = init_warp()   # Warp's log at WARNING: no per-module load lines
 
 from warp_metaboly.config import demo_config          # noqa: E402
 from warp_metaboly.params import Cell, Numerics       # noqa: E402

@@ -10,9 +10,9 @@ import json
 import os
 import time
 
-import warp as wp
+from warp_metaboly.warpinit import init_warp
 
-wp.config.quiet = True
+wp = init_warp()   # Warp's log at WARNING: no per-module load lines
 
 from warp_metaboly.simulate import Simulation     # noqa: E402
 from warp_metaboly.throughput import scene_cells  # noqa: E402

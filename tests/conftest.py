@@ -4,7 +4,6 @@ import logging
 import pytest
 import warp as wp
 
-wp.config.quiet = True
 wp.config.log_level = logging.WARNING
 
 
