@@ -1,6 +1,12 @@
 """Warp starts without the no-driver warning and passes any other native output on."""
 import subprocess
 import sys
+import tempfile
+
+# python -c puts the cwd first on sys.path: from a source checkout that is the tree, where
+# warp_metaboly.kernels does not exist (pyproject maps it from kernels/), so every child runs
+# from a scratch directory and imports the installed package
+SCRATCH = tempfile.gettempdir()
 
 CODE = """
 import warp_metaboly.warpinit as wi
@@ -12,7 +18,7 @@ print("devices", [str(d) for d in wp.get_devices()])
 
 def _run(patch=""):
     r = subprocess.run([sys.executable, "-c", CODE.format(patch=patch)], capture_output=True,
-                       text=True, timeout=300)
+                       text=True, timeout=300, cwd=SCRATCH)
     assert r.returncode == 0, r.stderr
     return r
 
@@ -49,7 +55,7 @@ def test_the_python_api_starts_warp_through_the_filter_and_keeps_the_callers_log
              "make_batch([Cell()], Numerics(n_el=6), 'cpu')"]
     for call in calls:
         r = subprocess.run([sys.executable, "-c", API.format(call=call)], capture_output=True,
-                           text=True, timeout=300)
+                           text=True, timeout=300, cwd=SCRATCH)
         assert r.returncode == 0, r.stderr
         assert "Could not find or load the NVIDIA CUDA driver" not in r.stderr, call
         assert "level 20" in r.stdout and "initialized" in r.stdout + r.stderr, call
