@@ -16,11 +16,15 @@ print("devices", [str(d) for d in wp.get_devices()])
 """
 
 
-def _run(patch=""):
-    r = subprocess.run([sys.executable, "-c", CODE.format(patch=patch)], capture_output=True,
-                       text=True, timeout=300, cwd=SCRATCH)
+def _python(code):
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       timeout=300, cwd=SCRATCH)
     assert r.returncode == 0, r.stderr
     return r
+
+
+def _run(patch=""):
+    return _python(CODE.format(patch=patch))
 
 
 def test_no_driver_warning_and_cpu_still_there():
@@ -54,8 +58,6 @@ def test_the_python_api_starts_warp_through_the_filter_and_keeps_the_callers_log
              "from warp_metaboly.params import Cell, Numerics\n"
              "make_batch([Cell()], Numerics(n_el=6), 'cpu')"]
     for call in calls:
-        r = subprocess.run([sys.executable, "-c", API.format(call=call)], capture_output=True,
-                           text=True, timeout=300, cwd=SCRATCH)
-        assert r.returncode == 0, r.stderr
+        r = _python(API.format(call=call))
         assert "Could not find or load the NVIDIA CUDA driver" not in r.stderr, call
         assert "level 20" in r.stdout and "initialized" in r.stdout + r.stderr, call
