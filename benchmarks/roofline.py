@@ -10,10 +10,13 @@ select, loads = 0. A body with a runtime loop is counted once per loop trip and 
 Bytes: every per-cell array a kernel takes (read from its signature), at its full size, once (a lower bound on DRAM traffic for
 a kernel that touches all of it; the per-cell rows of these kernels are read once per launch).
 
-    python benchmarks/roofline.py OUT.json [--profile profile_f64.json]
+    python benchmarks/roofline.py OUT.json [--profile profile_f64.json] [--device-name H200]
 
 With a GPU profile (benchmarks/gpu_profile.py on the device), each kernel's achieved FLOP/s
-and bytes/s and their fractions of the device's peaks are added.
+and bytes/s and their fractions of the device's peaks are added, and the fraction of its
+roofline: achieved FLOP/s over min(peak FLOP/s, intensity × peak bandwidth), the bound that
+applies at the kernel's own FLOP/B. ``--device-name`` names the card for a profile written
+before profiles recorded it (``device_name``).
 """
 from __future__ import annotations
 
@@ -127,9 +130,9 @@ def analyze(n_cells: int = 10_000) -> dict:
             "newton_iter_flops_per_cell": sum(rows[k]["flops_per_cell"] for k in it if k in rows)}
 
 
-def with_profile(rep: dict, prof: dict) -> dict:
+def with_profile(rep: dict, prof: dict, device_name: str | None = None) -> dict:
     dev = prof["device"]
-    name = prof.get("device_name", dev)
+    name = device_name or prof.get("device_name", dev)
     peak = next((v for k, v in PEAKS.items() if k in name), None)
     C = prof["cells"]
     f64 = prof["precision"] == "f64"
@@ -148,8 +151,11 @@ def with_profile(rep: dict, prof: dict) -> dict:
         r = {"kernel": k, "ms_per_launch": t * 1e3, "gflop_s": fl / 1e9, "gb_s": by / 1e9,
              "all_cells": k in every}
         if peak:
-            r["flop_fraction"] = fl / (peak[0] if f64 else peak[1])
+            pf = peak[0] if f64 else peak[1]
+            r["flop_fraction"] = fl / pf
             r["bandwidth_fraction"] = by / peak[2]
+            if row.get("bytes_per_cell"):
+                r["roofline_fraction"] = fl / min(pf, row["intensity_flop_per_byte"] * peak[2])
         out.append(r)
     rep["achieved"] = {"device": name, "cells": C, "precision": prof["precision"],
                        "peaks": peak, "kernels": out}
@@ -160,10 +166,11 @@ def main(argv):
     ap = argparse.ArgumentParser()
     ap.add_argument("out")
     ap.add_argument("--profile", default=None)
+    ap.add_argument("--device-name", default=None)
     a = ap.parse_args(argv)
     rep = analyze()
     if a.profile:
-        rep = with_profile(rep, json.load(open(a.profile)))
+        rep = with_profile(rep, json.load(open(a.profile)), a.device_name)
     json.dump(rep, open(a.out, "w"), indent=1)
     for k, r in rep["kernels"].items():
         print(f"{k:14s} {r['flops_per_cell']:>10.0f} FLOP/cell {r.get('bytes_per_cell') or 0:>10.0f} "
@@ -173,7 +180,10 @@ def main(argv):
     for r in rep.get("achieved", {}).get("kernels", []):
         print(f"  {r['kernel']:14s} {r['ms_per_launch']:.3f} ms {r['gflop_s']:.0f} GFLOP/s "
               f"{r['gb_s']:.0f} GB/s" + (f" ({100 * r['flop_fraction']:.1f} % FLOP, "
-                                         f"{100 * r['bandwidth_fraction']:.1f} % BW)"
+                                         f"{100 * r['bandwidth_fraction']:.1f} % BW"
+                                         + (f", {100 * r['roofline_fraction']:.1f} % of "
+                                            "its roofline" if "roofline_fraction" in r
+                                            else "") + ")"
                                          if "flop_fraction" in r else ""))
     return 0
 

@@ -6,6 +6,13 @@ import os
 from typing import Callable
 
 
+def device_name(device) -> str:
+    """The model of ``device`` as Warp reports it ("NVIDIA H200", "CPU"): reports name the
+    card beside the alias ("cuda:0"), which says nothing about which GPU gave a figure."""
+    import warp as wp
+    return wp.get_device(device).name
+
+
 def save_report(out_dir: str | None, name: str, report: dict,
                 figure: Callable[[dict, str], str] | None = None) -> None:
     """Write ``report`` as JSON (non-JSON values as str) and ``figure(report, path)`` as PNG."""

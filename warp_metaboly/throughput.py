@@ -98,7 +98,9 @@ def _report_head(device: str) -> dict:
     numerics and the scene."""
     import warp as wp
     from . import __version__
-    return {"device": str(wp.get_device(device)), "package_version": __version__,
+    from .benchio import device_name
+    return {"device": str(wp.get_device(device)), "device_name": device_name(device),
+            "package_version": __version__,
             "warp_version": wp.config.version, "numerics": dataclasses.asdict(Numerics()),
             "scene": "confinement 0.875, 1.0, 1.375, none, cycling"}
 

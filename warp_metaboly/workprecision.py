@@ -155,7 +155,9 @@ def run_work_precision(subset: str = "full", out_dir: str | None = None, device:
     log(f"work-precision: reference (n_el {ref_num.n_el}, T/{ref_num.steps_per_cycle}, "
         f"f64, rtol {ref_num.translation_rtol:g}) {ref['wall_time']:.1f} s")
     period = cell.activation.period
-    head = {"device": str(wp.get_device(device)), "subset": subset,
+    from .benchio import device_name
+    head = {"device": str(wp.get_device(device)), "device_name": device_name(device),
+            "subset": subset,
             "package_version": __version__, "warp_version": wp.config.version,
             "scene": {"confinement": confinement, "activation": "default",
                       "cycles": base.cycles},
