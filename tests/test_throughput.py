@@ -2,6 +2,7 @@
 import json
 
 import pytest
+import warp as wp
 
 from warp_metaboly.throughput import run_throughput, scene_cells
 
@@ -17,6 +18,8 @@ def test_small_throughput_run_matches_the_reference(tmp_path):
     assert ref["max_state_difference"] < 1e-8
     saved = json.loads((tmp_path / "throughput.json").read_text())
     assert saved["device"] == "cpu" and saved["complete"] is True and "features" in saved
+    # the card beside the alias: "cuda:0" alone does not say which GPU gave a figure
+    assert saved["device_name"] == wp.get_device("cpu").name
     assert (tmp_path / "throughput.png").stat().st_size > 5_000
     assert [c.confinement for c in scene_cells(5)] == [0.875, 1.0, 1.375, None, 0.875]
     f = rep["features"]
