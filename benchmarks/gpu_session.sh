@@ -13,8 +13,9 @@
 #   smoke       CPU/GPU agreement, host and graph loops (benchmarks/gpu_smoke.py)
 #   profile     per-kernel GPU time of 5 steps of 1e4 cells, f64 and f32 (gpu_profile.py), f64
 #               also with the row layout of the per-cell work arrays (batch.per_cell_zeros)
-#               and with the field-offset band assembly (WARP_METABOLY_BAND=fields) and the
-#               lane-parallel Cholesky (WARP_METABOLY_FACTOR=lanes)
+#               and with the masked band assembly (WARP_METABOLY_BAND=masked; the field-offset
+#               one is the CUDA default since stop 29) and the lane-parallel Cholesky
+#               (WARP_METABOLY_FACTOR=lanes)
 #   scale       bench scale: 1e4 cells x 3 cycles, f32 and f64 (the Speed target)
 #   throughput  bench throughput, batches 1 … 1e5, f32 and f64, NumPy reference and JAX
 #   demo        the demo on cuda:0 and on the CPU, wall times
@@ -62,7 +63,7 @@ stage() {
              WARP_METABOLY_FACTOR=lanes python benchmarks/gpu_profile.py "$OUT/profile_f64_lanes.json" --device $DEV
              python benchmarks/gpu_profile.py "$OUT/profile_f32.json" --device $DEV --precision f32
              WARP_METABOLY_LAYOUT=row python benchmarks/gpu_profile.py "$OUT/profile_f64_row.json" --device $DEV
-             WARP_METABOLY_BAND=fields python benchmarks/gpu_profile.py "$OUT/profile_f64_fields.json" --device $DEV ;;
+             WARP_METABOLY_BAND=masked python benchmarks/gpu_profile.py "$OUT/profile_f64_masked.json" --device $DEV ;;
     scale) $WM bench scale --device $DEV --cells 10000 --cycles 3 --out "$OUT" \
              --precision $SCALE_PREC ;;
     throughput) $WM bench throughput --out "$OUT" --device $DEV \

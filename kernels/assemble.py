@@ -714,8 +714,8 @@ def build(dtype, features: Features):
             # 3×3 masked nest: on a GPU a warp's lanes hold rows of all four fields, so the
             # 9×9 nest diverges ~4-way; on the CPU it is 20–50 % slower (runtime packed
             # indices). Both accumulate in the order of the masked 0..8 loops (a, then b
-            # ascending): the band is bit-identical. Chosen by WARP_METABOLY_BAND
-            # (solver.band_kernel) until a GPU profile decides.
+            # ascending): the band is bit-identical. solver.band_kernel picks the fields
+            # nest on CUDA (4.5× faster on an H200) and the masked one on the CPU.
             kmax = wp.min(16, i + 1)
             for k in range(kmax):
                 j = i - k

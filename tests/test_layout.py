@@ -38,8 +38,12 @@ def test_layout_view_and_override(monkeypatch):
     with pytest.raises(ValueError, match="WARP_METABOLY_LAYOUT"):
         cell_minor("cpu")
     from warp_metaboly.solver import band_kernel
+    monkeypatch.delenv("WARP_METABOLY_BAND", raising=False)
+    assert band_kernel("cpu") == "k_band"        # the faster nest on each device by default
     monkeypatch.setenv("WARP_METABOLY_BAND", "fields")
-    assert band_kernel() == "k_band_fields"
+    assert band_kernel("cpu") == "k_band_fields"
+    monkeypatch.setenv("WARP_METABOLY_BAND", "masked")
+    assert band_kernel("cpu") == "k_band"
     monkeypatch.setenv("WARP_METABOLY_BAND", "dense")
     with pytest.raises(ValueError, match="WARP_METABOLY_BAND"):
         band_kernel()

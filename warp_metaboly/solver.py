@@ -32,11 +32,17 @@ from .kernels import assemble as A
 from .kernels import linalg as L
 from .kernels.terms import wall_profile_offset
 
-def band_kernel() -> str:
-    """Which band assembly runs: ``k_band`` (the masked 9 × 9 nest, the default) or
-    ``k_band_fields`` (``WARP_METABOLY_BAND=fields``; bit-identical, kernels/assemble.py says
-    why both exist)."""
-    return "k_band_fields" if env_choice("WARP_METABOLY_BAND") == "fields" else "k_band"
+def band_kernel(device="cpu") -> str:
+    """Which band assembly runs: ``k_band`` (the masked 9 × 9 nest) or ``k_band_fields`` (the
+    3 × 3 field-offset nest); bit-identical, kernels/assemble.py says why both exist. By
+    default the fields nest on CUDA and the masked one on the CPU, each the faster where it
+    runs: on an H200 (stop 29, 1e4 cells × 5 steps, f64) k_band took 322.5 ms of the step's
+    693 ms and k_band_fields 71.5 ms, the step 69.8k → 107.6k cell-steps/s; on the CPU the
+    fields nest is 20–50 % slower. ``WARP_METABOLY_BAND=masked|fields`` overrides it."""
+    forced = env_choice("WARP_METABOLY_BAND")
+    if forced:
+        return "k_band_fields" if forced == "fields" else "k_band"
+    return "k_band_fields" if wp.get_device(device).is_cuda else "k_band"
 
 
 def factor_lanes() -> bool:
@@ -293,7 +299,7 @@ class StepSolver:
         self.b = batch
         dt = batch.dtype
         self.K = A.build(dt, batch.features)
-        self.band_name = band_kernel()          # resolved (and checked) before any compute
+        self.band_name = band_kernel(batch.device)   # resolved (and checked) before any compute
         self.factor_lanes = factor_lanes()
         self.LK = L.build(dt)
         self.SK = _step_kernels(dt)
