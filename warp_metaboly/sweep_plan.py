@@ -104,11 +104,12 @@ def threads_note(nthreads: dict) -> str | None:
             f"with --nthreads 1 (and more of them) to use more cores")
 
 
-#: below this many cells a GPU run gets :func:`gpu_small_note`. Measured on an H200 on
-#: 2026-12-16 (docs/status.md, "GPU (NVIDIA H200, …)"): 1 cell 51 cell-steps/s, 100 cells
-#: 1.7e3, against ≈ 1.3e3 on one core of the 2-core CPU at any batch size; the demo's 5 cells
-#: 17.6 s there, 5.1 s on that CPU.
-GPU_SMALL_CELLS = 100
+#: below this many cells a GPU run gets :func:`gpu_small_note`: about where one CPU core
+#: overtakes the GPU. `bench throughput` on an H200 (stop 29, f64, n_el 20; docs/status.md
+#: "GPU, stop 29"): 1 cell 66 cell-steps/s, 100 cells 3.2e3, against ≈ 1.3e3 on one core of
+#: the 2-core CPU at any batch size (benchmarks/results/throughput_cpu.json); the GPU's rate
+#: grows about as n^0.84 there, so the two meet near 34 cells.
+GPU_SMALL_CELLS = 32
 
 
 def gpu_small_note(n_cells: int, device: str) -> str | None:
@@ -119,9 +120,9 @@ def gpu_small_note(n_cells: int, device: str) -> str | None:
     if not device.startswith("cuda") or n_cells >= GPU_SMALL_CELLS:
         return None
     return (f"note: {n_cells} cell(s) on {device} (the default when a GPU is present): a batch "
-            f"of fewer than {GPU_SMALL_CELLS} cells is latency-bound on a GPU (the demo's 5 "
-            f"cells took 17.6 s on an H200 against 5.1 s on a 2-core CPU); --device cpu may "
-            f"be faster, and the GPU pays off from a few hundred cells (a sweep)")
+            f"of fewer than {GPU_SMALL_CELLS} cells is latency-bound on a GPU (on an H200 one "
+            f"cell steps 66 times a second, one CPU core about 1300); --device cpu may be "
+            f"faster, and the GPU pays off from a few dozen cells (100: 2.5x one CPU core)")
 
 
 def run_hint(config: str, n_cells: int, device: str, cores: int | None = None) -> str | None:
