@@ -100,7 +100,9 @@ d["description"] = "phase spec slice d = " + os.environ["SLICE_D"]
 print(dump_toml(d))
 PY
       { time $WM sweep /tmp/slice_d.toml --out /tmp/slice_d.zarr --overwrite --device ${DEV%%:*}; } 2>&1 | tail -6 ;;
-    wp) $WM bench work-precision --out "$OUT" --device $DEV ;;
+    wp) # the reference (one cell, n_el 80, T/800) on the CPU: latency-bound on a GPU, it ran
+        # past the whole 120 s stage of stop 29 (8.8 s on one CPU core)
+        $WM bench work-precision --out "$OUT" --device $DEV --reference-device cpu ;;
     precision)   # the phase spec's d-slice (µ̄ 1e-5, ζ 5e-5) in float32 and float64, one sweep
       python -P - <<'PY' > /tmp/slice.toml
 import tomllib

@@ -376,6 +376,16 @@ def test_bench_work_precision_refuses_a_bad_confinement_before_compute(tmp_path,
     assert not out.exists()
 
 
+def test_bench_work_precision_refuses_a_reference_device_this_machine_lacks(tmp_path, capsys):
+    from warp_metaboly.cli import main
+    out = tmp_path / "wp"
+    assert main(["bench", "work-precision", "--subset", "ci", "--out", str(out),
+                 "--device", "cpu", "--reference-device", "cuda:99"]) == 2
+    err = capsys.readouterr().err
+    assert "--reference-device" in err and "'cuda:99'" in err and "allowed here: cpu" in err
+    assert not out.exists()
+
+
 @pytest.mark.parametrize("command", ["run", "sweep", "demo", "dry-run"])
 @pytest.mark.parametrize("device", ["cuda:99", "gpu"])
 def test_a_device_this_machine_lacks_is_refused_before_anything_is_written(

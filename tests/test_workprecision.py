@@ -44,6 +44,10 @@ def test_ci_subset_writes_json_and_png(tmp_path):
     assert base[0]["speed_error"] == base[1]["speed_error"]
     saved = json.loads((tmp_path / "work_precision.json").read_text())
     assert saved["subset"] == "ci" and saved["complete"] is True
+    # where the reference ran, beside the device of the timed runs (a GPU benchmark takes
+    # its reference from the CPU)
+    assert saved["reference_device"] == saved["device"] == "cpu"
+    assert saved["reference_device_name"] == saved["device_name"]
     assert (tmp_path / "work_precision.png").stat().st_size > 10_000
 
 

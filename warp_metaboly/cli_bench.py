@@ -32,6 +32,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="d_cap/d_cell of the scene (default 1.0, the standard scene)")
     w.add_argument("--out", default="bench_work_precision", help="output directory")
     w.add_argument("--device", default=None)
+    w.add_argument("--reference-device", default=None,
+                   help="where the reference run goes (default: --device); 'cpu' for a GPU "
+                        "benchmark, where one cell is latency-bound")
     w.set_defaults(func=run_wp_cmd)
     t = sub.add_parser("throughput", help="cell-steps per second against batch size, with the "
                                           "NumPy reference one cell at a time")
@@ -101,10 +104,19 @@ def run_wp_cmd(args) -> int:
     from .cli import _device, _quiet_warp
     from .params import ConfigError
     _quiet_warp()
+    from .warpinit import resolve_device
     from .workprecision import run_work_precision
+    device, ref_device = _device(args.device), None
+    if args.reference_device:
+        try:
+            ref_device = resolve_device(args.reference_device)
+        except ValueError as e:
+            print(f"warp-metaboly bench work-precision: --reference-device: {e}",
+                  file=sys.stderr)
+            return 2
     try:                # run_work_precision validates its scene before computing anything
-        rep = run_work_precision(args.subset, args.out, _device(args.device),
-                                 confinement=args.confinement)
+        rep = run_work_precision(args.subset, args.out, device, confinement=args.confinement,
+                                 reference_device=ref_device)
     except ConfigError as e:
         print(f"warp-metaboly bench work-precision: --confinement: {e}", file=sys.stderr)
         return 2

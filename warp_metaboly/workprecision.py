@@ -87,7 +87,7 @@ def knob_points(subset: str = "full") -> list[tuple[str, Any, Numerics]]:
 def _run(cell: Cell, num: Numerics, device: str, warm: set) -> dict:
     from .simulate import Simulation
     from .batch import features_for
-    key = (num.precision, num.solver, features_for([cell]))
+    key = (num.precision, num.solver, features_for([cell]), device)
     if key not in warm:       # compile this variant outside the timing
         w = dataclasses.replace(num, n_el=6, steps_per_cycle=20, output_every=1, cycles=0.05,
                                 squeeze_cycles=0.0, ramp_cycles=0.0)
@@ -138,11 +138,16 @@ def observed_order(x: np.ndarray, err: np.ndarray, floor: float = 0.0) -> float:
 
 
 def run_work_precision(subset: str = "full", out_dir: str | None = None, device: str = "cpu",
-                       log=print, confinement: float = 1.0) -> dict:
+                       log=print, confinement: float = 1.0,
+                       reference_device: str | None = None) -> dict:
     """Run the plan; returns the report (and writes work_precision.json / .png).
     ``confinement``: d_cap/d_cell of the scene (1.0, the standard scene that sets the default
     resolution; another value checks that resolution for another scene, e.g. 1.8, whose
-    marginal contact converges more slowly: docs/status.md)."""
+    marginal contact converges more slowly: docs/status.md). ``reference_device``: where the
+    reference runs (default ``device``). Its numbers do not depend on the device beyond
+    rounding (the kernels agree to ~1e-12 µm across devices), but one cell is latency-bound
+    on a GPU: on an H200 the full plan's reference (n_el 80, T/800) ran past 120 s, against
+    8.8 s on one CPU core, so a GPU benchmark takes its reference from the CPU."""
     import warp as wp
     from . import __version__
     from .benchio import save_report
@@ -151,9 +156,10 @@ def run_work_precision(subset: str = "full", out_dir: str | None = None, device:
     ref_num = reference_numerics(base, subset).validate()
     warm: set = set()
     t0 = time.perf_counter()
-    ref = _run(cell, ref_num, device, warm)
+    ref_dev = reference_device or device
+    ref = _run(cell, ref_num, ref_dev, warm)
     log(f"work-precision: reference (n_el {ref_num.n_el}, T/{ref_num.steps_per_cycle}, "
-        f"f64, rtol {ref_num.translation_rtol:g}) {ref['wall_time']:.1f} s")
+        f"f64, rtol {ref_num.translation_rtol:g}, {ref_dev}) {ref['wall_time']:.1f} s")
     period = cell.activation.period
     from .benchio import device_name
     head = {"device": str(wp.get_device(device)), "device_name": device_name(device),
@@ -163,6 +169,8 @@ def run_work_precision(subset: str = "full", out_dir: str | None = None, device:
                       "cycles": base.cycles},
             "base": dataclasses.asdict(base), "reference": dataclasses.asdict(ref_num),
             "reference_wall_time": ref["wall_time"],
+            "reference_device": str(wp.get_device(ref_dev)),
+            "reference_device_name": device_name(ref_dev),
             "reference_speeds": _cycle_speeds(ref, period).tolist()}
     rows = []
     done: dict = {}        # a knob value equal to the base is run once
