@@ -65,7 +65,8 @@ def main():
     arrays = {k: v.capacity for k, v in sim.batch.arrays.items()} \
         if hasattr(sim.batch, "arrays") else {}
     from warp_metaboly.batch import cell_minor
-    rep = {"device": str(wp.get_device(a.device)), "device_name": wp.get_device(a.device).name,
+    from warp_metaboly.benchio import device_name
+    rep = {"device": str(wp.get_device(a.device)), "device_name": device_name(a.device),
            "cells": a.cells, "steps": a.steps,
            "layout": "cell" if cell_minor(a.device) else "row", "band": sim.solver.band_name,
            "precision": a.precision, "wall_s": wall, "gpu_ms": gpu_ms,

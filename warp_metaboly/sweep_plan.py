@@ -122,7 +122,8 @@ def gpu_small_note(n_cells: int, device: str) -> str | None:
     return (f"note: {n_cells} cell(s) on {device} (the default when a GPU is present): a batch "
             f"of fewer than {GPU_SMALL_CELLS} cells is latency-bound on a GPU (on an H200 one "
             f"cell steps 66 times a second, one CPU core about 1300); --device cpu may be "
-            f"faster, and the GPU pays off from a few dozen cells (100: 2.5x one CPU core)")
+            f"faster; from a few dozen cells the GPU wins (at 100 cells an H200 steps 2.5x as "
+            f"many cells a second as one CPU core)")
 
 
 def run_hint(config: str, n_cells: int, device: str, cores: int | None = None) -> str | None:
