@@ -46,6 +46,7 @@ WM="python -P -m warp_metaboly"
 export PYTHONUNBUFFERED=1   # stages cut by their time limit still leave their progress lines
 DEV="${DEV:-cuda:0}"
 SCALE_PREC="${SCALE_PREC:-f64 f32}"
+SCALE_SOLVER="${SCALE_SOLVER:-newton}"   # bench scale's solvers (a row each, speeds compared)
 TP_SIZES="${TP_SIZES:-1 10 100 1000 10000 100000}"   # bench throughput's batch sizes
 SWEEP_SPEC="${SWEEP_SPEC:-sweeps/phase_confinement_friction.toml}"   # the sweep stages' spec
 SWEEP_BS="${SWEEP_BS:-}"   # the sweep stage's --batch-size (empty: "auto", one batch of 2223 on a GPU)
@@ -65,7 +66,7 @@ stage() {
              WARP_METABOLY_LAYOUT=row python benchmarks/gpu_profile.py "$OUT/profile_f64_row.json" --device $DEV
              WARP_METABOLY_BAND=masked python benchmarks/gpu_profile.py "$OUT/profile_f64_masked.json" --device $DEV ;;
     scale) $WM bench scale --device $DEV --cells 10000 --cycles 3 --out "$OUT" \
-             --precision $SCALE_PREC ;;
+             --precision $SCALE_PREC --solver $SCALE_SOLVER ;;
     throughput) $WM bench throughput --out "$OUT" --device $DEV \
                   --sizes $TP_SIZES ;;
     demo)

@@ -38,6 +38,21 @@ def test_scale_run_times_each_stage_and_counts_statuses(tmp_path):
     assert set(row["worst_status"]) <= {"converged", "recovered"}
     saved = json.loads((tmp_path / "scale.json").read_text())
     assert saved["rows"][0]["cells"] == 2 and saved["complete"] is True
+    assert row["solver"] == "newton" and row["speed_difference"] == 0.0
+    assert row["speed_median"] > 0          # the cells crawl forward over the cycles
+
+
+def test_scale_rows_per_solver_compare_their_speeds_with_the_first(tmp_path):
+    from warp_metaboly.throughput import LBFGS_MAX_ITER, run_scale, scale_numerics
+    assert scale_numerics("f64", 1.0, "lbfgs").max_iter == LBFGS_MAX_ITER
+    rep = run_scale(n_cells=2, cycles=0.2, precisions=("f64",), device="cpu",
+                    out_dir=str(tmp_path), log=lambda *_: None, solvers=("newton", "lbfgs"))
+    newton, lbfgs = rep["rows"]
+    assert (newton["solver"], lbfgs["solver"]) == ("newton", "lbfgs")
+    # both converge each step to the same translation tolerance: the same crawl to well
+    # within the default resolution's 1 % speed error, but not bit for bit
+    assert 0 < lbfgs["speed_difference"] < 1e-3
+    assert abs(lbfgs["speed_median"] / newton["speed_median"] - 1) < 1e-3
 
 
 def test_a_throughput_run_cut_short_keeps_the_rows_it_finished(tmp_path):

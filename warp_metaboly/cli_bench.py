@@ -51,6 +51,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="cells (default: 10000 on a GPU, 64 on a CPU)")
     c.add_argument("--cycles", type=float, default=3.0)
     c.add_argument("--precision", nargs="+", choices=("f32", "f64"), default=["f32", "f64"])
+    c.add_argument("--solver", nargs="+", choices=("newton", "lbfgs"), default=["newton"],
+                   help="one row per solver and precision; later rows' speeds are compared "
+                        "with the first's")
     c.add_argument("--out", default="bench_scale", help="output directory")
     c.add_argument("--device", default=None)
     c.set_defaults(func=run_scale_cmd)
@@ -67,7 +70,8 @@ def run_scale_cmd(args) -> int:
         print("warp-metaboly bench scale: --cells must be >= 1 and --cycles > 0",
               file=sys.stderr)
         return 2
-    rep = run_scale(n, args.cycles, tuple(args.precision), device, out_dir=args.out)
+    rep = run_scale(n, args.cycles, tuple(args.precision), device, out_dir=args.out,
+                    solvers=tuple(args.solver))
     print(f"written: {args.out}/scale.json ({rep['device']})")
     return 0
 

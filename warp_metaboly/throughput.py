@@ -204,13 +204,28 @@ def _figure(report: dict, path: str) -> str:
     return path
 
 
+#: the L-BFGS variant's iteration cap in bench scale (as in bench work-precision): its
+#: iterations are cheap (no Hessian) and many more than Newton's
+LBFGS_MAX_ITER = 300
+
+
+def scale_numerics(precision: str, cycles: float, solver: str = "newton") -> Numerics:
+    """The default numerics of a bench scale row."""
+    extra = {"max_iter": LBFGS_MAX_ITER} if solver == "lbfgs" else {}
+    return dataclasses.replace(Numerics(), precision=precision, cycles=cycles, solver=solver,
+                               **extra).validate()
+
+
 def run_scale(n_cells: int = 10_000, cycles: float = 3.0, precisions=("f32", "f64"),
-              device: str = "cpu", out_dir: str | None = None, log=print) -> dict:
+              device: str = "cpu", out_dir: str | None = None, log=print,
+              solvers=("newton",)) -> dict:
     """One whole run at scale, as a user would: ``n_cells`` cells of the throughput scene at
     the default resolution, rest shape, squeeze and ramp (the preparation), then ``cycles``
     cycles, the observations at each output time included; compiled first on a one-cell run.
-    Reports the wall time of the preparation and of the cycles, cell-steps per second of the
-    cycles and the worst status each cell reached."""
+    One row per (solver, precision): the wall time of the preparation and of the cycles,
+    cell-steps per second of the cycles, the worst status each cell reached, and each cell's
+    mean speed over the cycles, compared with the first row's (``speed_difference``: max over
+    cells of |v − v₁|, over max |v₁|): run time beside error, side by side in one run."""
     import warp as wp
 
     from .benchio import save_report
@@ -218,25 +233,32 @@ def run_scale(n_cells: int = 10_000, cycles: float = 3.0, precisions=("f32", "f6
     from .solver import STATUS_NAMES
     head = _report_head(device)
     rows = []
-    for prec in precisions:
-        num = dataclasses.replace(Numerics(), precision=prec, cycles=cycles)
+    first_speed = None
+    for solver, prec in [(sv, p) for sv in solvers for p in precisions]:
+        label = f"{solver} {prec}"
+        num = scale_numerics(prec, cycles, solver)
         _warp_rate(1, num, device, 1, 1)                 # compile outside the timing
         stamps = {}
         worst = np.zeros(n_cells, dtype=np.int32)
+        ends = {}
 
         def on_prepared(_s, stamps=stamps):
             wp.synchronize_device(device)
             stamps["prepared"] = time.perf_counter()
 
-        def on_frame(j, obs, fields, status, iters, worst=worst, stamps=stamps):
+        def on_frame(j, obs, fields, status, iters, worst=worst, stamps=stamps, ends=ends):
             np.maximum(worst, status, out=worst)
+            z = np.array(obs["centroid_z"], dtype=np.float64)
+            t = float(np.asarray(obs["t"]).ravel()[0])
             if j == 0:
                 stamps["cycles_start"] = time.perf_counter()
+                ends["first"] = (t, z)
+            ends["last"] = (t, z)
 
-        def on_progress(done, total, prec=prec):
+        def on_progress(done, total, label=label):
             # a run cut short by a time limit still says how far it got and how fast
             if done % max(1, total // 10) == 0:
-                log(f"scale: {prec} step {done}/{total} at {time.perf_counter() - t0:.1f} s")
+                log(f"scale: {label} step {done}/{total} at {time.perf_counter() - t0:.1f} s")
 
         t0 = time.perf_counter()
         sim = Simulation(scene_cells(n_cells), num, device)
@@ -246,20 +268,29 @@ def run_scale(n_cells: int = 10_000, cycles: float = 3.0, precisions=("f32", "f6
         t1 = time.perf_counter()
         counts = {STATUS_NAMES.get(int(k), str(k)): int(v)
                   for k, v in zip(*np.unique(worst, return_counts=True))}
-        row = {"precision": prec, "cells": n_cells, "cycles": cycles,
+        (ta, za), (tb, zb) = ends["first"], ends["last"]
+        speed = (zb - za) / (tb - ta) if tb > ta else np.full(n_cells, np.nan)
+        if first_speed is None:
+            first_speed = speed
+        scale_v = float(np.max(np.abs(first_speed))) or 1.0
+        row = {"solver": solver, "precision": prec, "cells": n_cells, "cycles": cycles,
                "prep_steps": sim.n_prep, "run_steps": sim.n_run, "wall_time": t1 - t0,
                "build_s": t_build, "rest_shape_s": stamps["prepared"] - t0 - t_build,
                "squeeze_ramp_s": stamps["cycles_start"] - stamps["prepared"],
                "cycles_s": t1 - stamps["cycles_start"],
                "cycles_cell_steps_per_s": n_cells * sim.n_run / (t1 - stamps["cycles_start"]),
-               "worst_status": counts}
+               "worst_status": counts,
+               "speed_median": float(np.median(speed)),
+               "speed_difference": float(np.max(np.abs(speed - first_speed))) / scale_v}
         rows.append(row)
         # after each precision, so a run cut by a time limit keeps the ones it finished
-        save_report(out_dir, "scale", {**head, "complete": len(rows) == len(precisions),
+        save_report(out_dir, "scale", {**head,
+                                       "complete": len(rows) == len(precisions) * len(solvers),
                                        "rows": rows})
-        log(f"scale: {prec} {n_cells} cells: {row['wall_time']:.1f} s in all (build "
+        log(f"scale: {label} {n_cells} cells: {row['wall_time']:.1f} s in all (build "
             f"{t_build:.1f}, rest shape {row['rest_shape_s']:.1f}, squeeze+ramp "
             f"{row['squeeze_ramp_s']:.1f} s over {sim.n_prep} prep steps, {cycles:g} cycles "
             f"{row['cycles_s']:.1f} s = {row['cycles_cell_steps_per_s']:.0f} cell-steps/s); "
-            f"worst status {counts}")
+            f"worst status {counts}; speeds {row['speed_difference']:.1e} from the first "
+            f"row's")
     return {**head, "complete": True, "rows": rows}
