@@ -3,6 +3,7 @@ host loop, so each launch is timed; Warp's CUDA activity timing), with the bytes
 kernel's arrays hold, for the roofline note.
 
     python benchmarks/gpu_profile.py OUT.json [--cells 10000] [--steps 5] [--precision f64]
+        [--solver newton|lbfgs]
 """
 import argparse
 import collections
@@ -16,7 +17,7 @@ wp = init_warp()   # Warp's log at WARNING: no per-module load lines
 
 from warp_metaboly.simulate import Simulation     # noqa: E402
 from warp_metaboly.throughput import scene_cells  # noqa: E402
-from warp_metaboly.params import Numerics         # noqa: E402
+from warp_metaboly.throughput import scale_numerics  # noqa: E402
 
 
 def main():
@@ -26,8 +27,10 @@ def main():
     ap.add_argument("--steps", type=int, default=5)
     ap.add_argument("--precision", default="f64")
     ap.add_argument("--device", default="cuda:0")
+    ap.add_argument("--solver", choices=("newton", "lbfgs"), default="newton")
     a = ap.parse_args()
-    num = Numerics(precision=a.precision)
+    # bench scale's numerics: the defaults, L-BFGS with its larger iteration cap
+    num = scale_numerics(a.precision, 3.0, a.solver)
     sim = Simulation(scene_cells(a.cells), num, a.device)
     sim.relax_rest_shape()
     sim.solver.loop = "host"
@@ -69,7 +72,7 @@ def main():
     rep = {"device": str(wp.get_device(a.device)), "device_name": device_name(a.device),
            "cells": a.cells, "steps": a.steps,
            "layout": "cell" if cell_minor(a.device) else "row", "band": sim.solver.band_name,
-           "precision": a.precision, "wall_s": wall, "gpu_ms": gpu_ms,
+           "precision": a.precision, "solver": a.solver, "wall_s": wall, "gpu_ms": gpu_ms,
            "cell_steps_per_s": a.cells * a.steps / wall,
            "iters_max": int(sim.solver.iters.numpy().max()),
            "factor": "lanes" if sim.solver.factor_lanes else "thread",
@@ -79,7 +82,7 @@ def main():
                                     for n, (c, ms) in all_cells.items()],
            "array_bytes": arrays}
     json.dump(rep, open(a.out, "w"), indent=1)
-    print(f"profile: {a.cells} cells x {a.steps} steps {a.precision} {rep['layout']} layout, {rep['band']}, factor {rep['factor']}: wall {wall:.3f} s, GPU "
+    print(f"profile: {a.cells} cells x {a.steps} steps {a.precision} {rep['layout']} layout, {rep['band']}, {a.solver}, factor {rep['factor']}: wall {wall:.3f} s, GPU "
           f"activity {gpu_ms:.1f} ms, {rep['cell_steps_per_s']:.0f} cell-steps/s")
     for n, c, ms in rows[:20]:
         print(f"  {n:34s} {c:6d} launches {ms:9.2f} ms {100 * ms / gpu_ms:5.1f} %")

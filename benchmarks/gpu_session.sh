@@ -64,7 +64,11 @@ stage() {
              WARP_METABOLY_FACTOR=lanes python benchmarks/gpu_profile.py "$OUT/profile_f64_lanes.json" --device $DEV
              python benchmarks/gpu_profile.py "$OUT/profile_f32.json" --device $DEV --precision f32
              WARP_METABOLY_LAYOUT=row python benchmarks/gpu_profile.py "$OUT/profile_f64_row.json" --device $DEV
-             WARP_METABOLY_BAND=masked python benchmarks/gpu_profile.py "$OUT/profile_f64_masked.json" --device $DEV ;;
+             WARP_METABOLY_BAND=masked python benchmarks/gpu_profile.py "$OUT/profile_f64_masked.json" --device $DEV
+             # L-BFGS (no Hessian per iteration), and the lanes' Cholesky with the row layout,
+             # whose per-cell rows are contiguous, so a block's lanes read neighbouring words
+             python benchmarks/gpu_profile.py "$OUT/profile_f64_lbfgs.json" --device $DEV --solver lbfgs
+             WARP_METABOLY_FACTOR=lanes WARP_METABOLY_LAYOUT=row python benchmarks/gpu_profile.py "$OUT/profile_f64_lanes_row.json" --device $DEV ;;
     scale) $WM bench scale --device $DEV --cells 10000 --cycles 3 --out "$OUT" \
              --precision $SCALE_PREC --solver $SCALE_SOLVER ;;
     throughput) $WM bench throughput --out "$OUT" --device $DEV \
