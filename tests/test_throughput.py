@@ -70,3 +70,11 @@ def test_a_throughput_run_cut_short_keeps_the_rows_it_finished(tmp_path):
     assert rep["complete"] is False and [r["batch"] for r in rep["rows"]] == [1, 2]
     assert rep["reference"]["cells"] == 1 and rep["device"] == "cpu"
     assert not (tmp_path / "throughput.png").exists()
+
+
+def test_the_feature_comparison_is_capped_at_its_batch_limit(tmp_path, monkeypatch):
+    import warp_metaboly.throughput as T
+    monkeypatch.setattr(T, "FEATURE_BATCH_MAX", 1)
+    rep = T.run_throughput(sizes=(1, 2), precisions=("f64",), device="cpu", steps=1, warm=1,
+                           ref_cells=0, log=lambda *_: None)
+    assert rep["features"]["batch"] == 1 and [r["batch"] for r in rep["rows"]] == [1, 2]

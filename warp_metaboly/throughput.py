@@ -13,8 +13,8 @@ kernels' for the first four cells (``max_state_difference``, µm). With JAX inst
 baseline (``jaxstep``: the same functional, jax.grad, vmap, JAX's L-BFGS), each step from the
 kernels' previous state, timed after its compilation, with the largest state difference
 per step (``jax_max_state_difference``, µm). Last, an unconfined batch
-and a confined one (d = 1.0) of the largest size are timed side by side (``features``): the
-first runs kernels compiled without wall, friction and plug.
+and a confined one (d = 1.0) of the largest size, at most ``FEATURE_BATCH_MAX``, are timed
+side by side (``features``): the first runs kernels compiled without wall, friction and plug.
 """
 from __future__ import annotations
 
@@ -31,6 +31,10 @@ __all__ = ["scene_cells", "run_throughput"]
 CONFINEMENTS = (0.875, 1.0, 1.375, None)
 CPU_SIZES = (1, 2, 4, 8, 16, 32, 64)
 GPU_SIZES = (1, 10, 100, 1000, 10_000, 100_000)
+#: the feature comparison's batch cap: 1e4 cells already fill the GPU's step (its rate at
+#: 1e5 is 1.4× that at 1e4 on an H200), while two more preparations of 1e5 cells cost the
+#: rest of a 200 s GPU stage (stop 29: cut between the two)
+FEATURE_BATCH_MAX = 10_000
 
 
 def scene_cells(n: int, confinements=CONFINEMENTS) -> list[Cell]:
@@ -161,7 +165,7 @@ def run_throughput(sizes=CPU_SIZES, precisions=("f64", "f32"), device: str = "cp
             if ref else None
     # what a scene does not need is compiled out: an unconfined batch (no wall, friction,
     # plug kernels) against a confined one (d = 1.0) of the same size, side by side
-    n_cmp = max(sizes)
+    n_cmp = min(max(sizes), FEATURE_BATCH_MAX)
     num = dataclasses.replace(base, precision=precisions[0])
     _warp_rate(1, num, device, 1, 1, confinements=(None,))
     _warp_rate(1, num, device, 1, 1, confinements=(1.0,))
