@@ -321,23 +321,11 @@ def build(dtype):
             out[c, os, i] = o
 
     @wp.func
-    def factor_tail(c: int, n: int, mu: f64, scale: f64, ok: int,
-                    band: wp.array3d(dtype=f64), fact: wp.array3d(dtype=f64),
-                    U: wp.array3d(dtype=f64), S: wp.array2d(dtype=f64), Z: wp.array3d(dtype=f64),
-                    Ainv: wp.array(dtype=wp.mat44d), work: wp.array3d(dtype=f64),
-                    pre: wp.array2d(dtype=f64)):
-        """After the factorization: record it, Z = B̃⁻¹U and (I + UᵀZ S)⁻¹ for Woodbury, and
-        the 2×2 matrix of H on the rigid modes (translation in z, rotation in ψ)."""
-        pre[c, F_MU] = mu
-        pre[c, F_SCALE] = scale
-        pre[c, F_OK] = f64(ok)
-        if ok == 0:
-            return
-        # all four columns in one pass (a column whose S is 0 is never used unscaled)
-        for k in range(NW):
-            for i in range(n):
-                Z[c, k, i] = U[c, k, i]
-        band_solve4(fact, c, n, Z)
+    def woodbury_couplings(c: int, n: int, band: wp.array3d(dtype=f64),
+                           U: wp.array3d(dtype=f64), S: wp.array2d(dtype=f64),
+                           Z: wp.array3d(dtype=f64), Ainv: wp.array(dtype=wp.mat44d),
+                           work: wp.array3d(dtype=f64), pre: wp.array2d(dtype=f64)):
+        """:func:`factor_tail` after Z = B̃⁻¹U: (I + UᵀZ S)⁻¹ and the rigid modes' 2×2."""
         # the 16 dot products UᵀZ in one pass over i (independent chains, each in the order
         # of its own loop before)
         G = wp.mat44d()
@@ -369,6 +357,26 @@ def build(dtype):
         pre[c, F_A01] = a01
         pre[c, F_A11] = a11
         pre[c, F_DET] = a00 * a11 - a01 * a01
+
+    @wp.func
+    def factor_tail(c: int, n: int, mu: f64, scale: f64, ok: int,
+                    band: wp.array3d(dtype=f64), fact: wp.array3d(dtype=f64),
+                    U: wp.array3d(dtype=f64), S: wp.array2d(dtype=f64), Z: wp.array3d(dtype=f64),
+                    Ainv: wp.array(dtype=wp.mat44d), work: wp.array3d(dtype=f64),
+                    pre: wp.array2d(dtype=f64)):
+        """After the factorization: record it, Z = B̃⁻¹U and (I + UᵀZ S)⁻¹ for Woodbury, and
+        the 2×2 matrix of H on the rigid modes (translation in z, rotation in ψ)."""
+        pre[c, F_MU] = mu
+        pre[c, F_SCALE] = scale
+        pre[c, F_OK] = f64(ok)
+        if ok == 0:
+            return
+        # all four columns in one pass (a column whose S is 0 is never used unscaled)
+        for k in range(NW):
+            for i in range(n):
+                Z[c, k, i] = U[c, k, i]
+        band_solve4(fact, c, n, Z)
+        woodbury_couplings(c, n, band, U, S, Z, Ainv, work, pre)
 
     @wp.kernel(enable_backward=False, module="unique")
     def k_factor(mask: wp.array(dtype=wp.int32), n: int, nc: int,
@@ -408,8 +416,8 @@ def build(dtype):
                        Z: wp.array3d(dtype=f64), Ainv: wp.array(dtype=wp.mat44d),
                        work: wp.array3d(dtype=f64), pre: wp.array2d(dtype=f64)):
         """:func:`k_factor` with one block per cell (``wp.launch_tiled``): the copies and
-        the Cholesky shared by the lanes (:func:`band_cholesky_lanes`), the rest on lane 0;
-        the same numbers bit for bit."""
+        the Cholesky shared by the lanes (:func:`band_cholesky_lanes`), the four Woodbury
+        solves on lanes 0–3, the rest on lane 0; the same numbers bit for bit."""
         c, lane = wp.tid()
         if mask[c] == 0:
             return                     # the whole block: c is the block's
@@ -432,7 +440,20 @@ def build(dtype):
                 mu = mu * f64(10.0)
             attempt += 1
         if lane == 0:
-            factor_tail(c, n, mu, scale, ok, band, fact, U, S, Z, Ainv, work, pre)
+            pre[c, F_MU] = mu
+            pre[c, F_SCALE] = scale
+            pre[c, F_OK] = f64(ok)
+        if ok != 0:                    # uniform over the block, as in the Cholesky
+            # factor_tail's four solves Z = B̃⁻¹U on four lanes, one column each: a column's
+            # arithmetic in band_solve4 is band_solve's, so the numbers are the same; the
+            # solves are about half of factor_tail's work, the rest stays on lane 0
+            for k in range(lane, NW, nb):      # nb = 1 (the CPU's default block): all four
+                for i in range(n):
+                    Z[c, k, i] = U[c, k, i]
+                band_solve(fact, c, n, Z, k)
+            block_sync()
+            if lane == 0:
+                woodbury_couplings(c, n, band, U, S, Z, Ainv, work, pre)
 
     @wp.func
     def precondition(c: int, n: int, band: wp.array3d(dtype=f64), fact: wp.array3d(dtype=f64),
