@@ -16,8 +16,7 @@ from warp_metaboly.warpinit import init_warp
 wp = init_warp()   # Warp's log at WARNING: no per-module load lines
 
 from warp_metaboly.simulate import Simulation     # noqa: E402
-from warp_metaboly.throughput import scene_cells  # noqa: E402
-from warp_metaboly.throughput import scale_numerics  # noqa: E402
+from warp_metaboly.throughput import scale_numerics, scene_cells  # noqa: E402
 
 
 def main():

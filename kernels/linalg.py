@@ -359,6 +359,13 @@ def build(dtype):
         pre[c, F_DET] = a00 * a11 - a01 * a01
 
     @wp.func
+    def record_factor(c: int, mu: f64, scale: f64, ok: int, pre: wp.array2d(dtype=f64)):
+        """The factorization's record: its shift, the band scale and whether it succeeded."""
+        pre[c, F_MU] = mu
+        pre[c, F_SCALE] = scale
+        pre[c, F_OK] = f64(ok)
+
+    @wp.func
     def factor_tail(c: int, n: int, mu: f64, scale: f64, ok: int,
                     band: wp.array3d(dtype=f64), fact: wp.array3d(dtype=f64),
                     U: wp.array3d(dtype=f64), S: wp.array2d(dtype=f64), Z: wp.array3d(dtype=f64),
@@ -366,9 +373,7 @@ def build(dtype):
                     pre: wp.array2d(dtype=f64)):
         """After the factorization: record it, Z = B̃⁻¹U and (I + UᵀZ S)⁻¹ for Woodbury, and
         the 2×2 matrix of H on the rigid modes (translation in z, rotation in ψ)."""
-        pre[c, F_MU] = mu
-        pre[c, F_SCALE] = scale
-        pre[c, F_OK] = f64(ok)
+        record_factor(c, mu, scale, ok, pre)
         if ok == 0:
             return
         # all four columns in one pass (a column whose S is 0 is never used unscaled)
@@ -440,9 +445,7 @@ def build(dtype):
                 mu = mu * f64(10.0)
             attempt += 1
         if lane == 0:
-            pre[c, F_MU] = mu
-            pre[c, F_SCALE] = scale
-            pre[c, F_OK] = f64(ok)
+            record_factor(c, mu, scale, ok, pre)
         if ok != 0:                    # uniform over the block, as in the Cholesky
             # factor_tail's four solves Z = B̃⁻¹U on four lanes, one column each: a column's
             # arithmetic in band_solve4 is band_solve's, so the numbers are the same; the

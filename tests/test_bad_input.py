@@ -379,8 +379,10 @@ def test_bench_work_precision_refuses_a_bad_confinement_before_compute(tmp_path,
 def test_bench_work_precision_refuses_a_reference_device_this_machine_lacks(tmp_path, capsys):
     from warp_metaboly.cli import main
     out = tmp_path / "wp"
-    assert main(["bench", "work-precision", "--subset", "ci", "--out", str(out),
-                 "--device", "cpu", "--reference-device", "cuda:99"]) == 2
+    with pytest.raises(SystemExit) as stop:
+        main(["bench", "work-precision", "--subset", "ci", "--out", str(out),
+              "--device", "cpu", "--reference-device", "cuda:99"])
+    assert stop.value.code == 2
     err = capsys.readouterr().err
     assert "--reference-device" in err and "'cuda:99'" in err and "allowed here: cpu" in err
     assert not out.exists()

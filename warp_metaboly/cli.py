@@ -7,14 +7,15 @@ import sys
 import time
 
 
-def _device(arg: str | None) -> str:
+def _device(arg: str | None, flag: str = "--device") -> str:
     """The device to run on (default: cuda:0 when present); a device this machine lacks
-    stops the command here with exit code 2, before anything is computed or written."""
+    stops the command here with exit code 2, before anything is computed or written
+    (``flag`` names the option in the message)."""
     from .warpinit import resolve_device
     try:
         return resolve_device(arg)
     except ValueError as e:
-        print(f"warp-metaboly: --device: {e}", file=sys.stderr)
+        print(f"warp-metaboly: {flag}: {e}", file=sys.stderr)
         raise SystemExit(2) from None
 
 

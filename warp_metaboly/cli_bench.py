@@ -108,16 +108,10 @@ def run_wp_cmd(args) -> int:
     from .cli import _device, _quiet_warp
     from .params import ConfigError
     _quiet_warp()
-    from .warpinit import resolve_device
     from .workprecision import run_work_precision
-    device, ref_device = _device(args.device), None
-    if args.reference_device:
-        try:
-            ref_device = resolve_device(args.reference_device)
-        except ValueError as e:
-            print(f"warp-metaboly bench work-precision: --reference-device: {e}",
-                  file=sys.stderr)
-            return 2
+    device = _device(args.device)
+    ref_device = (_device(args.reference_device, "--reference-device")
+                  if args.reference_device else None)
     try:                # run_work_precision validates its scene before computing anything
         rep = run_work_precision(args.subset, args.out, device, confinement=args.confinement,
                                  reference_device=ref_device)

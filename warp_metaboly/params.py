@@ -674,6 +674,9 @@ def _enveloped_axes(a: float, b: float, g0: float, p: float,
 
 
 SOLVERS = ("newton", "lbfgs")
+#: the L-BFGS variant's iteration cap where a benchmark runs it beside Newton (bench scale,
+#: bench work-precision): its iterations are cheap (no Hessian) and many more than Newton's
+LBFGS_MAX_ITER = 300
 PRECISIONS = ("f64", "f32")
 
 

@@ -24,7 +24,7 @@ import time
 import numpy as np
 
 from .jaxstep import available as jax_available
-from .params import Cell, Numerics
+from .params import LBFGS_MAX_ITER, Cell, Numerics
 
 __all__ = ["scene_cells", "run_throughput"]
 
@@ -206,11 +206,6 @@ def _figure(report: dict, path: str) -> str:
     fig.subplots_adjust(left=0.14, right=0.97, bottom=0.13, top=0.9)
     fig.savefig(path, dpi=120)
     return path
-
-
-#: the L-BFGS variant's iteration cap in bench scale (as in bench work-precision): its
-#: iterations are cheap (no Hessian) and many more than Newton's
-LBFGS_MAX_ITER = 300
 
 
 def scale_numerics(precision: str, cycles: float, solver: str = "newton") -> Numerics:

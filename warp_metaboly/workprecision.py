@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from .gait import cycle_speeds, frames_per_cycle, mean_body_length
-from .params import Cell, Numerics
+from .params import LBFGS_MAX_ITER, Cell, Numerics
 
 __all__ = ["reference_numerics", "knob_points", "run_work_precision", "observed_order"]
 
@@ -77,7 +77,7 @@ def knob_points(subset: str = "full") -> list[tuple[str, Any, Numerics]]:
                                                               output_every=oe)))
     for t in p["tol"]:
         pts.append(("tol newton", t, dataclasses.replace(base, **_tol(base, t))))
-        pts.append(("tol lbfgs", t, dataclasses.replace(base, solver="lbfgs", max_iter=300,
+        pts.append(("tol lbfgs", t, dataclasses.replace(base, solver="lbfgs", max_iter=LBFGS_MAX_ITER,
                                                         **_tol(base, t))))
     for pr in p["precision"]:
         pts.append(("precision", pr, dataclasses.replace(base, precision=pr)))
