@@ -150,7 +150,7 @@ def run_work_precision(subset: str = "full", out_dir: str | None = None, device:
     8.8 s on one CPU core, so a GPU benchmark takes its reference from the CPU."""
     import warp as wp
     from . import __version__
-    from .benchio import save_report
+    from .benchio import device_name, save_report
     cell = Cell(confinement=confinement).validate()
     base = base_numerics(subset)
     ref_num = reference_numerics(base, subset).validate()
@@ -161,7 +161,6 @@ def run_work_precision(subset: str = "full", out_dir: str | None = None, device:
     log(f"work-precision: reference (n_el {ref_num.n_el}, T/{ref_num.steps_per_cycle}, "
         f"f64, rtol {ref_num.translation_rtol:g}, {ref_dev}) {ref['wall_time']:.1f} s")
     period = cell.activation.period
-    from .benchio import device_name
     head = {"device": str(wp.get_device(device)), "device_name": device_name(device),
             "subset": subset,
             "package_version": __version__, "warp_version": wp.config.version,
