@@ -133,7 +133,7 @@ for arg in "$@"; do
   name="${arg%%=*}"; limit="${STAGE_LIMIT:-240}"
   [ "$name" != "$arg" ] && limit="${arg#*=}"
   t0=$(date +%s)
-  ( export -f stage; export RET="$OUT" OUT="$WORK" WM DEV SCALE_PREC TP_SIZES SWEEP_SPEC SWEEP_BS SLICE_D; timeout -k 5 "$limit" bash -c "stage $name" ) 2>&1 \
+  ( export -f stage; export RET="$OUT" OUT="$WORK" WM DEV SCALE_PREC SCALE_SOLVER TP_SIZES SWEEP_SPEC SWEEP_BS SLICE_D; timeout -k 5 "$limit" bash -c "stage $name" ) 2>&1 \
     | grep -v "^Warp CUDA warning" | tee "$WORK/$name.txt"
   rc=${PIPESTATUS[0]}
   echo "$name rc=$rc $(( $(date +%s) - t0 )) s" | tee -a "$WORK/stages.txt"
