@@ -58,8 +58,11 @@ def frames(device, check):
 def main(out):
     res = {"device_name": wp.get_device("cuda:0").name}
     res["conditional_graphs"] = bool(wp.is_conditional_graph_supported())
+    from warp_metaboly.solver import band_kernel
+    res["band_kernel"] = {"cuda:0": band_kernel("cuda:0"), "cpu": band_kernel("cpu")}
     for solver, prec in (("newton", "f64"), ("lbfgs", "f64"), ("newton", "f32")):
         xc, sc, tc = run("cpu", solver, prec, "host")
+        xh = None
         for loop in ("host", "graph"):       # the CUDA graph path against the CPU host loop
             if loop == "graph" and not res["conditional_graphs"]:
                 continue
@@ -68,6 +71,10 @@ def main(out):
             res[key] = {"max_state_diff_um": float(np.abs(xg - xc).max()),
                         "status_gpu": sg, "status_cpu": sc,
                         "wall_s_gpu_incl_compile": tg, "wall_s_cpu_incl_compile": tc}
+            if loop == "host":
+                xh = xg
+            else:   # captured against uncaptured on the same GPU (Speed issue, acceptance)
+                res[key]["max_diff_vs_gpu_host_um"] = float(np.abs(xg - xh).max())
             print(key, res[key], flush=True)
             json.dump(res, open(out, "w"), indent=1)
     vc, xc = rest("cpu")
