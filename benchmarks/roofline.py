@@ -1,4 +1,4 @@
-"""Roofline numbers for the energy+gradient evaluation and one Newton iteration.
+"""Roofline numbers for the energy+gradient evaluation, one Newton and one L-BFGS iteration.
 
 FLOPs: counted statically in the C++ Warp generates for each kernel (the CPU source of the
 same module the GPU compiles): every scalar arithmetic builtin in a function body, with the
@@ -9,6 +9,11 @@ select, loads = 0. A body with a runtime loop is counted once per loop trip and 
 (``loops``); the kernel's launch dimension multiplies the per-thread count.
 Bytes: every per-cell array a kernel takes (read from its signature), at its full size, once (a lower bound on DRAM traffic for
 a kernel that touches all of it; the per-cell rows of these kernels are read once per launch).
+
+The per-cell linear algebra (k_factor, k_newton_dir, k_lbfgs_dir, k_lbfgs_update) runs
+loops whose trip counts are the DOF count n, the half-bandwidth B and the history m, which a
+static count sees once per trip; :func:`linalg_counts` counts those four from the loops of
+kernels/linalg.py instead (one factorization attempt; each band or history array read once).
 
     python benchmarks/roofline.py OUT.json [--profile profile_f64.json] [--device-name H200]
 
@@ -82,6 +87,37 @@ def kernel_source(module, device="cpu") -> str:
     return next(d.glob("*.cpp")).read_text()
 
 
+def linalg_counts(n: int, B: int, m: int) -> dict[str, dict]:
+    """FLOPs and bytes per cell of the banded linear algebra (kernels/linalg.py), f64.
+
+    band solve (forward + back, B multiply-adds a row each way): 4nB + 2n; band × vector
+    (symmetric, lower band stored): 2n(2B + 1); hv (band × vector + the four rank-one
+    terms): 2n(2B + 1) + 16n; precondition (2 sweeps of a band solve, the Woodbury
+    correction (8n + 13n), two residuals with hv and the rigid coarse step): 2(12nB + 65n);
+    Cholesky (per column a pivot dot of B terms, B divisions, B(B − 1)/2 updates):
+    n(B + 1)²; its tail (band_solve4 of the four Woodbury columns, UᵀZ, the rigid 2×2 from
+    two hv): 16nB + 8n + 32n + 2(2n(2B + 1) + 16n)."""
+    hv = 2 * n * (2 * B + 1) + 16 * n
+    pre = 2 * (12 * n * B + 65 * n)
+    band_b = 8 * n * (B + 1)       # one lower band (f64), read once
+    vec = 8 * n
+    rows = {
+        "k_factor": {"flops_per_cell": n * (B + 1) ** 2 + 16 * n * B + 40 * n + 2 * hv,
+                     "bytes_per_cell": 2 * band_b + 8 * vec + 2 * vec},   # band, fact, U, Z, work
+        "k_newton_dir": {"flops_per_cell": pre + 4 * n,
+                         "bytes_per_cell": 2 * band_b + 8 * vec + 3 * vec + 4 * vec},
+        "k_lbfgs_dir": {"flops_per_cell": pre + 8 * m * n + 4 * n,
+                        "bytes_per_cell": 2 * band_b + 8 * vec + 3 * vec + 4 * vec
+                        + 2 * m * vec},
+        "k_lbfgs_update": {"flops_per_cell": 6 * n,
+                           "bytes_per_cell": 4 * vec + 2 * vec},   # x, g, prev, new pair
+    }
+    for r in rows.values():
+        r.update(threads_per_cell=1, loops=False, counted="analytic",
+                 intensity_flop_per_byte=r["flops_per_cell"] / r["bytes_per_cell"])
+    return rows
+
+
 def analyze(n_cells: int = 10_000) -> dict:
     from warp_metaboly.warpinit import init_warp
     wp = init_warp()
@@ -92,7 +128,7 @@ def analyze(n_cells: int = 10_000) -> dict:
     b, s = sim.batch, sim.solver
     nq, n = b.nq, b.n_dof
     dims = {"k_point": nq, "k_reduce": 1, "k_gather_grad": n, "k_project": 1,
-            "k_point_hess": nq, "k_band": n, "k_gather": n, "k_fill_U": n, "k_factor": 1}
+            "k_point_hess": nq, "k_band": n, "k_gather": n, "k_fill_U": n}
     rows = {}
     for name, dim in dims.items():
         k = s.K.get(name) or s.SK.get(name) or s.LK.get(name)
@@ -118,16 +154,29 @@ def analyze(n_cells: int = 10_000) -> dict:
         bytes_per_cell[name] = tot
     for name in rows:
         rows[name]["bytes_per_cell"] = bytes_per_cell.get(name)
+        rows[name]["counted"] = "static"
         if rows[name]["bytes_per_cell"]:
             rows[name]["intensity_flop_per_byte"] = (rows[name]["flops_per_cell"]
                                                      / rows[name]["bytes_per_cell"])
+    from warp_metaboly.kernels.assemble import BAND
+    m = b.numerics.lbfgs_history
+    rows.update(linalg_counts(n, int(BAND), m))
+    # an iteration is its direction plus at least one evaluation (the line search's first
+    # trial, accepted at α = 1 in most iterations of both solvers)
     ev = ["k_point", "k_reduce", "k_gather_grad", "k_project"]
-    it = ev + ["k_point_hess", "k_band", "k_gather", "k_fill_U", "k_factor"]
-    return {"n_el": b.numerics.n_el, "nq": nq, "n_dof": n, "precision": "f64",
-            "kernels": rows,
-            "eval_flops_per_cell": sum(rows[k]["flops_per_cell"] for k in ev if k in rows),
-            "eval_bytes_per_cell": sum(bytes_per_cell.get(k, 0) for k in ev),
-            "newton_iter_flops_per_cell": sum(rows[k]["flops_per_cell"] for k in it if k in rows)}
+    it = ev + ["k_point_hess", "k_band", "k_gather", "k_fill_U", "k_factor", "k_newton_dir"]
+    lb = ev + ["k_lbfgs_dir", "k_lbfgs_update"]
+
+    def tot(names, key):
+        return sum(rows[k].get(key) or 0 for k in names if k in rows)
+    return {"n_el": b.numerics.n_el, "nq": nq, "n_dof": n, "band": int(BAND),
+            "lbfgs_history": m, "precision": "f64", "kernels": rows,
+            "eval_flops_per_cell": tot(ev, "flops_per_cell"),
+            "eval_bytes_per_cell": tot(ev, "bytes_per_cell"),
+            "newton_iter_flops_per_cell": tot(it, "flops_per_cell"),
+            "newton_iter_bytes_per_cell": tot(it, "bytes_per_cell"),
+            "lbfgs_iter_flops_per_cell": tot(lb, "flops_per_cell"),
+            "lbfgs_iter_bytes_per_cell": tot(lb, "bytes_per_cell")}
 
 
 def with_profile(rep: dict, prof: dict, device_name: str | None = None) -> dict:
@@ -174,9 +223,13 @@ def main(argv):
     json.dump(rep, open(a.out, "w"), indent=1)
     for k, r in rep["kernels"].items():
         print(f"{k:14s} {r['flops_per_cell']:>10.0f} FLOP/cell {r.get('bytes_per_cell') or 0:>10.0f} "
-              f"B/cell{'  (loops: per trip)' if r['loops'] else ''}")
+              f"B/cell{'  (loops: per trip)' if r['loops'] else ''}"
+              f"{'  (analytic)' if r.get('counted') == 'analytic' else ''}")
     print(f"evaluation: {rep['eval_flops_per_cell']:.0f} FLOP, {rep['eval_bytes_per_cell']:.0f} "
-          f"B per cell; Newton iteration {rep['newton_iter_flops_per_cell']:.0f} FLOP per cell")
+          f"B per cell; Newton iteration {rep['newton_iter_flops_per_cell']:.0f} FLOP, "
+          f"{rep['newton_iter_bytes_per_cell']:.0f} B; L-BFGS iteration "
+          f"{rep['lbfgs_iter_flops_per_cell']:.0f} FLOP, {rep['lbfgs_iter_bytes_per_cell']:.0f} B "
+          f"per cell (one evaluation each)")
     for r in rep.get("achieved", {}).get("kernels", []):
         print(f"  {r['kernel']:14s} {r['ms_per_launch']:.3f} ms {r['gflop_s']:.0f} GFLOP/s "
               f"{r['gb_s']:.0f} GB/s" + (f" ({100 * r['flop_fraction']:.1f} % FLOP, "
