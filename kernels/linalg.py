@@ -17,7 +17,10 @@ import warp as wp
 from .assemble import BAND, NBAND
 
 f64 = wp.float64
-NW = wp.constant(4)  # rank-one columns: ∇V, ∇Q, gauge z, gauge ψ
+NW = wp.constant(4)
+# Warp unrolls a constant-bound loop only up to the module's max_unroll (default 16); the band
+# loops below run over 0…BAND (19) and 0…NBAND (20), so their modules raise it to NBAND
+UNROLL = {"max_unroll": int(NBAND)}  # rank-one columns: ∇V, ∇Q, gauge z, gauge ψ
 # per-cell solver info columns
 I_DMAX, I_DTRANS, I_DPHI0, I_MU, I_GNORM, I_STEPTRANS, I_RIGIDTOL = range(7)
 NI = 7
@@ -383,7 +386,7 @@ def build(dtype):
         band_solve4(fact, c, n, Z)
         woodbury_couplings(c, n, band, U, S, Z, Ainv, work, pre)
 
-    @wp.kernel(enable_backward=False, module="unique")
+    @wp.kernel(enable_backward=False, module="unique", module_options=UNROLL)
     def k_factor(mask: wp.array(dtype=wp.int32), n: int, nc: int,
                  band: wp.array3d(dtype=f64), fact: wp.array3d(dtype=f64),
                  U: wp.array3d(dtype=f64), S: wp.array2d(dtype=f64), Z: wp.array3d(dtype=f64),
@@ -574,7 +577,7 @@ def build(dtype):
             cv = 1
         conv[c] = cv
 
-    @wp.kernel(enable_backward=False, module="unique")
+    @wp.kernel(enable_backward=False, module="unique", module_options=UNROLL)
     def k_newton_dir(mask: wp.array(dtype=wp.int32), n: int, nc: int,
                      band: wp.array3d(dtype=f64), fact: wp.array3d(dtype=f64),
                      U: wp.array3d(dtype=f64), S: wp.array2d(dtype=f64),
@@ -595,7 +598,7 @@ def build(dtype):
             precondition(c, n, band, fact, U, S, Z, Ainv, pre, work)
         finish(c, n, nc, g, x, xold, d, info, conv, rigid_scale, pre, work, xtol, rtol, eps)
 
-    @wp.kernel(enable_backward=False, module="unique")
+    @wp.kernel(enable_backward=False, module="unique", module_options=UNROLL)
     def k_lbfgs_dir(mask: wp.array(dtype=wp.int32), n: int, nc: int, m: int,
                     band: wp.array3d(dtype=f64), fact: wp.array3d(dtype=f64),
                     U: wp.array3d(dtype=f64), S: wp.array2d(dtype=f64),
