@@ -78,3 +78,11 @@ def test_the_feature_comparison_is_capped_at_its_batch_limit(tmp_path, monkeypat
     rep = T.run_throughput(sizes=(1, 2), precisions=("f64",), device="cpu", steps=1, warm=1,
                            ref_cells=0, log=lambda *_: None)
     assert rep["features"]["batch"] == 1 and [r["batch"] for r in rep["rows"]] == [1, 2]
+
+
+def test_figure_titles_name_the_card_beside_the_alias():
+    from warp_metaboly.benchio import device_label
+    assert device_label({"device": "cuda:0", "device_name": "NVIDIA H200"}) == "cuda:0 (NVIDIA H200)"
+    # reports written before device_name was recorded keep their alias alone
+    assert device_label({"device": "cuda:0"}) == "cuda:0"
+    assert device_label({"device": "cpu", "device_name": "cpu"}) == "cpu"

@@ -13,6 +13,12 @@ def device_name(device) -> str:
     return wp.get_device(device).name
 
 
+def device_label(report: dict) -> str:
+    """"cuda:0 (NVIDIA H200)" for a figure's title: the alias and, where recorded, the card."""
+    name = report.get("device_name")
+    return f"{report['device']} ({name})" if name and name != report["device"] else report["device"]
+
+
 def save_report(out_dir: str | None, name: str, report: dict,
                 figure: Callable[[dict, str], str] | None = None) -> None:
     """Write ``report`` as JSON (non-JSON values as str) and ``figure(report, path)`` as PNG."""

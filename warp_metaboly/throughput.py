@@ -184,6 +184,7 @@ def run_throughput(sizes=CPU_SIZES, precisions=("f64", "f32"), device: str = "cp
 
 def _figure(report: dict, path: str) -> str:
     from matplotlib.figure import Figure
+    from .benchio import device_label
     fig = Figure(figsize=(6, 4))
     ax = fig.add_subplot(1, 1, 1)
     for j, prec in enumerate(dict.fromkeys(r["precision"] for r in report["rows"])):
@@ -201,7 +202,7 @@ def _figure(report: dict, path: str) -> str:
     ax.set_ylabel("cell-steps per second")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
-    ax.set_title(f"throughput, {report['device']}, n_el {report['numerics']['n_el']}, "
+    ax.set_title(f"throughput, {device_label(report)}, n_el {report['numerics']['n_el']}, "
                  f"T/{report['numerics']['steps_per_cycle']}", fontsize=9)
     fig.subplots_adjust(left=0.14, right=0.97, bottom=0.13, top=0.9)
     fig.savefig(path, dpi=120)

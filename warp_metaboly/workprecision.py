@@ -203,6 +203,7 @@ def run_work_precision(subset: str = "full", out_dir: str | None = None, device:
 
 def _figure(report: dict, path: str) -> str:
     from matplotlib.figure import Figure
+    from .benchio import device_label
     fig = Figure(figsize=(10, 4.2))
     for i, metric in enumerate(("speed_error", "shape_error")):
         ax = fig.add_subplot(1, 2, i + 1)
@@ -221,7 +222,7 @@ def _figure(report: dict, path: str) -> str:
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=7)
     o = report["observed_order"]
-    fig.suptitle(f"work-precision, d = {report['scene']['confinement']:g}, {report['device']}: order in h {o['h']:.2f}, "
+    fig.suptitle(f"work-precision, d = {report['scene']['confinement']:g}, {device_label(report)}: order in h {o['h']:.2f}, "
                  f"in Δt {o['dt']:.2f}", fontsize=9)
     fig.subplots_adjust(left=0.08, right=0.98, bottom=0.13, top=0.88, wspace=0.25)
     fig.savefig(path, dpi=120)
