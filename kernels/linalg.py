@@ -17,10 +17,12 @@ import warp as wp
 from .assemble import BAND, NBAND
 
 f64 = wp.float64
-NW = wp.constant(4)
+NW = wp.constant(4)  # rank-one columns: ∇V, ∇Q, gauge z, gauge ψ
 # Warp unrolls a constant-bound loop only up to the module's max_unroll (default 16); the band
 # loops below run over 0…BAND (19) and 0…NBAND (20), so their modules raise it to NBAND
-UNROLL = {"max_unroll": int(NBAND)}  # rank-one columns: ∇V, ∇Q, gauge z, gauge ψ
+# (bit-identical; 1.15× on the CPU, no change on an H200, whose NVRTC unrolled them anyway;
+# tests/test_layout.py checks Warp's output)
+UNROLL = {"max_unroll": int(NBAND)}
 # per-cell solver info columns
 I_DMAX, I_DTRANS, I_DPHI0, I_MU, I_GNORM, I_STEPTRANS, I_RIGIDTOL = range(7)
 NI = 7

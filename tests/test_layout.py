@@ -63,3 +63,22 @@ def test_switches_read_alike(monkeypatch, name):
     monkeypatch.setenv(name, "bogus")
     with pytest.raises(ValueError, match=f"{name}='bogus': allowed .*'{SWITCHES[name][0]}'"):
         env_choice(name)
+
+
+def test_band_loops_of_the_linear_algebra_are_unrolled():
+    """The band loops (0…BAND, 0…NBAND) exceed Warp's default max_unroll (16); their kernels
+    raise it (kernels/linalg.UNROLL). Warp emits a runtime loop as ``if (var >= N) goto``: none
+    may remain with N = BAND or NBAND, the loops that a row of the band runs over."""
+    import re
+    from pathlib import Path
+    from warp_metaboly.kernels import linalg as L
+    from warp_metaboly.kernels.assemble import BAND, NBAND
+    K = L.build(wp.float64)
+    bounds = {int(BAND), int(NBAND)}
+    for name in ("k_factor", "k_newton_dir", "k_lbfgs_dir"):
+        m = K[name].module
+        wp.compile_aot_module(m, device="cpu")
+        d = Path(wp.config.kernel_cache_dir) / m.get_module_identifier()
+        src = next(d.glob("*.cpp")).read_text()
+        runtime = [int(n) for n in re.findall(r">= (\d+)\) goto", src)]
+        assert not bounds & set(runtime), (name, sorted(set(runtime)))
