@@ -42,7 +42,9 @@ def main(argv: list[str]) -> int:
         linalg.build(dtype)
         solver._step_kernels(dtype)
     solver._track_kernel()
-    mods = [m for name, m in ctx.user_modules.items() if name not in before and m.kernels]
+    # k_band_cells is a CPU variant (one thread per cell): a GPU session never loads it
+    mods = [m for name, m in ctx.user_modules.items()
+            if name not in before and m.kernels and "k_band_cells" not in name]
     ptx_arch = ctx.runtime.default_ptx_arch
     t0 = time.perf_counter()
     slow = []

@@ -756,10 +756,67 @@ def build(dtype, features: Features):
     k_band = band_kernel(False)
     k_band_fields = band_kernel(True)
 
+    vecH = wp.types.vector(length=NH, dtype=f64)
+    mat43 = wp.types.matrix(shape=(4, 3), dtype=f64)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_band_cells(mask: wp.array(dtype=wp.int32), n_el: int, ng: int,
+                     Nb: wp.array3d(dtype=dtype), hxi: wp.array3d(dtype=f64),
+                     band: wp.array3d(dtype=f64)):
+        """:func:`k_band`'s band, one thread per cell: each element's points are scattered
+        onto the 16×16 block of its four control points, instead of every (row, column) pair
+        gathering over the elements it shares. Each entry receives the same terms in the
+        same order (elements, then their points ascending, then a, b ascending), so the band
+        is bit-identical; each point's 45 Hessian entries and 12 basis values are read once,
+        and the field offsets and packed indices fold to constants (fi, fj, da, db unrolled).
+        For the CPU, where one thread walks the whole launch anyway (a GPU needs the (cell,
+        row) threads of the other two), and opt-in (``WARP_METABOLY_BAND=cells``): on a
+        2-core EPYC the launch is 2.2× faster than k_band's and the step 1.15× at 8–64 cells,
+        but it compiles in ≈ 5 s per variant against 1.7 s, and the demo's first run took
+        22.6 s against 15.8 s (docs/status.md), which a one-cell user pays and a sweep does
+        not notice."""
+        c = wp.tid()
+        if mask[c] == 0:
+            return
+        n = 4 * (n_el + 3)
+        for i in range(n):
+            for k in range(wp.static(NBAND)):
+                band[c, i, k] = f64(0.0)
+        for e in range(n_el):
+            for gq in range(ng):
+                q = e * ng + gq
+                h = vecH()
+                for kk in range(wp.static(NH)):
+                    h[kk] = hxi[c, q, kk]
+                N = mat43()
+                for l in range(wp.static(4)):
+                    for d in range(wp.static(3)):
+                        N[l, d] = f64(Nb[q, l, d])
+                for li in range(4):
+                    for lj in range(li + 1):
+                        for fi in range(wp.static(4)):
+                            for fj in range(wp.static(4)):
+                                if 4 * lj + fj <= 4 * li + fi:
+                                    i = 4 * (e + li) + fi
+                                    k = 4 * (li - lj) + fi - fj
+                                    acc = band[c, i, k]
+                                    for da in range(wp.static(3)):
+                                        if da < XI_COUNT[fi]:
+                                            na = N[li, da]
+                                            for db in range(wp.static(3)):
+                                                if db < XI_COUNT[fj]:
+                                                    a = XI_START[fi] + da
+                                                    b = XI_START[fj] + db
+                                                    kk = wp.max(a, b) * (wp.max(a, b) + 1) // 2 \
+                                                        + wp.min(a, b)
+                                                    acc += na * h[kk] * N[lj, db]
+                                    band[c, i, k] = acc
+
     return dict(k_set_time=k_set_time, k_set_time_arr=k_set_time_arr, k_beta=k_beta, k_v0=k_v0, k_old_values=k_old_values, k_kappa=k_kappa,
                 k_gauge=k_gauge, k_point=k_point, k_observe=k_observe, k_reduce=k_reduce, k_gather_grad=k_gather_grad,
                 k_gather=k_gather, k_project=k_project,
                 k_point_hess=k_point_hess, k_band=k_band, k_band_fields=k_band_fields,
+                k_band_cells=k_band_cells,
                 point_terms=point_terms,
                 local_xi=local_xi, pack=pack, wall_at=wall_at, vec9=vec9, vec6=vec6, vec4=vec4,
                 vecT=vecT)

@@ -1,6 +1,7 @@
 """Per-cell work arrays in cell-fastest layout (batch.per_cell_zeros, the CUDA default) give
 bit-identical results to the row layout: only the addresses move, never the arithmetic; and
-the field-offset band assembly (WARP_METABOLY_BAND=fields) is bit-identical to the default."""
+the field-offset and the per-cell band assemblies (WARP_METABOLY_BAND=fields, cells) are
+bit-identical to the default."""
 import numpy as np
 import pytest
 import warp as wp
@@ -25,6 +26,7 @@ def test_cell_fastest_layout_is_bit_identical(monkeypatch, solver):
     assert np.isfinite(row).all()
     np.testing.assert_array_equal(cell, row)
     np.testing.assert_array_equal(_run(monkeypatch, "row", solver, band="fields"), row)
+    np.testing.assert_array_equal(_run(monkeypatch, "row", solver, band="cells"), row)
 
 
 def test_layout_view_and_override(monkeypatch):
@@ -44,6 +46,8 @@ def test_layout_view_and_override(monkeypatch):
     assert band_kernel("cpu") == "k_band_fields"
     monkeypatch.setenv("WARP_METABOLY_BAND", "masked")
     assert band_kernel("cpu") == "k_band"
+    monkeypatch.setenv("WARP_METABOLY_BAND", "cells")
+    assert band_kernel("cpu") == "k_band_cells"
     monkeypatch.setenv("WARP_METABOLY_BAND", "dense")
     with pytest.raises(ValueError, match="WARP_METABOLY_BAND"):
         band_kernel()

@@ -38,10 +38,12 @@ def band_kernel(device="cpu") -> str:
     default the fields nest on CUDA and the masked one on the CPU, each the faster where it
     runs: on an H200 (stop 29, 1e4 cells × 5 steps, f64) k_band took 322.5 ms of the step's
     693 ms and k_band_fields 71.5 ms, the step 69.8k → 107.6k cell-steps/s; on the CPU the
-    fields nest is 20–50 % slower. ``WARP_METABOLY_BAND=masked|fields`` overrides it."""
+    fields nest is 20–50 % slower. ``WARP_METABOLY_BAND=masked|fields`` overrides it, and
+    ``cells`` (``k_band_cells``, one thread per cell scattering each element's block; also
+    bit-identical) is the fastest on the CPU at the price of a longer first compile."""
     forced = env_choice("WARP_METABOLY_BAND")
     if forced:
-        return "k_band_fields" if forced == "fields" else "k_band"
+        return {"fields": "k_band_fields", "masked": "k_band", "cells": "k_band_cells"}[forced]
     return "k_band_fields" if wp.get_device(device).is_cuda else "k_band"
 
 
@@ -439,7 +441,8 @@ class StepSolver:
                      b["hxi"],
                      b["d_vol"], b["d_flow"]])
         ne, ng = b.numerics.n_el, b.numerics.n_gauss
-        self._launch(K[self.band_name], (C, n), [mask, ne, ng, b["Nb"], b["hxi"], b["band"]])
+        dim = C if self.band_name == "k_band_cells" else (C, n)
+        self._launch(K[self.band_name], dim, [mask, ne, ng, b["Nb"], b["hxi"], b["band"]])
         self._launch(K["k_gather"], (C, n), [mask, ne, ng, b["Nb"], b["d_vol"], b["gradV"]])
         if b.features.plug:
             self._launch(K["k_gather"], (C, n), [mask, ne, ng, b["Nb"], b["d_flow"], b["gradQ"]])
