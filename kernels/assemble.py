@@ -48,6 +48,11 @@ XI_START = wp.constant(wp.vec4i(*[XI_FIELD.index(f) for f in range(4)]))
 XI_COUNT = wp.constant(wp.vec4i(*[XI_FIELD.count(f) for f in range(4)]))
 NXI = 9
 NH = NXI * (NXI + 1) // 2
+
+
+def packed(a: int, b: int) -> int:
+    """Index of entry (a, b) of a symmetric 9×9 matrix stored as its lower triangle."""
+    return max(a, b) * (max(a, b) + 1) // 2 + min(a, b)
 BAND = wp.constant(19)   # half-bandwidth: 15 from cubic support, +4 fill-in of the projected z ties
 NBAND = wp.constant(20)
 # float64 constants: Warp folds a constant expression such as f64(2.0 * pi) in float32
@@ -715,7 +720,7 @@ def build(dtype, features: Features):
             # 9×9 nest diverges ~4-way; on the CPU it is 20–50 % slower (runtime packed
             # indices). Both accumulate in the order of the masked 0..8 loops (a, then b
             # ascending): the band is bit-identical. solver.band_kernel picks the fields
-            # nest on CUDA (4.5× faster on an H200) and the masked one on the CPU.
+            # nest on CUDA (4.5× faster on an H200); the CPU runs k_band_cells (below).
             kmax = wp.min(16, i + 1)
             for k in range(kmax):
                 j = i - k
@@ -767,14 +772,13 @@ def build(dtype, features: Features):
         onto the 16×16 block of its four control points, instead of every (row, column) pair
         gathering over the elements it shares. Each entry receives the same terms in the
         same order (elements, then their points ascending, then a, b ascending), so the band
-        is bit-identical; each point's 45 Hessian entries and 12 basis values are read once,
-        and the field offsets and packed indices fold to constants (fi, fj, da, db unrolled).
-        For the CPU, where one thread walks the whole launch anyway (a GPU needs the (cell,
-        row) threads of the other two), and opt-in (``WARP_METABOLY_BAND=cells``): on a
-        2-core EPYC the launch is 2.2× faster than k_band's and the step 1.15× at 8–64 cells,
-        but it compiles in ≈ 5 s per variant against 1.7 s, and the demo's first run took
-        22.6 s against 15.8 s (docs/status.md), which a one-cell user pays and a sweep does
-        not notice."""
+        is bit-identical. Each point's 45 Hessian entries and 12 basis values are read once;
+        every loop below the point is unrolled and pruned at build time (``wp.static`` of the
+        loop variables: the lower triangle j ≤ i, each field's derivatives, the packed index),
+        which leaves 81 multiply-adds a point pair and no masks — the masked form of the
+        same unrolling took 22.9 s to compile, this one ≈ 1.3 s. The CPU default (one thread
+        walks the whole launch there anyway); a GPU needs the (cell, row) threads of the
+        other two."""
         c = wp.tid()
         if mask[c] == 0:
             return
@@ -792,24 +796,20 @@ def build(dtype, features: Features):
                 for l in range(wp.static(4)):
                     for d in range(wp.static(3)):
                         N[l, d] = f64(Nb[q, l, d])
-                for li in range(4):
-                    for lj in range(li + 1):
+                for li in range(wp.static(4)):
+                    for lj in range(wp.static(4)):
                         for fi in range(wp.static(4)):
                             for fj in range(wp.static(4)):
-                                if 4 * lj + fj <= 4 * li + fi:
-                                    i = 4 * (e + li) + fi
-                                    k = 4 * (li - lj) + fi - fj
+                                if wp.static(4 * lj + fj <= 4 * li + fi):
+                                    i = 4 * e + wp.static(4 * li + fi)
+                                    k = wp.static(4 * (li - lj) + fi - fj)
                                     acc = band[c, i, k]
-                                    for da in range(wp.static(3)):
-                                        if da < XI_COUNT[fi]:
-                                            na = N[li, da]
-                                            for db in range(wp.static(3)):
-                                                if db < XI_COUNT[fj]:
-                                                    a = XI_START[fi] + da
-                                                    b = XI_START[fj] + db
-                                                    kk = wp.max(a, b) * (wp.max(a, b) + 1) // 2 \
-                                                        + wp.min(a, b)
-                                                    acc += na * h[kk] * N[lj, db]
+                                    for da in range(wp.static(XI_FIELD.count(fi))):
+                                        na = N[li, da]
+                                        for db in range(wp.static(XI_FIELD.count(fj))):
+                                            kk = wp.static(packed(XI_FIELD.index(fi) + da,
+                                                                  XI_FIELD.index(fj) + db))
+                                            acc += na * h[kk] * N[lj, db]
                                     band[c, i, k] = acc
 
     return dict(k_set_time=k_set_time, k_set_time_arr=k_set_time_arr, k_beta=k_beta, k_v0=k_v0, k_old_values=k_old_values, k_kappa=k_kappa,

@@ -41,7 +41,7 @@ def test_layout_view_and_override(monkeypatch):
         cell_minor("cpu")
     from warp_metaboly.solver import band_kernel
     monkeypatch.delenv("WARP_METABOLY_BAND", raising=False)
-    assert band_kernel("cpu") == "k_band"        # the faster nest on each device by default
+    assert band_kernel("cpu") == "k_band_cells"  # the fastest assembly on each device by default
     monkeypatch.setenv("WARP_METABOLY_BAND", "fields")
     assert band_kernel("cpu") == "k_band_fields"
     monkeypatch.setenv("WARP_METABOLY_BAND", "masked")

@@ -33,18 +33,18 @@ from .kernels import linalg as L
 from .kernels.terms import wall_profile_offset
 
 def band_kernel(device="cpu") -> str:
-    """Which band assembly runs: ``k_band`` (the masked 9 × 9 nest) or ``k_band_fields`` (the
-    3 × 3 field-offset nest); bit-identical, kernels/assemble.py says why both exist. By
-    default the fields nest on CUDA and the masked one on the CPU, each the faster where it
-    runs: on an H200 (stop 29, 1e4 cells × 5 steps, f64) k_band took 322.5 ms of the step's
-    693 ms and k_band_fields 71.5 ms, the step 69.8k → 107.6k cell-steps/s; on the CPU the
-    fields nest is 20–50 % slower. ``WARP_METABOLY_BAND=masked|fields`` overrides it, and
-    ``cells`` (``k_band_cells``, one thread per cell scattering each element's block; also
-    bit-identical) is the fastest on the CPU at the price of a longer first compile."""
+    """Which band assembly runs (bit-identical; kernels/assemble.py says why each exists):
+    ``k_band_cells`` (one thread per cell scattering each element's block), ``k_band`` (a
+    thread per (cell, row), the masked 9 × 9 nest) or ``k_band_fields`` (the same threads,
+    the 3 × 3 field-offset nest). By default the fields nest on CUDA and the per-cell scatter
+    on the CPU, each the fastest where it runs: on an H200 (stop 29, 1e4 cells × 5 steps,
+    f64) k_band took 322.5 ms of the step's 693 ms and k_band_fields 71.5 ms; on a 2-core CPU
+    (stop 30, 64 cells) a launch of k_band_cells takes ≈ 0.43× k_band's and k_band_fields
+    ≈ 2.3× (docs/status.md). ``WARP_METABOLY_BAND=cells|masked|fields`` overrides it."""
     forced = env_choice("WARP_METABOLY_BAND")
     if forced:
         return {"fields": "k_band_fields", "masked": "k_band", "cells": "k_band_cells"}[forced]
-    return "k_band_fields" if wp.get_device(device).is_cuda else "k_band"
+    return "k_band_fields" if wp.get_device(device).is_cuda else "k_band_cells"
 
 
 def factor_lanes() -> bool:
