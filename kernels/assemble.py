@@ -48,13 +48,16 @@ XI_START = wp.constant(wp.vec4i(*[XI_FIELD.index(f) for f in range(4)]))
 XI_COUNT = wp.constant(wp.vec4i(*[XI_FIELD.count(f) for f in range(4)]))
 NXI = 9
 NH = NXI * (NXI + 1) // 2
+BAND = wp.constant(19)   # half-bandwidth: 15 from cubic support, +4 fill-in of the projected z ties
+NBAND = wp.constant(20)
 
 
 def packed(a: int, b: int) -> int:
-    """Index of entry (a, b) of a symmetric 9×9 matrix stored as its lower triangle."""
+    """Index of entry (a, b) of a symmetric 9×9 matrix stored as its lower triangle (hxi);
+    evaluated when a kernel is built (wp.static), where its operands are constants."""
     return max(a, b) * (max(a, b) + 1) // 2 + min(a, b)
-BAND = wp.constant(19)   # half-bandwidth: 15 from cubic support, +4 fill-in of the projected z ties
-NBAND = wp.constant(20)
+
+
 # float64 constants: Warp folds a constant expression such as f64(2.0 * pi) in float32
 PI64 = wp.constant(wp.float64(3.141592653589793))
 TWO_PI = wp.constant(wp.float64(6.283185307179586))
@@ -775,7 +778,7 @@ def build(dtype, features: Features):
         is bit-identical. Each point's 45 Hessian entries and 12 basis values are read once;
         every loop below the point is unrolled and pruned at build time (``wp.static`` of the
         loop variables: the lower triangle j ≤ i, each field's derivatives, the packed index),
-        which leaves 81 multiply-adds a point pair and no masks — the masked form of the
+        which leaves 81 multiply-adds per pair of control points and no masks — the masked form of the
         same unrolling took 22.9 s to compile, this one ≈ 1.3 s. The CPU default (one thread
         walks the whole launch there anyway); a GPU needs the (cell, row) threads of the
         other two."""
