@@ -42,9 +42,11 @@ def main(argv: list[str]) -> int:
         linalg.build(dtype)
         solver._step_kernels(dtype)
     solver._track_kernel()
-    # k_band_cells is a CPU variant (one thread per cell): a GPU session never loads it
+    # the per-cell band and gathers are CPU variants (one thread per cell): a GPU session
+    # loads them only when told to (WARP_METABOLY_BAND=cells, WARP_METABOLY_GATHER=cells)
+    cpu_only = ("k_band_cells", "k_gather_cells", "k_gather_grad_cells")
     mods = [m for name, m in ctx.user_modules.items()
-            if name not in before and m.kernels and "k_band_cells" not in name]
+            if name not in before and m.kernels and not any(k in name for k in cpu_only)]
     ptx_arch = ctx.runtime.default_ptx_arch
     t0 = time.perf_counter()
     slow = []

@@ -81,17 +81,12 @@ class Features:
             object.__setattr__(self, "profile", False)
 
 
-def _hidx(a: int, b: int) -> int:
-    if a < b:
-        a, b = b, a
-    return a * (a + 1) // 2 + b
-
-
 @functools.cache
 def build(dtype, features: Features):
     WALL, FRICTION, PLUG, ACTIVE = features.wall, features.friction, features.plug, features.activity
     PROFILE = features.profile
     vec9 = wp.types.vector(length=NXI, dtype=dtype)
+    vec9d = wp.types.vector(length=NXI, dtype=wp.float64)
     vec6 = wp.types.vector(length=6, dtype=dtype)
     vec4 = wp.types.vector(length=4, dtype=dtype)
     NPC = 29 if PROFILE else 23
@@ -574,6 +569,77 @@ def build(dtype, features: Features):
             return
         out[c, i] = gather_row(c, i, n_el, ng, Nb, src, f64(1.0), src, f64(0.0), src, f64(0.0))
 
+    @wp.func
+    def gather_cells(c: int, n_el: int, ng: int, Nb: wp.array3d(dtype=dtype),
+                     src: wp.array2d(dtype=vec9), wa: f64, srcb: wp.array2d(dtype=vec9),
+                     wb: f64, srcc: wp.array2d(dtype=vec9), wc: f64,
+                     out: wp.array2d(dtype=f64)):
+        """out[c, :] ← every row's :func:`gather_row` at once, one thread per cell: each
+        point's weighted partials are formed once and scattered onto its element's four
+        control points. Each entry receives the same terms in the same order (elements,
+        points, then its field's derivatives ascending), so it is bit-identical."""
+        n = 4 * (n_el + 3)
+        for i in range(n):
+            out[c, i] = f64(0.0)
+        for e in range(n_el):
+            for gq in range(ng):
+                q = e * ng + gq
+                sa = src[c, q]
+                sb = srcb[c, q]
+                sc = srcc[c, q]
+                sw = vec9d()
+                for a in range(wp.static(NXI)):
+                    v = wa * f64(sa[a])
+                    if wb != f64(0.0):
+                        v = v + wb * f64(sb[a])
+                    if wc != f64(0.0):
+                        v = v + wc * f64(sc[a])
+                    sw[a] = v
+                for l in range(wp.static(4)):
+                    for f in range(wp.static(4)):
+                        i = 4 * (e + l) + wp.static(f)
+                        acc = out[c, i]
+                        for da in range(wp.static(XI_FIELD.count(f))):
+                            acc += f64(Nb[q, l, da]) * sw[wp.static(XI_FIELD.index(f) + da)]
+                        out[c, i] = acc
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_gather_grad_cells(mask: wp.array(dtype=wp.int32), n_el: int, ng: int,
+                            Nb: wp.array3d(dtype=dtype), d_loc: wp.array2d(dtype=vec9),
+                            d_vol: wp.array2d(dtype=vec9), d_flow: wp.array2d(dtype=vec9),
+                            red: wp.array2d(dtype=f64), cellp: wp.array2d(dtype=dtype),
+                            stepv: wp.array2d(dtype=dtype), acc: wp.array2d(dtype=f64),
+                            g: wp.array2d(dtype=dtype)):
+        """:func:`k_gather_grad`, one thread per cell (:func:`gather_cells` into the float64
+        ``acc``, then the gauge terms and the cast): bit-identical, for the CPU."""
+        c = wp.tid()
+        if mask[c] == 0:
+            return
+        lq = f64(0.0)
+        if wp.static(PLUG):
+            lq = red[c, R_LAMQ]
+        gather_cells(c, n_el, ng, Nb, d_loc, f64(1.0), d_vol, red[c, R_LAMV], d_flow, lq, acc)
+        nc = n_el + 3
+        cg = f64(stepv[c, S_CG]) / f64(cellp[c, P_DT]) / f64(nc)
+        for i in range(4 * nc):
+            a = acc[c, i]
+            f = i % 4
+            if f == 1:
+                a += cg * red[c, R_MZ]
+            if f == 2:
+                a += cg * red[c, R_MPSI]
+            g[c, i] = dtype(a)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_gather_cells(mask: wp.array(dtype=wp.int32), n_el: int, ng: int,
+                       Nb: wp.array3d(dtype=dtype), src: wp.array2d(dtype=vec9),
+                       out: wp.array2d(dtype=f64)):
+        """:func:`k_gather`, one thread per cell: bit-identical, for the CPU."""
+        c = wp.tid()
+        if mask[c] == 0:
+            return
+        gather_cells(c, n_el, ng, Nb, src, f64(1.0), src, f64(0.0), src, f64(0.0), out)
+
     @wp.kernel(enable_backward=False, module="unique")
     def k_project(mask: wp.array(dtype=wp.int32), nc: int, g: wp.array2d(dtype=dtype)):
         """The BC projector P: ρ_0 = ρ_{n−1} = 0 fixed, z_0 ≡ z_1 and z_{n−2} ≡ z_{n−1} tied."""
@@ -819,7 +885,8 @@ def build(dtype, features: Features):
                 k_gauge=k_gauge, k_point=k_point, k_observe=k_observe, k_reduce=k_reduce, k_gather_grad=k_gather_grad,
                 k_gather=k_gather, k_project=k_project,
                 k_point_hess=k_point_hess, k_band=k_band, k_band_fields=k_band_fields,
-                k_band_cells=k_band_cells,
+                k_band_cells=k_band_cells, k_gather_cells=k_gather_cells,
+                k_gather_grad_cells=k_gather_grad_cells,
                 point_terms=point_terms,
                 local_xi=local_xi, pack=pack, wall_at=wall_at, vec9=vec9, vec6=vec6, vec4=vec4,
                 vecT=vecT)

@@ -1,7 +1,7 @@
 """Per-cell work arrays in cell-fastest layout (batch.per_cell_zeros, the CUDA default) give
 bit-identical results to the row layout: only the addresses move, never the arithmetic; and
-the field-offset and the per-cell band assemblies (WARP_METABOLY_BAND=fields, cells) are
-bit-identical to the default."""
+the band assemblies (WARP_METABOLY_BAND=masked, fields, cells) and the gathers by row or by
+cell (WARP_METABOLY_GATHER) are bit-identical to one another."""
 import numpy as np
 import pytest
 import warp as wp
@@ -27,6 +27,10 @@ def test_cell_fastest_layout_is_bit_identical(monkeypatch, solver):
     np.testing.assert_array_equal(cell, row)
     np.testing.assert_array_equal(_run(monkeypatch, "row", solver, band="fields"), row)
     np.testing.assert_array_equal(_run(monkeypatch, "row", solver, band="cells"), row)
+    monkeypatch.setenv("WARP_METABOLY_GATHER", "rows")
+    np.testing.assert_array_equal(_run(monkeypatch, "row", solver, band="cells"), row)
+    monkeypatch.setenv("WARP_METABOLY_GATHER", "cells")
+    np.testing.assert_array_equal(_run(monkeypatch, "row", solver, band="cells"), row)
 
 
 def test_layout_view_and_override(monkeypatch):
@@ -48,6 +52,11 @@ def test_layout_view_and_override(monkeypatch):
     assert band_kernel("cpu") == "k_band"
     monkeypatch.setenv("WARP_METABOLY_BAND", "cells")
     assert band_kernel("cpu") == "k_band_cells"
+    from warp_metaboly.solver import gather_by_cell
+    monkeypatch.delenv("WARP_METABOLY_GATHER", raising=False)
+    assert gather_by_cell("cpu")                  # per cell on the CPU by default
+    monkeypatch.setenv("WARP_METABOLY_GATHER", "rows")
+    assert not gather_by_cell("cpu")
     monkeypatch.setenv("WARP_METABOLY_BAND", "dense")
     with pytest.raises(ValueError, match="WARP_METABOLY_BAND"):
         band_kernel()
@@ -55,7 +64,7 @@ def test_layout_view_and_override(monkeypatch):
 
 @pytest.mark.parametrize("name", ["WARP_METABOLY_BAND", "WARP_METABOLY_LAYOUT",
                                   "WARP_METABOLY_LOOP", "WARP_METABOLY_CHECK",
-                                  "WARP_METABOLY_FACTOR"])
+                                  "WARP_METABOLY_FACTOR", "WARP_METABOLY_GATHER"])
 def test_switches_read_alike(monkeypatch, name):
     """Every switch: empty is unset (the default), an unknown value names the variable and
     the allowed values."""

@@ -47,6 +47,19 @@ def band_kernel(device="cpu") -> str:
     return "k_band_fields" if wp.get_device(device).is_cuda else "k_band_cells"
 
 
+def gather_by_cell(device="cpu") -> bool:
+    """Whether the gradient and the ∇V, ∇Q gathers run one thread per cell
+    (``k_gather_grad_cells``, ``k_gather_cells``: each point scattered onto its element's
+    control points) instead of one per (cell, row) (``k_gather_grad``, ``k_gather``). Bit-
+    identical; by default per cell on the CPU, where one thread walks the whole launch
+    anyway, and per row on CUDA, which needs the threads. ``WARP_METABOLY_GATHER=cells|rows``
+    overrides it."""
+    forced = env_choice("WARP_METABOLY_GATHER")
+    if forced:
+        return forced == "cells"
+    return not wp.get_device(device).is_cuda
+
+
 def factor_lanes() -> bool:
     """Whether the Cholesky runs on a block of lanes per cell (``WARP_METABOLY_FACTOR=lanes``,
     ``k_factor_lanes``, bit-identical) instead of one thread per cell (``k_factor``, the
@@ -302,6 +315,7 @@ class StepSolver:
         dt = batch.dtype
         self.K = A.build(dt, batch.features)
         self.band_name = band_kernel(batch.device)   # resolved (and checked) before any compute
+        self.gather_cells = gather_by_cell(batch.device)
         self.factor_lanes = factor_lanes()
         self.LK = L.build(dt)
         self.SK = _step_kernels(dt)
@@ -426,8 +440,14 @@ class StepSolver:
                      b["e_loc"], b["e_vol"], b["e_flow"], b["d_loc"], b["d_vol"], b["d_flow"]])
         self._launch(K["k_reduce"], C, [mask, nq, b.n_ctrl, b[x], b["xold"], b["cellp"],
                      b["stepv"], b["e_loc"], b["e_vol"], b["e_flow"], b[red]])
-        self._launch(K["k_gather_grad"], (C, n), [mask, b.numerics.n_el, b.numerics.n_gauss,
-                     b["Nb"], b["d_loc"], b["d_vol"], b["d_flow"], b[red], b["cellp"], b["stepv"], b[g]])
+        if self.gather_cells:
+            self._launch(K["k_gather_grad_cells"], C, [mask, b.numerics.n_el, b.numerics.n_gauss,
+                         b["Nb"], b["d_loc"], b["d_vol"], b["d_flow"], b[red], b["cellp"],
+                         b["stepv"], b["gacc"], b[g]])
+        else:
+            self._launch(K["k_gather_grad"], (C, n), [mask, b.numerics.n_el, b.numerics.n_gauss,
+                         b["Nb"], b["d_loc"], b["d_vol"], b["d_flow"], b[red], b["cellp"],
+                         b["stepv"], b[g]])
         self._launch(K["k_project"], C, [mask, b.n_ctrl, b[g]])
 
     def hessian(self, mask=None, x="x", red="red") -> None:
@@ -443,9 +463,10 @@ class StepSolver:
         ne, ng = b.numerics.n_el, b.numerics.n_gauss
         dim = C if self.band_name == "k_band_cells" else (C, n)
         self._launch(K[self.band_name], dim, [mask, ne, ng, b["Nb"], b["hxi"], b["band"]])
-        self._launch(K["k_gather"], (C, n), [mask, ne, ng, b["Nb"], b["d_vol"], b["gradV"]])
+        gk, gdim = (K["k_gather_cells"], C) if self.gather_cells else (K["k_gather"], (C, n))
+        self._launch(gk, gdim, [mask, ne, ng, b["Nb"], b["d_vol"], b["gradV"]])
         if b.features.plug:
-            self._launch(K["k_gather"], (C, n), [mask, ne, ng, b["Nb"], b["d_flow"], b["gradQ"]])
+            self._launch(gk, gdim, [mask, ne, ng, b["Nb"], b["d_flow"], b["gradQ"]])
         self._launch(self.SK["k_fill_U"], (C, n), [mask, b["gradV"], b["gradQ"], b["U"]])
 
     def factor(self, mask) -> None:
