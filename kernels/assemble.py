@@ -538,6 +538,18 @@ def build(dtype, features: Features):
                         acc += f64(Nb[q, j, deriv_of(a)]) * s
         return acc
 
+    @wp.func
+    def with_gauge(c: int, i: int, nc: int, acc: f64, red: wp.array2d(dtype=f64),
+                   cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype)):
+        """Row i of the gradient with the two gauge drags' terms [D6] added (z and ψ rows)."""
+        f = i % 4
+        cg = f64(stepv[c, S_CG]) / f64(cellp[c, P_DT]) / f64(nc)
+        if f == 1:
+            acc += cg * red[c, R_MZ]
+        if f == 2:
+            acc += cg * red[c, R_MPSI]
+        return acc
+
     @wp.kernel(enable_backward=False, module="unique")
     def k_gather_grad(mask: wp.array(dtype=wp.int32), n_el: int, ng: int,
                       Nb: wp.array3d(dtype=dtype), d_loc: wp.array2d(dtype=vec9),
@@ -552,14 +564,7 @@ def build(dtype, features: Features):
         if wp.static(PLUG):
             lq = red[c, R_LAMQ]
         acc = gather_row(c, i, n_el, ng, Nb, d_loc, f64(1.0), d_vol, red[c, R_LAMV], d_flow, lq)
-        nc = n_el + 3
-        f = i % 4
-        cg = f64(stepv[c, S_CG]) / f64(cellp[c, P_DT]) / f64(nc)
-        if f == 1:
-            acc += cg * red[c, R_MZ]
-        if f == 2:
-            acc += cg * red[c, R_MPSI]
-        g[c, i] = dtype(acc)
+        g[c, i] = dtype(with_gauge(c, i, n_el + 3, acc, red, cellp, stepv))
 
     @wp.kernel(enable_backward=False, module="unique")
     def k_gather(mask: wp.array(dtype=wp.int32), n_el: int, ng: int, Nb: wp.array3d(dtype=dtype),
@@ -620,15 +625,8 @@ def build(dtype, features: Features):
             lq = red[c, R_LAMQ]
         gather_cells(c, n_el, ng, Nb, d_loc, f64(1.0), d_vol, red[c, R_LAMV], d_flow, lq, acc)
         nc = n_el + 3
-        cg = f64(stepv[c, S_CG]) / f64(cellp[c, P_DT]) / f64(nc)
         for i in range(4 * nc):
-            a = acc[c, i]
-            f = i % 4
-            if f == 1:
-                a += cg * red[c, R_MZ]
-            if f == 2:
-                a += cg * red[c, R_MPSI]
-            g[c, i] = dtype(a)
+            g[c, i] = dtype(with_gauge(c, i, nc, acc[c, i], red, cellp, stepv))
 
     @wp.kernel(enable_backward=False, module="unique")
     def k_gather_cells(mask: wp.array(dtype=wp.int32), n_el: int, ng: int,
