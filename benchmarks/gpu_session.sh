@@ -14,8 +14,8 @@
 #   profile     per-kernel GPU time of 5 steps of 1e4 cells, f64 and f32 (gpu_profile.py), f64
 #               also with the row layout of the per-cell work arrays (batch.per_cell_zeros)
 #               and with the masked band assembly (WARP_METABOLY_BAND=masked; the field-offset
-#               one is the CUDA default since stop 29) and the lane-parallel Cholesky
-#               (WARP_METABOLY_FACTOR=lanes)
+#               one is the CUDA default since stop 29), the lane-parallel Cholesky
+#               (WARP_METABOLY_FACTOR=lanes, also in the row layout) and L-BFGS
 #   scale       bench scale: 1e4 cells x 3 cycles, f32 and f64 (the Speed target)
 #   throughput  bench throughput, batches 1 … 1e5, f32 and f64, NumPy reference and JAX
 #   demo        the demo on cuda:0 and on the CPU, wall times

@@ -340,7 +340,6 @@ def make_batch(cells: list[Cell], numerics: Numerics, device: str | None = None,
     zeros("S", (C, 4), wp.float64)
     zeros("gradV", (C, n), wp.float64)
     zeros("gradQ", (C, n), wp.float64)
-    zeros("gacc", (C, n), wp.float64)   # the per-cell gradient gather's float64 sums
     b.set_state(b.initial_state(), "x")
     b.set_state(b.initial_state(), "xold")
     return b

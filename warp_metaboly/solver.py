@@ -355,6 +355,9 @@ class StepSolver:
         self.Ainv = wp.zeros(C, dtype=wp.mat44d, device=dev)
         self.pre = per_cell_zeros((C, L.NF), wp.float64, dev)
         self.work = per_cell_zeros((C, L.NWORK, n), wp.float64, dev)
+        # the per-cell gradient gather's float64 sums (the per-row gather keeps them in a
+        # register): only where it runs, the CPU by default
+        self.gacc = wp.zeros((C, n), dtype=wp.float64, device=dev) if self.gather_cells else None
         self.lbfgs = batch.numerics.solver == "lbfgs"
         self.recover = batch.numerics.substeps > 0
         # a float32 cell whose step fails gets it in float64 (_recover, _rescue_first)
@@ -440,14 +443,12 @@ class StepSolver:
                      b["e_loc"], b["e_vol"], b["e_flow"], b["d_loc"], b["d_vol"], b["d_flow"]])
         self._launch(K["k_reduce"], C, [mask, nq, b.n_ctrl, b[x], b["xold"], b["cellp"],
                      b["stepv"], b["e_loc"], b["e_vol"], b["e_flow"], b[red]])
+        args = [mask, b.numerics.n_el, b.numerics.n_gauss, b["Nb"], b["d_loc"], b["d_vol"],
+                b["d_flow"], b[red], b["cellp"], b["stepv"]]
         if self.gather_cells:
-            self._launch(K["k_gather_grad_cells"], C, [mask, b.numerics.n_el, b.numerics.n_gauss,
-                         b["Nb"], b["d_loc"], b["d_vol"], b["d_flow"], b[red], b["cellp"],
-                         b["stepv"], b["gacc"], b[g]])
+            self._launch(K["k_gather_grad_cells"], C, args + [self.gacc, b[g]])
         else:
-            self._launch(K["k_gather_grad"], (C, n), [mask, b.numerics.n_el, b.numerics.n_gauss,
-                         b["Nb"], b["d_loc"], b["d_vol"], b["d_flow"], b[red], b["cellp"],
-                         b["stepv"], b[g]])
+            self._launch(K["k_gather_grad"], (C, n), args + [b[g]])
         self._launch(K["k_project"], C, [mask, b.n_ctrl, b[g]])
 
     def hessian(self, mask=None, x="x", red="red") -> None:
