@@ -58,3 +58,46 @@ def test_counts_and_reasons():
     assert (s["finished"], s["failed"], s["refused"], s["silent_nan"]) == (1, 2, 1, 1)
     assert s["failure_reasons"] == {"max_iter": 2, "refused: cell.K = -1": 1}
     assert np.isclose(s["finished_or_recovered_fraction"], 1 / 3)
+
+
+class _ReusedBufferSimulation:
+    """A stand-in for simulate.Simulation whose observables, like the CPU's, are views of
+    one buffer overwritten at every frame; the volume and area are worst at frame 1."""
+
+    def __init__(self, cells, numerics, device):
+        import types
+        C = len(cells)
+        self.rest_volume = np.full(C, 100.0)
+        self.solver = types.SimpleNamespace(failed=np.zeros(C, bool),
+                                            fail_reason=np.zeros(C, int),
+                                            fail_step=np.full(C, -1))
+        self._buf = np.zeros((C, 8))
+        self._C = C
+
+    def run(self, on_frame):
+        from warp_metaboly.solver import CONVERGED
+        C = self._C
+        names = ("energy", "volume", "area", "centroid_z", "contact_length", "flow_rate",
+                 "friction_force", "hydraulic_force")
+        for j, (vol, area) in enumerate(((100.0, 50.0), (130.0, 80.0), (101.0, 51.0))):
+            self._buf[:, 1] = vol
+            self._buf[:, 2] = area
+            obs = {n: self._buf[:, i] for i, n in enumerate(names)}
+            obs["max_radius"] = self._buf[:, 0]
+            on_frame(j, obs, {"rho": np.ones((C, 3))}, np.full(C, CONVERGED, np.int32),
+                     np.ones(C, np.int32))
+
+
+def test_worst_values_are_over_all_frames_not_the_last(monkeypatch):
+    """The kept observables are copies: a buffer reused by the next frame must not turn the
+    worst volume error and the area variation into the last frame's (0 variation)."""
+    import warp_metaboly.simulate as simulate
+    from warp_metaboly.params import Cell, Numerics
+    from warp_metaboly.stress import _run_group
+    monkeypatch.setattr(simulate, "Simulation", _ReusedBufferSimulation)
+    (r,) = _run_group([Cell()], Numerics(), "cpu")
+    last_volume_error = abs(101.0 - 100.0) / 100.0
+    assert r["volume_error"] != last_volume_error
+    assert r["volume_error"] == abs(130.0 - 100.0) / 100.0
+    assert r["area_variation"] > 0
+    assert np.isclose(r["area_variation"], (80.0 - 50.0) / np.mean([50.0, 80.0, 51.0]))

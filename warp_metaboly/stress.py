@@ -108,10 +108,12 @@ def _run_group(cells: list[Cell], numerics: Numerics, device: str) -> list[dict]
                            "hydraulic_force", "contact_length", "status", "finite")}
 
     def on_frame(j, obs, fields, status, iters):
+        # copies: on the CPU the observables are views of one buffer that the next frame
+        # overwrites (Simulation.observe), so a kept view would read as the last frame
         for k in ("volume", "area", "max_radius", "friction_force", "hydraulic_force",
                   "contact_length"):
-            rec[k].append(np.asarray(obs[k], dtype=float))
-        rec["status"].append(np.asarray(status))
+            rec[k].append(np.array(obs[k], dtype=float, copy=True))
+        rec["status"].append(np.array(status, copy=True))
         fin = np.all([np.isfinite(np.asarray(obs[k], dtype=float)) for k in
                       ("volume", "area", "centroid_z", "energy")], axis=0)
         for f in fields.values():
