@@ -26,6 +26,33 @@ def test_small_throughput_run_matches_the_reference(tmp_path):
     assert f["batch"] == 2 and f["unconfined"] > 0 and f["confined d=1.0"] > 0
 
 
+def test_the_reference_is_timed_on_one_blas_thread_and_the_report_says_so(tmp_path,
+                                                                          monkeypatch):
+    # left to every BLAS thread of a busy machine the reference's rate, and every ratio
+    # against it, swings by an order of magnitude; the report must say how it was timed
+    import numpy  # noqa: F401  (loads NumPy's BLAS, so threadpoolctl sees its pool)
+    from threadpoolctl import threadpool_info
+
+    import warp_metaboly.throughput as T
+    seen = []
+    steps = T._reference_steps
+
+    def spy(*args):
+        seen.extend(i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas")
+        return steps(*args)
+    monkeypatch.setattr(T, "_reference_steps", spy)
+    before = {i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
+    rep = T.run_throughput(sizes=(1,), precisions=("f64",), device="cpu", steps=1, warm=1,
+                           out_dir=str(tmp_path), ref_cells=1, log=lambda *_: None)
+    assert seen and set(seen) == {1}
+    saved = json.loads((tmp_path / "throughput.json").read_text())
+    assert saved["reference_blas_threads"] == 1 == rep["reference_blas_threads"]
+    assert saved["reference"]["blas_threads"] == 1
+    assert saved["reference"]["blas"] and {p["num_threads"] for p in saved["reference"]["blas"]} == {1}
+    # the limit is the timing's alone: the process gets its BLAS threads back after it
+    assert {i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"} == before
+
+
 def test_scale_run_times_each_stage_and_counts_statuses(tmp_path):
     from warp_metaboly.throughput import run_scale
     rep = run_scale(n_cells=2, cycles=0.2, precisions=("f64",), device="cpu",

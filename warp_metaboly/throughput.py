@@ -12,7 +12,12 @@ kernels' for the first four cells (``max_state_difference``, µm). With JAX inst
 ``bench`` extra), each float64 batch up to ``jax_max_batch`` is also solved by the JAX
 baseline (``jaxstep``: the same functional, jax.grad, vmap, JAX's L-BFGS), each step from the
 kernels' previous state, timed after its compilation, with the largest state difference
-per step (``jax_max_state_difference``, µm). Last, an unconfined batch
+per step (``jax_max_state_difference``, µm). The reference is timed with its BLAS pools held
+to ``REFERENCE_BLAS_THREADS`` (threadpoolctl), the baseline of one cell on one core: left to
+every BLAS thread of a busy machine its rate, and so every ratio against it, depends on the
+machine's load (a busy 2-core machine gave 1167–3078× where one thread gave 130×). The
+report records the setting (``reference_blas_threads``) and what the pools said under it
+(``reference["blas"]``). Last, an unconfined batch
 and a confined one (d = 1.0) of the largest size, at most ``FEATURE_BATCH_MAX``, are timed
 side by side (``features``): the first runs kernels compiled without wall, friction and plug.
 """
@@ -22,6 +27,7 @@ import dataclasses
 import time
 
 import numpy as np
+from threadpoolctl import threadpool_info, threadpool_limits
 
 from .jaxstep import available as jax_available
 from .params import LBFGS_MAX_ITER, Cell, Numerics
@@ -32,9 +38,11 @@ CONFINEMENTS = (0.875, 1.0, 1.375, None)
 CPU_SIZES = (1, 2, 4, 8, 16, 32, 64)
 GPU_SIZES = (1, 10, 100, 1000, 10_000, 100_000)
 #: the feature comparison's batch cap: 1e4 cells already fill the GPU's step (its rate at
-#: 1e5 is 1.4× that at 1e4 on an H200), while two more preparations of 1e5 cells cost the
-#: rest of a 200 s GPU stage (stop 29: cut between the two)
+#: 1e5 is 1.9× that at 1e4 on an H200, not the 10× of the cell count), while two more
+#: preparations of 1e5 cells do not fit a 200 s GPU stage beside the rows
 FEATURE_BATCH_MAX = 10_000
+#: BLAS threads of the NumPy reference while it is timed: one cell on one core
+REFERENCE_BLAS_THREADS = 1
 
 
 def scene_cells(n: int, confinements=CONFINEMENTS) -> list[Cell]:
@@ -60,7 +68,22 @@ def _warp_rate(n: int, num: Numerics, device: str, warm: int, steps: int,
     return n * steps / wall, wall, x0, sim.batch.state(), stepv, sim.rest_volume, states
 
 
+def _blas_pools() -> list[dict]:
+    """The BLAS pools this process has loaded and their thread counts, as threadpoolctl
+    reports them (an empty list if NumPy's BLAS is not a pool threadpoolctl knows)."""
+    return [{"internal_api": i.get("internal_api"), "num_threads": i.get("num_threads")}
+            for i in threadpool_info() if i.get("user_api") == "blas"]
+
+
 def _reference_rate(cells, num, x0, stepv, rest_volume, steps):
+    """The reference's rate with its BLAS pools held to REFERENCE_BLAS_THREADS; returns
+    (cell-steps/s, wall, final states, the pools as they were during the timing)."""
+    with threadpool_limits(limits=REFERENCE_BLAS_THREADS, user_api="blas"):
+        pools = _blas_pools()
+        return (*_reference_steps(cells, num, x0, stepv, rest_volume, steps), pools)
+
+
+def _reference_steps(cells, num, x0, stepv, rest_volume, steps):
     from .kernels.assemble import S_RAMP, S_RWALL, S_T
     from .reference import ReferenceModel
     out, t0 = [], time.perf_counter()
@@ -117,7 +140,7 @@ def run_throughput(sizes=CPU_SIZES, precisions=("f64", "f32"), device: str = "cp
     base = Numerics()
     rows = []
     ref = None
-    head = _report_head(device)
+    head = {**_report_head(device), "reference_blas_threads": REFERENCE_BLAS_THREADS}
 
     def partial():
         # written after every row: a run cut by a time limit (a GPU call's stage) keeps the
@@ -149,11 +172,12 @@ def run_throughput(sizes=CPU_SIZES, precisions=("f64", "f32"), device: str = "cp
                 log(f"throughput: jax vmap+L-BFGS batch {n:>6}: {j_rate:10.1f} cell-steps/s, "
                     f"its steps differ from the kernels' by up to {max(diffs):.1e} µm")
             if want_ref:
-                r_rate, r_wall, xr = _reference_rate(scene_cells(m), num, x0,
-                                                     [sv[:m] for sv in stepv], vbar, steps)
+                r_rate, r_wall, xr, pools = _reference_rate(
+                    scene_cells(m), num, x0, [sv[:m] for sv in stepv], vbar, steps)
                 ref = {"cells": m, "cell_steps_per_s": r_rate, "wall_time": r_wall,
                        "max_state_difference": float(np.max(np.abs(xr - x1[:m]))),
-                       "compared_with_batch": n if want_jax else m}
+                       "compared_with_batch": n if want_jax else m,
+                       "blas_threads": REFERENCE_BLAS_THREADS, "blas": pools}
                 log(f"throughput: reference (NumPy, one cell at a time): {r_rate:.2f} "
                     f"cell-steps/s; states differ by {ref['max_state_difference']:.1e} "
                     f"µm from the kernels'")
