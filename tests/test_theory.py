@@ -586,8 +586,8 @@ def _value(out: str, label: str) -> tuple[float, str]:
 
 def test_cli_power_phase(capsys, tmp_path):
     png = tmp_path / "pp.png"
-    rc = cli_theory.main(["power-phase", "--theta-deg", "60", "--c", "-2e-6", "--xi", "1",
-                          "--plot", str(png)])
+    rc = cli_theory.main(["power-phase", "--si", "--theta-deg", "60", "--c", "-2e-6",
+                          "--xi", "1", "--plot", str(png)])
     out = capsys.readouterr().out
     assert rc == 0
     # θ* = 60°, ξ = 1: v = (5/8)|c|, v_s = |c|/8, v_f = −|c|/8, v_b = −(3/8)|c|, dl/dt = |c|/2
@@ -615,15 +615,36 @@ def test_cli_flagellar_defaults(capsys):
     out = capsys.readouterr().out
     assert "10.88 pN" in out
     assert "= 0.165 µm/s" in out and "= 0.0476 µm/s" in out
-    assert cli_theory.main(["flagellar", "--r", "4e-6", "--lc", "30e-6", "--mu-wall", "2.5e5"]) == 0
+    assert cli_theory.main(["flagellar", "--si", "--r", "4e-6", "--lc", "30e-6",
+                            "--mu-wall", "2.5e5"]) == 0
     val, unit = _value(capsys.readouterr().out, "v_cell")
     assert unit == "m/s" and val == pytest.approx(4.7567e-8, rel=1e-4)
+    # the same case in the default units, µm, s, nN: 2.5e5 Pa·s/m = 2.5e-4 nN·s/µm³
+    assert cli_theory.main(["flagellar", "--r", "4", "--lc", "30", "--mu-wall", "2.5e-4"]) == 0
+    val, unit = _value(capsys.readouterr().out, "v_cell")
+    assert unit == "µm/s" and val == pytest.approx(4.7567e-2, rel=1e-4)
+
+
+def test_cli_theory_takes_um_s_nN_by_default_and_si_with_a_flag(capsys):
+    # the simulator, its configs and stores are in µm, s, nN: the theory command too
+    for argv, speed, unit in ((["--c", "-2"], 1.25, "µm/s"),
+                              (["--si", "--c", "-2e-6"], 1.25e-6, "m/s"),
+                              (["--units", "SI", "--c", "-2e-6"], 1.25e-6, "m/s")):
+        rc = cli_theory.main(["power-phase", "--theta-deg", "60", "--xi", "1", *argv])
+        out = capsys.readouterr().out
+        assert rc == 0
+        val, got = _value(out, "cell velocity v")
+        assert got == unit and val == pytest.approx(speed, rel=1e-9)
+    # Note 2's default ζ is the same resistance in either system
+    assert cli_theory.main(["power-phase", "--theta-deg", "45", "--c", "-1", "--mu-wall",
+                            "1e-5", "--lc", "10", "--r", "4.5"]) == 0
+    assert "ζ = 5e-05 nN·s/µm⁵" in capsys.readouterr().out
 
 
 def test_cli_hydraulics_taper_profile_and_fit(capsys, tmp_path):
     r0, r1, L = 12e-6, 4e-6, 3e-3
     ref = 8e-3 * _cone_integral(r0, r1, L)
-    assert cli_theory.main(["hydraulics", "--taper", f"{r0},{r1},{L}"]) == 0
+    assert cli_theory.main(["hydraulics", "--si", "--taper", f"{r0},{r1},{L}"]) == 0
     val, unit = _value(capsys.readouterr().out, "ζ ≈ 8η∫₀ᴸ r⁻⁴ dx")
     assert unit == "N·s/m⁵" and val == pytest.approx(ref, rel=1e-5)
     prof = tmp_path / "prof.csv"
@@ -636,7 +657,7 @@ def test_cli_hydraulics_taper_profile_and_fit(capsys, tmp_path):
     np.savetxt(fit_csv, np.column_stack([p, p / (2 * lc * mu / r + r**2 * 5e16)]),
                delimiter=",", header="p_in_Pa,v_cell_m_per_s", comments="")
     png = tmp_path / "fit.png"
-    rc = cli_theory.main(["hydraulics", "--profile", str(prof), "--x-cell", "1e-3",
+    rc = cli_theory.main(["hydraulics", "--si", "--profile", str(prof), "--x-cell", "1e-3",
                           "--lc", "1e-5", "--fit", str(fit_csv), "--r", str(r),
                           "--zeta", "5e16", "--plot", str(png)])
     out = capsys.readouterr().out
@@ -654,7 +675,7 @@ def test_cli_strip(capsys, tmp_path):
     poly = tmp_path / "strip.csv"
     np.savetxt(poly, np.column_stack([x, y]) * UM, delimiter=",", header="x,y", comments="")
     out_csv = tmp_path / "gamma.csv"
-    rc = cli_theory.main(["strip", "--polyline", str(poly), "--width", "0.7e-6",
+    rc = cli_theory.main(["strip", "--si", "--polyline", str(poly), "--width", "0.7e-6",
                           "--out", str(out_csv)])
     out = capsys.readouterr().out
     assert rc == 0

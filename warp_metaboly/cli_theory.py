@@ -2,9 +2,11 @@
 
 ``add_parser(subparsers)`` adds the ``theory`` command with four sub-commands (power-phase,
 hydraulics, flagellar, strip), each bound through ``set_defaults(func=...)``; ``run(args)``
-dispatches; ``main(argv)`` is a stand-alone entry point (used by the tests). Inputs are SI
-by default, ``--units um-s-nN`` switches every input and output to µm, s, nN. Every number
-printed carries its unit. Errors in the input print one line to stderr and return 2.
+dispatches; ``main(argv)`` is a stand-alone entry point (used by the tests). Inputs and
+outputs are in µm, s, nN by default, the units of the simulator and its configs; ``--si``
+(or ``--units SI``) switches every one of them to m, s, N, Pa. Every number printed carries
+its unit. Errors in the input print one line to stderr and return 2. (The library functions
+of ``warp_metaboly.theory`` take ``units="SI"`` unless told otherwise.)
 """
 from __future__ import annotations
 
@@ -264,9 +266,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     """Add the ``theory`` command (with its sub-commands) to an argparse ``subparsers``."""
     p = subparsers.add_parser(
         "theory", help="closed-form theory of SI Notes 1-4",
-        description="Closed-form theory of the SI (Notes 1-4). Inputs and outputs are in SI "
-                    "units (m, s, N, Pa) unless --units um-s-nN, which switches all of them "
-                    "to µm, s, nN (pressure nN/µm², µ_wall nN·s/µm³, ζ nN·s/µm⁵).")
+        description="Closed-form theory of the SI (Notes 1-4). Inputs and outputs are in "
+                    "µm, s, nN (pressure nN/µm², viscosity nN·s/µm², µ_wall nN·s/µm³, "
+                    "ζ nN·s/µm⁵), the simulator's units, unless --si (or --units SI), "
+                    "which switches all of them to m, s, N, Pa.")
     sub = p.add_subparsers(dest="theory_cmd", metavar="{power-phase,hydraulics,flagellar,strip}")
     sub.required = True
 
@@ -274,35 +277,45 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         # Python < 3.13 argparse takes "-1e-6" for an option flag, but a backward bulge
         # needs --c -1e-6; accept any "-<digit>" or "-.<digit>" as a number here.
         sp._negative_number_matcher = re.compile(r"^-\.?\d")
-        sp.add_argument("--units", choices=tuple(T.UNIT_SYSTEMS), default="SI",
-                        help="unit system of every input and output (default SI)")
+        sp.add_argument("--units", choices=tuple(T.UNIT_SYSTEMS), default="um-s-nN",
+                        help="unit system of every input and output (default um-s-nN: "
+                             "µm, s, nN)")
+        sp.add_argument("--si", dest="units", action="store_const", const="SI",
+                        help="SI units (m, s, N, Pa) for every input and output; the same "
+                             "as --units SI")
 
     pp = sub.add_parser("power-phase", help="Note 4: velocities of the idealized power phase")
     common(pp)
     pp.add_argument("--theta-deg", type=float, nargs="+", required=True,
                     help="strip angle θ* in the bulge, degrees (0, 90); several allowed")
     pp.add_argument("--c", type=float, required=True,
-                    help="velocity of the activation pattern (m/s; < 0 for a backward bulge)")
+                    help="velocity of the activation pattern (µm/s, m/s with --si; < 0 for a "
+                         "backward bulge)")
     pp.add_argument("--xi", type=float, help="ξ = 2µ_wall ℓ_c/(ζ r³) (Eq. 33); 'inf' allowed")
-    pp.add_argument("--mu-wall", type=float, help="µ_wall (Pa·s/m), to compute ξ instead")
-    pp.add_argument("--lc", type=float, help="contact length ℓ_c (m), to compute ξ")
-    pp.add_argument("--r", dest="r_xi", type=float, help="bulge radius r (m), to compute ξ")
-    pp.add_argument("--zeta", type=float, help="ζ (N·s/m⁵, default 5e16), to compute ξ")
+    pp.add_argument("--mu-wall", type=float, help="µ_wall (nN·s/µm³; Pa·s/m with --si), to compute ξ instead")
+    pp.add_argument("--lc", type=float, help="contact length ℓ_c (µm; m with --si), to compute ξ")
+    pp.add_argument("--r", dest="r_xi", type=float, help="bulge radius r (µm; m with --si), to compute ξ")
+    pp.add_argument("--zeta", type=float,
+                    help="ζ (nN·s/µm⁵, default 5e-5; N·s/m⁵ with --si, default 5e16), "
+                         "to compute ξ")
     pp.add_argument("--plot", metavar="PATH", help="write the v, v_s, v_f vs ξ figure (PNG)")
     pp.set_defaults(func=_guarded(cmd_power_phase))
 
     hp = sub.add_parser("hydraulics", help="Note 2: hydraulic resistance ζ and µ_wall fit")
     common(hp)
-    hp.add_argument("--profile", metavar="CSV", help="capillary profile, columns x,r (m)")
+    hp.add_argument("--profile", metavar="CSV", help="capillary profile, columns x,r (µm; m with --si)")
     hp.add_argument("--taper", type=_taper, metavar="r0,r1,L",
-                    help="conical capillary: radius r0 at x=0 to r1 at x=L (m)")
-    hp.add_argument("--eta", type=float, help="viscosity (Pa·s, default 1e-3, water)")
-    hp.add_argument("--x-cell", type=float, help="cell position (m), to exclude the contact")
-    hp.add_argument("--lc", type=float, help="contact length ℓ_c (m)")
-    hp.add_argument("--fit", metavar="CSV", help="measurements, columns p_in (Pa), v_cell (m/s)")
-    hp.add_argument("--r", type=float, help="capillary radius at the measurement (m), for --fit")
+                    help="conical capillary: radius r0 at x=0 to r1 at x=L (µm; m with --si)")
+    hp.add_argument("--eta", type=float,
+                    help="viscosity (nN·s/µm², default 1e-6, water; Pa·s with --si, 1e-3)")
+    hp.add_argument("--x-cell", type=float, help="cell position (µm; m with --si), to exclude the contact")
+    hp.add_argument("--lc", type=float, help="contact length ℓ_c (µm; m with --si)")
+    hp.add_argument("--fit", metavar="CSV", help="measurements, columns p_in (nN/µm²), v_cell (µm/s); "
+                         "Pa and m/s with --si")
+    hp.add_argument("--r", type=float, help="capillary radius at the measurement (µm; m with --si), for --fit")
     hp.add_argument("--zeta", type=float,
-                    help="ζ for --fit (N·s/m⁵); default from the profile, else 5e16")
+                    help="ζ for --fit (nN·s/µm⁵; N·s/m⁵ with --si); default from the "
+                         "profile, else SI Note 2's 5e-5 (5e16 with --si)")
     hp.add_argument("--regress", choices=("v_on_p", "p_on_v"), default="v_on_p",
                     help="regression direction (default v on p: p_in is the controlled variable)")
     hp.add_argument("--intercept", action="store_true", help="also fit an intercept")
@@ -314,27 +327,34 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
     fp = sub.add_parser("flagellar", help="Note 3: flagellar force and confined velocity")
     common(fp)
-    fp.add_argument("--eta", type=float, help="viscosity (Pa·s, default 1e-3)")
-    fp.add_argument("--a", type=float, help="semi-major axis (m, default 25e-6)")
-    fp.add_argument("--b", type=float, help="semi-minor axis (m, default 4.5e-6)")
-    fp.add_argument("--v-free", type=float, help="free swimming speed (m/s, default 68e-6)")
-    fp.add_argument("--zeta", type=float, help="ζ (N·s/m⁵, default 5e16)")
-    fp.add_argument("--r", type=float, help="capillary radius (m); default: Note 3's two cases")
-    fp.add_argument("--lc", type=float, help="contact length (m)")
-    fp.add_argument("--mu-wall", type=float, help="wall friction (Pa·s/m)")
+    fp.add_argument("--eta", type=float,
+                    help="viscosity (nN·s/µm², default 1e-6; Pa·s with --si, 1e-3)")
+    fp.add_argument("--a", type=float, help="semi-major axis (µm, default 25; m with --si)")
+    fp.add_argument("--b", type=float, help="semi-minor axis (µm, default 4.5; m with --si)")
+    fp.add_argument("--v-free", type=float, help="free swimming speed (µm/s, default 68; m/s with --si)")
+    fp.add_argument("--zeta", type=float,
+                    help="ζ (nN·s/µm⁵, default 5e-5; N·s/m⁵ with --si, 5e16)")
+    fp.add_argument("--r", type=float, help="capillary radius (µm; m with --si); default: Note 3's two cases")
+    fp.add_argument("--lc", type=float, help="contact length (µm; m with --si)")
+    fp.add_argument("--mu-wall", type=float, help="wall friction (nN·s/µm³; Pa·s/m with --si)")
     fp.set_defaults(func=_guarded(cmd_flagellar))
 
     sp = sub.add_parser("strip", help="Note 1: strip curvature, shear γ(s) and sliding w·γ")
     common(sp)
     sp.add_argument("--polyline", metavar="CSV", required=True,
-                    help="digitized strip, columns x,y, anterior end first (m × --scale)")
-    sp.add_argument("--width", type=float, help="strip width w (m, default 0.7e-6)")
+                    help="digitized strip, columns x,y, anterior end first (µm × --scale; "
+                         "m × --scale with --si)")
+    sp.add_argument("--width", type=float,
+                    help="strip width w (µm, default 0.7; m with --si, 0.7e-6)")
     sp.add_argument("--scale", type=float, default=1.0,
-                    help="length per polyline unit, e.g. the pixel size in m (default 1)")
+                    help="length per polyline unit, e.g. the pixel size in µm (m with --si; "
+                         "default 1)")
     sp.add_argument("--y-down", action="store_true", help="image coordinates (y downwards)")
     sp.add_argument("--smoothing", type=float, default=0.0,
-                    help="spline smoothing, sum of squared residuals (m²); 0 interpolates")
-    sp.add_argument("--degree", type=int, default=5, choices=(3, 4, 5))
+                    help="spline smoothing, sum of squared residuals (µm²; m² with --si); "
+                         "0 interpolates")
+    sp.add_argument("--degree", type=int, default=5, choices=(3, 4, 5),
+                    help="degree of the smoothing spline (default 5)")
     sp.add_argument("--n-out", type=int, default=501, help="output samples along the strip")
     sp.add_argument("--out", metavar="CSV", help="write s, κ, γ, w·γ")
     sp.add_argument("--plot", metavar="PATH", help="write a figure of the fit and γ(s) (PNG)")

@@ -31,7 +31,9 @@ friction µ_wall, p/v      Pa·s/m            nN·s/µm³ (= 1e9 Pa·s/m)
 hydraulic resistance ζ    N·s/m⁵            nN·s/µm⁵ (= 1e21 N·s/m⁵)
 ========================  ===============  =====================
 
-:func:`convert` moves a value between them. Angles are in radians (the CLI takes degrees).
+:func:`convert` moves a value between them. The functions here take ``units="SI"`` unless
+told otherwise; ``warp-metaboly theory`` takes ``um-s-nN``, the simulator's units, unless
+``--si``. Angles are in radians (the CLI takes degrees).
 Bad input raises :class:`warp_metaboly.params.ConfigError` (a ``ValueError``) naming the
 argument, the value and the allowed range.
 """
@@ -115,7 +117,7 @@ _ETA_WATER = 1e-3        # Pa·s (Note 3: "η = 1e-3 Pa·s", water / culture med
 _NOTE3 = dict(eta=1e-3, a=25e-6, b=4.5e-6, v_free=68e-6, zeta=5e16)
 _NOTE3_KIND = dict(eta="viscosity", a="length", b="length", v_free="velocity",
                    zeta="resistance")
-_STRIP_WIDTH = 0.7e-6    # m, MODEL.md [D3]: ~40 strips around a ~9 µm diameter
+_STRIP_WIDTH = 0.7e-6    # m, [D3] of docs/model.md: ~40 strips around a ~9 µm diameter
 
 #: Note 3's two confinement scenarios in SI units: (r, ℓ_c, µ_wall, printed v_cell).
 NOTE3_CASES: tuple[tuple[float, float, float, float], ...] = (
@@ -952,7 +954,7 @@ def strip_sliding(x, y, *, width: float | None = None, smoothing: float = 0.0,
     x, y: polyline coordinates, anterior end first (where strips converge and γ = 0); in
     length units times ``scale`` (e.g. pixels with ``scale`` = pixel size in m).
     ``y_down=True`` for image coordinates (y grows downwards), which flips the sign of κ.
-    width: strip width w (length units; default 0.7 µm, MODEL.md [D3]).
+    width: strip width w (length units; default 0.7 µm, [D3] of docs/model.md).
     smoothing: 0 interpolates the points; > 0 is FITPACK's bound on the sum of squared
     residual distances (length², after ``scale``): about 2nσ² for n points with noise σ in
     each coordinate (smaller leaves noise in κ, larger flattens the strip). degree: spline
