@@ -74,7 +74,7 @@ def main():
            "precision": a.precision, "solver": a.solver, "wall_s": wall, "gpu_ms": gpu_ms,
            "cell_steps_per_s": a.cells * a.steps / wall,
            "iters_max": int(sim.solver.iters.numpy().max()),
-           "factor": "lanes" if sim.solver.factor_lanes else "thread",
+           "factor": "block" if sim.solver.factor_block else "thread",
            "kernels": [{"name": n, "launches": c, "ms": ms, "share": ms / gpu_ms}
                        for n, c, ms in rows],
            "evaluation_all_cells": [{"name": n, "launches": c, "ms": ms}

@@ -13,9 +13,8 @@
 #   smoke       CPU/GPU agreement, host and graph loops (benchmarks/gpu_smoke.py)
 #   profile     per-kernel GPU time of 5 steps of 1e4 cells, f64 and f32 (gpu_profile.py), f64
 #               also with the row layout of the per-cell work arrays (batch.per_cell_zeros)
-#               and with the masked band assembly (WARP_METABOLY_BAND=masked; the field-offset
-#               one is the CUDA default since stop 29), the lane-parallel Cholesky
-#               (WARP_METABOLY_FACTOR=lanes, also in the row layout) and L-BFGS
+#               and the block-per-cell linear algebra (WARP_METABOLY_FACTOR=block: k_factor_block
+#               and k_newton_dir_block, in the cell and the row layout), and L-BFGS
 #   scale       bench scale: 1e4 cells x 3 cycles, f32 and f64 (the Speed target)
 #   throughput  bench throughput, batches 1 … 1e5, f32 and f64, NumPy reference and JAX
 #   demo        the demo on cuda:0 and on the CPU, wall times
@@ -59,16 +58,14 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > 
 stage() {
   case "$1" in
     smoke) python benchmarks/gpu_smoke.py "$OUT/smoke.json" ;;
-    profile) # the default and the lanes' factorization first (a stage cut by its limit keeps those)
+    profile) # the default and the block linear algebra first (a stage cut by its limit keeps those)
              python benchmarks/gpu_profile.py "$OUT/profile_f64.json" --device $DEV
-             WARP_METABOLY_FACTOR=lanes python benchmarks/gpu_profile.py "$OUT/profile_f64_lanes.json" --device $DEV
-             python benchmarks/gpu_profile.py "$OUT/profile_f32.json" --device $DEV --precision f32
-             WARP_METABOLY_LAYOUT=row python benchmarks/gpu_profile.py "$OUT/profile_f64_row.json" --device $DEV
-             WARP_METABOLY_BAND=masked python benchmarks/gpu_profile.py "$OUT/profile_f64_masked.json" --device $DEV
-             # L-BFGS (no Hessian per iteration), and the lanes' Cholesky with the row layout,
-             # whose per-cell rows are contiguous, so a block's lanes read neighbouring words
-             python benchmarks/gpu_profile.py "$OUT/profile_f64_lbfgs.json" --device $DEV --solver lbfgs
-             WARP_METABOLY_FACTOR=lanes WARP_METABOLY_LAYOUT=row python benchmarks/gpu_profile.py "$OUT/profile_f64_lanes_row.json" --device $DEV ;;
+             WARP_METABOLY_FACTOR=block python benchmarks/gpu_profile.py "$OUT/profile_f64_block.json" --device $DEV
+             WARP_METABOLY_FACTOR=block WARP_METABOLY_LAYOUT=row python benchmarks/gpu_profile.py "$OUT/profile_f64_block_row.json" --device $DEV
+             python benchmarks/gpu_profile.py "$OUT/profile_f64_small.json" --device $DEV --cells 32 --steps 20
+             WARP_METABOLY_FACTOR=block python benchmarks/gpu_profile.py "$OUT/profile_f64_block_small.json" --device $DEV --cells 32 --steps 20
+             WARP_METABOLY_FACTOR=block WARP_METABOLY_LAYOUT=row python benchmarks/gpu_profile.py "$OUT/profile_f32_block_row.json" --device $DEV --precision f32
+             python benchmarks/gpu_profile.py "$OUT/profile_f32.json" --device $DEV --precision f32 ;;
     scale) $WM bench scale --device $DEV --cells 10000 --cycles 3 --out "$OUT" \
              --precision $SCALE_PREC --solver $SCALE_SOLVER ;;
     throughput) $WM bench throughput --out "$OUT" --device $DEV \

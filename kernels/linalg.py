@@ -145,10 +145,9 @@ def band_cholesky(L: wp.array3d(dtype=f64), c: int, n: int):
     return ok
 
 
-# Lane-parallel factorization (``WARP_METABOLY_FACTOR=lanes``): one thread block per cell
-# instead of one thread. On a GPU one thread walks a cell's whole factorization, so a batch
-# of 10⁴ cells is ~300 warps on 132 SMs, too few to hide memory latency, and a small batch
-# waits on one thread's chain of ~n·(BAND+1)(BAND+2)/2 dependent-issue updates per attempt.
+# The block kernels (``k_factor_block``, ``k_newton_dir_block``) run one thread block per
+# cell: on a GPU one thread walking a cell's whole factorization leaves a batch of 10⁴ cells
+# at ~2.4 warps per SM, latency-bound on chains of global-memory updates.
 @wp.func_native("WP_TILE_SYNC();")
 def block_sync():
     """Barrier of the thread block (a no-op for one lane, the CPU's default block)."""
@@ -156,51 +155,20 @@ def block_sync():
 
 
 NPAIR = wp.constant(BAND * (BAND - 1) // 2)   # the strict triangle updated per column
-# lanes per cell of k_factor_lanes: one warp (Warp runs one lane per CPU block unless
-# wp.config.enable_cpu_blocks is on, which the tests use to run the lanes on the CPU)
-FACTOR_LANES = 32
+# lanes per cell of the block kernels on CUDA: one warp (Warp runs one lane per CPU block
+# unless wp.config.enable_cpu_blocks is on, which the tests use to run 32 lanes on the CPU)
+BLOCK_LANES = 32
 
 
 @wp.func
-def band_cholesky_lanes(L: wp.array3d(dtype=f64), c: int, n: int, lane: int, nb: int):
-    """:func:`band_cholesky` shared by the ``nb`` lanes of a block, bit-identical to it.
-
-    Per column j every lane computes the pivot itself (the same reads, finished before the
-    last barrier, in the same order: the same value, so ``ok`` and the control flow are
-    uniform over the block); lanes 0…BAND−1 scale one entry of column j each, in place, which
-    no other lane reads before the barrier; then the lanes share the 171 outer-product
-    updates, which write only columns > j, one entry per update, as the serial loop does."""
-    ok = int(1)
-    dmax = band_dmax(L, c, n)
-    for j in range(n):
-        if ok == 1:
-            ljj = column_pivot(L, c, j, dmax)
-            if ljj == f64(0.0):
-                ok = 0
-            else:
-                for d in range(lane, BAND, nb):
-                    if j + d + 1 < n:
-                        L[c, j + d + 1, d + 1] = L[c, j + d + 1, d + 1] / ljj
-                block_sync()
-                if lane == 0:
-                    L[c, j, 0] = ljj      # every lane has read the pivot (barrier above)
-                # the lane's pairs p = lane, lane + nb, … as (a, b), p = a(a − 1)/2 + b, b < a,
-                # stepped in integers (no table, no square root)
-                a = int(1)
-                b = lane
-                while b >= a:
-                    b -= a
-                    a += 1
-                for p in range(lane, NPAIR, nb):
-                    if j + a + 1 < n:
-                        L[c, j + a + 1, a - b] = (L[c, j + a + 1, a - b]
-                                                  - L[c, j + a + 1, a + 1] * L[c, j + b + 1, b + 1])
-                    b += nb
-                    while b >= a:
-                        b -= a
-                        a += 1
-                block_sync()
-    return ok
+def pair_of(p: int):
+    """The p-th (a, b), b < a < BAND, of the column update, p = a(a − 1)/2 + b."""
+    a = int((f64(1.0) + wp.sqrt(f64(1.0) + f64(8.0) * f64(p))) * f64(0.5))
+    if a * (a - 1) // 2 > p:          # guard the float root at exact triangular numbers
+        a -= 1
+    if (a + 1) * a // 2 <= p:
+        a += 1
+    return wp.vec2i(a, p - a * (a - 1) // 2)
 
 
 @wp.func
@@ -221,6 +189,56 @@ def band_solve(L: wp.array3d(dtype=f64), c: int, n: int, b: wp.array3d(dtype=f64
             if m < n:
                 t -= L[c, m, 1 + q] * b[c, s, m]
         b[c, s, i] = t / L[c, i, 0]
+
+
+@wp.func
+def band_solve_window(L: wp.array3d(dtype=f64), c: int, n: int, b: wp.array3d(dtype=f64),
+                      s: int):
+    """:func:`band_solve`, bit for bit, with the solution's last BAND entries held in
+    registers (a window shifted by static indices): each row's dot product waits on no
+    global-memory round trip of the entry solved just before it."""
+    w = vecband()
+    for i in range(n):
+        t = b[c, s, i]
+        for q in range(wp.static(BAND)):
+            m = i - BAND + q
+            if m >= 0:
+                t -= L[c, i, BAND - q] * w[q]
+        x = t / L[c, i, 0]
+        b[c, s, i] = x
+        for q in range(wp.static(BAND - 1)):
+            w[q] = w[q + 1]
+        w[BAND - 1] = x
+    w = vecband()
+    for ii in range(n):
+        i = n - 1 - ii
+        t = b[c, s, i]
+        for q in range(wp.static(BAND)):
+            m = i + 1 + q
+            if m < n:
+                t -= L[c, m, 1 + q] * w[q]
+        x = t / L[c, i, 0]
+        b[c, s, i] = x
+        for qq in range(wp.static(BAND - 1)):
+            q = BAND - 1 - qq
+            w[q] = w[q - 1]
+        w[0] = x
+
+
+@wp.func
+def band_matvec_rows(A: wp.array3d(dtype=f64), c: int, n: int, shift: f64,
+                     v: wp.array3d(dtype=f64), vs: int, out: wp.array3d(dtype=f64), os: int,
+                     lane: int, nb: int):
+    """:func:`band_matvec` of the rows lane, lane + nb, … (each row's sum in its order)."""
+    for i in range(lane, n, nb):
+        acc = shift * v[c, vs, i]
+        for k in range(wp.static(NBAND)):
+            j = i - k
+            if j >= 0:
+                acc += A[c, i, k] * v[c, vs, j]
+            if k > 0 and i + k < n:
+                acc += A[c, i + k, k] * v[c, vs, i + k]
+        out[c, os, i] = acc
 
 
 @wp.func
@@ -419,19 +437,29 @@ def build(dtype):
         factor_tail(c, n, mu, scale, ok, band, fact, U, S, Z, Ainv, work, pre)
 
     # the module is compiled for its launch's block (the precompiled cache holds that one)
-    @wp.kernel(enable_backward=False, module="unique", module_options={"block_dim": FACTOR_LANES})
-    def k_factor_lanes(mask: wp.array(dtype=wp.int32), n: int, nc: int,
+    @wp.kernel(enable_backward=False, module="unique",
+               module_options={"block_dim": BLOCK_LANES, "max_unroll": int(NBAND)})
+    def k_factor_block(mask: wp.array(dtype=wp.int32), n: int, nc: int,
                        band: wp.array3d(dtype=f64), fact: wp.array3d(dtype=f64),
                        U: wp.array3d(dtype=f64), S: wp.array2d(dtype=f64),
                        Z: wp.array3d(dtype=f64), Ainv: wp.array(dtype=wp.mat44d),
                        work: wp.array3d(dtype=f64), pre: wp.array2d(dtype=f64)):
-        """:func:`k_factor` with one block per cell (``wp.launch_tiled``): the copies and
-        the Cholesky shared by the lanes (:func:`band_cholesky_lanes`), the four Woodbury
-        solves on lanes 0–3, the rest on lane 0; the same numbers bit for bit."""
+        """:func:`k_factor` by one block per cell (``wp.launch_tiled``), bit for bit.
+
+        The right-looking Cholesky at column j touches rows j…j + BAND only, so those NBAND
+        rows live in a shared-memory window (row r in slot r mod NBAND, 3.2 KB a cell
+        whatever n): every update is a shared-memory read-modify-write instead of a global
+        one. Per column every lane computes the pivot itself (the same reads in the same
+        order: the same value, so ``ok`` and the control flow are uniform over the block);
+        row j, final once its pivot is known, goes to ``fact``; lanes scale column j's BAND
+        entries, then share its 171 outer-product updates (each entry receives them in
+        k_factor's order, ascending column); row j + NBAND then takes row j's slot. The
+        four Woodbury solves run on lanes 0–3, the couplings on lane 0."""
         c, lane = wp.tid()
         if mask[c] == 0:
             return                     # the whole block: c is the block's
         nb = wp.block_dim()
+        W = wp.tile_zeros(shape=(NBAND, NBAND), dtype=f64, storage="shared")
         if lane == 0:
             for k in range(NW):
                 project_vec(U, c, k, nc)
@@ -441,20 +469,85 @@ def build(dtype):
         mu = f64(1e-9) * scale
         ok = int(0)
         attempt = int(0)
+        rounds_w = (NBAND * NBAND + nb - 1) // nb
+        rounds_r = (NBAND + nb - 1) // nb
+        rounds_s = (BAND + nb - 1) // nb
+        rounds_u = (NPAIR + nb - 1) // nb
         while ok == 0 and attempt < 14:
-            block_sync()               # every lane is done with the last attempt's fact
-            shifted_copy(band, fact, c, n, mu, lane, nb)
-            block_sync()
-            ok = band_cholesky_lanes(fact, c, n, lane, nb)
+            block_sync()               # every lane is done with the last attempt's window
+            # the pivot test's scale: max |B̃_jj| (the max is exact in any order)
+            dmax = f64(0.0)
+            for j in range(n):
+                dmax = wp.max(dmax, wp.abs(band[c, j, 0] + mu))
+            # rows 0…BAND of B̃ = B + µI into the window (a tile op: every lane takes part)
+            for r in range(rounds_w):
+                e = r * nb + lane
+                row = e // NBAND
+                k = e - row * NBAND
+                has = e < NBAND * NBAND and row < n
+                v = f64(0.0)
+                if has:
+                    v = band[c, row, k]
+                    if k == 0:
+                        v = v + mu
+                wp.tile_scatter_masked(W, row, k, v, has)
+            ok = int(1)
+            for j in range(n):
+                if ok == 1:
+                    sj = j % NBAND
+                    s = W[sj, 0]
+                    for k in range(1, wp.static(NBAND)):
+                        s -= W[sj, k] * W[sj, k]
+                    if not (s > f64(1e-14) * dmax):
+                        ok = 0
+                    else:
+                        ljj = wp.sqrt(s)
+                        # row j is final: its pivot, and columns j − k scaled before
+                        for r in range(rounds_r):
+                            k = r * nb + lane
+                            if k < NBAND:
+                                if k == 0:
+                                    fact[c, j, 0] = ljj
+                                else:
+                                    fact[c, j, k] = W[sj, k]
+                        for r in range(rounds_s):
+                            d = r * nb + lane
+                            has = d < BAND and j + d + 1 < n
+                            v = f64(0.0)
+                            sr = (j + d + 1) % NBAND
+                            if has:
+                                v = W[sr, d + 1] / ljj
+                            wp.tile_scatter_masked(W, sr, d + 1, v, has)
+                        for r in range(rounds_u):
+                            p = r * nb + lane
+                            ab = pair_of(wp.min(p, NPAIR - 1))
+                            a = ab[0]
+                            b = ab[1]
+                            has = p < NPAIR and j + a + 1 < n
+                            ra = (j + a + 1) % NBAND
+                            v = f64(0.0)
+                            if has:
+                                v = W[ra, a - b] - W[ra, a + 1] * W[(j + b + 1) % NBAND, b + 1]
+                            wp.tile_scatter_masked(W, ra, a - b, v, has)
+                        # row j + NBAND into row j's slot (row j is read no more)
+                        for r in range(rounds_r):
+                            k = r * nb + lane
+                            has = k < NBAND and j + NBAND < n
+                            v = f64(0.0)
+                            if has:
+                                v = band[c, j + NBAND, k]
+                                if k == 0:
+                                    v = v + mu
+                            wp.tile_scatter_masked(W, sj, k, v, has)
             if ok == 0:
                 mu = mu * f64(10.0)
             attempt += 1
         if lane == 0:
             record_factor(c, mu, scale, ok, pre)
-        if ok != 0:                    # uniform over the block, as in the Cholesky
+        block_sync()                   # every row of fact written
+        if ok != 0:                    # uniform over the block
             # factor_tail's four solves Z = B̃⁻¹U on four lanes, one column each: a column's
-            # arithmetic in band_solve4 is band_solve's, so the numbers are the same; the
-            # solves are about half of factor_tail's work, the rest stays on lane 0
+            # arithmetic in band_solve4 is band_solve's, so the numbers are the same
             for k in range(lane, NW, nb):      # nb = 1 (the CPU's default block): all four
                 for i in range(n):
                     Z[c, k, i] = U[c, k, i]
@@ -600,6 +693,111 @@ def build(dtype):
             precondition(c, n, band, fact, U, S, Z, Ainv, pre, work)
         finish(c, n, nc, g, x, xold, d, info, conv, rigid_scale, pre, work, xtol, rtol, eps)
 
+    @wp.func
+    def hv_rows(A: wp.array3d(dtype=f64), c: int, n: int, shift: f64,
+                U: wp.array3d(dtype=f64), S: wp.array2d(dtype=f64), v: wp.array3d(dtype=f64),
+                vs: int, out: wp.array3d(dtype=f64), os: int, lane: int, nb: int):
+        """:func:`hv` shared by the lanes: each lane its rows (the same sums in the same
+        order); the four dot products Uᵀv are formed by every lane alike (the same value, no
+        broadcast needed)."""
+        band_matvec_rows(A, c, n, shift, v, vs, out, os, lane, nb)
+        dot = wp.vec4d()
+        for i in range(n):
+            vi = v[c, vs, i]
+            dot = dot + wp.vec4d(U[c, 0, i] * vi, U[c, 1, i] * vi, U[c, 2, i] * vi,
+                                 U[c, 3, i] * vi)
+        sk = wp.vec4d(S[c, 0], S[c, 1], S[c, 2], S[c, 3])
+        sd = wp.cw_mul(sk, dot)
+        for i in range(lane, n, nb):
+            o = out[c, os, i]
+            for k in range(NW):
+                if sk[k] != f64(0.0):
+                    o = o + sd[k] * U[c, k, i]
+            out[c, os, i] = o
+
+    @wp.func
+    def precondition_rows(c: int, n: int, band: wp.array3d(dtype=f64),
+                          fact: wp.array3d(dtype=f64), U: wp.array3d(dtype=f64),
+                          S: wp.array2d(dtype=f64), Z: wp.array3d(dtype=f64),
+                          Ainv: wp.array(dtype=wp.mat44d), pre: wp.array2d(dtype=f64),
+                          work: wp.array3d(dtype=f64), lane: int, nb: int):
+        """:func:`precondition` shared by the lanes of a block, bit for bit: the triangular
+        solves on lane 0 (:func:`band_solve_window`), every row-wise stage on all lanes,
+        the dot products formed by every lane alike; a barrier between stages that read
+        rows other lanes wrote."""
+        a00 = pre[c, F_A00]
+        a01 = pre[c, F_A01]
+        a11 = pre[c, F_A11]
+        det = pre[c, F_DET]
+        Ai = Ainv[c]
+        for i in range(lane, n, nb):
+            work[c, 0, i] = f64(0.0)
+            work[c, 1, i] = work[c, 2, i]
+        block_sync()
+        for sweep in range(2):
+            if lane == 0:
+                band_solve_window(fact, c, n, work, 1)
+            block_sync()
+            w = wp.vec4d()
+            for i in range(n):
+                r = work[c, 1, i]
+                w = w + wp.vec4d(U[c, 0, i] * r, U[c, 1, i] * r, U[c, 2, i] * r, U[c, 3, i] * r)
+            tt = Ai @ w
+            for i in range(lane, n, nb):
+                acc = work[c, 1, i]
+                for l in range(NW):
+                    acc -= Z[c, l, i] * S[c, l] * tt[l]
+                work[c, 0, i] = work[c, 0, i] + acc
+            block_sync()
+            for pass_ in range(2):
+                hv_rows(band, c, n, f64(0.0), U, S, work, 0, work, 1, lane, nb)
+                for i in range(lane, n, nb):
+                    work[c, 1, i] = work[c, 2, i] - work[c, 1, i]
+                block_sync()
+                if pass_ == 0 and det > f64(0.0):
+                    r0 = f64(0.0)
+                    r1 = f64(0.0)
+                    for i in range(n):
+                        if i % 4 == 1:
+                            r0 += work[c, 1, i]
+                        if i % 4 == 2:
+                            r1 += work[c, 1, i]
+                    cz = (a11 * r0 - a01 * r1) / det
+                    cp = (a00 * r1 - a01 * r0) / det
+                    for i in range(lane, n, nb):
+                        if i % 4 == 1:
+                            work[c, 0, i] = work[c, 0, i] + cz
+                        if i % 4 == 2:
+                            work[c, 0, i] = work[c, 0, i] + cp
+                    block_sync()
+
+    @wp.kernel(enable_backward=False, module="unique",
+               module_options={"block_dim": BLOCK_LANES, "max_unroll": int(NBAND)})
+    def k_newton_dir_block(mask: wp.array(dtype=wp.int32), n: int, nc: int,
+                           band: wp.array3d(dtype=f64), fact: wp.array3d(dtype=f64),
+                           U: wp.array3d(dtype=f64), S: wp.array2d(dtype=f64),
+                           Z: wp.array3d(dtype=f64), Ainv: wp.array(dtype=wp.mat44d),
+                           pre: wp.array2d(dtype=f64), work: wp.array3d(dtype=f64),
+                           g: wp.array2d(dtype=dtype), x: wp.array2d(dtype=dtype),
+                           xold: wp.array2d(dtype=dtype), d: wp.array2d(dtype=dtype),
+                           info: wp.array2d(dtype=f64), conv: wp.array(dtype=wp.int32),
+                           rigid_scale: wp.array(dtype=wp.vec2d), xtol: f64, rtol: f64,
+                           eps: f64):
+        """:func:`k_newton_dir` by one block per cell (``wp.launch_tiled``), bit for bit."""
+        c, lane = wp.tid()
+        if mask[c] == 0:
+            return                     # the whole block: c is the block's
+        nb = wp.block_dim()
+        for i in range(lane, n, nb):
+            work[c, 0, i] = f64(0.0)
+            work[c, 2, i] = -f64(g[c, i])
+        block_sync()
+        if pre[c, F_OK] != f64(0.0):
+            precondition_rows(c, n, band, fact, U, S, Z, Ainv, pre, work, lane, nb)
+        if lane == 0:
+            finish(c, n, nc, g, x, xold, d, info, conv, rigid_scale, pre, work, xtol, rtol,
+                   eps)
+
     @wp.kernel(enable_backward=False, module="unique", module_options=UNROLL)
     def k_lbfgs_dir(mask: wp.array(dtype=wp.int32), n: int, nc: int, m: int,
                     band: wp.array3d(dtype=f64), fact: wp.array3d(dtype=f64),
@@ -687,6 +885,7 @@ def build(dtype):
             xprev[c, i] = f64(x[c, i])
             gprev[c, i] = f64(g[c, i])
 
-    return dict(k_factor=k_factor, k_factor_lanes=k_factor_lanes, k_newton_dir=k_newton_dir,
+    return dict(k_factor=k_factor, k_factor_block=k_factor_block, k_newton_dir=k_newton_dir,
+                k_newton_dir_block=k_newton_dir_block,
                 k_lbfgs_dir=k_lbfgs_dir, k_lbfgs_update=k_lbfgs_update,
                 k_lbfgs_reset=k_lbfgs_reset)

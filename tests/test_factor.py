@@ -59,16 +59,16 @@ def _factor_outputs(sv, b):
 
 
 def test_lane_parallel_factorization_is_bit_identical(monkeypatch):
-    """k_factor_lanes (WARP_METABOLY_FACTOR=lanes) on 32 lanes per cell — run as CPU fibers
+    """k_factor_block (WARP_METABOLY_FACTOR=block) on 32 lanes per cell — run as CPU fibers
     with wp.config.enable_cpu_blocks, so the barriers are exercised — and on one lane gives
     k_factor's numbers bit for bit, retries included (the three bands of the test above)."""
     import warp as wp
     outs = {}
-    for variant, cpu_blocks in [("thread", False), ("lanes", True), ("lanes", False)]:
+    for variant, cpu_blocks in [("thread", False), ("block", True), ("block", False)]:
         monkeypatch.setenv("WARP_METABOLY_FACTOR", variant)
         monkeypatch.setattr(wp.config, "enable_cpu_blocks", cpu_blocks)
         b, sv, _ = pair([Cell(confinement=1.0)] * 3, numerics(n_el=6))
-        assert sv.factor_lanes == (variant == "lanes")
+        assert sv.factor_block == (variant == "block")
         sv.mask.assign(np.ones(b.n_cells, dtype=np.int32))
         sv.evaluate()
         sv.hessian(sv.mask)
@@ -81,7 +81,7 @@ def test_lane_parallel_factorization_is_bit_identical(monkeypatch):
         outs[variant, cpu_blocks] = _factor_outputs(sv, b)
     ref = outs["thread", False]
     assert ref["pre"][:, F_OK].tolist() == [1.0, 1.0, 1.0]
-    for key in [("lanes", True), ("lanes", False)]:
+    for key in [("block", True), ("block", False)]:
         for name, a in ref.items():
             np.testing.assert_array_equal(outs[key][name], a, err_msg=f"{key} {name}")
 
@@ -95,7 +95,7 @@ def test_lane_parallel_factorization_runs_a_simulation_bit_identically(monkeypat
     num = Numerics(n_el=8, steps_per_cycle=40, cycles=0.25, output_every=5)
     cells = [Cell(confinement=0.875), Cell(confinement=1.0), Cell()]
     runs = []
-    for variant, cpu_blocks in [("thread", False), ("lanes", True)]:
+    for variant, cpu_blocks in [("thread", False), ("block", True)]:
         monkeypatch.setenv("WARP_METABOLY_FACTOR", variant)
         monkeypatch.setattr(wp.config, "enable_cpu_blocks", cpu_blocks)
         fr = simulate(cells, num, device="cpu")

@@ -15,7 +15,7 @@ SWITCHES = {
     "WARP_METABOLY_LAYOUT": ("cell", "row"),
     "WARP_METABOLY_LOOP": ("host", "device", "graph"),
     "WARP_METABOLY_CHECK": ("segment", "step"),
-    "WARP_METABOLY_FACTOR": ("thread", "lanes"),
+    "WARP_METABOLY_FACTOR": ("thread", "block"),
     "WARP_METABOLY_GATHER": ("rows", "cells"),
 }
 

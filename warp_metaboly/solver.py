@@ -60,11 +60,11 @@ def gather_by_cell(device="cpu") -> bool:
     return not wp.get_device(device).is_cuda
 
 
-def factor_lanes() -> bool:
-    """Whether the Cholesky runs on a block of lanes per cell (``WARP_METABOLY_FACTOR=lanes``,
-    ``k_factor_lanes``, bit-identical) instead of one thread per cell (``k_factor``, the
+def factor_block() -> bool:
+    """Whether the Cholesky runs on a block of lanes per cell (``WARP_METABOLY_FACTOR=block``,
+    ``k_factor_block``, bit-identical) instead of one thread per cell (``k_factor``, the
     default): kernels/linalg.py says why both exist."""
-    return env_choice("WARP_METABOLY_FACTOR") == "lanes"
+    return env_choice("WARP_METABOLY_FACTOR") == "block"
 
 
 RUNNING, CONVERGED, MAX_ITER, LINESEARCH_FAILED, NONFINITE, RECOVERED, FAILED, PENETRATED = \
@@ -316,7 +316,7 @@ class StepSolver:
         self.K = A.build(dt, batch.features)
         self.band_name = band_kernel(batch.device)   # resolved (and checked) before any compute
         self.gather_cells = gather_by_cell(batch.device)
-        self.factor_lanes = factor_lanes()
+        self.factor_block = factor_block()
         self.LK = L.build(dt)
         self.SK = _step_kernels(dt)
         C, dev = batch.n_cells, batch.device
@@ -474,9 +474,9 @@ class StepSolver:
         b = self.b
         args = [mask, b.n_dof, b.n_ctrl, b["band"], b["fact"], b["U"], b["S"], self.Z,
                 self.Ainv, self.work, self.pre]
-        if self.factor_lanes:
-            wp.launch_tiled(self.LK["k_factor_lanes"], dim=[b.n_cells], inputs=args,
-                            block_dim=L.FACTOR_LANES, device=b.device)
+        if self.factor_block:
+            wp.launch_tiled(self.LK["k_factor_block"], dim=[b.n_cells], inputs=args,
+                            block_dim=L.BLOCK_LANES, device=b.device)
         else:
             self._launch(self.LK["k_factor"], b.n_cells, args)
 
@@ -496,15 +496,21 @@ class StepSolver:
             if not host_test or int(self.verify.numpy().sum()):   # masked: no-ops if none
                 self.hessian(self.verify)
                 self.factor(self.verify)
-                self._launch(self.LK["k_newton_dir"], b.n_cells, [self.verify, b.n_dof, b.n_ctrl]
-                             + common + tail)
+                self._newton_dir([self.verify, b.n_dof, b.n_ctrl] + common + tail)
                 self._launch(self.LK["k_lbfgs_reset"], b.n_cells, [self.verify, b.n_dof, b["x"],
                              self.xprev, b["g"], self.gprev, self.hcount])
         else:
             self.hessian(self.mask)
             self.factor(self.mask)
-            self._launch(self.LK["k_newton_dir"], b.n_cells, [self.mask, b.n_dof, b.n_ctrl]
-                         + common + tail)
+            self._newton_dir([self.mask, b.n_dof, b.n_ctrl] + common + tail)
+
+    def _newton_dir(self, args) -> None:
+        b = self.b
+        if self.factor_block:
+            wp.launch_tiled(self.LK["k_newton_dir_block"], dim=[b.n_cells], inputs=args,
+                            block_dim=L.BLOCK_LANES, device=b.device)
+        else:
+            self._launch(self.LK["k_newton_dir"], b.n_cells, args)
 
     # -- steps without a host read (check_mode "segment") ----------------------------------
     def can_defer(self) -> bool:
