@@ -50,7 +50,9 @@ Integers given for float fields become floats.
 
 Every problem raises :class:`~warp_metaboly.params.ConfigError` naming the dotted path where
 the offending value was written (``cell[2].activation.period``, ``grid.mu_bar[1]``,
-``defaults.zeta``), the value and what is allowed, before any cell is built for compute.
+``defaults.zeta``), the value and what is allowed, before any cell is built for compute;
+a config with several problems raises :class:`ConfigErrors`, all of them listed. A file
+that is missing, binary or not UTF-8 raises :class:`ConfigFileError` naming the file.
 
 ``RunConfig.raw`` is the validated configuration fully expanded: ``device``, optional
 ``description``, every ``numerics`` key, and one ``[[cell]]`` entry per cell with its label
@@ -67,17 +69,19 @@ import os
 import re
 import tomllib
 from dataclasses import dataclass, fields
-from pathlib import Path
 from typing import Any, Mapping
 
 from .params import (Activation, Cell, ConfigError, Numerics, cell_from_dict,
                      numerics_from_dict, to_dict)
 from .units import parse_quantity
 
-__all__ = ["RunConfig", "load_config", "config_from_dict", "demo_config", "dump_toml",
+__all__ = ["RunConfig", "load_config", "load_document", "config_from_dict", "demo_config",
+           "dump_toml", "read_config_file", "ConfigErrors", "ConfigFileError",
            "FIELD_QUANTITIES", "TOP_LEVEL_KEYS"]
 
 TOP_LEVEL_KEYS = ("description", "device", "numerics", "defaults", "cell", "grid")
+#: most problems one :class:`ConfigErrors` lists
+MAX_REPORTED = 20
 CELL_EXTRA_KEYS = ("name", "replicates")
 MAX_REPLICATES = 1_000_000
 
@@ -148,6 +152,75 @@ class RunConfig:
         return len(self.cells)
 
 
+class ConfigErrors(ConfigError):
+    """Several problems of one config, reported together (one line each); ``field``,
+    ``value`` and ``allowed`` are the first's, ``errors`` all of them."""
+
+    def __init__(self, errors: list[ConfigError]):
+        self.errors = list(errors)
+        first = self.errors[0]
+        self.field, self.value, self.allowed = first.field, first.value, first.allowed
+        ValueError.__init__(self, f"{len(self.errors)} problems:\n"
+                            + "\n".join(f"  {e}" for e in self.errors))
+
+
+class ConfigFileError(ConfigError):
+    """A config file that cannot be read as UTF-8 TOML text: the message names the file
+    and what is wrong with it (field ``"(file)"``, value the path)."""
+
+    def __init__(self, path: str, problem: str):
+        self.field, self.value, self.allowed = "(file)", path, problem
+        ValueError.__init__(self, f"{path}: {problem}")
+
+
+class ConfigFileNotFound(ConfigFileError, FileNotFoundError):
+    """A config path that names no file (a :class:`FileNotFoundError` too)."""
+
+
+def read_config_file(path: str | os.PathLike) -> str:
+    """The text of a TOML config file; :class:`ConfigFileError` names the file and what is
+    wrong: no such file (with the nearest name in its directory), a directory, unreadable,
+    binary, or not UTF-8 (a Latin-1 file, say: its first bad byte and where it is)."""
+    where = os.fspath(path)
+    if not os.path.exists(where):
+        hint = ""
+        folder = os.path.dirname(where) or "."
+        if os.path.isdir(folder):
+            import difflib
+            near = difflib.get_close_matches(os.path.basename(where),
+                                             [f for f in os.listdir(folder)
+                                              if f.endswith(".toml")], n=1)
+            if near:
+                hint = f"; did you mean {os.path.join(os.path.dirname(where), near[0])}?"
+        else:
+            hint = f" (no directory {folder})"
+        raise ConfigFileNotFound(where, "no such file (the config argument is the path of a "
+                                 "TOML file)" + hint)
+    if os.path.isdir(where):
+        raise ConfigFileError(where, "is a directory, not a TOML file")
+    try:
+        with open(where, "rb") as f:
+            data = f.read()
+    except OSError as e:
+        raise ConfigFileError(where, f"cannot be read ({e.strerror or e})") from None
+    if b"\x00" in data:
+        raise ConfigFileError(where, "is a binary file, not TOML text")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        line = data[:e.start].count(b"\n") + 1
+        raise ConfigFileError(where, f"is not UTF-8 text (byte 0x{data[e.start]:02x} on line "
+                              f"{line}); save it as UTF-8 (a TOML file is UTF-8)") from None
+
+
+def parse_toml(text: str, where: str) -> dict:
+    """A TOML document; invalid TOML raises :class:`ConfigError` (field ``"(toml)"``)."""
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError("(toml)", where, f"invalid TOML: {e}") from None
+
+
 # ---------------------------------------------------------------------------------------
 # value conversion
 
@@ -173,10 +246,11 @@ def _require_table(value: Any, path: str) -> Mapping:
 
 
 def _unknown(path: str, tbl: Mapping, allowed) -> None:
-    for key in tbl:
-        if key not in allowed:
-            raise ConfigError(f"{path}.{key}" if path else str(key), tbl[key],
-                              f"unknown key; allowed keys: {', '.join(allowed)}")
+    errors = [ConfigError(f"{path}.{key}" if path else str(key), tbl[key],
+                          f"unknown key; allowed keys: {', '.join(allowed)}")
+              for key in tbl if key not in allowed]
+    if errors:
+        raise errors[0] if len(errors) == 1 else ConfigErrors(errors)
 
 
 def _convert_flat(cls_name: str, tbl: Mapping, path: str) -> dict:
@@ -232,11 +306,23 @@ def _convert_grid(tbl: Any) -> list[tuple[str, list, list[str]]]:
         if not isinstance(values, list) or not values:
             raise ConfigError(path, values, "must be a non-empty array of values")
         conv = [_convert(cls_name, key, v, f"{path}[{j}]") for j, v in enumerate(values)]
+        seen: dict = {}             # a set, not a scan of the values before: O(n) for long axes
         for j, v in enumerate(conv):
-            if v in conv[:j]:
+            h = _hashable(v)
+            if h in seen:
                 raise ConfigError(f"{path}[{j}]", values[j], "grid values must be distinct")
+            seen[h] = j
         axes.append((dotted, conv, [f"{path}[{j}]" for j in range(len(values))]))
     return axes
+
+
+def _hashable(v: Any) -> Any:
+    """A key equal for equal grid values (a wall profile table is a dict)."""
+    if isinstance(v, Mapping):
+        return ("table", repr(sorted(v.items())))
+    if isinstance(v, list):
+        return ("list", repr(v))
+    return v
 
 
 #: the device names a config (and ``--device``) may give; "auto" is the default's choice
@@ -265,46 +351,90 @@ def _fmt(v: Any) -> str:
 # ---------------------------------------------------------------------------------------
 
 def config_from_dict(d: Mapping[str, Any]) -> RunConfig:
-    """A validated :class:`RunConfig` from a parsed TOML document (see the module doc)."""
+    """A validated :class:`RunConfig` from a parsed TOML document (see the module doc).
+
+    Every problem is reported, not only the first: one error raises its
+    :class:`ConfigError`, several a :class:`ConfigErrors` listing them (at most
+    :data:`MAX_REPORTED`; the first of each entry and field)."""
     if not isinstance(d, Mapping):
         raise ConfigError("(config)", d, "must be a table")
-    _unknown("", d, TOP_LEVEL_KEYS)
+    errors: list[ConfigError] = []
+    failed = object()
 
+    def attempt(fn, *args):
+        try:
+            return fn(*args)
+        except ConfigErrors as e:
+            errors.extend(e.errors)
+        except ConfigError as e:
+            errors.append(e)
+        return failed
+
+    attempt(_unknown, "", d, TOP_LEVEL_KEYS)
     description = d.get("description")
     if description is not None and not isinstance(description, str):
-        raise ConfigError("description", description, "must be a string")
-    device = _parse_device(d.get("device", "auto"))
+        errors.append(ConfigError("description", description, "must be a string"))
+    device = attempt(_parse_device, d.get("device", "auto"))
 
-    num_tbl = _convert_flat("Numerics", _require_table(d.get("numerics", {}), "numerics"),
+    def _numerics():
+        tbl = _convert_flat("Numerics", _require_table(d.get("numerics", {}), "numerics"),
                             "numerics")
-    numerics = numerics_from_dict(num_tbl, "numerics")
+        return numerics_from_dict(tbl, "numerics")
+    numerics = attempt(_numerics)
 
-    defaults, def_prov, _ = _convert_cell_table(d.get("defaults", {}), "defaults", extra=False)
+    got = attempt(_convert_cell_table, d.get("defaults", {}), "defaults", False)
+    defaults, def_prov = (({}, {}) if got is failed else got[:2])
+    base_ok = got is not failed     # without valid numerics the cells are checked alone
 
     cell_list = d.get("cell", [])
     if isinstance(cell_list, Mapping):
-        raise ConfigError("cell", cell_list, "must be an array of tables: write [[cell]], "
-                          "not [cell]")
-    if not isinstance(cell_list, list):
-        raise ConfigError("cell", cell_list, "must be an array of tables ([[cell]])")
-    entries = [_convert_cell_table(t, f"cell[{i}]", extra=True) + (f"cell[{i}]",)
-               for i, t in enumerate(cell_list)]
+        errors.append(ConfigError("cell", cell_list, "must be an array of tables: write "
+                                  "[[cell]], not [cell]"))
+        cell_list = []
+    elif not isinstance(cell_list, list):
+        errors.append(ConfigError("cell", cell_list, "must be an array of tables ([[cell]])"))
+        cell_list = []
+    entries = []
+    for i, t in enumerate(cell_list):
+        got = attempt(_convert_cell_table, t, f"cell[{i}]", True)
+        if got is not failed:
+            entries.append(got + (f"cell[{i}]",))
 
-    axes = _convert_grid(d["grid"]) if "grid" in d else []
-    if not entries and not axes:
-        raise ConfigError("cell", None, "at least one [[cell]] table or a [grid] is required")
-    if not entries:
+    axes = attempt(_convert_grid, d["grid"]) if "grid" in d else []
+    grid_ok = axes is not failed
+    if not grid_ok:
+        axes, base_ok = [], False
+    if not cell_list and not axes and grid_ok:
+        errors.append(ConfigError("cell", None, "at least one [[cell]] table or a [grid] is "
+                                  "required"))
+    if not cell_list:
         entries = [({}, {}, {}, "defaults")]
 
     cells: list[Cell] = []
     names: list[str] = []
+    cell_dicts: list[dict] = []
     where: list[str] = []   # the entry each expanded cell came from, for duplicate names
-    combos = list(itertools.product(*[range(len(a[1])) for a in axes]))
-    for values, prov, extras, epath in entries:
+    index: dict[str, int] = {}   # label → its cell, for duplicate labels in O(1)
+    reported: set = set()        # (entry, field) already reported
+    n_seen = 0                   # cells expanded so far, valid or not (the index in errors)
+    combos = itertools.product(*[range(len(a[1])) for a in axes]) if base_ok else ()
+    combos = list(combos)
+    # each grid value's label part once, not once per combination
+    parts_of = [[f"{key}={_fmt(v)}" for v in vals] for key, vals, _ in axes]
+    for values, prov, extras, epath in entries if base_ok else ():
+        if len(errors) >= MAX_REPORTED:
+            break
+        conflict = False
         for key, _, paths in axes:
             if key in prov:
-                raise ConfigError(prov[key], _lookup_dotted(values, key),
-                                  f"also varied by grid.{key}; set it in one place only")
+                errors.append(ConfigError(prov[key], _lookup_dotted(values, key),
+                                          f"also varied by grid.{key}; set it in one place "
+                                          f"only"))
+                conflict = True
+        if conflict:
+            continue
+        head_parts = [extras["name"]] if "name" in extras else \
+            ([f"cell{epath[5:-1]}"] if epath != "defaults" else [])
         for combo in combos:
             merged = {k: (dict(v) if k == "activation" else v) for k, v in defaults.items()}
             merged_prov = dict(def_prov)
@@ -314,19 +444,19 @@ def config_from_dict(d: Mapping[str, Any]) -> RunConfig:
                 else:
                     merged[k] = v
             merged_prov.update(prov)
-            parts = [extras["name"]] if "name" in extras else \
-                    ([f"cell{epath[5:-1]}"] if epath != "defaults" else [])
-            for (key, vals, paths), j in zip(axes, combo):
+            parts = list(head_parts)
+            for a, ((key, vals, paths), j) in enumerate(zip(axes, combo)):
                 if key.startswith("activation."):
                     merged.setdefault("activation", {})[key[11:]] = vals[j]
                 else:
                     merged[key] = vals[j]
                 merged_prov[key] = paths[j]
-                parts.append(f"{key}={_fmt(vals[j])}")
+                parts.append(parts_of[a][j])
             label = ", ".join(parts)
             try:
                 cell = cell_from_dict(merged, prefix="cell")
-                _check_compensable(cell, numerics, "cell")
+                if numerics is not failed:
+                    _check_compensable(cell, numerics, "cell")
             except ConfigError as e:
                 key = e.field[5:] if e.field.startswith("cell.") else e.field
                 head = key.split(".", 1)[0]
@@ -337,25 +467,41 @@ def config_from_dict(d: Mapping[str, Any]) -> RunConfig:
                     src = f"{epath}.{key}"
                 allowed = e.allowed
                 if axes or not src.startswith("cell["):
-                    allowed += f" (in cell {len(cells)}, {label!r})"
-                raise ConfigError(src, e.value, allowed) from None
+                    allowed += f" (in cell {n_seen}, {label!r})"
+                n_seen += extras.get("replicates", 1)
+                if (epath, src) not in reported:
+                    reported.add((epath, src))
+                    errors.append(ConfigError(src, e.value, allowed))
+                if len(errors) >= MAX_REPORTED:
+                    break
+                continue
             n_rep = extras.get("replicates", 1)
+            n_seen += n_rep
+            as_dict = to_dict(cell)          # once per cell, shared by its replicates
             for r in range(n_rep):
                 name = label if n_rep == 1 else f"{label} #{r}"
-                if name in names:
-                    raise ConfigError(f"{epath}.name", extras.get("name", name),
-                                      f"cell labels must be unique; {name!r} is also the "
-                                      f"label of {where[names.index(name)]}")
+                if name in index:
+                    if (epath, "name") not in reported:
+                        reported.add((epath, "name"))
+                        errors.append(ConfigError(
+                            f"{epath}.name", extras.get("name", name),
+                            f"cell labels must be unique; {name!r} is also the label of "
+                            f"{where[index[name]]}"))
+                    continue
+                index[name] = len(names)
                 cells.append(cell)
                 names.append(name)
+                cell_dicts.append(as_dict)
                 where.append(epath)
+    if errors:
+        raise errors[0] if len(errors) == 1 else ConfigErrors(errors[:MAX_REPORTED])
 
     raw: dict[str, Any] = {}
     if description is not None:
         raw["description"] = description
     raw["device"] = device or "auto"
     raw["numerics"] = to_dict(numerics)
-    raw["cell"] = [{"name": n, **to_dict(c)} for n, c in zip(names, cells)]
+    raw["cell"] = [{"name": n, **c} for n, c in zip(names, cell_dicts)]
     return RunConfig(numerics=numerics, cells=cells, names=names, device=device, raw=raw)
 
 
@@ -415,22 +561,28 @@ def load_config(source: str | bytes | os.PathLike) -> RunConfig:
     A ``PathLike`` is always a path; a ``str`` is a path if it names an existing file or
     ends in ``.toml`` without a newline, otherwise TOML text. Invalid TOML raises
     :class:`ConfigError` (field ``"(toml)"``)."""
+    return config_from_dict(load_document(source))
+
+
+def load_document(source: str | bytes | os.PathLike) -> dict:
+    """The TOML document of a path or of TOML text, as :func:`load_config` reads it; a file
+    that cannot be read raises :class:`ConfigFileError` (:func:`read_config_file`)."""
     if isinstance(source, bytes):
-        text, where = source.decode("utf-8"), "<text>"
+        try:
+            text, where = source.decode("utf-8"), "<text>"
+        except UnicodeDecodeError as e:
+            raise ConfigFileError("<text>", f"is not UTF-8 ({e.reason} at byte "
+                                  f"{e.start})") from None
     elif isinstance(source, os.PathLike) or (
             isinstance(source, str) and "\n" not in source
             and (source.endswith(".toml") or os.path.isfile(source))):
         where = os.fspath(source)
-        text = Path(where).read_text(encoding="utf-8")
+        text = read_config_file(where)
     elif isinstance(source, str):
         text, where = source, "<text>"
     else:
         raise TypeError(f"load_config needs a path or TOML text, not {type(source).__name__}")
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError("(toml)", where, f"invalid TOML: {e}") from None
-    return config_from_dict(doc)
+    return parse_toml(text, where)
 
 
 def demo_config() -> RunConfig:

@@ -201,20 +201,10 @@ def _numerics_grid(tbl, base_tbl) -> tuple[tuple, tuple]:
 
 
 def load_sweep(source) -> SweepSpec:
-    """A sweep spec from a TOML path or TOML text (as :func:`config.load_config`)."""
-    if isinstance(source, os.PathLike) or (isinstance(source, str) and "\n" not in source
-                                           and (source.endswith(".toml")
-                                                or os.path.isfile(source))):
-        where = os.fspath(source)
-        with open(where, encoding="utf-8") as f:
-            text = f.read()
-    else:
-        text, where = source, "<text>"
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError("(toml)", where, f"invalid TOML: {e}") from None
-    return sweep_from_dict(doc)
+    """A sweep spec from a TOML path or TOML text (as :func:`config.load_config`; a
+    ``PathLike`` is always a path)."""
+    from .config import load_document
+    return sweep_from_dict(load_document(source))
 
 
 @functools.lru_cache(maxsize=8)
