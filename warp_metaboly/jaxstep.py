@@ -7,8 +7,8 @@ against C̄(γ), bending, volume penalty, contact (p = 3), friction with 𝒱' a
 the motor potential, the plug and the gauge, in the reference's free coordinates (x = T·y,
 the boundary conditions built in). Per-step data (v⁰ at the quadrature points, the frozen
 contact weights κ, the gauge drag) come from the reference's ``_ctx`` for the same step.
-JAX's L-BFGS has no preconditioner and no treatment of the rigid modes (SOLVER-NOTES: plain
-L-BFGS struggles on this functional), so the bench reports how close it gets to the kernels'
+JAX's L-BFGS has no preconditioner and no treatment of the rigid modes (docs/solver.md: plain
+L-BFGS leaves the per-step rigid translation unresolved on this functional), so the bench reports how close it gets to the kernels'
 converged step, not only how fast.
 """
 from __future__ import annotations
