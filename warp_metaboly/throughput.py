@@ -178,7 +178,8 @@ def run_throughput(sizes=CPU_SIZES, precisions=("f64", "f32"), device: str = "cp
                        "max_state_difference": float(np.max(np.abs(xr - x1[:m]))),
                        "compared_with_batch": n if want_jax else m,
                        "blas_threads": REFERENCE_BLAS_THREADS, "blas": pools}
-                log(f"throughput: reference (NumPy, one cell at a time): {r_rate:.2f} "
+                log(f"throughput: reference (NumPy, one cell at a time, "
+                    f"{REFERENCE_BLAS_THREADS} BLAS thread): {r_rate:.2f} "
                     f"cell-steps/s; states differ by {ref['max_state_difference']:.1e} "
                     f"µm from the kernels'")
             rows.append(row)
