@@ -31,6 +31,8 @@ from .envopts import env_choice
 from .kernels import assemble as A
 from .kernels import linalg as L
 from .kernels.terms import wall_profile_offset
+from .status import (ST_CONVERGED, ST_LINESEARCH_FAILED, ST_MAX_ITER, ST_NONFINITE,
+                     ST_PENETRATED, ST_RUNNING, STATUS_NAMES, Status)
 
 def band_kernel(device="cpu") -> str:
     """Which band assembly runs (bit-identical; kernels/assemble.py says why each exists):
@@ -67,12 +69,9 @@ def factor_block() -> bool:
     return env_choice("WARP_METABOLY_FACTOR") == "block"
 
 
-RUNNING, CONVERGED, MAX_ITER, LINESEARCH_FAILED, NONFINITE, RECOVERED, FAILED, PENETRATED = \
-    range(8)
-STATUS_NAMES = {-1: "not computed", RUNNING: "running", CONVERGED: "converged",
-                MAX_ITER: "max_iter", LINESEARCH_FAILED: "linesearch_failed",
-                NONFINITE: "nonfinite", RECOVERED: "recovered", FAILED: "failed",
-                PENETRATED: "penetrated"}
+RUNNING, CONVERGED, MAX_ITER, LINESEARCH_FAILED, NONFINITE, RECOVERED, FAILED, PENETRATED = (
+    Status.RUNNING, Status.CONVERGED, Status.MAX_ITER, Status.LINESEARCH_FAILED,
+    Status.NONFINITE, Status.RECOVERED, Status.FAILED, Status.PENETRATED)
 # A converged step whose cell crosses the wall by more than max(PENETRATION_DELTAS·δ,
 # PENETRATION_REL·r) is a failed step (PENETRATED) and is retried like the others. Checked
 # on the control points: a B-spline lies in the convex hull of its controls, so the curve's
@@ -175,9 +174,9 @@ def _step_kernels(dtype):
                 # no decrease visible in R or in its slope: at the rounding floor this is
                 # convergence (the deformation correction is already below xtol), else failure
                 if info[c, L.I_DMAX] <= xtol and wp.abs(dphi0) <= eps_f * wp.abs(phi0):
-                    status[c] = 1
+                    status[c] = ST_CONVERGED
                 else:
-                    status[c] = 3
+                    status[c] = ST_LINESEARCH_FAILED
 
     @wp.kernel(enable_backward=False, module="unique")
     def k_take(accepted: wp.array(dtype=wp.int32), xt: wp.array2d(dtype=dtype),
@@ -215,13 +214,13 @@ def _step_kernels(dtype):
                 red: wp.array2d(dtype=f64), mask: wp.array(dtype=wp.int32),
                 pending: wp.array(dtype=wp.int32), alpha: wp.array(dtype=f64)):
         c = wp.tid()
-        if conv[c] == 1 and status[c] == 0:
-            status[c] = 1
+        if conv[c] == 1 and status[c] == ST_RUNNING:
+            status[c] = ST_CONVERGED
         conv[c] = 0
-        if status[c] == 0 and not wp.isfinite(red[c, A.R_VAL]):
-            status[c] = 4
+        if status[c] == ST_RUNNING and not wp.isfinite(red[c, A.R_VAL]):
+            status[c] = ST_NONFINITE
         m = int(0)
-        if status[c] == 0:
+        if status[c] == ST_RUNNING:
             m = 1
         mask[c] = m
         pending[c] = m
@@ -248,16 +247,16 @@ def _step_kernels(dtype):
     @wp.kernel(enable_backward=False, module="unique")
     def k_start(active: wp.array(dtype=wp.int32), status: wp.array(dtype=wp.int32)):
         c = wp.tid()
-        st = int(1)
+        st = int(ST_CONVERGED)
         if active[c] != 0:
-            st = 0
+            st = int(ST_RUNNING)
         status[c] = st
 
     @wp.kernel(enable_backward=False, module="unique")
     def k_finish(status: wp.array(dtype=wp.int32)):
         c = wp.tid()
-        if status[c] == 0:
-            status[c] = 2                   # still running at the cap: MAX_ITER
+        if status[c] == ST_RUNNING:
+            status[c] = ST_MAX_ITER         # still running at the cap
 
     @wp.kernel(enable_backward=False, module="unique")
     def k_penetration(x: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype),
@@ -266,7 +265,7 @@ def _step_kernels(dtype):
         # a converged step with a control point beyond the wall r(z) by more than the bound
         # (r(z): r0 + taper·z, plus the profile's offset where the cell has one [D8])
         c = wp.tid()
-        if status[c] != 1:
+        if status[c] != ST_CONVERGED:
             return
         r0 = f64(stepv[c, A.S_RWALL])
         if not wp.isfinite(r0):
@@ -280,7 +279,7 @@ def _step_kernels(dtype):
             if nw > 0:
                 rw = rw + wall_profile_offset(wall, c, nw, zI)[0]
             if f64(x[c, 4 * I]) - rw > bound:
-                status[c] = 7               # PENETRATED
+                status[c] = ST_PENETRATED
                 return
 
     @wp.kernel(enable_backward=False, module="unique")
