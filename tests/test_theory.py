@@ -562,8 +562,8 @@ def test_plot_strip_png(tmp_path):
 # Units
 # ----------------------------------------------------------------------------------------
 
-def test_convert_factors_from_model_md():
-    # MODEL.md "Units": 1 Pa·s/m = 1e-9 nN·s/µm³, 1 N·s/m⁵ = 1e-21 nN·s/µm⁵, η 1e-3 → 1e-6
+def test_convert_factors_of_the_units_table():
+    # docs/theory.md "Units": 1 Pa·s/m = 1e-9 nN·s/µm³, 1 N·s/m⁵ = 1e-21 nN·s/µm⁵, η 1e-3 → 1e-6
     assert T.convert(1.0, "friction") == pytest.approx(1e-9)
     assert T.convert(5e16, "resistance") == pytest.approx(5e-5)
     assert T.convert(1e-3, "viscosity") == pytest.approx(1e-6)
