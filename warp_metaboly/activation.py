@@ -2,7 +2,7 @@
 
 The SI infers v⁰ from unconfined shape dynamics but does not print it. The family here is
 defined through the shear it would produce unloaded, γ̄(σ, t), with v⁰ = w·∂γ̄/∂t capped at
-v_max (MODEL.md §7):
+v_max ([D7] of docs/model.md):
 
     γ̄(σ, t) = B(σ, t) + β(t)·e(σ),   B = A·sin(πσ)·Σ_k exp(−x_k²/(2ℓ²)),
     x_k = ((1 − σ) − c·t − phase·Λ) mod Λ + kΛ,   c = Λ/T,

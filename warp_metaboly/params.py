@@ -639,8 +639,8 @@ def rest_volume_estimate(a: float, b: float, rest_shear: float, envelope_p: floa
 
 def _meridian(u, aG: float, bG: float, n: float):
     """ρ_Γ(u) and a₀ = |x_Γ′|(u) of Γ's meridian z = −a_Γ cos πu: for n = 2 the prolate
-    b_Γ sin πu with its exact derivative (the prolate's numbers bit for bit as before the
-    exponent existed), else ``geometry.meridian_radius`` with ρ′ by finite differences."""
+    b_Γ sin πu with its exact derivative (closed forms), else ``geometry.meridian_radius``
+    with ρ′ by finite differences."""
     import numpy as np
     if n == 2.0:
         return (bG * np.sin(np.pi * u),
