@@ -2,7 +2,7 @@
 # The GPU acceptance runs. Device calls are limited to 600 s and the machine goes back after
 # 30 s idle, so one call runs several stages, each under its own time limit:
 #   python benchmarks/precompile_cuda.py .wpcache && tar -cJf .wpcache.tar.xz .wpcache
-#   ../shared/gpu/stage.sh zarr .            # here, once per code change
+#   stage .stage1/ and .stage2/ (Warp's wheel split for the carry limit), once per code change
 #   call 1: bash .stage1/keep.sh              (carry [".stage1"])
 #   call 2: source .stage2/install.sh && bash benchmarks/gpu_session.sh smoke scale …
 #           (carry [".stage2", ".wpcache.tar.xz"])
@@ -103,7 +103,7 @@ print(dump_toml(d))
 PY
       { time $WM sweep /tmp/slice_d.toml --out /tmp/slice_d.zarr --overwrite --device ${DEV%%:*}; } 2>&1 | tail -6 ;;
     wp) # the reference (one cell, n_el 80, T/800) on the CPU: latency-bound on a GPU, it ran
-        # past the whole 120 s stage of stop 29 (8.8 s on one CPU core)
+        # past a whole 120 s stage (8.8 s on one CPU core)
         $WM bench work-precision --out "$OUT" --device $DEV --reference-device cpu ;;
     precision)   # the phase spec's d-slice (µ̄ 1e-5, ζ 5e-5) in float32 and float64, one sweep
       python -P - <<'PY' > /tmp/slice.toml

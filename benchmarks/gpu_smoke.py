@@ -1,7 +1,7 @@
 """Short CPU/GPU agreement check of the current kernels (Newton and L-BFGS, f64 and f32; on
 the GPU both the host loop and the captured-graph loop): two cells, 10 steps from a
 stress-free start, states compared with the CPU host loop. Then the default cell's rest
-relaxation (D10; its start was rounding-sensitive until stop 12) on both devices, and a short
+relaxation (D10) on both devices, and a short
 run on CUDA with the host reads deferred to output times (check mode "segment", the CUDA
 default) against per-step reads.
 

@@ -6,7 +6,7 @@ drags [D6]. One thread per cell: project the band onto the BC subspace, factoriz
 (Cholesky, with a Levenberg shift where it is not positive definite), add the rank-one terms
 by Woodbury, then correct the two rigid modes (axial translation, rotation in ψ) by an
 exact 2×2 coarse solve on the residual — those modes have eigenvalues ~1e-9 of the largest
-(SOLVER-NOTES) and carry the locomotion, so they get their own solve instead of inheriting
+(docs/solver.md) and carry the locomotion, so they get their own solve instead of inheriting
 the factorization's round-off.
 """
 
@@ -118,11 +118,10 @@ def band_cholesky(L: wp.array3d(dtype=f64), c: int, n: int):
     Off the diagonal right-looking: column j is scaled, then its outer product leaves the
     strict (BAND × BAND) triangle below it, 171 independent updates per column instead of a
     chain of dependent dot products; each entry receives them in the left-looking form's order
-    (ascending column). The pivot is the left-looking dot product (descending column), as
-    before: the result is bit-identical to the left-looking loops this replaced, so stores
-    made before the change reproduce. (The rest-shape relaxation (D10) once amplified such
-    rounding differences; since its start is Γ's compatible image it propagates them
-    linearly, docs/status.md.)"""
+    (ascending column). The pivot is the left-looking dot product (descending column), so the
+    factorization is bit-identical to the left-looking form and the committed stores
+    reproduce; the rest relaxation (D10) propagates rounding differences linearly from its
+    compatible-image start (docs/model.md, D10)."""
     ok = int(1)
     dmax = band_dmax(L, c, n)
     for j in range(n):

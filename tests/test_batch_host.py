@@ -3,7 +3,7 @@ same results and the same errors as per cell.
 
 Why it matters: the compensability check took ≈ 75 ms a cell on the host (64 activation
 times, a bisection each). Done per cell, a 1e4-cell GPU batch spent ≈ 12 min of host time
-before its first step, and the 2223-point phase sweep ≈ 165 s (stop 17, measured on CPU:
+before its first step, and the 2223-point phase sweep ≈ 165 s (measured on CPU:
 64 cells 4.7–5.0 s → 0.03 s to build).
 """
 import dataclasses

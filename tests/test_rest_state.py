@@ -1,8 +1,8 @@
 """[D10] The rest-shape relaxation is well posed: every step converges, and its result (the
 target volume V̄ and the rest cell) depends continuously on X⁰ and hardly on the resolution.
 
-Until stop 12 X⁰ was Γ itself with γ = γ₀ and ψ = 0 (E ≈ 1e6 nN·µm): its first step ended at
-max_iter, and where it landed depended on rounding. Measured then at n_el 20: a relative
+X⁰ = Γ itself with γ = γ₀ and ψ = 0 (E ≈ 1e6 nN·µm) is not used: its first step ends at
+max_iter, and where it lands depends on rounding. Measured at n_el 20: a relative
 perturbation of 1e-8 of X⁰ sent V̄ from 2626.6 to 3414 or 3422 µm³ (cells no later step
 converged from); n_el 24 landed at 2556 µm³ (the work-precision outlier). A device with other
 rounding (a GPU) would have started from another rest cell.

@@ -97,9 +97,9 @@ def rest_state_controls(quad: geometry.Quadrature, ref: geometry.Reference, cell
     ρ = ρ₀√(1+γ²), ρψ′ = γa₀ρ₀/ρ, z′ = √(max(0, a₀²/(1+γ²) − ρ′²)), fitted by least squares
     (BCs built in) on 40·n_el+1 samples; γ from ``rest_shear_controls``. For the uniform
     γ₀ (p = 0) the image does not exist at the poles (z′ clipped to 0 there), which the
-    relaxation then creeps out. Why not Γ itself, (ρ₀, z₀, 0, γ₀), as until stop 12: that
+    relaxation then creeps out. Why not Γ itself, (ρ₀, z₀, 0, γ₀), as X⁰: that
     start stores E ≈ 1e6 nN·µm everywhere (radius √(1+γ₀²) too small, no twist), its first
-    Newton step ended at max_iter and where it landed depended on rounding — a relative
+    Newton step ends at max_iter and where it lands depends on rounding — a relative
     perturbation of 1e-8 of X⁰ moved V̄ from 2626.6 to 3422 µm³ (a cell from which no
     step converges), and n_el = 24 landed at 2556 µm³ (the work-precision outlier). From
     the image every step converges in ≈ 4 iterations, V̄ = 2628.3–2628.5 µm³ for n_el 12–40

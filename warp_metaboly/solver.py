@@ -4,7 +4,7 @@ Per cell: its own Hessian (banded + rank-one, factorized in float64), its own li
 its own convergence test and status code; a cell that has converged or failed stops costing
 work (every kernel returns early on a masked cell).
 
-Why Newton and not plain L-BFGS: SOLVER-NOTES.md measured L-BFGS-B stalling near a 1e-6
+Why Newton and not plain L-BFGS (docs/solver.md): a NumPy prototype measured L-BFGS-B stalling near a 1e-6
 relative gradient on this functional and leaving the per-step rigid translation — the
 locomotion — unresolved (condition ~1e9, the two rigid modes held only by wall friction).
 Here (a) the preconditioner is the full banded Hessian, (b) the rigid modes get an exact 2×2
@@ -39,10 +39,10 @@ def band_kernel(device="cpu") -> str:
     ``k_band_cells`` (one thread per cell scattering each element's block), ``k_band`` (a
     thread per (cell, row), the masked 9 × 9 nest) or ``k_band_fields`` (the same threads,
     the 3 × 3 field-offset nest). By default the fields nest on CUDA and the per-cell scatter
-    on the CPU, each the fastest where it runs: on an H200 (stop 29, 1e4 cells × 5 steps,
-    f64) k_band took 322.5 ms of the step's 693 ms and k_band_fields 71.5 ms; on a 2-core CPU
-    (stop 30, 64 cells) a launch of k_band_cells takes ≈ 0.43× k_band's and k_band_fields
-    ≈ 2.3× (docs/status.md). ``WARP_METABOLY_BAND=cells|masked|fields`` overrides it."""
+    on the CPU, each the fastest where it runs: on an H200 (1e4 cells × 5 steps, f64;
+    benchmarks/results/profile_f64_masked_gpu_h200.json, profile_f64_gpu_h200.json) k_band
+    takes 322.5 ms of the step's 693 ms and k_band_fields 71.5 ms; on a 2-core CPU (64 cells)
+    a launch of k_band_cells takes ≈ 0.43× k_band's and k_band_fields ≈ 2.3×. ``WARP_METABOLY_BAND=cells|masked|fields`` overrides it."""
     forced = env_choice("WARP_METABOLY_BAND")
     if forced:
         return {"fields": "k_band_fields", "masked": "k_band", "cells": "k_band_cells"}[forced]
@@ -146,7 +146,7 @@ def _step_kernels(dtype):
                   alpha: wp.array(dtype=f64), accepted: wp.array(dtype=wp.int32),
                   status: wp.array(dtype=wp.int32), eps_f: f64, xtol: f64):
         """Armijo on R, or — where the decrease is below the rounding of R — a decrease of
-        the directional derivative (SOLVER-NOTES: function differences near machine
+        the directional derivative (docs/solver.md: function differences near machine
         precision are invisible)."""
         c = wp.tid()
         if pending[c] == 0:
