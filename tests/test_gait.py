@@ -229,7 +229,7 @@ def test_cli_plot(store, tmp_path, capsys):
 
 
 def test_cli_plot_errors(tmp_path, capsys):
-    assert cli_plot.main([str(tmp_path / "missing.zarr"), "--out", str(tmp_path)]) == 2
+    assert cli_plot.main([str(tmp_path / "missing.zarr"), "--out", str(tmp_path)]) == 3
     assert "no store" in capsys.readouterr().err
 
 

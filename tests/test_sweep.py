@@ -262,9 +262,11 @@ def test_resume_refuses_another_spec_and_version(spec_file, reference_store, tmp
     with pytest.raises(SweepSpecError, match="0.0.0-other"):
         run_sweep(load_sweep(spec_file), out, device="cpu", resume=True)
     assert _snapshot(out) == snap
-    # the CLI says the same on stderr with exit code 2
+    # the CLI says the same on stderr with the store's exit code
     from warp_metaboly.cli import main
-    assert main(["sweep", spec_file, "--out", out, "--resume", "--device", "cpu"]) == 2
+    from warp_metaboly.exitcodes import ExitCode
+    assert main(["sweep", spec_file, "--out", out, "--resume", "--device", "cpu"]) \
+        == ExitCode.STORE
 
 
 def test_a_second_writer_is_refused_and_a_stale_lock_is_taken_over(spec_file, reference_store,

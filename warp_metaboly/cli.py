@@ -56,27 +56,55 @@ def _quiet_warp():
 
 
 def cmd_run(args) -> int:
+    """``warp-metaboly run``: its failures are raised and become messages and exit codes in
+    :func:`warp_metaboly.cli_errors.run_command`."""
+    from pathlib import Path
+    from .config import load_document
+    from .exitcodes import ExitCode, UserFacingError
     from .params import ConfigError
-    from .sweep import load_sweep
-    try:
-        spec = load_sweep(args.config)         # a sweep spec runs as one batch too
-        if spec.blocks:
-            raise ConfigError("grid.numerics", [k for k, _ in spec.numerics_axes],
-                              "a run is one batch with one numerics: run this spec with "
-                              "'warp-metaboly sweep'")
-        cfg = spec.config
-        numerics = cfg.numerics
-        if args.precision:
-            import dataclasses
-            numerics = dataclasses.replace(numerics, precision=args.precision).validate()
-    except (ConfigError, OSError) as e:
-        print(f"warp-metaboly run: {e}", file=sys.stderr)
-        return 2
+    from .sweep import sweep_from_dict
+    from .sweep_plan import outline
+    doc = load_document(Path(args.config))      # a path, never TOML text
+    # counted before the cells are expanded: a run too large for the machine is refused in
+    # a second, not after minutes of expansion
+    rough = outline(doc, check=False)
+    if rough is not None and rough.blocks:
+        raise ConfigError("grid.numerics", [k for k, _ in rough.numerics_axes],
+                          "a run is one batch with one numerics: run this spec with "
+                          "'warp-metaboly sweep'")
+    device = None
+    if rough is not None:
+        _quiet_warp()
+        device = _device(args.device or rough.config.device)
+        _run_estimate(args, _numerics(args, rough.config.numerics), rough.n_cells, device,
+                      warn=not args.dry_run)
+    spec = sweep_from_dict(doc)                  # a sweep spec runs as one batch too
+    if spec.blocks:
+        raise ConfigError("grid.numerics", [k for k, _ in spec.numerics_axes],
+                          "a run is one batch with one numerics: run this spec with "
+                          "'warp-metaboly sweep'")
+    cfg = spec.config
+    numerics = _numerics(args, cfg.numerics)
+    if device is None:
+        _quiet_warp()
+        device = _device(args.device or cfg.device)
+    if args.dry_run:
+        for line in _run_estimate(args, numerics, cfg.n_cells, device):
+            print(line)
+        print(f"store: {args.out}: " + ("exists" if os.path.exists(args.out) else "new"))
+        print("nothing was computed or written (--dry-run)")
+        return ExitCode.OK
     if refuse_existing("run", args):
-        return 2
+        return ExitCode.BAD_INPUT
+    from .cli_errors import check_out, skeleton
+    check_out(args.out)
+    resume, overwrite = args.resume, args.overwrite
+    if resume and skeleton(args.out):
+        # its creation stopped before any frame (a full disk, a kill): made anew
+        print(f"note: {args.out} holds no computed frame (its creation was interrupted); "
+              f"it is made anew", file=sys.stderr, flush=True)
+        resume, overwrite = False, True
     _edge_note(cfg.cells, numerics)
-    _quiet_warp()
-    device = _device(args.device or cfg.device)
     from .sweep_plan import run_hint
     hint = run_hint(args.config, cfg.n_cells, device)
     if hint:
@@ -84,19 +112,59 @@ def cmd_run(args) -> int:
     if (args.device or cfg.device) in (None, "auto"):
         _gpu_small_note(cfg.n_cells, device)
     from .simulate import ResumeError, simulate
-    from .store import StoreLockedError
     raw = dict(cfg.raw)
     raw["numerics"] = dict(raw.get("numerics", {}), precision=numerics.precision)
     try:
         fr = simulate(cfg.cells, numerics, names=cfg.names, store=args.out, device=device,
-                      config_raw=raw, overwrite=args.overwrite, resume=args.resume,
+                      config_raw=raw, overwrite=overwrite, resume=resume,
                       on_progress=_progress("run"), budget=args.budget)
-    except (ResumeError, StoreLockedError, ValueError) as e:
-        print(f"warp-metaboly run: {e}", file=sys.stderr)
-        return 2
+    except ResumeError:
+        raise
+    except ValueError as e:             # simulate's own checks of its arguments
+        from .cli_errors import translate
+        if translate(e, args) is not None:
+            raise
+        raise UserFacingError(str(e)) from None
     _summary(fr, cfg.names)
     print(f"store: {args.out} ({fr.wall_time:.1f} s on {device})")
-    return 0
+    return _failed_cells("run", fr.status, cfg.names, args.out)
+
+
+def _numerics(args, numerics):
+    if args.precision:
+        import dataclasses
+        return dataclasses.replace(numerics, precision=args.precision).validate()
+    return numerics
+
+
+def _run_estimate(args, numerics, n_cells: int, device: str, warn: bool = False) -> list[str]:
+    """The memory and time of a run (:mod:`warp_metaboly.resources`): refused with the
+    numbers (exit code RESOURCES) when it does not fit, unless ``--force``; the warnings
+    printed with ``warn``; the ``--dry-run`` lines returned."""
+    from . import resources
+    est = resources.estimate([(numerics, n_cells)], device, kind="run")
+    warnings = resources.check(est, args.out, force=args.force)
+    if warn:
+        for w in warnings:
+            print(w, file=sys.stderr, flush=True)
+    return [f"cells: {n_cells} on {device}"] + resources.describe(est) + warnings
+
+
+def _failed_cells(command: str, status, names, store: str) -> int:
+    """CELLS_FAILED, with a line naming how many and which, when a cell's worst status is
+    neither converged nor recovered; else OK."""
+    import numpy as np
+    from .exitcodes import ExitCode
+    from .solver import CONVERGED, RECOVERED, STATUS_NAMES
+    worst = np.max(np.asarray(status), axis=-1) if np.ndim(status) > 1 else np.asarray(status)
+    bad = [i for i, w in enumerate(worst) if w >= 0 and w not in (CONVERGED, RECOVERED)]
+    if not bad:
+        return ExitCode.OK
+    shown = ", ".join(f"{names[i]!r} ({STATUS_NAMES.get(int(worst[i]), int(worst[i]))})"
+                      for i in bad[:3]) + (", …" if len(bad) > 3 else "")
+    print(f"warp-metaboly {command}: {len(bad)} of {len(worst)} cells failed: {shown}; their "
+          f"status is in {store} (the frames after a failure are frozen)", file=sys.stderr)
+    return ExitCode.CELLS_FAILED
 
 
 def _gpu_small_note(n_cells: int, device: str) -> None:
@@ -167,6 +235,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--budget", action="store_true",
                    help="also the per-cycle power budget into the store (budget_* arrays; "
                         "slow: the reference evaluates every step)")
+    r.add_argument("--dry-run", action="store_true",
+                   help="validate the config and print the memory and time it needs; "
+                        "nothing is computed or written")
+    r.add_argument("--force", action="store_true",
+                   help="run even when the estimate says it does not fit this machine")
     r.set_defaults(func=cmd_run)
     d = sub.add_parser("demo", help="the SI's four confinements and a free cell, 3 cycles")
     d.add_argument("--out", default="warp_metaboly_demo", help="output directory")
@@ -181,8 +254,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    """The command line; a failure ends in a message and an exit code
+    (:mod:`warp_metaboly.cli_errors`, :class:`~warp_metaboly.exitcodes.ExitCode`)."""
+    from .cli_errors import run_command
     args = build_parser().parse_args(argv)
-    return int(args.func(args) or 0)
+    return run_command(args)
 
 
 if __name__ == "__main__":

@@ -8,9 +8,11 @@ every cell when omitted), ``speed`` (``figures.speed_vs_confinement``, all cells
 made by ``all`` only when some cell's wall is not uniform); ``all``
 (default) makes every kind. A sweep store (``warp-metaboly sweep``) has ``phase``
 (``phase.phase_diagram``) and, when its spec has a ``[grid.numerics]`` table, ``convergence``
-(``convergence.convergence_figure``, its table printed too). Prints each path written; returns 0, or 2 with a one-line
-message on stderr when the store does not exist or ``--cell`` is out of range. The store is
-only read.
+(``convergence.convergence_figure``, its table printed too). Prints each path written and
+returns 0 (with a warning line when the store is incomplete: an interrupted run or sweep);
+with a one-line message on stderr it returns STORE (3) when the store does not exist or
+cannot be read (a corrupt ``zarr.json`` is named), BAD_INPUT (2) when ``--cell`` or
+``--kind`` does not fit the store. The store is only read.
 """
 from __future__ import annotations
 
@@ -38,20 +40,44 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     return p
 
 
-def _fail(msg: str) -> int:
+def _fail(msg: str, code: int = 2) -> int:
     print(f"warp-metaboly plot: {msg}", file=sys.stderr)
-    return 2
+    return code
+
+
+def _incomplete(store: str, sweep: bool) -> str | None:
+    """A warning when the store is not complete (an interrupted run or sweep): how much
+    of it was computed, and how to complete it."""
+    import numpy as np
+    import zarr
+    g = zarr.open_group(store, mode="r")
+    if g.attrs.get("complete") is True:
+        return None
+    what = "points" if sweep else "frames"
+    done = ""
+    if "status" in g:
+        st = np.asarray(g["status"][...])
+        n_done = int(np.sum(st >= 0)) if sweep else int(np.sum(np.all(st >= 0, axis=0)))
+        total = st.size if sweep else (st.shape[1] if st.ndim > 1 else st.size)
+        done = f": {n_done} of {total} {what} computed"
+    return (f"warning: {store} is incomplete{done} (an interrupted run; the same command "
+            f"with --resume completes it); the figures show what is there")
 
 
 def run(args) -> int:
+    from .exitcodes import ExitCode
     store = args.store
     if not os.path.isfile(os.path.join(store, "zarr.json")):
         return _fail(f"no store at {store!r} (expected a zarr store written by "
-                     f"warp-metaboly run or demo)")
+                     f"warp-metaboly run or demo)", ExitCode.STORE)
     from .sweep_store import is_sweep_store
     from .phase import phase_diagram
     stem = os.path.splitext(os.path.basename(os.path.normpath(store)))[0]
-    if is_sweep_store(store):
+    sweep = is_sweep_store(store)
+    warning = _incomplete(store, sweep)
+    if warning:
+        print(warning, file=sys.stderr, flush=True)
+    if sweep:
         if args.kind not in ("all",) + SWEEP_KINDS:
             return _fail(f"--kind {args.kind} needs a run store; {store!r} is a sweep store "
                          f"(kinds: {', '.join(SWEEP_KINDS)})")
@@ -77,7 +103,10 @@ def run(args) -> int:
     try:
         d = F.load(store)
     except (ValueError, OSError) as e:
-        return _fail(f"cannot read {store!r}: {e}")
+        from .cli_errors import bad_metadata
+        bad = bad_metadata(store)
+        return _fail(f"cannot read {store!r}: " + (f"{bad} is corrupt" if bad else str(e)),
+                     ExitCode.STORE)
     n_cells = d["t"].shape[0]
     if args.cell is not None and not 0 <= args.cell < n_cells:
         return _fail(f"--cell {args.cell} outside [0, {n_cells - 1}] ({n_cells} cells in "
@@ -124,7 +153,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     sub = p.add_subparsers(dest="command", required=True)
     add_parser(sub)
     args = p.parse_args(["plot", *(argv or [])] if not argv or argv[0] != "plot" else argv)
-    return int(args.func(args) or 0)
+    from .cli_errors import run_command
+    return run_command(args)
 
 
 if __name__ == "__main__":

@@ -1,9 +1,13 @@
 """``warp-metaboly sweep SPEC --out STORE [--resume] [--workers N | --scheduler ADDRESS] [--dry-run]``.
 
-Validates the spec before anything is computed or written (exit 2 with the field named),
-refuses an existing store without ``--resume``/``--overwrite``, and prints a progress line
-per batch: points done, points/s, ETA and points without a valid gait so far. ``--dry-run``
-prints the plan (:mod:`warp_metaboly.sweep_plan`) and stops.
+Counts the points first (a line at once, with the memory and time estimate, even for 10⁶
+points), validates the spec before anything is computed or written (exit code BAD_INPUT with
+the field named), refuses an existing store without ``--resume``/``--overwrite``, a batch
+that does not fit the machine (RESOURCES, unless ``--force``) and an unreachable
+``--scheduler`` (RESOURCES, nothing written), and prints a progress line per batch: points
+done, points/s, ETA and points without a valid gait so far. Ends with CELLS_FAILED when a
+point's solver failed. ``--dry-run`` prints the plan (:mod:`warp_metaboly.sweep_plan`) and
+stops.
 """
 from __future__ import annotations
 
@@ -29,8 +33,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int, default=None,
                    help="points per batch (new stores only; default: the spec's or auto)")
     p.add_argument("--dry-run", action="store_true",
-                   help="print the plan (points, axes, steps, batches, the store's progress "
-                        "and measured rate) and stop: nothing is computed or written")
+                   help="print the plan (points, axes, steps, batches, memory and time, the "
+                        "store's progress and measured rate) and stop: nothing is computed "
+                        "or written")
+    p.add_argument("--force", action="store_true",
+                   help="run even when the estimate says a batch does not fit this machine")
     p.set_defaults(func=run)
     return p
 
@@ -72,48 +79,59 @@ def _step_progress():
 
 
 def run(args) -> int:
-    from .params import ConfigError
-    from .sweep import SweepSpecError, load_sweep, run_sweep
-    from .store import StoreLockedError
-    try:
-        spec = load_sweep(args.spec)
-    except (ConfigError, OSError) as e:
-        print(f"warp-metaboly sweep: {e}", file=sys.stderr)
-        return 2
+    """``warp-metaboly sweep``: its failures are raised and become messages and exit codes
+    in :func:`warp_metaboly.cli_errors.run_command`."""
+    import os
+    from pathlib import Path
+    from .config import load_document
+    from .exitcodes import ExitCode, UserFacingError
+    from .sweep import load_sweep, run_sweep
+    from .sweep_plan import FULL_PLAN_POINTS, outline
     if args.workers is not None and args.workers < 1:
-        print(f"warp-metaboly sweep: --workers = {args.workers}: must be >= 1", file=sys.stderr)
-        return 2
+        raise UserFacingError(f"--workers = {args.workers}: must be >= 1")
     if args.batch_size is not None and args.batch_size < 1:
-        print(f"warp-metaboly sweep: --batch-size = {args.batch_size}: must be >= 1",
-              file=sys.stderr)
-        return 2
+        raise UserFacingError(f"--batch-size = {args.batch_size}: must be >= 1")
+    doc = load_document(Path(args.spec))        # a path, never TOML text
+    rough = outline(doc, check=False)           # counted, not expanded: prompt for 1e6 points
     from .cli import _quiet_warp, refuse_existing
     from .sweep import _default_device
     _quiet_warp()
     try:        # the device the batches run on, checked here unless the cluster's workers
-        device = _default_device(args.device or spec.config.device,
+        device = _default_device(args.device or (rough.config.device if rough else None),
                                  local=args.scheduler is None)
     except ValueError as e:
-        print(f"warp-metaboly sweep: {e}", file=sys.stderr)
-        return 2
+        raise UserFacingError(str(e)) from None
     if args.dry_run:
         from .sweep_plan import describe
-        try:
-            print(describe(spec, args.out, device, args.workers, args.batch_size,
-                           source=args.spec))
-        except (SweepSpecError, ValueError, OSError) as e:
-            print(f"warp-metaboly sweep: {e}", file=sys.stderr)
-            return 2
-        return 0
+        if rough is not None and rough.n_points > FULL_PLAN_POINTS:
+            plan = outline(doc)                  # checked by axis values and a sample
+        else:
+            plan = load_sweep(Path(args.spec))
+        print(describe(plan, args.out, device, args.workers, args.batch_size,
+                       source=args.spec))
+        return ExitCode.OK
     if refuse_existing("sweep", args):
-        return 2
+        return ExitCode.BAD_INPUT
+    from .cli_errors import check_out, probe_scheduler, skeleton
+    check_out(args.out)
+    if args.scheduler:
+        probe_scheduler(args.scheduler)
+    n = rough.n_points if rough is not None else None
+    if n is not None:
+        print(f"warp-metaboly sweep: {n} points from {args.spec}"
+              + (f", {args.workers} workers" if args.workers else "")
+              + (f", scheduler {args.scheduler}" if args.scheduler else "")
+              + ("; expanding and validating them" if n > FULL_PLAN_POINTS else ""),
+              flush=True)
+        _estimate(rough, device, args)
+    spec = load_sweep(Path(args.spec))
+    if n is None:
+        print(f"warp-metaboly sweep: {spec.n_points} points from {args.spec}", flush=True)
+        _estimate(spec, device, args)
     from .resolution import spec_note
     note = spec_note(spec)
     if note:
         print(note, file=sys.stderr, flush=True)
-    print(f"warp-metaboly sweep: {spec.n_points} points from {args.spec}"
-          + (f", {args.workers} workers" if args.workers else "")
-          + (f", scheduler {args.scheduler}" if args.scheduler else ""), flush=True)
     from .sweep_plan import cpu_hint
     hint = cpu_hint(spec, device, args.workers, args.scheduler)
     if hint:
@@ -121,14 +139,23 @@ def run(args) -> int:
     if (args.device or spec.config.device) in (None, "auto") and args.scheduler is None:
         from .cli import _gpu_small_note      # a sweep's point is one cell of a batch
         _gpu_small_note(spec.n_points, device)
+    resume, overwrite = args.resume, args.overwrite
+    if resume and skeleton(args.out):
+        # its creation stopped before the status array (a full disk, a kill): made anew
+        print(f"note: {args.out} holds no computed point (its creation was interrupted); "
+              f"it is made anew", file=sys.stderr, flush=True)
+        resume, overwrite = False, True
+    created = not os.path.exists(args.out)
     try:
-        res = run_sweep(spec, args.out, resume=args.resume, overwrite=args.overwrite,
+        res = run_sweep(spec, args.out, resume=resume, overwrite=overwrite,
                         workers=args.workers, scheduler=args.scheduler, device=args.device,
                         batch_size=args.batch_size, progress=_progress(),
                         on_step=_step_progress())
-    except (SweepSpecError, StoreLockedError, ValueError) as e:
-        print(f"warp-metaboly sweep: {e}", file=sys.stderr)
-        return 2
+    except BaseException:
+        if created and skeleton(args.out):      # made by this call, nothing computed in it
+            import shutil
+            shutil.rmtree(args.out, ignore_errors=True)
+        raise
     print(f"store: {res.store}: {res.computed} points computed, {res.skipped} already done, "
           f"{res.failed} without a valid gait; batch size {res.batch_size}; "
           f"{res.wall_time:.1f} s on {res.device}")
@@ -138,4 +165,31 @@ def run(args) -> int:
         print(f"{n} points have a speed still changing by more than {SETTLE_RTOL:.0%} between "
               "the last two cycles (phase.still_changing): not on the limit cycle yet, more "
               "cycles would settle them")
-    return 0
+    return _failed_points(res.store)
+
+
+def _estimate(spec, device: str, args) -> None:
+    """Memory and time of the sweep (:mod:`warp_metaboly.resources`): refused when a batch
+    does not fit (exit code RESOURCES) unless ``--force``; warnings on stderr."""
+    from . import resources
+    from .sweep import batch_size_for
+    from .sweep_plan import sweep_estimate
+    try:
+        bs = batch_size_for(spec, device, args.workers, args.batch_size)
+    except Exception:  # noqa: BLE001 - no device to size a batch for: run_sweep says why
+        return
+    est = sweep_estimate(spec, device, bs, args.workers)
+    for w in resources.check(est, args.out, force=args.force):
+        print(w, file=sys.stderr, flush=True)
+
+
+def _failed_points(store: str) -> int:
+    """CELLS_FAILED with a line when a point's solver status is a failure; else OK."""
+    import numpy as np
+    from .cli import _failed_cells
+    from .sweep_store import open_sweep
+    g = open_sweep(store, "r")
+    status = np.asarray(g["status"][:])
+    names = [str(x) for x in g["name"][:]] if "name" in g else [str(i) for i in
+                                                                 range(status.size)]
+    return _failed_cells("sweep", status, names, store)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from typing import Mapping
 
 import numpy as np
 
@@ -26,6 +27,204 @@ class StoreProgress:
     point_seconds: float           # measured wall time per point (NaN: none done)
 
 
+#: above this many points ``sweep --dry-run`` plans from :func:`outline` (the points are
+#: counted, not expanded: a 1e6-point grid is planned in seconds, not expanded for minutes)
+FULL_PLAN_POINTS = 5_000
+#: points of an outline validated at random, besides every axis value
+SAMPLE_POINTS = 200
+#: values of one axis an outline validates (evenly spaced, both ends included)
+MAX_AXIS_CHECK = 2000
+
+
+@dataclass(frozen=True)
+class Outline:
+    """A sweep spec counted and checked without expanding its points (:func:`outline`):
+    ``base`` is the spec with every grid axis at its first value and one replicate per
+    entry; it answers for the options and numerics blocks of the whole spec."""
+    n_points: int
+    n_cells: int                   # points per numerics block
+    base: object                   # SweepSpec
+    document: dict
+    checked: int                   # cells validated (0: not checked)
+    every_value: bool              # every value of every axis was among them
+    sampled: int = 0               # of them, points drawn at random
+
+    @property
+    def config(self):
+        return self.base.config
+
+    @property
+    def blocks(self):
+        return self.base.blocks
+
+    @property
+    def numerics_axes(self):
+        return self.base.numerics_axes
+
+    @property
+    def all_numerics(self):
+        return self.base.all_numerics
+
+    @property
+    def trajectories(self):
+        return self.base.trajectories
+
+    @property
+    def batch_size(self):
+        return self.base.batch_size
+
+    def numerics_of(self, point: int):
+        return self.base.blocks[point // self.n_cells] if self.base.blocks \
+            else self.base.config.numerics
+
+
+def _grid_axes_raw(doc) -> list[tuple[tuple[str, ...], list]] | None:
+    """The [grid] axes as written: ((key,) or ("activation", key), values); None when the
+    grid is not a table of non-empty arrays (the full parser then names the problem)."""
+    grid = doc.get("grid", {})
+    if not isinstance(grid, Mapping):
+        return None
+    out = []
+    for k, v in grid.items():
+        if k == "numerics":
+            continue
+        if k == "activation":
+            if not isinstance(v, Mapping):
+                return None
+            items = [(("activation", k2), v2) for k2, v2 in v.items()]
+        else:
+            items = [((k,), v)]
+        for path, values in items:
+            if not isinstance(values, list) or not values:
+                return None
+            out.append((path, values))
+    return out
+
+
+def _entries_raw(doc) -> list | None:
+    cells = doc.get("cell", [])
+    if not isinstance(cells, list) or not all(isinstance(c, Mapping) for c in cells):
+        return None
+    return cells
+
+
+def _replicates(entry) -> int:
+    from .config import MAX_REPLICATES
+    r = entry.get("replicates", 1)
+    ok = isinstance(r, int) and not isinstance(r, bool) and 1 <= r <= MAX_REPLICATES
+    return r if ok else 1
+
+
+def _reduced(doc, axes, values: dict[int, list], sweep_opts: bool) -> dict:
+    """``doc`` with axis i's values replaced by ``values[i]`` (default: its first value) and
+    one replicate per entry (an invalid replicates value kept, to be reported)."""
+    d = {k: v for k, v in doc.items() if sweep_opts or k != "sweep"}
+    grid = {k: (dict(v) if k == "activation" else v) for k, v in dict(doc.get("grid", {})).items()
+            if sweep_opts or k != "numerics"}
+    for i, (path, vals) in enumerate(axes):
+        new = values.get(i, vals[:1])
+        if len(path) == 2:
+            grid["activation"][path[1]] = new
+        else:
+            grid[path[0]] = new
+    if grid:
+        d["grid"] = grid
+    else:
+        d.pop("grid", None)
+    if isinstance(doc.get("cell"), list):
+        d["cell"] = [dict(c, replicates=1) if "replicates" in c and _replicates(c) == c[
+            "replicates"] else c for c in doc["cell"]]
+    return d
+
+
+def _remap(errors, axes, index_maps: dict[int, list[int]]) -> list:
+    """Errors of a reduced document with their grid indices as in the full one."""
+    import re
+    from .params import ConfigError
+    names = {".".join(p): i for i, (p, _) in enumerate(axes)}
+    out = []
+    for e in errors:
+        m = re.fullmatch(r"grid\.(.+)\[(\d+)\](.*)", e.field)
+        if m and m.group(1) in names and names[m.group(1)] in index_maps:
+            j = index_maps[names[m.group(1)]][int(m.group(2))]
+            e = ConfigError(f"grid.{m.group(1)}[{j}]{m.group(3)}", e.value, e.allowed)
+        out.append(e)
+    return out
+
+
+def outline(doc, check: bool = True, sample: int = SAMPLE_POINTS, seed: int = 0):
+    """The :class:`Outline` of a spec document, or None when its grid or cell list is not
+    well formed (the full parser, :func:`sweep.sweep_from_dict`, then says why).
+
+    ``check``: validate every value of every axis (up to :data:`MAX_AXIS_CHECK` per axis,
+    evenly spaced), each with the other axes at their first value, and ``sample`` points
+    at random, every problem found raised at once (``config.ConfigErrors``); the options,
+    the numerics blocks and the entries are validated either way (``base``). A spec that
+    passes may still hold a bad combination elsewhere: the run validates every point."""
+    import random
+    from .config import ConfigErrors, _convert_grid, config_from_dict
+    from .params import ConfigError
+    from .sweep import sweep_from_dict
+    if not isinstance(doc, Mapping):
+        return None
+    axes, entries = _grid_axes_raw(doc), _entries_raw(doc)
+    if axes is None or entries is None:
+        return None
+    base = sweep_from_dict(_reduced(doc, axes, {}, sweep_opts=True))
+    combos = int(np.prod([len(v) for _, v in axes], dtype=object)) if axes else 1
+    per_combo = sum(_replicates(e) for e in entries) if entries else 1
+    n_cells = combos * per_combo
+    n_points = n_cells * max(1, len(base.blocks))
+    checked, every, sampled = 0, True, 0
+    if check:
+        errors: list = []
+
+        def run(d, maps):
+            try:
+                return config_from_dict(d).n_cells
+            except ConfigErrors as e:
+                errors.extend(_remap(e.errors, axes, maps))
+            except ConfigError as e:
+                errors.extend(_remap([e], axes, maps))
+            return 0
+
+        grid = {k: v for k, v in dict(doc.get("grid", {})).items() if k != "numerics"}
+        if grid:
+            try:                                  # units and distinctness of every value
+                _convert_grid(grid)
+            except ConfigError as e:
+                errors.append(e)
+        for i, (_, vals) in enumerate(axes):
+            if len(vals) == 1:
+                continue
+            idx = list(range(len(vals)))
+            if len(vals) > MAX_AXIS_CHECK:
+                every = False
+                idx = sorted({round(k * (len(vals) - 1) / (MAX_AXIS_CHECK - 1))
+                              for k in range(MAX_AXIS_CHECK)})
+            checked += run(_reduced(doc, axes, {i: [vals[j] for j in idx]}, False), {i: idx})
+        rng = random.Random(seed)
+        if len(axes) > 1:
+            for _ in range(min(sample, combos)):
+                c = rng.randrange(combos)
+                pick, maps = {}, {}
+                for i in range(len(axes) - 1, -1, -1):     # the first axis slowest
+                    n = len(axes[i][1])
+                    c, j = divmod(c, n)
+                    pick[i], maps[i] = [axes[i][1][j]], [j]
+                checked += run(_reduced(doc, axes, pick, False), maps)
+                sampled += 1
+        checked += base.n_cells
+        if errors:
+            seen, uniq = set(), []
+            for e in errors:
+                if e.field not in seen:
+                    seen.add(e.field)
+                    uniq.append(e)
+            raise uniq[0] if len(uniq) == 1 else ConfigErrors(uniq[:20])
+    return Outline(n_points, n_cells, base, dict(doc), checked, every, sampled)
+
+
 def grid_axes(spec) -> list[tuple[str, int]]:
     """(axis, length) of the spec's [grid] product in expansion order (first slowest),
     [grid.numerics] first (its blocks are the slowest axis of all); the axes as the config
@@ -36,6 +235,15 @@ def grid_axes(spec) -> list[tuple[str, int]]:
     if grid:
         out += [(key, len(values)) for key, values, _ in _convert_grid(grid)]
     return out
+
+
+def sweep_estimate(spec, device: str, batch_size: int, workers: int | None = None):
+    """:func:`resources.estimate` of a sweep (a spec or an :class:`Outline`): batches of
+    ``batch_size`` points, ``workers`` at once (one on a device of its own otherwise)."""
+    from . import resources
+    return resources.estimate([(m, spec.n_cells) for m in spec.all_numerics], device,
+                              batch_size=batch_size, parallel=workers or 1, kind="sweep",
+                              trajectories=spec.trajectories)
 
 
 def steps_per_point(numerics) -> tuple[int, int, int]:
@@ -50,11 +258,21 @@ def store_progress(spec, store: str) -> StoreProgress | None:
     from .sweep import SweepSpecError, _check_resumable
     from .sweep_store import open_sweep, point_status
     g = open_sweep(store, "r")
-    try:
-        _check_resumable(g, spec, store)
-        ok, why = True, ""
-    except SweepSpecError as e:
-        ok, why = False, str(e)
+    if "status" not in g:
+        # its creation stopped before the status array (a full disk, a kill): no point done
+        return StoreProgress(0, spec.n_points, False, "its creation was interrupted (no "
+                             "status array): no point was computed; --overwrite makes it "
+                             "anew", float("nan"))
+    if isinstance(spec, Outline):
+        ok, why = False, (f"not checked by --dry-run for a spec of more than "
+                          f"{FULL_PLAN_POINTS} points (the spec's digest needs every point "
+                          f"expanded); --resume checks it")
+    else:
+        try:
+            _check_resumable(g, spec, store)
+            ok, why = True, ""
+        except SweepSpecError as e:
+            ok, why = False, str(e)
     bs = int(g.attrs.get("batch_size", 1))
     status = point_status(g, bs)
     done = status >= 0
@@ -78,11 +296,11 @@ def cpu_hint(spec, device: str, workers: int | None, scheduler: str | None = Non
     """A hint to use the other cores: Warp's CPU backend runs a launch on one thread, so a
     CPU sweep in this process uses one core however many the machine has; ``--workers N``
     runs N batches at once, with the same numbers (tests/test_sweep.py)."""
-    from .sweep import batch_size_for, plan_batches
+    from .sweep import batch_size_for
     cores = cores if cores is not None else (os.cpu_count() or 1)
     if device != "cpu" or workers or scheduler or cores < 2:
         return None
-    batches = len(plan_batches(spec.n_points, batch_size_for(spec, device)))
+    batches = -(-spec.n_points // batch_size_for(spec, device))
     if batches < 2:
         return None
     n = min(cores, batches)
@@ -145,7 +363,7 @@ _BLOCK_SHOWN = ("n_el", "steps_per_cycle", "precision", "solver", "cycles")
 def describe(spec, store: str, device: str, workers: int | None = None,
              batch_size: int | None = None, source: str = "") -> str:
     """The plan, as the lines ``--dry-run`` prints."""
-    from .sweep import _num_label, batch_size_for, plan_batches
+    from .sweep import _num_label, batch_size_for
     from .resolution import spec_note
     lines = []
     desc = spec.document.get("description", "")
@@ -173,24 +391,39 @@ def describe(spec, store: str, device: str, workers: int | None = None,
             f"{num.solver}{other}: {rest} rest-relaxation steps (T/{REST_STEPS_PER_CYCLE}) + "
             f"{prep} preparation + {run} run ({num.cycles:g} cycles) = {per} steps per point")
     lines.append(f"work: {cell_steps:.3g} cell-steps, trajectories \"{spec.trajectories}\"")
+    bs = None
     try:
         bs = batch_size_for(spec, device, workers, batch_size)
         how = "given" if batch_size or spec.batch_size else "auto"
-        nb = len(plan_batches(spec.n_points, bs))
+        nb = -(-spec.n_points // bs)
         lines.append(f"batches: {nb} of ≤ {bs} points ({how}, on {device}"
                      + (f", {workers} workers" if workers else "") + ")")
     except Exception as e:  # noqa: BLE001 - e.g. no such CUDA device: say so, plan the rest
         lines.append(f"batches: not planned for {device}: {e}")
+    if bs is not None:
+        from . import resources
+        est = sweep_estimate(spec, device, bs, workers)
+        lines += resources.describe(est)
+        lines += resources.check(est, store, force=True)
+    if isinstance(spec, Outline):
+        what = ("every value of every axis" if spec.every_value else
+                f"up to {MAX_AXIS_CHECK} values of each axis") \
+            + " (the other axes at their first value)" \
+            + (f" and {spec.sampled} points at random" if spec.sampled else "")
+        lines.append(f"checked: {spec.checked} cells, {what}; the sweep validates all "
+                     f"{spec.n_points} points before computing")
     prog = store_progress(spec, store)
     if prog is None:
         lines.append(f"store: {store}: new")
     else:
         left = prog.total - prog.done
         head = f"store: {store}: exists, {prog.done} of {prog.total} points done"
-        if not prog.resumable:
+        if not prog.resumable and not isinstance(spec, Outline):
             lines.append(f"{head}; --resume would refuse it: {prog.reason}")
         elif left == 0:
             lines.append(f"{head}; complete")
+        elif isinstance(spec, Outline):
+            lines.append(f"{head}; {prog.reason}")
         else:
             eta = ""
             if np.isfinite(prog.point_seconds):
@@ -199,7 +432,7 @@ def describe(spec, store: str, device: str, workers: int | None = None,
                        f"{left} left take ≈ {t:.0f} s" + (f" on {workers} workers" if workers
                                                          else ""))
             lines.append(f"{head}; --resume computes the {left} left" + eta)
-    note = spec_note(spec)
+    note = None if isinstance(spec, Outline) else spec_note(spec)
     if note:
         lines.append(note)
     hint = cpu_hint(spec, device, workers)
