@@ -52,6 +52,12 @@ BAND = wp.constant(19)   # half-bandwidth: 15 from cubic support, +4 fill-in of 
 NBAND = wp.constant(20)
 
 
+@wp.func_native("WP_TILE_SYNC();")
+def block_sync_a():
+    """Barrier of the thread block (a no-op for one lane, the CPU's default block)."""
+    ...
+
+
 def packed(a: int, b: int) -> int:
     """Index of entry (a, b) of a symmetric 9×9 matrix stored as its lower triangle (hxi);
     evaluated when a kernel is built (wp.static), where its operands are constants."""
@@ -879,11 +885,60 @@ def build(dtype, features: Features):
                                             acc += na * h[kk] * N[lj, db]
                                     band[c, i, k] = acc
 
+    @wp.kernel(enable_backward=False, module="unique", module_options={"block_dim": 32})
+    def k_band_block(mask: wp.array(dtype=wp.int32), n_el: int, ng: int,
+                     Nb: wp.array3d(dtype=dtype), hxi: wp.array3d(dtype=f64),
+                     band: wp.array3d(dtype=f64)):
+        """:func:`k_band_cells`'s scatter by one thread block per cell (``wp.launch_tiled``),
+        bit for bit: the elements in ascending order, a barrier between them (neighbours
+        share three control points); an element's 136 lower-triangle entries of its 16×16
+        block shared by the lanes, each entry summing the element's points in order. Each
+        entry receives k_band_cells's terms in its order (elements, points, then a, b
+        ascending); the field offsets are masked at run time (an entry's fields depend on
+        its lane)."""
+        c, lane = wp.tid()
+        if mask[c] == 0:
+            return
+        nb = wp.block_dim()
+        n = 4 * (n_el + 3)
+        for e in range(lane, n * NBAND, nb):
+            i = e // NBAND
+            band[c, i, e - i * NBAND] = f64(0.0)
+        block_sync_a()
+        for e in range(n_el):
+            for t in range(lane, 136, nb):
+                r = int((wp.sqrt(f64(8 * t + 1)) - f64(1.0)) * f64(0.5))
+                if r * (r + 1) // 2 > t:
+                    r -= 1
+                if (r + 1) * (r + 2) // 2 <= t:
+                    r += 1
+                s2 = t - r * (r + 1) // 2
+                li = r // 4
+                fi = r - 4 * li
+                lj = s2 // 4
+                fj = s2 - 4 * lj
+                i = 4 * e + r
+                k = r - s2
+                acc = band[c, i, k]
+                for gq in range(ng):
+                    q = e * ng + gq
+                    for da in range(wp.static(3)):
+                        if da < XI_COUNT[fi]:
+                            a = XI_START[fi] + da
+                            na = f64(Nb[q, li, da])
+                            for db in range(wp.static(3)):
+                                if db < XI_COUNT[fj]:
+                                    b = XI_START[fj] + db
+                                    kk = wp.max(a, b) * (wp.max(a, b) + 1) // 2 + wp.min(a, b)
+                                    acc += na * hxi[c, q, kk] * f64(Nb[q, lj, db])
+                band[c, i, k] = acc
+            block_sync_a()
+
     return dict(k_set_time=k_set_time, k_set_time_arr=k_set_time_arr, k_beta=k_beta, k_v0=k_v0, k_old_values=k_old_values, k_kappa=k_kappa,
                 k_gauge=k_gauge, k_point=k_point, k_observe=k_observe, k_reduce=k_reduce, k_gather_grad=k_gather_grad,
                 k_gather=k_gather, k_project=k_project,
                 k_point_hess=k_point_hess, k_band=k_band, k_band_fields=k_band_fields,
-                k_band_cells=k_band_cells, k_gather_cells=k_gather_cells,
+                k_band_cells=k_band_cells, k_band_block=k_band_block, k_gather_cells=k_gather_cells,
                 k_gather_grad_cells=k_gather_grad_cells,
                 point_terms=point_terms,
                 local_xi=local_xi, pack=pack, wall_at=wall_at, vec9=vec9, vec6=vec6, vec4=vec4,

@@ -11,7 +11,7 @@ from __future__ import annotations
 import os
 
 SWITCHES = {
-    "WARP_METABOLY_BAND": ("masked", "fields", "cells"),
+    "WARP_METABOLY_BAND": ("masked", "fields", "cells", "block"),
     "WARP_METABOLY_LAYOUT": ("cell", "row"),
     "WARP_METABOLY_LOOP": ("host", "device", "graph"),
     "WARP_METABOLY_CHECK": ("segment", "step"),

@@ -45,7 +45,8 @@ def band_kernel(device="cpu") -> str:
     a launch of k_band_cells takes ≈ 0.43× k_band's and k_band_fields ≈ 2.3×. ``WARP_METABOLY_BAND=cells|masked|fields`` overrides it."""
     forced = env_choice("WARP_METABOLY_BAND")
     if forced:
-        return {"fields": "k_band_fields", "masked": "k_band", "cells": "k_band_cells"}[forced]
+        return {"fields": "k_band_fields", "masked": "k_band", "cells": "k_band_cells",
+                "block": "k_band_block"}[forced]
     return "k_band_fields" if wp.get_device(device).is_cuda else "k_band_cells"
 
 
@@ -461,8 +462,13 @@ class StepSolver:
                      b["hxi"],
                      b["d_vol"], b["d_flow"]])
         ne, ng = b.numerics.n_el, b.numerics.n_gauss
-        dim = C if self.band_name == "k_band_cells" else (C, n)
-        self._launch(K[self.band_name], dim, [mask, ne, ng, b["Nb"], b["hxi"], b["band"]])
+        bargs = [mask, ne, ng, b["Nb"], b["hxi"], b["band"]]
+        if self.band_name == "k_band_block":
+            wp.launch_tiled(K["k_band_block"], dim=[C], inputs=bargs, block_dim=32,
+                            device=b.device)
+        else:
+            dim = C if self.band_name == "k_band_cells" else (C, n)
+            self._launch(K[self.band_name], dim, bargs)
         gk, gdim = (K["k_gather_cells"], C) if self.gather_cells else (K["k_gather"], (C, n))
         self._launch(gk, gdim, [mask, ne, ng, b["Nb"], b["d_vol"], b["gradV"]])
         if b.features.plug:
