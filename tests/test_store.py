@@ -321,6 +321,9 @@ def test_status_is_written_last(tmp_path):
             class A:
                 ndim = arr.ndim
 
+                def with_config(self, config):
+                    return self
+
                 def __setitem__(self, key, value):
                     order.append(name)
                     if name == "gamma":

@@ -288,7 +288,14 @@ def simulate(cells: Sequence[Cell], numerics: Numerics, *, names: Sequence[str] 
     Inputs are validated before anything is computed or written. With ``resume`` an
     unfinished store of the same configuration is completed from its last complete frame
     (each frame keeps the solver state), giving the numbers of an uninterrupted run; a store
-    of another configuration or package version is refused and left untouched.
+    of another configuration or package version is refused and left untouched. A resume
+    first verifies every chunk (:func:`warp_metaboly.integrity.verify_store`): it continues
+    from the last frame before the first missing or bad one (recomputing the rest, from the
+    preparation if frame 0 or its outputs are hit) and rewrites damaged coordinates; what it
+    cannot recompute is refused with :class:`~warp_metaboly.integrity.StoreIntegrityError`.
+    The store is marked complete only once every chunk verifies. ``overwrite`` replaces only
+    a store this package wrote or an empty directory (``store.check_replaceable``);
+    ``resume`` and ``overwrite`` together are refused.
     Calls from several threads of one process take turns per device
     (:func:`warp_metaboly.warpinit.device_lock`: Warp's graph capture is per device, not per
     thread); for parallel runs on a CPU use processes (``sweep --workers N``).
@@ -302,13 +309,17 @@ def simulate(cells: Sequence[Cell], numerics: Numerics, *, names: Sequence[str] 
     if budget and resume:
         raise ValueError("budget: the power budget needs every step of the run; it cannot be "
                          "combined with resume")
+    from .store import refuse_resume_overwrite
+    refuse_resume_overwrite(resume, overwrite)
     for i, c in enumerate(cells):
         if budget and (c.taper != 0.0 or c.wall_profile is not None):
             raise ValueError(f"budget: cell[{i}] has a non-uniform wall (taper or "
                              f"wall_profile); the power budget is evaluated by the NumPy "
                              f"reference, which implements uniform capillaries only")
-    from .store import store_lock
+    from .store import check_replaceable, store_lock
     from .warpinit import device_lock
+    if overwrite and store is not None and os.path.lexists(store):
+        check_replaceable(store)          # refused before the lock file or any compute
     # one writer per store (a second one is refused, not mixed in), then one run at a time
     # per device (warpinit.device_lock)
     with store_lock(store) if store is not None else contextlib.nullcontext(), \
@@ -319,15 +330,16 @@ def simulate(cells: Sequence[Cell], numerics: Numerics, *, names: Sequence[str] 
 
 def _simulate(cells, numerics, names, store, device, config_raw, overwrite, resume,
               on_progress, budget=False) -> Frames:
-    from .store import StoreWriter, cell_coords, json_safe, last_complete_frame, open_store
+    from .store import StoreWriter, cell_coords, json_safe, open_store
     attrs = run_attrs(config_raw, cells, numerics, str(wp.get_device(device)))
-    existing = None
+    existing = report = None
     if resume and store is not None and os.path.exists(os.path.join(store, "zarr.json")):
         g = open_store(store)
         for key in ("config", "package_version", "precision"):
             if json_safe(attrs[key]) != g.attrs.get(key):
                 raise ResumeError(f"store {store!r} was written with a different {key}; "
                                   f"refusing to resume it (nothing was changed)")
+        report = _resumable(store)
         existing = g
     sim = Simulation(cells, numerics, device)
     C, T, Nn = len(cells), sim.n_times, numerics.n_nodes
@@ -338,11 +350,12 @@ def _simulate(cells, numerics, names, store, device, config_raw, overwrite, resu
                     iterations=np.full((C, T), -1, dtype=np.int32), u=sim.u, attrs=attrs)
     writer = None
     if existing is not None:
-        j = last_complete_frame(existing)
-        if existing.attrs.get("complete") and j == T - 1:
+        j = report.resume_frame
+        if existing.attrs.get("complete") and report.ok and j == T - 1:
             _fill_from_store(frames, existing, T - 1)
             return frames
         writer = StoreWriter.reopen(store)
+        _rewrite_coords(writer, report, cell_coords(cells, names), sim.u)
         if j >= 0 and np.all(np.isfinite(existing["rest_volume"][...])):
             _fill_from_store(frames, existing, j)
             sim.restore(j, existing["state"][:, j, :], existing["rest_volume"][...],
@@ -401,12 +414,60 @@ def _simulate(cells, numerics, names, store, device, config_raw, overwrite, resu
         writer.write_cell_summary("final_status", frames.status[:, -1].astype(np.int8))
         writer.write_cell_summary("steps_done", np.full(C, sim.n_run, dtype=np.int64))
         writer.write_cell_summary("wall_time", np.full(C, frames.wall_time))
+        from .integrity import StoreIntegrityError, require_intact
+        try:
+            require_intact(store, expect_complete=True)
+        except StoreIntegrityError:
+            writer.close(complete=False)
+            raise
         writer.close(complete=True)
     return frames
 
 
+def _resumable(store: str):
+    """The verification of a store to resume (:func:`integrity.verify_store`): refused
+    with StoreIntegrityError when its metadata is lost or a damaged array is one a resume
+    does not rewrite; a note on stderr when chunks will be recomputed."""
+    import sys
+    from .integrity import (RUN_END_ARRAYS, RUN_PREP_ARRAYS, StoreIntegrityError,
+                            damage_message, verify_store)
+    from .store import CELL_COORDS, FRAME_VARIABLES
+    rep = verify_store(store)
+    rewritten = set(CELL_COORDS) | {"u"} | set(RUN_PREP_ARRAYS) | set(RUN_END_ARRAYS)
+    other = sorted(a for a in rep.bad_arrays
+                   if a not in rewritten and a not in FRAME_VARIABLES)
+    if rep.metadata or other:
+        raise StoreIntegrityError(damage_message(rep).split("\n")[0] + "\n" + (
+            f"A resume cannot recompute {', '.join(other)}" if other else
+            "A resume cannot rebuild lost metadata") + f"; nothing was changed. Run it again "
+            f"with --overwrite (or another --out) to recompute the store.")
+    if not rep.ok:
+        n = len(rep.problems)
+        start = ("from the preparation" if rep.resume_frame < 0
+                 else f"from frame {rep.resume_frame}")
+        print(f"warp-metaboly: store {store}: {n} chunk{'s' if n != 1 else ''} missing or "
+              f"bad ({', '.join(str(p) for p in rep.problems[:3])}"
+              f"{', ...' if n > 3 else ''}); resuming {start}", file=sys.stderr, flush=True)
+    return rep
+
+
+def _rewrite_coords(writer, report, coords: dict, u: np.ndarray) -> None:
+    """Coordinates found damaged are written again (they follow from the cells)."""
+    from .store import writable
+    g = writer._group
+    for name in sorted(report.bad_arrays):
+        if name == "u":
+            writable(g["u"])[...] = u
+        elif name in coords:
+            vals = coords[name]
+            if name == "capillary_radius":
+                vals = np.where(np.isinf(vals), np.nan, vals)
+            writable(g[name])[...] = vals.astype(object) if vals.dtype.kind in "UO" else vals
+
+
 class ResumeError(ValueError):
     """A store cannot be resumed with this configuration."""
+
 
 
 def _fill_from_store(frames: Frames, g, j: int) -> None:

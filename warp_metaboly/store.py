@@ -32,6 +32,11 @@ Conventions:
 * Coordinates are declared through the ``coordinates`` attribute of every data variable
   (the CF way xarray decodes), so ``ds.confinement``, ``ds.name``, ``ds.t``, ``ds.u`` appear
   as coords. Strings use zarr v3's variable-length ``string`` dtype.
+* **Checksums**: every chunk is zstd-compressed and then carries zarr v3's ``crc32c``
+  checksum (:data:`COMPRESSORS`); every chunk written is a file, fill values included, so a
+  missing file is a lost chunk (:mod:`warp_metaboly.integrity` verifies a store).
+* **Overwrite** replaces only a store this package wrote (its ``store_format``) or an empty
+  directory (:func:`remove_store`); anything else is refused and left as it is.
 * :meth:`StoreWriter.close` sets ``complete = True`` and writes zarr's consolidated metadata
   (so xarray opens the finished store without a warning); an unfinished store opens too,
   with xarray's "no consolidated metadata" RuntimeWarning (pass ``consolidated=False``).
@@ -46,18 +51,28 @@ import operator
 import os
 import shutil
 import warnings
-from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 import zarr
+from zarr.codecs import Crc32cCodec, ZstdCodec
+
+from .exitcodes import ExitCode, UserFacingError
 
 __all__ = ["VARIABLES", "CELL_COORDS", "REQUIRED_CELL_COORDS", "FRAME_VARIABLES",
            "SUMMARY_VARIABLES", "NOT_COMPUTED", "STORE_FORMAT", "StoreExistsError",
            "StoreWriter", "open_store", "read_store", "last_complete_frame", "cell_coords",
-           "json_safe", "store_lock", "StoreLockedError"]
+           "json_safe", "store_lock", "StoreLockedError", "COMPRESSORS", "WRITE_CONFIG",
+           "writable", "remove_store", "check_replaceable", "ResumeOverwriteError",
+           "refuse_resume_overwrite"]
 
 STORE_FORMAT = "warp_metaboly.store/1"
+#: the bytes→bytes codecs of every array: zstd, then the crc32c checksum of the compressed
+#: chunk (a flipped byte or a cut file is found when the chunk is read or verified)
+COMPRESSORS = (ZstdCodec(), Crc32cCodec())
+#: every chunk written becomes a file, also one equal to the fill value, so that a chunk file
+#: that is missing is a chunk lost, not one left at its fill (integrity.verify_store)
+WRITE_CONFIG = {"write_empty_chunks": True}
 NOT_COMPUTED = -1
 
 _C, _CT, _CTN = ("cell",), ("cell", "time"), ("cell", "time", "node")
@@ -120,8 +135,78 @@ _RESERVED_NAMES = ("attrs", "var_attrs")
 _RESERVED_ATTRS = ("store_format", "complete", "status_not_computed", "units_system")
 
 
-class StoreExistsError(FileExistsError):
-    """The store path exists and ``overwrite`` was not requested."""
+class StoreExistsError(FileExistsError, UserFacingError):
+    """The store path exists and ``overwrite`` was not requested, or it is not a store this
+    package wrote (which ``overwrite`` never deletes)."""
+
+    code = ExitCode.STORE
+
+
+class ResumeOverwriteError(ValueError, UserFacingError):
+    """``resume`` and ``overwrite`` were both asked for."""
+
+    code = ExitCode.BAD_INPUT
+
+
+def refuse_resume_overwrite(resume: bool, overwrite: bool) -> None:
+    """Raise :class:`ResumeOverwriteError` when both are set (before anything is touched)."""
+    if resume and overwrite:
+        raise ResumeOverwriteError("resume and overwrite exclude each other (--resume "
+                                   "completes the store, --overwrite replaces it): give one "
+                                   "of them; nothing was changed")
+
+
+def writable(arr: zarr.Array) -> zarr.Array:
+    """``arr`` with :data:`WRITE_CONFIG` (zarr takes the write config when an array is
+    opened, not from its metadata)."""
+    return arr.with_config(WRITE_CONFIG)
+
+
+def check_replaceable(path) -> None:
+    """Raise :class:`StoreExistsError` naming ``path`` unless it is an empty directory or a
+    store this package wrote: a directory whose root ``zarr.json`` carries a
+    ``warp_metaboly.store/`` format and whose entries are all zarr nodes (a file of the
+    user's beside the arrays is refused too)."""
+    p = os.fspath(path)
+    why = _foreign(p)
+    if why:
+        raise StoreExistsError(f"{p!r} {why}; refusing to replace it (nothing was changed). "
+                               f"Choose another output path, or move it away yourself.")
+
+
+def _foreign(p: str) -> str | None:
+    if os.path.islink(p):
+        return "is a symbolic link"
+    if not os.path.isdir(p):
+        return "is not a directory"
+    entries = os.listdir(p)
+    if not entries:
+        return None
+    meta = os.path.join(p, "zarr.json")
+    if not os.path.isfile(meta):
+        return "is a directory that is not a zarr store (no zarr.json)"
+    try:
+        with open(meta, encoding="utf-8") as f:
+            fmt = json.load(f).get("attributes", {}).get("store_format")
+    except (OSError, ValueError, AttributeError) as e:
+        return f"has an unreadable zarr.json ({type(e).__name__}), so it is not known to be " \
+               f"a warp_metaboly store"
+    if not (isinstance(fmt, str) and fmt.startswith(STORE_FORMAT.split("/")[0] + "/")):
+        return f"is a zarr store that warp_metaboly did not write (store_format {fmt!r})"
+    for name in entries:
+        sub = os.path.join(p, name)
+        if name == "zarr.json":
+            continue
+        if os.path.islink(sub) or not os.path.isdir(sub) or not (
+                set(os.listdir(sub)) <= {"zarr.json", "c"}):
+            return f"holds {name!r}, which is not part of a warp_metaboly store"
+    return None
+
+
+def remove_store(path) -> None:
+    """Delete ``path`` after :func:`check_replaceable`."""
+    check_replaceable(path)
+    shutil.rmtree(os.fspath(path))
 
 
 # ---------------------------------------------------------------------------------------
@@ -258,11 +343,7 @@ class StoreWriter:
             if not overwrite:
                 raise StoreExistsError(f"store {path!r} exists; pass overwrite=True to "
                                        f"replace it")
-            p = Path(path)
-            if not (p.is_dir() and ((p / "zarr.json").is_file() or not any(p.iterdir()))):
-                raise StoreExistsError(f"{path!r} exists and is not a zarr store; refusing "
-                                       f"to delete it")
-            shutil.rmtree(path)
+            remove_store(path)
 
         self.path = path
         self.n_cells, self.n_times, self.n_nodes = n_cells, n_times, n_nodes
@@ -358,6 +439,7 @@ class StoreWriter:
         coords = [] if name in _COORDS else self._coords_for(dims)
         arr = self._group.create_array(
             name, shape=shape, dtype=dtype, chunks=chunks, fill_value=fill,
+            compressors=COMPRESSORS, config=WRITE_CONFIG,
             dimension_names=list(dims), attributes=_var_attrs(name, units, long_name, coords),
             overwrite=True)
         if data is not None:
@@ -397,7 +479,7 @@ class StoreWriter:
                 wide = name in ("t", "state")
                 ready[name] = _as_float(name, values, np.float64 if wide else self.dtype, shape)
         for name in sorted(ready, key=lambda n: n == "status"):
-            arr = self._group[name]
+            arr = writable(self._group[name])
             if arr.ndim == 3:
                 arr[:, ti, :] = ready[name]
             else:
@@ -457,6 +539,7 @@ class StoreWriter:
         n_cyc = next(iter(arrays.values()))[0].shape[1]
         cyc = g.create_array("cycle", shape=(n_cyc,), dtype=np.int64, chunks=(max(n_cyc, 1),),
                              fill_value=-1, dimension_names=["cycle"], overwrite=True,
+                             compressors=COMPRESSORS, config=WRITE_CONFIG,
                              attributes={"units": "1",
                                          "long_name": "cycle index k: t in [kT, (k+1)T]"})
         if n_cyc:
@@ -469,6 +552,7 @@ class StoreWriter:
             arr = g.create_array(name, shape=data.shape, dtype=np.float64,
                                  chunks=tuple(max(k, 1) for k in data.shape), fill_value=np.nan,
                                  dimension_names=["cell", "cycle"], overwrite=True,
+                                 compressors=COMPRESSORS, config=WRITE_CONFIG,
                                  attributes={"units": units, "long_name": long_name,
                                              "coordinates": coords})
             if data.size:
@@ -557,11 +641,15 @@ def last_complete_frame(store) -> int:
 # ---------------------------------------------------------------------------------------
 # one writer at a time
 
-class StoreLockedError(RuntimeError):
-    """Another live process holds the store's lock."""
+class StoreLockedError(RuntimeError, UserFacingError):
+    """Another writer holds the store's lock (or a lock it cannot prove stale)."""
+
+    code = ExitCode.STORE
 
 
 def _pid_alive(pid: int) -> bool:
+    if pid <= 0:
+        return False
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -571,47 +659,114 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
+def _read_owner(fd: int) -> dict:
+    try:
+        raw = os.pread(fd, 4096, 0)
+        owner = json.loads(raw.decode("utf-8")) if raw else {}
+    except (OSError, ValueError):
+        return {}
+    if not isinstance(owner, dict) or not isinstance(owner.get("pid"), int):
+        return {}
+    return owner
+
+
 class store_lock:
-    """``with store_lock(path):`` — the writer's claim on a store, a file ``<path>.lock``
-    beside it (beside, so that replacing the store never removes its own lock) holding the
-    owner's host and pid, created with O_EXCL. A lock left by a killed process on this host
-    (its pid is gone) is taken over; a live owner, or one on another host, is refused with
-    :class:`StoreLockedError` naming it (delete the file by hand if that host is gone)."""
+    """``with store_lock(path):`` — the one writer's claim on a store: an exclusive
+    ``fcntl.flock`` on the file ``<path>.lock`` beside it (beside, so that replacing the store
+    never removes its own lock), which also records the owner's host and pid.
+
+    The kernel gives the flock to one process at a time and drops it when that process ends,
+    however it ends. A second writer is refused at once with :class:`StoreLockedError`
+    naming the owner. Taking the flock of a file that another process left behind is a
+    takeover, allowed only when the owner is provably gone: the file records no owner (its
+    writer died before writing it) or a pid of this host that no longer runs. A recorded pid
+    that runs, or another host (whose locks a shared file system need not pass on), is
+    refused: delete the lock file by hand once that owner is known to be gone. The holder
+    removes the file on exit; a writer that opened the file just before it was removed
+    notices (the path no longer names the file it locked) and tries again."""
 
     def __init__(self, path):
         self.path = os.fspath(path).rstrip("/\\") + ".lock"
+        self._fd: int | None = None
+
+    @property
+    def _store(self) -> str:
+        return self.path[:-5]
 
     def __enter__(self) -> "store_lock":
+        import fcntl
         import socket
         me = {"host": socket.gethostname(), "pid": os.getpid()}
-        for _ in range(2):
+        for _ in range(100):
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
             try:
-                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-            except FileExistsError:
-                try:
-                    with open(self.path, encoding="utf-8") as f:
-                        owner = json.load(f)
-                except (OSError, ValueError):
-                    owner = {}
-                stale = (owner.get("host") == me["host"]
-                         and not _pid_alive(int(owner.get("pid", -1))))
-                if stale or not owner:
-                    try:
-                        os.remove(self.path)
-                    except FileNotFoundError:
-                        pass
-                    continue
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                owner = self._wait_owner(fd)
+                os.close(fd)
                 raise StoreLockedError(
-                    f"{self.path[:-5]!r} is being written by pid {owner.get('pid')} on "
-                    f"{owner.get('host')} (lock file {self.path}); refusing to write it at the "
-                    f"same time") from None
-            with os.fdopen(fd, "w", encoding="utf-8") as f:
-                json.dump(me, f)
+                    f"{self._store!r} is being written by pid {owner.get('pid', '?')} on "
+                    f"{owner.get('host', '?')} (lock file {self.path}); refusing to write it "
+                    f"at the same time") from None
+            except OSError as e:
+                os.close(fd)
+                raise StoreLockedError(f"cannot lock {self.path}: {e.strerror} (does its "
+                                       f"file system support flock?)") from None
+            try:
+                current = os.path.samestat(os.fstat(fd), os.stat(self.path))
+            except FileNotFoundError:
+                current = False
+            if not current:          # removed by the holder between our open and flock
+                os.close(fd)
+                continue
+            owner = _read_owner(fd)
+            why = self._not_stale(owner, me)
+            if why:
+                os.close(fd)
+                raise StoreLockedError(
+                    f"{self._store!r} is locked by pid {owner['pid']} on {owner.get('host')} "
+                    f"(lock file {self.path}), {why}; refusing to write it. Delete the lock "
+                    f"file once that process is known to be gone.")
+            data = json.dumps(me).encode("utf-8")
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, data, 0)
+            self._fd = fd
             return self
-        raise StoreLockedError(f"could not take the lock {self.path}")
+        raise StoreLockedError(f"could not take the lock {self.path} (it was replaced 100 "
+                               f"times while trying)")
+
+    @staticmethod
+    def _not_stale(owner: dict, me: dict) -> str | None:
+        """Why a left-behind record cannot be taken over (None: it can)."""
+        if not owner:
+            return None
+        if owner.get("host") != me["host"]:
+            return "a process of another host, which this one cannot see"
+        pid = owner["pid"]
+        if pid != me["pid"] and _pid_alive(pid):
+            return "a process that is running (without holding the lock: not a writer of " \
+                   "this version, or its pid was reused)"
+        return None
+
+    @staticmethod
+    def _wait_owner(fd: int) -> dict:
+        """The holder's record; it writes it right after taking the flock."""
+        import time
+        for _ in range(50):
+            owner = _read_owner(fd)
+            if owner and _pid_alive(owner["pid"]):
+                return owner
+            time.sleep(0.01)
+        return owner
 
     def __exit__(self, *exc) -> None:
+        fd, self._fd = self._fd, None
+        if fd is None:
+            return
         try:
-            os.remove(self.path)
+            if os.path.samestat(os.fstat(fd), os.stat(self.path)):
+                os.remove(self.path)
         except FileNotFoundError:
             pass
+        finally:
+            os.close(fd)

@@ -23,10 +23,14 @@ more than needed to give every worker a batch. A cell's result does not depend o
 (``batch.py``), so the batch size changes timings, not numbers.
 
 Resume: the store keeps per point a ``status`` written last (``sweep_store``). A resumed
-sweep recomputes the batches that hold a point not done, and nothing else; a store made from
-another spec (its digest, over the expanded configuration and the sweep options) or by
-another package version is refused with a message and left untouched. One driver at a time
-holds the store's lock (``store.store_lock``).
+sweep first verifies every chunk (:func:`warp_metaboly.integrity.verify_store`), then
+recomputes the batches that hold a point not done or a missing or bad chunk, and nothing
+else (damaged coordinates are written again from the spec); a store made from another spec
+(its digest, over the expanded configuration and the sweep options) or by another package
+version, or one whose metadata is lost, is refused with a message and left untouched. The
+store is marked complete only once every chunk verifies. ``overwrite`` replaces only a store
+this package wrote or an empty directory; ``resume`` with ``overwrite`` is refused. One
+driver at a time holds the store's lock (``store.store_lock``).
 
 Execution: in this process (``workers=None``), on a Dask ``LocalCluster`` of ``workers``
 single-threaded processes, or on an existing scheduler (``scheduler="tcp://…"``). With
@@ -506,26 +510,31 @@ def run_sweep(spec: SweepSpec, store: str, *, resume: bool = False, overwrite: b
     ``progress(done, total, failed, elapsed)`` after every batch; ``on_batch(info)`` with
     :func:`run_batch`'s return; ``on_step(lo, hi, step, steps)`` inside each batch (in this
     process only: a Dask worker reports per batch). ``batch_size`` overrides the spec's (new stores only)."""
-    import shutil
-    from .store import store_lock
+    from .store import check_replaceable, remove_store, store_lock
     from .sweep_store import (create_sweep_store, finalize, open_sweep, point_status)
     from . import geometry
     from .batch import run_steps
     store = os.fspath(store)
     device = _default_device(device or spec.config.device, local=scheduler is None)
     n = spec.n_points
-    exists = os.path.exists(store)
+    from .store import refuse_resume_overwrite
+    refuse_resume_overwrite(resume, overwrite)
+    exists = os.path.lexists(store)
     if exists and not (resume or overwrite):
         raise FileExistsError(f"{store!r} exists (use resume to complete it, overwrite to "
                               f"replace it)")
+    if exists and overwrite:
+        check_replaceable(store)          # refused before the lock file or any compute
+    bad_batches: set[int] = set()
     with store_lock(store):
-        if exists and resume and not overwrite:
+        if exists and resume:
             g = open_sweep(store, "r+")
             _check_resumable(g, spec, store)
             bs = int(g.attrs["batch_size"])
+            bad_batches = _repair_for_resume(g, spec, store)
         else:
             if exists:
-                shutil.rmtree(store)
+                remove_store(store)
             bs = batch_size_for(spec, device, workers, batch_size)
             # with [grid.numerics] the time and cycle axes hold the longest block (NaN after
             # a shorter block's end)
@@ -539,7 +548,8 @@ def run_sweep(spec: SweepSpec, store: str, *, resume: bool = False, overwrite: b
                 n_nodes=num.n_nodes, u_nodes=geometry.node_grid(num.n_nodes),
                 trajectories=spec.trajectories, attrs=_store_attrs(spec, device, bs))
         status = point_status(g, bs)
-        todo = [(lo, hi) for lo, hi in plan_batches(n, bs) if np.any(status[lo:hi] < 0)]
+        todo = [(lo, hi) for lo, hi in plan_batches(n, bs)
+                if np.any(status[lo:hi] < 0) or lo // bs in bad_batches]
         skipped = n - sum(hi - lo for lo, hi in todo)
         sessions = list(g.attrs.get("sessions", []))
         session = len(sessions)
@@ -564,6 +574,42 @@ def run_sweep(spec: SweepSpec, store: str, *, resume: bool = False, overwrite: b
         finalize(store)
     return SweepResult(store, n, n - skipped, skipped, failed, time.perf_counter() - t0, bs,
                        device)
+
+
+def _repair_for_resume(g, spec: SweepSpec, store: str) -> set[int]:
+    """Verify a store to resume: damaged coordinates are written again from the spec, and
+    the batches (point-axis chunk indices) with a missing or bad chunk are returned, to be
+    recomputed; lost metadata is refused (integrity.StoreIntegrityError)."""
+    from . import geometry
+    from .integrity import SWEEP_BATCH_ARRAYS, StoreIntegrityError, damage_message, verify_store
+    from .store import writable
+    rep = verify_store(store)
+    if rep.metadata:
+        raise StoreIntegrityError(damage_message(rep).split("\n")[0] + "\nA resume cannot "
+                                  "rebuild lost metadata; nothing was changed. Run it again "
+                                  "with --overwrite (or another --out) to recompute the store.")
+    if rep.ok:
+        return set()
+    coords = point_coords(spec)
+    per_batch = rep.bad_arrays & SWEEP_BATCH_ARRAYS
+    other = sorted(rep.bad_arrays - per_batch - set(coords) - {"cycle", "u"})
+    if other:
+        raise StoreIntegrityError(damage_message(rep).split("\n")[0] + f"\nA resume "
+                                  f"cannot recompute {', '.join(other)}; nothing was changed.")
+    for name in sorted(rep.bad_arrays - per_batch):
+        if name in coords:
+            vals = coords[name][0]
+            writable(g[name])[...] = vals.astype(object) if vals.dtype.kind in "UO" else vals
+        elif name == "cycle":
+            writable(g["cycle"])[...] = np.arange(g["cycle"].shape[0])
+        else:
+            writable(g["u"])[...] = geometry.node_grid(g["u"].shape[0])
+    n = len(rep.problems)
+    print(f"warp-metaboly: store {store}: {n} chunk{'s' if n != 1 else ''} missing or bad "
+          f"({', '.join(str(p) for p in rep.problems[:3])}{', ...' if n > 3 else ''}); "
+          f"recomputing {len(rep.bad_batches)} batch(es) with them", file=sys.stderr,
+          flush=True)
+    return set(rep.bad_batches)
 
 
 def _execute(todo, bs, store, text, device, session, workers, scheduler, on_step=None):

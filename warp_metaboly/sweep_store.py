@@ -21,6 +21,11 @@ Arrays::
                                        computed. **Written last**: a point whose status is
                                        ≥ 0 is complete, everything else of it is written.
 
+Every array has the run store's zstd + ``crc32c`` codecs and writes every chunk as a file
+(:data:`~warp_metaboly.store.COMPRESSORS`, :data:`~warp_metaboly.store.WRITE_CONFIG`);
+:func:`finalize` marks a store complete only after :func:`warp_metaboly.integrity.verify_store`
+found every chunk present and intact.
+
 Chunks: the ``point`` axis is chunked by the sweep's batch size, and a batch is always the
 points of one chunk, so each task writes whole chunks of its own and no two tasks touch the
 same chunk file; the small 1-D arrays of the driver (coordinates) are written once at
@@ -35,7 +40,8 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import zarr
 
-from .store import NOT_COMPUTED, STORE_FORMAT, _quiet_consolidate, json_safe
+from .store import (COMPRESSORS, NOT_COMPUTED, STORE_FORMAT, WRITE_CONFIG, _quiet_consolidate,
+                    json_safe, writable)
 
 __all__ = ["LAYOUT", "SUMMARIES", "create_sweep_store", "open_sweep", "write_batch",
            "point_status", "finalize", "is_sweep_store"]
@@ -97,6 +103,10 @@ def _attrs(units: str, long_name: str, coords: Sequence[str]) -> dict:
     return a
 
 
+def _create(g: zarr.Group, name: str, **kw) -> zarr.Array:
+    return g.create_array(name, compressors=COMPRESSORS, config=WRITE_CONFIG, **kw)
+
+
 def is_sweep_store(path) -> bool:
     p = os.path.join(os.fspath(path), "zarr.json")
     if not os.path.isfile(p):
@@ -126,41 +136,41 @@ def create_sweep_store(path, *, coords: Mapping[str, tuple[np.ndarray, str, str]
     for name, (values, units, long_name) in coords.items():
         values = np.asarray(values)
         dtype = str if values.dtype.kind in "UO" else values.dtype
-        arr = g.create_array(name, shape=(n,), dtype=dtype, chunks=pc, fill_value=_fill(dtype),
+        arr = _create(g, name, shape=(n,), dtype=dtype, chunks=pc, fill_value=_fill(dtype),
                              dimension_names=["point"], attributes=_attrs(units, long_name, []))
         arr[...] = values.astype(object) if dtype is str else values
     pcoords = names
     for name, (dtype, units, long_name) in SUMMARIES.items():
-        g.create_array(name, shape=(n,), dtype=dtype, chunks=pc, fill_value=_fill(dtype),
+        _create(g, name, shape=(n,), dtype=dtype, chunks=pc, fill_value=_fill(dtype),
                        dimension_names=["point"], attributes=_attrs(units, long_name, pcoords))
-    cyc = g.create_array("cycle", shape=(n_cycles,), dtype=np.int64,
+    cyc = _create(g, "cycle", shape=(n_cycles,), dtype=np.int64,
                          chunks=(max(n_cycles, 1),), fill_value=-1, dimension_names=["cycle"],
                          attributes=_attrs("1", "cycle index k: t in [kT, (k+1)T]", []))
     if n_cycles:
         cyc[...] = np.arange(n_cycles)
-    g.create_array("speed_cycle", shape=(n, n_cycles), dtype=np.float64,
+    _create(g, "speed_cycle", shape=(n, n_cycles), dtype=np.float64,
                    chunks=(pc[0], max(n_cycles, 1)), fill_value=np.nan,
                    dimension_names=["point", "cycle"],
                    attributes=_attrs("um/s", "mean axial centroid speed over cycle k",
                                      pcoords + ["cycle"]))
     if trajectories in ("centroid", "frames"):
         for name in ("t", "centroid_z"):
-            g.create_array(name, shape=(n, n_times), dtype=np.float64,
+            _create(g, name, shape=(n, n_times), dtype=np.float64,
                            chunks=(pc[0], n_times), fill_value=np.nan,
                            dimension_names=["point", "time"],
                            attributes=_attrs(*_TRAJ[name], pcoords + ([] if name == "t"
                                                                       else ["t"])))
     if trajectories == "frames":
-        u = g.create_array("u", shape=(n_nodes,), dtype=np.float64, chunks=(n_nodes,),
+        u = _create(g, "u", shape=(n_nodes,), dtype=np.float64, chunks=(n_nodes,),
                            fill_value=np.nan, dimension_names=["node"],
                            attributes=_attrs("1", "spline parameter u of the node grid", []))
         u[...] = u_nodes
         for name in ("rho", "z"):
-            g.create_array(name, shape=(n, n_times, n_nodes), dtype=np.float64,
+            _create(g, name, shape=(n, n_times, n_nodes), dtype=np.float64,
                            chunks=(pc[0], n_times, n_nodes), fill_value=np.nan,
                            dimension_names=["point", "time", "node"],
                            attributes=_attrs(*_TRAJ[name], pcoords + ["t", "u"]))
-    g.create_array("status", shape=(n,), dtype=np.int8, chunks=pc, fill_value=NOT_COMPUTED,
+    _create(g, "status", shape=(n,), dtype=np.int8, chunks=pc, fill_value=NOT_COMPUTED,
                    dimension_names=["point"],
                    attributes=dict(_attrs("", "worst solver status code over the point's "
                                               "steps (root attr status_codes; -1: not "
@@ -183,13 +193,13 @@ def write_batch(path, lo: int, hi: int, values: Mapping[str, np.ndarray],
     for name, v in values.items():
         if name not in g:
             continue            # trajectories the store does not keep
-        arr = g[name]
+        arr = writable(g[name])
         v = np.asarray(v)
         if arr.dtype.kind in "OT" or str(arr.dtype).startswith("<U") or v.dtype.kind == "U":
             v = v.astype(object)
         # a block with fewer frames or cycles fills the start of the time / cycle axis
         arr[(slice(lo, hi),) + tuple(slice(0, k) for k in v.shape[1:])] = v
-    g["status"][lo:hi] = np.asarray(status, dtype=np.int8)
+    writable(g["status"])[lo:hi] = np.asarray(status, dtype=np.int8)
 
 
 def point_status(g: zarr.Group, batch_size: int) -> np.ndarray:
@@ -208,6 +218,11 @@ def point_status(g: zarr.Group, batch_size: int) -> np.ndarray:
 
 
 def finalize(path) -> None:
+    """Mark the store complete, after a verification of every chunk
+    (:func:`warp_metaboly.integrity.require_intact`: raises, leaving it incomplete, when a
+    chunk is missing or bad)."""
+    from .integrity import require_intact
+    require_intact(path, expect_complete=True)
     g = zarr.open_group(os.fspath(path), mode="r+", zarr_format=3)
     g.attrs["complete"] = True
     _quiet_consolidate(os.fspath(path))
