@@ -250,6 +250,8 @@ def build_parser() -> argparse.ArgumentParser:
     cli_bench.add_parser(sub)
     cli_plot.add_parser(sub)
     cli_theory.add_parser(sub)
+    from . import cli_check
+    cli_check.add_parser(sub)
     return p
 
 
