@@ -95,3 +95,15 @@ def test_band_loops_of_the_linear_algebra_are_unrolled():
         src = next(d.glob("*.cpp")).read_text()
         runtime = [int(n) for n in re.findall(r">= (\d+)\) goto", src)]
         assert not bounds & set(runtime), (name, sorted(set(runtime)))
+
+
+@pytest.mark.parametrize("solver", ["newton", "lbfgs"])
+def test_block_kernels_on_32_lanes_are_bit_identical(monkeypatch, solver):
+    """The block-per-cell kernels (k_band_block, k_factor_block, k_newton_dir_block) on 32
+    lanes per cell — run as CPU fibers (wp.config.enable_cpu_blocks), so every barrier is
+    exercised — in the cell-fastest layout give the CPU default's frames bit for bit
+    (contact, the free cell, the factorization's retries on the way)."""
+    ref = _run(monkeypatch, "row", solver, band="cells")
+    monkeypatch.setenv("WARP_METABOLY_FACTOR", "block")
+    monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
+    np.testing.assert_array_equal(_run(monkeypatch, "cell", solver, band="block"), ref)
