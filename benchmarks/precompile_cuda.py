@@ -43,14 +43,22 @@ def main(argv: list[str]) -> int:
         solver._step_kernels(dtype)
     solver._track_kernel()
     # the per-cell band and gathers are CPU variants (one thread per cell): a GPU session
-    # loads them only when told to (WARP_METABOLY_BAND=cells, WARP_METABOLY_GATHER=cells)
+    # loads them only when told to (WARP_METABOLY_BAND=cells, WARP_METABOLY_GATHER=cells);
+    # a module built for a block (block_dim option) is cached for that block
     cpu_only = ("k_band_cells", "k_gather_cells", "k_gather_grad_cells")
     mods = [m for name, m in ctx.user_modules.items()
             if name not in before and m.kernels and not any(k in name for k in cpu_only)]
     ptx_arch = ctx.runtime.default_ptx_arch
     t0 = time.perf_counter()
     slow = []
+    skipped = 0
     for m in mods:
+        # a module already in the cache (same code hash: the same generated code) is kept,
+        # so after a kernel change only the changed modules compile
+        d = Path(wp.config.kernel_cache_dir) / m.get_module_identifier()
+        if any(d.glob("*.sm90.cubin")) and any(d.glob(f"*.sm{ptx_arch}.ptx")):
+            skipped += 1
+            continue
         t = time.perf_counter()
         wp.compile_aot_module(m, arch=90, use_ptx=False)
         wp.compile_aot_module(m, arch=ptx_arch, use_ptx=True)
@@ -59,7 +67,7 @@ def main(argv: list[str]) -> int:
             slow.append((m.name, round(dt, 1)))
     for cu in Path(wp.config.kernel_cache_dir).glob("wp_*/*.cu"):
         cu.unlink()  # the binaries and .meta are what a load reads
-    print(f"precompile_cuda: {len(mods)} modules (sm_90 cubin + sm_{ptx_arch} PTX) in "
+    print(f"precompile_cuda: {len(mods) - skipped} of {len(mods)} modules compiled (sm_90 cubin + sm_{ptx_arch} PTX; {skipped} already cached) in "
           f"{time.perf_counter() - t0:.0f} s into {wp.config.kernel_cache_dir}; slow: {slow}")
     return 0
 
