@@ -118,16 +118,30 @@ def cmd_run(args) -> int:
         fr = simulate(cfg.cells, numerics, names=cfg.names, store=args.out, device=device,
                       config_raw=raw, overwrite=overwrite, resume=resume,
                       on_progress=_progress("run"), budget=args.budget)
-    except ResumeError:
-        raise
-    except ValueError as e:             # simulate's own checks of its arguments
-        from .cli_errors import translate
-        if translate(e, args) is not None:
-            raise
-        raise UserFacingError(str(e)) from None
+    except ResumeError as e:
+        raise UserFacingError(str(e) + _config_diff(args.out, raw), ExitCode.STORE) from None
+    except ValueError as e:             # a store it cannot use, or its argument checks
+        from .cli_errors import from_value_error
+        raise from_value_error(e, args.out, args) from None
     _summary(fr, cfg.names)
     print(f"store: {args.out} ({fr.wall_time:.1f} s on {device})")
     return _failed_cells("run", fr.status, cfg.names, args.out)
+
+
+def _config_diff(store: str, raw: dict) -> str:
+    """"; it differs in …": the fields where the store's recorded config and this one
+    differ ("" when they agree or the store's cannot be read)."""
+    from .config import differences
+    from .store import json_safe
+    try:
+        import zarr
+        stored = zarr.open_group(store, mode="r").attrs.get("config")
+    except Exception:  # noqa: BLE001 - the difference is a courtesy; the refusal stands
+        return ""
+    if stored is None:
+        return ""
+    diff = differences(json_safe(raw), stored)
+    return f"; it differs in {', '.join(diff)}" if diff else ""
 
 
 def _numerics(args, numerics):
@@ -143,7 +157,7 @@ def _run_estimate(args, numerics, n_cells: int, device: str, warn: bool = False)
     printed with ``warn``; the ``--dry-run`` lines returned."""
     from . import resources
     est = resources.estimate([(numerics, n_cells)], device, kind="run")
-    warnings = resources.check(est, args.out, force=args.force)
+    warnings = resources.check(est, args.out, force=args.force, dry_run=args.dry_run)
     if warn:
         for w in warnings:
             print(w, file=sys.stderr, flush=True)

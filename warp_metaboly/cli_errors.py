@@ -110,7 +110,19 @@ def _os_error(e: OSError, args, store: str | None) -> tuple[str, ExitCode] | Non
         return f"{name}: no such file or directory", ExitCode.BAD_INPUT
     if e.errno is not None:
         return f"{name}: {e.strerror}", ExitCode.STORE
-    return None
+    # raised with a message of its own ("no zarr store at …"): the store is the problem
+    return str(e), ExitCode.STORE
+
+
+def from_value_error(e: ValueError, store: str | None, args=None) -> BaseException:
+    """What a command raises for a ValueError of the store layer or of its own argument
+    checks: the exception itself when :func:`translate` knows it (a corrupt zarr.json),
+    else a UserFacingError: STORE when the message names the store (not a store of this
+    package, of the other layout), BAD_INPUT otherwise."""
+    if args is not None and translate(e, args) is not None:
+        return e
+    code = ExitCode.STORE if store and os.fspath(store) in str(e) else ExitCode.BAD_INPUT
+    return UserFacingError(str(e), code)
 
 
 def run_command(args) -> int:
@@ -174,6 +186,23 @@ def probe_scheduler(address: str, timeout: float = 5.0) -> None:
         raise UserFacingError(f"--scheduler {address}: no Dask scheduler answers there "
                               f"({reason}); start one (dask scheduler) or check the address; "
                               f"nothing was written", ExitCode.RESOURCES) from None
+
+
+def nothing_computed(store: str) -> bool:
+    """Whether ``store`` holds no computed point or frame: a :func:`skeleton`, or a store
+    whose status array says so everywhere."""
+    if skeleton(store):
+        return True
+    if not os.path.isfile(os.path.join(store, "status", "zarr.json")):
+        return False
+    try:
+        import numpy as np
+        import zarr
+        from .store import NOT_COMPUTED
+        st = np.asarray(zarr.open_array(os.path.join(store, "status"), mode="r")[...])
+    except Exception:  # noqa: BLE001 - unreadable: not provably empty, so kept
+        return False
+    return bool(np.all(st == NOT_COMPUTED))
 
 
 def skeleton(store: str) -> bool:

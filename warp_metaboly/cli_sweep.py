@@ -85,7 +85,7 @@ def run(args) -> int:
     from pathlib import Path
     from .config import load_document
     from .exitcodes import ExitCode, UserFacingError
-    from .sweep import load_sweep, run_sweep
+    from .sweep import SweepSpecError, load_sweep, run_sweep
     from .sweep_plan import FULL_PLAN_POINTS, outline
     if args.workers is not None and args.workers < 1:
         raise UserFacingError(f"--workers = {args.workers}: must be >= 1")
@@ -107,12 +107,17 @@ def run(args) -> int:
             plan = outline(doc)                  # checked by axis values and a sample
         else:
             plan = load_sweep(Path(args.spec))
-        print(describe(plan, args.out, device, args.workers, args.batch_size,
-                       source=args.spec))
+        try:
+            text = describe(plan, args.out, device, args.workers, args.batch_size,
+                            source=args.spec)
+        except ValueError as e:         # a store there that is not a sweep store
+            from .cli_errors import from_value_error
+            raise from_value_error(e, args.out, args) from None
+        print(text)
         return ExitCode.OK
     if refuse_existing("sweep", args):
         return ExitCode.BAD_INPUT
-    from .cli_errors import check_out, probe_scheduler, skeleton
+    from .cli_errors import check_out, nothing_computed, probe_scheduler, skeleton
     check_out(args.out)
     if args.scheduler:
         probe_scheduler(args.scheduler)
@@ -151,8 +156,16 @@ def run(args) -> int:
                         workers=args.workers, scheduler=args.scheduler, device=args.device,
                         batch_size=args.batch_size, progress=_progress(),
                         on_step=_step_progress())
+    except SweepSpecError as e:
+        raise UserFacingError(str(e) + _spec_diff(args.out, spec), ExitCode.STORE) from None
+    except ValueError as e:             # a store it cannot use, or its argument checks
+        from .cli_errors import from_value_error
+        if created and nothing_computed(args.out):
+            import shutil
+            shutil.rmtree(args.out, ignore_errors=True)
+        raise from_value_error(e, args.out, args) from None
     except BaseException:
-        if created and skeleton(args.out):      # made by this call, nothing computed in it
+        if created and nothing_computed(args.out):    # made by this call, nothing in it yet
             import shutil
             shutil.rmtree(args.out, ignore_errors=True)
         raise
@@ -166,6 +179,22 @@ def run(args) -> int:
               "the last two cycles (phase.still_changing): not on the limit cycle yet, more "
               "cycles would settle them")
     return _failed_points(res.store)
+
+
+def _spec_diff(store: str, spec) -> str:
+    """"; it differs in …": the fields where the store's spec (as written) and this one
+    differ ("" when they agree as written, or the store's cannot be read)."""
+    from .config import differences
+    from .store import json_safe
+    try:
+        import zarr
+        stored = zarr.open_group(store, mode="r").attrs.get("spec")
+    except Exception:  # noqa: BLE001 - the difference is a courtesy; the refusal stands
+        return ""
+    if stored is None:
+        return ""
+    diff = differences(json_safe(spec.document), stored)
+    return f"; it differs in {', '.join(diff)}" if diff else ""
 
 
 def _estimate(spec, device: str, args) -> None:

@@ -585,6 +585,33 @@ def load_document(source: str | bytes | os.PathLike) -> dict:
     return parse_toml(text, where)
 
 
+def differences(a: Any, b: Any, path: str = "", limit: int = 8) -> list[str]:
+    """The dotted paths (``numerics.cycles``, ``cell[2].activation.period``) where two
+    configurations (plain nested dicts and lists, e.g. ``RunConfig.raw`` and a store's
+    recorded copy) differ, at most ``limit``."""
+    out: list[str] = []
+
+    def walk(x, y, p):
+        if len(out) >= limit:
+            return
+        if isinstance(x, Mapping) and isinstance(y, Mapping):
+            for k in list(x) + [k for k in y if k not in x]:
+                walk(x.get(k, _MISSING), y.get(k, _MISSING), f"{p}.{k}" if p else str(k))
+        elif isinstance(x, list) and isinstance(y, list) and len(x) == len(y):
+            for i, (u, v) in enumerate(zip(x, y)):
+                walk(u, v, f"{p}[{i}]")
+        elif isinstance(x, list) and isinstance(y, list):
+            out.append(f"{p or '(config)'} ({len(x)} against {len(y)} entries)")
+        elif x != y and not (isinstance(x, float) and isinstance(y, float)
+                             and math.isnan(x) and math.isnan(y)):
+            out.append(p or "(config)")
+    walk(a, b, path)
+    return out
+
+
+_MISSING = object()
+
+
 def demo_config() -> RunConfig:
     """The packaged demo (``warp_metaboly/data/demo.toml``): the SI's confinements
     d_cap/d_cell = 0.875, 1.0, 1.375, 1.8 and one unconfined cell, default activation,

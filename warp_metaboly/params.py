@@ -66,7 +66,11 @@ def _check_pattern(name: str, path: Any, shear: float) -> None:
     try:
         P = load_pattern(path)
     except (OSError, ValueError, KeyError) as e:
-        raise ConfigError(name, path, f"cannot be read as a pattern ({e})") from None
+        # numpy answers anything that is not an array file with its allow_pickle hint,
+        # which is no advice for a pattern: say what the file must be instead
+        why = ("not a NumPy .npy/.npz array of numbers" if "pickle" in str(e) else str(e))
+        raise ConfigError(name, path, f"cannot be read as a pattern ({why}; write one with "
+                          f"activation.write_pattern)") from None
     if P.ndim != 2 or not 4 <= P.shape[0] <= MAX_PATTERN_SIZE \
             or not 4 <= P.shape[1] <= MAX_PATTERN_SIZE:
         raise ConfigError(name, path, f"pattern shape {P.shape}: must be (n_t, n_s) with 4 <= "

@@ -279,10 +279,12 @@ def describe(e: Estimate) -> list[str]:
     return lines
 
 
-def check(e: Estimate, store: str | None = None, force: bool = False) -> list[str]:
+def check(e: Estimate, store: str | None = None, force: bool = False,
+          dry_run: bool = False) -> list[str]:
     """Warnings for ``e`` (a long run, a store that may not fit on its disk); raises
     :class:`~warp_metaboly.exitcodes.UserFacingError` (RESOURCES) when the memory needed
-    exceeds what is available, unless ``force``."""
+    exceeds what is available, unless ``force`` (or ``dry_run``: then it is a line saying
+    that the run would be refused)."""
     from .exitcodes import ExitCode, UserFacingError
     warnings = []
     avail = available_memory()
@@ -299,9 +301,12 @@ def check(e: Estimate, store: str | None = None, force: bool = False) -> list[st
         msg = ("does not fit this machine: " + "; ".join(problems)
                + ". Use fewer cells (or fewer frames: a larger numerics.output_every), a "
                  "sweep (batches of --batch-size points), or --force to try anyway")
-        if not force:
+        if dry_run:
+            warnings.append("refused without --force: " + msg.split(". Use")[0])
+        elif not force:
             raise UserFacingError(msg, ExitCode.RESOURCES)
-        warnings.append("warning (--force): " + msg.split(". Use")[0])
+        else:
+            warnings.append("warning (--force): " + msg.split(". Use")[0])
     disk = free_disk(store) if store else None
     if disk is not None and e.store_bytes > disk:
         warnings.append(f"warning: the store may not fit its disk: up to {gib(e.store_bytes)} "

@@ -257,12 +257,12 @@ def store_progress(spec, store: str) -> StoreProgress | None:
         return None
     from .sweep import SweepSpecError, _check_resumable
     from .sweep_store import open_sweep, point_status
-    g = open_sweep(store, "r")
-    if "status" not in g:
+    from .cli_errors import skeleton
+    if skeleton(store):
         # its creation stopped before the status array (a full disk, a kill): no point done
-        return StoreProgress(0, spec.n_points, False, "its creation was interrupted (no "
-                             "status array): no point was computed; --overwrite makes it "
-                             "anew", float("nan"))
+        return StoreProgress(0, spec.n_points, True, "its creation was interrupted before "
+                             "any point was computed: --resume makes it anew", float("nan"))
+    g = open_sweep(store, "r")
     if isinstance(spec, Outline):
         ok, why = False, (f"not checked by --dry-run for a spec of more than "
                           f"{FULL_PLAN_POINTS} points (the spec's digest needs every point "
@@ -404,7 +404,7 @@ def describe(spec, store: str, device: str, workers: int | None = None,
         from . import resources
         est = sweep_estimate(spec, device, bs, workers)
         lines += resources.describe(est)
-        lines += resources.check(est, store, force=True)
+        lines += resources.check(est, store, dry_run=True)
     if isinstance(spec, Outline):
         what = ("every value of every axis" if spec.every_value else
                 f"up to {MAX_AXIS_CHECK} values of each axis") \
@@ -431,7 +431,8 @@ def describe(spec, store: str, device: str, workers: int | None = None,
                 eta = (f"; at its measured {prog.point_seconds:.3g} s per point, the "
                        f"{left} left take ≈ {t:.0f} s" + (f" on {workers} workers" if workers
                                                          else ""))
-            lines.append(f"{head}; --resume computes the {left} left" + eta)
+            lines.append(f"{head}; " + (prog.reason if prog.reason else
+                                        f"--resume computes the {left} left" + eta))
     note = None if isinstance(spec, Outline) else spec_note(spec)
     if note:
         lines.append(note)
