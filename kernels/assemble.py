@@ -95,25 +95,57 @@ def build(dtype, features: Features):
     vec9d = wp.types.vector(length=NXI, dtype=wp.float64)
     vec6 = wp.types.vector(length=6, dtype=dtype)
     vec4 = wp.types.vector(length=4, dtype=dtype)
-    NPC = 29 if PROFILE else 23
-    vecP = wp.types.vector(length=NPC, dtype=dtype)
+
+    @wp.struct
+    class PointConsts:
+        """What a point's densities need besides ξ, by name: its reference geometry (ρ₀, a₀,
+        the arc weight dS₀, the axial weight ω), the previous state there (ρⁿ, zⁿ, ψⁿ, γⁿ),
+        the contact weight κ [D5], the motor velocity v⁰, the cell's moduli and contact, the
+        wall at z = 0 and its taper, µ̄, the motor law (τ, w, v_ε), Δt, the frozen multipliers
+        λ_V, λ_Q, and (profile walls [D8]) the Hermite interval of the point's z."""
+        rho0: dtype
+        a0: dtype
+        dS0: dtype
+        omega: dtype
+        rho_n: dtype
+        z_n: dtype
+        psi_n: dtype
+        gamma_n: dtype
+        kappa: dtype
+        v0: dtype
+        Y: dtype
+        D: dtype
+        k_c: dtype
+        delta: dtype
+        r_wall: dtype
+        mu_bar: dtype
+        tau: dtype
+        w: dtype
+        v_eps: dtype
+        dt: dtype
+        lam_v: dtype
+        lam_q: dtype
+        taper: dtype
+        wall_z: dtype
+        wall_h: dtype
+        wall_d0: dtype
+        wall_d1: dtype
+        wall_m0: dtype
+        wall_m1: dtype
+
     vecT = wp.types.vector(length=8, dtype=dtype)
     f64 = wp.float64
     ZERO = dtype(0.0)
 
     # --- point functions -------------------------------------------------------------
-    # pc layout: 0 ρ0, 1 a0, 2 dS0, 3 ω, 4 ρⁿ, 5 zⁿ, 6 ψⁿ, 7 γⁿ, 8 κ, 9 v0, 10 Y, 11 D,
-    # 12 k, 13 δ, 14 r (at z = 0), 15 µ̄, 16 τ, 17 w, 18 v_ε, 19 Δt, 20 λ_V, 21 λ_Q, 22 dr/dz
-    # (taper); with PROFILE, the profile's interval at this point's z [D8]: 23 z_i, 24 h,
-    # 25 r_i − r(0), 26 r_{i+1} − r(0), 27 m_i, 28 m_{i+1}
     @wp.func
-    def wall_at_point(z: dtype, pc: vecP):
+    def wall_at_point(z: dtype, pc: PointConsts):
         """[D8] r(z) at a point: r₀(t) + taper·z, plus (PROFILE) the profile's Hermite offset
         on the interval packed into pc (a polynomial in z: ``wp.grad`` gives dr/dz exactly;
         the interval is the one of the point's z at packing, ``wall_local``)."""
-        rw = wall_radius(pc[14], pc[22], z)
+        rw = wall_radius(pc.r_wall, pc.taper, z)
         if wp.static(PROFILE):
-            rw = rw + hermite_value((z - pc[23]) / pc[24], pc[24], pc[25], pc[26], pc[27], pc[28])
+            rw = rw + hermite_value((z - pc.wall_z) / pc.wall_h, pc.wall_h, pc.wall_d0, pc.wall_d1, pc.wall_m0, pc.wall_m1)
         return rw
 
     @wp.func
@@ -127,56 +159,56 @@ def build(dtype, features: Features):
         return rw
 
     @wp.func
-    def point_terms(xi: vec9, pc: vecP):
+    def point_terms(xi: vec9, pc: PointConsts):
         """Local densities at one point: stretch, bend, contact, friction, motor (× dS₀),
         volume, flow (× ω) and contact pressure × dS₀ (the contact weight c_q)."""
         rho = xi[0]
         drho = xi[1]
         dz = xi[4]
-        e_st = stretch_density(rho, drho, dz, xi[7], xi[8], pc[0], pc[1], pc[10])
+        e_st = stretch_density(rho, drho, dz, xi[7], xi[8], pc.rho0, pc.a0, pc.Y)
         H = mean_curvature(rho, drho, xi[2], dz, xi[5])
-        e_b = bend_density(H, pc[11])
+        e_b = bend_density(H, pc.D)
         e_c = ZERO
         e_f = ZERO
         e_q = ZERO
         cw = ZERO
         if wp.static(WALL):
             rw = wall_at_point(xi[3], pc)
-            e_c = contact_potential(rho, rw, pc[12], pc[13])
-            p = contact_pressure(rho, rw, pc[12], pc[13])
-            cw = p * pc[2]
+            e_c = contact_potential(rho, rw, pc.k_c, pc.delta)
+            p = contact_pressure(rho, rw, pc.k_c, pc.delta)
+            cw = p * pc.dS0
             if wp.static(FRICTION):
-                e_f = friction_density(p, xi[3] - pc[5], rho, xi[6] - pc[6], pc[15], pc[19])
+                e_f = friction_density(p, xi[3] - pc.z_n, rho, xi[6] - pc.psi_n, pc.mu_bar, pc.dt)
         if wp.static(PLUG):
-            e_q = flow_density(rho, drho, dz, rho - pc[4], xi[3] - pc[5], pc[8], pc[19]) * pc[3]
+            e_q = flow_density(rho, drho, dz, rho - pc.rho_n, xi[3] - pc.z_n, pc.kappa, pc.dt) * pc.omega
         v0 = ZERO
         if wp.static(ACTIVE):
-            v0 = pc[9]
-        e_m = motor_density(xi[8] - pc[7], v0, pc[16], pc[17], pc[18], pc[19])
-        dS0 = pc[2]
+            v0 = pc.v0
+        e_m = motor_density(xi[8] - pc.gamma_n, v0, pc.tau, pc.w, pc.v_eps, pc.dt)
+        dS0 = pc.dS0
         return vecT(e_st * dS0, e_b * dS0, e_c * dS0, e_f * dS0, e_m * dS0,
-                    volume_density(rho, dz) * pc[3], e_q, cw)
+                    volume_density(rho, dz) * pc.omega, e_q, cw)
 
     @wp.func
-    def point_local(xi: vec9, pc: vecP):
+    def point_local(xi: vec9, pc: PointConsts):
         t = point_terms(xi, pc)
         return t[0] + t[1] + t[2] + t[3] + t[4]
 
     @wp.func
-    def point_volume(xi: vec9, pc: vecP):
-        return volume_density(xi[0], xi[4]) * pc[3]
+    def point_volume(xi: vec9, pc: PointConsts):
+        return volume_density(xi[0], xi[4]) * pc.omega
 
     @wp.func
-    def point_flow(xi: vec9, pc: vecP):
-        return flow_density(xi[0], xi[1], xi[4], xi[0] - pc[4], xi[3] - pc[5], pc[8], pc[19]) * pc[3]
+    def point_flow(xi: vec9, pc: PointConsts):
+        return flow_density(xi[0], xi[1], xi[4], xi[0] - pc.rho_n, xi[3] - pc.z_n, pc.kappa, pc.dt) * pc.omega
 
     @wp.func
-    def point_total(xi: vec9, pc: vecP):
+    def point_total(xi: vec9, pc: PointConsts):
         """Local part of R_Δt plus the frozen multipliers of the two global terms: its
         Hessian is the banded part of the Hessian of R_Δt."""
-        f = point_local(xi, pc) + pc[20] * point_volume(xi, pc)
+        f = point_local(xi, pc) + pc.lam_v * point_volume(xi, pc)
         if wp.static(PLUG):
-            f = f + pc[21] * point_flow(xi, pc)
+            f = f + pc.lam_q * point_flow(xi, pc)
         return f
 
     # --- helpers -------------------------------------------------------------------------
@@ -206,31 +238,31 @@ def build(dtype, features: Features):
         return xi
 
     @wp.func
-    def wall_local(c: int, z: dtype, n: int, wall: wp.array3d(dtype=f64), pc: vecP):
-        """[D8] The profile interval of z into pc[23:29] (``wall_at_point``): beyond the
+    def wall_local(c: int, z: dtype, n: int, wall: wp.array3d(dtype=f64), pc: PointConsts):
+        """[D8] The profile interval of z into pc.wall_* (``wall_at_point``): beyond the
         ends (and without a profile, n = 0) a constant (d0 = d1, slopes 0) with z_i = z."""
         out = pc
-        out[23] = z
-        out[24] = dtype(1.0)
-        out[25] = ZERO
-        out[26] = ZERO
-        out[27] = ZERO
-        out[28] = ZERO
+        out.wall_z = z
+        out.wall_h = dtype(1.0)
+        out.wall_d0 = ZERO
+        out.wall_d1 = ZERO
+        out.wall_m0 = ZERO
+        out.wall_m1 = ZERO
         if n > 0:
             i = wall_interval(wall, c, n, f64(z))
             if i < 0:
-                out[25] = dtype(wall[c, 0, 1])
-                out[26] = out[25]
+                out.wall_d0 = dtype(wall[c, 0, 1])
+                out.wall_d1 = out.wall_d0
             elif i >= n - 1:
-                out[25] = dtype(wall[c, n - 1, 1])
-                out[26] = out[25]
+                out.wall_d0 = dtype(wall[c, n - 1, 1])
+                out.wall_d1 = out.wall_d0
             else:
-                out[23] = dtype(wall[c, i, 0])
-                out[24] = dtype(wall[c, i + 1, 0] - wall[c, i, 0])
-                out[25] = dtype(wall[c, i, 1])
-                out[26] = dtype(wall[c, i + 1, 1])
-                out[27] = dtype(wall[c, i, 2])
-                out[28] = dtype(wall[c, i + 1, 2])
+                out.wall_z = dtype(wall[c, i, 0])
+                out.wall_h = dtype(wall[c, i + 1, 0] - wall[c, i, 0])
+                out.wall_d0 = dtype(wall[c, i, 1])
+                out.wall_d1 = dtype(wall[c, i + 1, 1])
+                out.wall_m0 = dtype(wall[c, i, 2])
+                out.wall_m1 = dtype(wall[c, i + 1, 2])
         return out
 
     @wp.func
@@ -241,32 +273,32 @@ def build(dtype, features: Features):
              wall: wp.array3d(dtype=f64)):
         """The constants of point q of cell c (pc layout above) for a point at axial
         position z (the profile's interval is looked up for it)."""
-        pc = vecP()
+        pc = PointConsts()
         rf = refq[c, q]
         od = oldq[c, q]
-        pc[0] = rf[0]
-        pc[1] = rf[1]
-        pc[2] = rf[2]
-        pc[3] = rf[3]
-        pc[4] = od[0]
-        pc[5] = od[1]
-        pc[6] = od[2]
-        pc[7] = od[3]
-        pc[8] = kappa[c, q]
-        pc[9] = v0q[c, q]
-        pc[10] = cellp[c, P_Y]
-        pc[11] = cellp[c, P_D]
-        pc[12] = cellp[c, P_KC]
-        pc[13] = cellp[c, P_DELTA]
-        pc[14] = stepv[c, S_RWALL]
-        pc[15] = cellp[c, P_MU]
-        pc[16] = cellp[c, P_TAU]
-        pc[17] = cellp[c, P_W]
-        pc[18] = cellp[c, P_VEPS]
-        pc[19] = cellp[c, P_DT]
-        pc[20] = dtype(red[c, R_LAMV])
-        pc[21] = dtype(red[c, R_LAMQ])
-        pc[22] = cellp[c, P_TAPER]
+        pc.rho0 = rf[0]
+        pc.a0 = rf[1]
+        pc.dS0 = rf[2]
+        pc.omega = rf[3]
+        pc.rho_n = od[0]
+        pc.z_n = od[1]
+        pc.psi_n = od[2]
+        pc.gamma_n = od[3]
+        pc.kappa = kappa[c, q]
+        pc.v0 = v0q[c, q]
+        pc.Y = cellp[c, P_Y]
+        pc.D = cellp[c, P_D]
+        pc.k_c = cellp[c, P_KC]
+        pc.delta = cellp[c, P_DELTA]
+        pc.r_wall = stepv[c, S_RWALL]
+        pc.mu_bar = cellp[c, P_MU]
+        pc.tau = cellp[c, P_TAU]
+        pc.w = cellp[c, P_W]
+        pc.v_eps = cellp[c, P_VEPS]
+        pc.dt = cellp[c, P_DT]
+        pc.lam_v = dtype(red[c, R_LAMV])
+        pc.lam_q = dtype(red[c, R_LAMQ])
+        pc.taper = cellp[c, P_TAPER]
         if wp.static(PROFILE):
             pc = wall_local(c, z, int(cellp[c, P_WN]), wall, pc)
         return pc
@@ -704,8 +736,8 @@ def build(dtype, features: Features):
             if rho > f64(wall_at_point(xi[3], pc)):
                 lc += f64(xi[4]) * w
             if wp.static(WALL):
-                p = contact_pressure(xi[0], wall_at_point(xi[3], pc), pc[12], pc[13])
-                ff += f64(cellp[c, P_MU]) * f64(p) * f64(xi[3] - pc[5]) / dt * f64(pc[2])
+                p = contact_pressure(xi[0], wall_at_point(xi[3], pc), pc.k_c, pc.delta)
+                ff += f64(cellp[c, P_MU]) * f64(p) * f64(xi[3] - pc.z_n) / dt * f64(pc.dS0)
             aeff -= f64(kappa[c, q]) * f64(2.0) * rho * f64(xi[1]) * w
         dv = vol - f64(cellp[c, P_VBAR])
         E = st + be + co + f64(0.5) * f64(cellp[c, P_K]) * dv * dv
