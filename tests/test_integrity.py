@@ -354,3 +354,32 @@ def test_several_damaged_arrays_at_once(run_ref, sweep_ref, tmp_path, kind, caps
         run_sweep(load_sweep(SPEC), str(out), device="cpu", resume=True)
         _assert_same(ref, out, skip=BOOKKEEPING)
     assert verify_store(out).ok
+
+
+def test_cli_resume_of_damaged_stores(tmp_path, sweep_ref, capsys):
+    """The same from the shell: check exits 3 naming the chunk, run --resume and sweep
+    --resume recompute it (exit 0, the arrays of the uninterrupted store), and a store whose
+    metadata is lost is refused with exit 3 and left as it was."""
+    spec_file = tmp_path / "spec.toml"
+    spec_file.write_text(SPEC)
+    ref, out = str(tmp_path / "ref.zarr"), str(tmp_path / "out.zarr")
+    assert main(["run", str(spec_file), "--out", ref, "--device", "cpu"]) == ExitCode.OK
+    shutil.copytree(ref, out)
+    idx = _damage(out, "psi", "flip")
+    capsys.readouterr()
+    _assert_found(out, "psi", idx, "flip", capsys)
+    assert main(["run", str(spec_file), "--out", out, "--device", "cpu", "--resume"]) == 0
+    _assert_same(ref, out, skip=("wall_time",))
+    sweep_out = tmp_path / "sweep.zarr"
+    shutil.copytree(sweep_ref, sweep_out)
+    os.remove(_chunk_files(sweep_out, "rho")[1][1])
+    assert main(["sweep", str(spec_file), "--out", str(sweep_out), "--device", "cpu",
+                 "--resume"]) == 0
+    _assert_same(sweep_ref, sweep_out, skip=BOOKKEEPING)
+    (sweep_out / "speed" / "zarr.json").write_text("")
+    before = {p: p.read_bytes() for p in sweep_out.rglob("*") if p.is_file()}
+    capsys.readouterr()
+    assert main(["sweep", str(spec_file), "--out", str(sweep_out), "--device", "cpu",
+                 "--resume"]) == ExitCode.STORE
+    assert "speed" in capsys.readouterr().err
+    assert {p: p.read_bytes() for p in sweep_out.rglob("*") if p.is_file()} == before

@@ -20,7 +20,8 @@ for a run store the last frame whose chunks, and those of every frame before it,
 (:attr:`IntegrityReport.resume_frame`; later frames are recomputed from its solver state),
 for a sweep store the batches (chunks of the point axis) with a problem
 (:attr:`IntegrityReport.bad_batches`). Arrays written without a checksum (stores of older
-versions) are only checked for presence and truncation and listed in ``unchecked``.
+versions) are listed in ``unchecked``: their chunks are checked for truncation only, and
+an absent one is not judged (those versions wrote no chunk that held only the fill value).
 """
 from __future__ import annotations
 
@@ -80,6 +81,7 @@ class IntegrityReport:
     problems: list[ChunkProblem] = field(default_factory=list)
     metadata: list[str] = field(default_factory=list)   # unreadable or absent zarr.json
     unchecked: list[str] = field(default_factory=list)  # arrays without a checksum
+    unchecked_absent: int = 0          # their absent chunks (not judged: see the module doc)
     units: int = 0                     # frames (run) or batches (sweep) of the store
     recorded: int = 0                  # of them, with their status recorded
     resume_frame: int = -1             # run: frames 0..resume_frame are intact and recorded
@@ -111,8 +113,9 @@ class IntegrityReport:
         if len(self.problems) > limit:
             out.append(f"  ... and {len(self.problems) - limit} more")
         if self.unchecked:
-            out.append(f"  without a checksum (only presence and length checked): "
-                       f"{', '.join(self.unchecked)}")
+            out.append(f"  without a checksum (a store of an earlier version: only the length "
+                       f"of their chunks checked; {self.unchecked_absent} absent, taken for "
+                       f"fill values): {', '.join(self.unchecked)}")
         if self.ok:
             out.append("  intact")
         else:
@@ -297,6 +300,8 @@ def verify_store(path, *, expect_complete: bool = False) -> IntegrityReport:
 
     # the progress records: status chunks first
     st = arrays["status"]
+    if not st.crc:
+        rep.unchecked.append("status")
     bad_status: dict[tuple, str] = {}
     good = []
     for idx in st.indices():
@@ -350,6 +355,9 @@ def verify_store(path, *, expect_complete: bool = False) -> IntegrityReport:
         for idx in a.indices():
             kind = _check_file(a.chunk_file(root, idx), a.crc, a.zstd)
             w = written(name, a, idx)
+            if kind == "missing" and not a.crc:
+                rep.unchecked_absent += 1       # an earlier version's fill value, maybe
+                continue
             if kind == "missing" and not w:
                 rep.pending += 1
                 continue
