@@ -281,6 +281,54 @@ def test_an_existing_store_without_resume_or_overwrite(guard, capsys, command):
     assert_message(err, "exists", "--resume")
 
 
+def test_demo_into_a_file(guard, tmp_path, capsys):
+    f = tmp_path / "demo_out"
+    f.write_text("mine")
+    rc, _, err = cli(["demo", "--out", f, "--device", "cpu"], capsys)
+    assert rc == ExitCode.BAD_INPUT
+    assert_message(err, str(f), "choose another --out")
+    assert f.read_text() == "mine"
+
+
+@pytest.mark.parametrize("command", ["run", "sweep"])
+def test_overwrite_refuses_a_users_directory(guard, tmp_path, capsys, command):
+    d = tmp_path / "mine"
+    d.mkdir()
+    (d / "notes.txt").write_text("keep")
+    before = snapshot(d)
+    src = guard["good"] if command == "run" else guard["spec"]
+    rc, _, err = cli([command, src, "--out", d, "--overwrite", "--device", "cpu"], capsys)
+    assert rc == ExitCode.STORE
+    assert_message(err, "refusing to replace")
+    assert snapshot(d) == before
+
+
+@pytest.mark.parametrize("command", ["run", "sweep"])
+def test_resume_and_overwrite_together(guard, capsys, command):
+    src = guard["good"] if command == "run" else guard["spec"]
+    rc, _, err = cli([command, src, "--out", guard[command], "--overwrite", "--resume",
+                      "--device", "cpu"], capsys)
+    assert rc == ExitCode.BAD_INPUT
+    assert_message(err, "exclude each other")
+
+
+def test_workers_without_dask(guard, tmp_path, capsys, monkeypatch):
+    import builtins
+    real = builtins.__import__
+
+    def no_dask(name, *a, **k):
+        if name == "distributed" or name.startswith("distributed."):
+            raise ImportError("No module named 'distributed'")
+        return real(name, *a, **k)
+    monkeypatch.setattr(builtins, "__import__", no_dask)
+    out = tmp_path / "o.zarr"
+    rc, _, err = cli(["sweep", guard["spec"], "--out", out, "--workers", "2", "--device",
+                      "cpu"], capsys)
+    assert rc == ExitCode.RESOURCES
+    assert_message(err, "need Dask", "pip install")
+    assert not out.exists()
+
+
 # --------------------------------------------------------------------------- stores
 def test_run_resume_with_another_config_names_the_fields(guard, tmp_path, capsys):
     store = _copy(guard["run"], tmp_path, "r.zarr")

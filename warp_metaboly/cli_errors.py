@@ -108,6 +108,9 @@ def _os_error(e: OSError, args, store: str | None) -> tuple[str, ExitCode] | Non
                 f"choose a writable --out", ExitCode.BAD_INPUT)
     if e.errno == errno.ENOENT:
         return f"{name}: no such file or directory", ExitCode.BAD_INPUT
+    if e.errno in (errno.EEXIST, errno.ENOTDIR):
+        return (f"{name}: a file is in the way of a directory there; choose another --out",
+                ExitCode.BAD_INPUT)
     if e.errno is not None:
         return f"{name}: {e.strerror}", ExitCode.STORE
     # raised with a message of its own ("no zarr store at …"): the store is the problem

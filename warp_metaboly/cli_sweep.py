@@ -119,6 +119,13 @@ def run(args) -> int:
         return ExitCode.BAD_INPUT
     from .cli_errors import check_out, nothing_computed, probe_scheduler, skeleton
     check_out(args.out)
+    if args.workers or args.scheduler:
+        try:
+            import distributed  # noqa: F401
+        except ImportError:
+            raise UserFacingError("--workers/--scheduler need Dask: pip install "
+                                  "'warp_metaboly[dask]' (dask[distributed]); without them "
+                                  "the sweep runs in this process", ExitCode.RESOURCES) from None
     if args.scheduler:
         probe_scheduler(args.scheduler)
     n = rough.n_points if rough is not None else None
