@@ -6,12 +6,13 @@ need (no wall, no friction, no plug, no activity, no wall profile) are removed w
 
 Layout (one batch = C cells with the same knot vector):
 - state ``x[c, 4·I + f]``, control point I, field f ∈ (ρ, z, ψ, γ) = 0..3;
-- per-cell parameters ``cellp[c, P_*]``; per-step values ``stepv[c, S_*]``;
+- per-cell parameters ``cellp[c]`` (columns P_*, read in kernels by name: ``CellParams``);
+  per-step values ``stepv[c, S_*]``;
 - per-quadrature-point tables ``refq[c, q]`` = (ρ₀, a₀, dS₀, ω, σ, W = πρ₀²z₀′ω), ``oldq[c, q]`` = the
   previous state (ρⁿ, zⁿ, ψⁿ, γⁿ), ``kappa[c, q]`` [D5], ``v0q[c, q]`` [D7];
 - wall profiles [D8]: ``wall[c, i]`` = (z_i, r_i − r(0), m_i), the samples of cell c's
   r(z), their offsets from r(0) and the PCHIP node slopes (``batch.wall_table``), n_c =
-  ``cellp[c, P_WN]`` of them (0: no profile);
+  ``cp.wall_n`` of them (0: no profile);
 - basis: ``first[q]`` (first of the 4 nonzero basis functions) and ``Nb[q, j, d]``.
 Evaluation is three passes: per point (values and local partials), per cell (sums, the
 global multipliers of the volume and flow-rate terms), per DOF (gather, no atomics, so sums
@@ -88,6 +89,92 @@ class Features:
 
 
 @functools.cache
+def cell_param_types(dtype):
+    """The struct of a cell's parameters for ``dtype`` and the func that reads it from
+    ``cellp`` (shared by every kernel family that reads cell parameters)."""
+    @wp.struct
+    class CellParams:
+        """A cell's parameters by name (the row ``cellp[c]`` that ``batch.cell_parameter_row``
+        writes): moduli Y, D, K, contact k_c and δ, µ̄, ζ, the motor law (τ, w, v_ε), the
+        gauge drags, Δt, the wall radius r and taper, the target volume V̄, the activation
+        (shear, period, width, wavelength, direction, phase, kind, table size), the squeeze
+        and ramp, v_max, the resting shear and its envelope, the profile's sample count."""
+        Y: dtype
+        D: dtype
+        K: dtype
+        k_c: dtype
+        delta: dtype
+        mu_bar: dtype
+        zeta: dtype
+        tau: dtype
+        w: dtype
+        v_eps: dtype
+        c_g: dtype
+        dt: dtype
+        r: dtype
+        v_bar: dtype
+        shear: dtype
+        period: dtype
+        width: dtype
+        wavelength: dtype
+        direction: dtype
+        phase: dtype
+        r_start: dtype
+        t_squeeze: dtype
+        t_ramp: dtype
+        c_g_free: dtype
+        v_max: dtype
+        gamma0: dtype
+        compensate: dtype
+        envelope: dtype
+        taper: dtype
+        kind: dtype
+        table_nt: dtype
+        wall_n: dtype
+
+    @wp.func
+    def cell_params(cellp: wp.array2d(dtype=dtype), c: int):
+        """Cell c's parameters as :class:`CellParams` (the one place that knows the columns;
+        what a kernel does not read is never loaded)."""
+        p = CellParams()
+        p.Y = cellp[c, P_Y]
+        p.D = cellp[c, P_D]
+        p.K = cellp[c, P_K]
+        p.k_c = cellp[c, P_KC]
+        p.delta = cellp[c, P_DELTA]
+        p.mu_bar = cellp[c, P_MU]
+        p.zeta = cellp[c, P_ZETA]
+        p.tau = cellp[c, P_TAU]
+        p.w = cellp[c, P_W]
+        p.v_eps = cellp[c, P_VEPS]
+        p.c_g = cellp[c, P_CG]
+        p.dt = cellp[c, P_DT]
+        p.r = cellp[c, P_R]
+        p.v_bar = cellp[c, P_VBAR]
+        p.shear = cellp[c, P_SHEAR]
+        p.period = cellp[c, P_PERIOD]
+        p.width = cellp[c, P_WIDTH]
+        p.wavelength = cellp[c, P_WAVE]
+        p.direction = cellp[c, P_DIR]
+        p.phase = cellp[c, P_PHASE]
+        p.r_start = cellp[c, P_RSTART]
+        p.t_squeeze = cellp[c, P_TSQ]
+        p.t_ramp = cellp[c, P_TRAMP]
+        p.c_g_free = cellp[c, P_CGFREE]
+        p.v_max = cellp[c, P_VMAX]
+        p.gamma0 = cellp[c, P_G0]
+        p.compensate = cellp[c, P_COMP]
+        p.envelope = cellp[c, P_ENV]
+        p.taper = cellp[c, P_TAPER]
+        p.kind = cellp[c, P_KIND]
+        p.table_nt = cellp[c, P_TABNT]
+        p.wall_n = cellp[c, P_WN]
+        return p
+
+    return CellParams, cell_params
+
+
+@functools.cache
 def build(dtype, features: Features):
     WALL, FRICTION, PLUG, ACTIVE = features.wall, features.friction, features.plug, features.activity
     PROFILE = features.profile
@@ -138,6 +225,8 @@ def build(dtype, features: Features):
     ZERO = dtype(0.0)
 
     # --- point functions -------------------------------------------------------------
+    CellParams, cell_params = cell_param_types(dtype)
+
     @wp.func
     def wall_at_point(z: dtype, pc: PointConsts):
         """[D8] r(z) at a point: r₀(t) + taper·z, plus (PROFILE) the profile's Hermite offset
@@ -153,9 +242,10 @@ def build(dtype, features: Features):
                 wall: wp.array3d(dtype=f64)):
         """[D8] r(z) of cell c at the step's squeeze radius (outside wp.grad): r₀(t) + taper·z
         plus the profile offset."""
-        rw = f64(wall_radius(stepv[c, S_RWALL], cellp[c, P_TAPER], dtype(z)))
+        cp = cell_params(cellp, c)
+        rw = f64(wall_radius(stepv[c, S_RWALL], cp.taper, dtype(z)))
         if wp.static(PROFILE):
-            rw = rw + wall_profile_offset(wall, c, int(cellp[c, P_WN]), z)[0]
+            rw = rw + wall_profile_offset(wall, c, int(cp.wall_n), z)[0]
         return rw
 
     @wp.func
@@ -271,8 +361,9 @@ def build(dtype, features: Features):
              refq: wp.array2d(dtype=vec6), oldq: wp.array2d(dtype=vec4),
              kappa: wp.array2d(dtype=dtype), v0q: wp.array2d(dtype=dtype),
              wall: wp.array3d(dtype=f64)):
-        """The constants of point q of cell c (pc layout above) for a point at axial
+        """The constants of point q of cell c (:class:`PointConsts`) for a point at axial
         position z (the profile's interval is looked up for it)."""
+        cp = cell_params(cellp, c)
         pc = PointConsts()
         rf = refq[c, q]
         od = oldq[c, q]
@@ -286,36 +377,37 @@ def build(dtype, features: Features):
         pc.gamma_n = od[3]
         pc.kappa = kappa[c, q]
         pc.v0 = v0q[c, q]
-        pc.Y = cellp[c, P_Y]
-        pc.D = cellp[c, P_D]
-        pc.k_c = cellp[c, P_KC]
-        pc.delta = cellp[c, P_DELTA]
+        pc.Y = cp.Y
+        pc.D = cp.D
+        pc.k_c = cp.k_c
+        pc.delta = cp.delta
         pc.r_wall = stepv[c, S_RWALL]
-        pc.mu_bar = cellp[c, P_MU]
-        pc.tau = cellp[c, P_TAU]
-        pc.w = cellp[c, P_W]
-        pc.v_eps = cellp[c, P_VEPS]
-        pc.dt = cellp[c, P_DT]
+        pc.mu_bar = cp.mu_bar
+        pc.tau = cp.tau
+        pc.w = cp.w
+        pc.v_eps = cp.v_eps
+        pc.dt = cp.dt
         pc.lam_v = dtype(red[c, R_LAMV])
         pc.lam_q = dtype(red[c, R_LAMQ])
-        pc.taper = cellp[c, P_TAPER]
+        pc.taper = cp.taper
         if wp.static(PROFILE):
-            pc = wall_local(c, z, int(cellp[c, P_WN]), wall, pc)
+            pc = wall_local(c, z, int(cp.wall_n), wall, pc)
         return pc
 
     # --- per-step preparation ------------------------------------------------------------
     @wp.func
     def set_time(c: int, step: int, cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype)):
-        dt = f64(cellp[c, P_DT])
+        cp = cell_params(cellp, c)
+        dt = f64(cp.dt)
         tau = f64(step + 1) * dt
-        tsq = f64(cellp[c, P_TSQ])
-        tr = f64(cellp[c, P_TRAMP])
+        tsq = f64(cp.t_squeeze)
+        tr = f64(cp.t_ramp)
         stepv[c, S_T] = dtype(tau - tsq - tr)
-        r = cellp[c, P_R]
+        r = cp.r
         rw = r
         if tsq > f64(0.0) and wp.isfinite(r):
             s = smoothstep(tau / tsq)
-            rw = dtype(f64(cellp[c, P_RSTART]) + (f64(r) - f64(cellp[c, P_RSTART])) * s)
+            rw = dtype(f64(cp.r_start) + (f64(r) - f64(cp.r_start)) * s)
         stepv[c, S_RWALL] = rw
         ramp = f64(1.0)
         if tr > f64(0.0):
@@ -340,13 +432,14 @@ def build(dtype, features: Features):
                    tab: wp.array3d(dtype=f64)):
         """[D7] (B, ∂B/∂t) of cell c at its quadrature point q: the formula kinds, or a user
         table (kind 4) already sampled at σ_q (batch.pattern_table), periodic in t."""
-        if f64(cellp[c, P_KIND]) > f64(3.5):
-            return table_pattern(tab, c, q, int(cellp[c, P_TABNT]), t,
-                                 f64(cellp[c, P_PERIOD]), f64(cellp[c, P_PHASE]),
-                                 f64(cellp[c, P_SHEAR]))
-        return bulge(sg, t, f64(cellp[c, P_SHEAR]), f64(cellp[c, P_PERIOD]),
-                     f64(cellp[c, P_WIDTH]), f64(cellp[c, P_WAVE]), f64(cellp[c, P_DIR]),
-                     f64(cellp[c, P_PHASE]), f64(cellp[c, P_KIND]))
+        cp = cell_params(cellp, c)
+        if f64(cp.kind) > f64(3.5):
+            return table_pattern(tab, c, q, int(cp.table_nt), t,
+                                 f64(cp.period), f64(cp.phase),
+                                 f64(cp.shear))
+        return bulge(sg, t, f64(cp.shear), f64(cp.period),
+                     f64(cp.width), f64(cp.wavelength), f64(cp.direction),
+                     f64(cp.phase), f64(cp.kind))
 
     @wp.kernel(enable_backward=False, module="unique")
     def k_beta(nq: int, cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype),
@@ -355,11 +448,12 @@ def build(dtype, features: Features):
         Σ W √(1+(B+βe)²) = Σ W √(1+(γ₀e)²) from β = γ₀/2 (as ``activation.offset``), then
         β̇ = −Σ W h B_t / Σ W h e."""
         c = wp.tid()
-        if cellp[c, P_COMP] == dtype(0.0):
+        cp = cell_params(cellp, c)
+        if cp.compensate == dtype(0.0):
             stepv[c, S_BDOT] = ZERO
             return
-        g0 = f64(cellp[c, P_G0])
-        pe = f64(cellp[c, P_ENV])
+        g0 = f64(cp.gamma0)
+        pe = f64(cp.envelope)
         t = f64(stepv[c, S_T])
         target = f64(0.0)
         for q in range(nq):
@@ -399,11 +493,12 @@ def build(dtype, features: Features):
              tab: wp.array3d(dtype=f64)):
         """[D7] v⁰ = ramp·clip(w(∂B/∂t + β̇e), ±v_max) at t^{n+1}."""
         c, q = wp.tid()
+        cp = cell_params(cellp, c)
         sg = f64(refq[c, q][4])
         bb = pattern_at(c, q, sg, f64(stepv[c, S_T]), cellp, tab)
-        vmax = f64(cellp[c, P_VMAX])
-        e = pole_envelope(sg, f64(cellp[c, P_ENV]))
-        rate = f64(cellp[c, P_W]) * (bb[1] + f64(stepv[c, S_BDOT]) * e)
+        vmax = f64(cp.v_max)
+        e = pole_envelope(sg, f64(cp.envelope))
+        rate = f64(cp.w) * (bb[1] + f64(stepv[c, S_BDOT]) * e)
         v0q[c, q] = dtype(f64(stepv[c, S_RAMP]) * wp.clamp(rate, -vmax, vmax))
 
     @wp.kernel(enable_backward=False, module="unique")
@@ -419,15 +514,16 @@ def build(dtype, features: Features):
                 wall: wp.array3d(dtype=f64), kappa: wp.array2d(dtype=dtype)):
         """[D5] Cumulative contact weight of the previous state, frozen for the step."""
         c = wp.tid()
+        cp = cell_params(cellp, c)
         total = f64(0.0)
         for q in range(nq):
-            p = contact_pressure(oldq[c, q][0], dtype(wall_at(c, f64(oldq[c, q][1]), cellp, stepv, wall)), cellp[c, P_KC], cellp[c, P_DELTA])
+            p = contact_pressure(oldq[c, q][0], dtype(wall_at(c, f64(oldq[c, q][1]), cellp, stepv, wall)), cp.k_c, cp.delta)
             total += f64(p * refq[c, q][2])
         acc = f64(0.0)
         for q in range(nq):
             cq = f64(0.0)
             if total > f64(0.0):
-                p = contact_pressure(oldq[c, q][0], dtype(wall_at(c, f64(oldq[c, q][1]), cellp, stepv, wall)), cellp[c, P_KC], cellp[c, P_DELTA])
+                p = contact_pressure(oldq[c, q][0], dtype(wall_at(c, f64(oldq[c, q][1]), cellp, stepv, wall)), cp.k_c, cp.delta)
                 cq = f64(p * refq[c, q][2])
                 kappa[c, q] = dtype((acc + f64(0.5) * cq) / total)
             else:
@@ -442,17 +538,18 @@ def build(dtype, features: Features):
         previous state touches the wall and µ̄ > 0), the free-cell c_g,free otherwise (nothing
         else holds them; any value pins exactly, a larger one keeps them above rounding)."""
         c = wp.tid()
+        cp = cell_params(cellp, c)
         total = f64(0.0)
         if wp.static(WALL):
             for q in range(nq):
-                p = contact_pressure(oldq[c, q][0], dtype(wall_at(c, f64(oldq[c, q][1]), cellp, stepv, wall)), cellp[c, P_KC], cellp[c, P_DELTA])
+                p = contact_pressure(oldq[c, q][0], dtype(wall_at(c, f64(oldq[c, q][1]), cellp, stepv, wall)), cp.k_c, cp.delta)
                 total += f64(p * refq[c, q][2])
-        cg = cellp[c, P_CGFREE]
-        if total > f64(0.0) and f64(cellp[c, P_MU]) > f64(0.0):
-            cg = cellp[c, P_CG]
+        cg = cp.c_g_free
+        if total > f64(0.0) and f64(cp.mu_bar) > f64(0.0):
+            cg = cp.c_g
         stepv[c, S_CG] = cg
-        S[c, 2] = f64(cg) / f64(cellp[c, P_DT])
-        S[c, 3] = f64(cg) / f64(cellp[c, P_DT])
+        S[c, 2] = f64(cg) / f64(cp.dt)
+        S[c, 3] = f64(cg) / f64(cp.dt)
 
     # --- evaluation ------------------------------------------------------------------------
     @wp.kernel(enable_backward=False, module="unique")
@@ -492,6 +589,7 @@ def build(dtype, features: Features):
                  e_flow: wp.array2d(dtype=dtype), red: wp.array2d(dtype=f64)):
         """Per-cell sums in float64 and the multipliers λ_V = K(V − V̄), λ_Q = ζΔtQ/π."""
         c = wp.tid()
+        cp = cell_params(cellp, c)
         if mask[c] == 0:
             return
         el = f64(0.0)
@@ -509,11 +607,11 @@ def build(dtype, features: Features):
             mp += f64(x[c, 4 * I + 2] - xold[c, 4 * I + 2])
         mz = mz / f64(nc)
         mp = mp / f64(nc)
-        K = f64(cellp[c, P_K])
-        dt = f64(cellp[c, P_DT])
+        K = f64(cp.K)
+        dt = f64(cp.dt)
         cg = f64(stepv[c, S_CG])
-        zeta = f64(cellp[c, P_ZETA])
-        dv = vol - f64(cellp[c, P_VBAR])
+        zeta = f64(cp.zeta)
+        dv = vol - f64(cp.v_bar)
         val = el + f64(0.5) * K * dv * dv + f64(0.5) * cg / dt * (mz * mz + mp * mp)
         lq = f64(0.0)
         if wp.static(PLUG):
@@ -580,8 +678,9 @@ def build(dtype, features: Features):
     def with_gauge(c: int, i: int, nc: int, acc: f64, red: wp.array2d(dtype=f64),
                    cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype)):
         """Row i of the gradient with the two gauge drags' terms [D6] added (z and ψ rows)."""
+        cp = cell_params(cellp, c)
         f = i % 4
-        cg = f64(stepv[c, S_CG]) / f64(cellp[c, P_DT]) / f64(nc)
+        cg = f64(stepv[c, S_CG]) / f64(cp.dt) / f64(nc)
         if f == 1:
             acc += cg * red[c, R_MZ]
         if f == 2:
@@ -706,6 +805,7 @@ def build(dtype, features: Features):
         13 motor·Δt.
         """
         c = wp.tid()
+        cp = cell_params(cellp, c)
         E = f64(0.0)
         vol = f64(0.0)
         area = f64(0.0)
@@ -718,7 +818,7 @@ def build(dtype, features: Features):
         co = f64(0.0)
         fr = f64(0.0)
         mo = f64(0.0)
-        dt = f64(cellp[c, P_DT])
+        dt = f64(cp.dt)
         for q in range(nq):
             xi = local_xi(x, c, q, first, Nb)
             pc = pack(c, q, xi[3], cellp, stepv, red, refq, oldq, kappa, v0q, wall)
@@ -737,10 +837,10 @@ def build(dtype, features: Features):
                 lc += f64(xi[4]) * w
             if wp.static(WALL):
                 p = contact_pressure(xi[0], wall_at_point(xi[3], pc), pc.k_c, pc.delta)
-                ff += f64(cellp[c, P_MU]) * f64(p) * f64(xi[3] - pc.z_n) / dt * f64(pc.dS0)
+                ff += f64(cp.mu_bar) * f64(p) * f64(xi[3] - pc.z_n) / dt * f64(pc.dS0)
             aeff -= f64(kappa[c, q]) * f64(2.0) * rho * f64(xi[1]) * w
-        dv = vol - f64(cellp[c, P_VBAR])
-        E = st + be + co + f64(0.5) * f64(cellp[c, P_K]) * dv * dv
+        dv = vol - f64(cp.v_bar)
+        E = st + be + co + f64(0.5) * f64(cp.K) * dv * dv
         Q = f64(0.0)
         if wp.static(PLUG):
             Q = red[c, R_Q]
@@ -751,7 +851,7 @@ def build(dtype, features: Features):
         out[c, 4] = lc
         out[c, 5] = Q
         out[c, 6] = ff
-        out[c, 7] = f64(cellp[c, P_ZETA]) * aeff * Q
+        out[c, 7] = f64(cp.zeta) * aeff * Q
         out[c, 8] = aeff
         out[c, 9] = st
         out[c, 10] = be

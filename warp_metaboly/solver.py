@@ -131,6 +131,8 @@ def _track_kernel():
 
 @functools.cache
 def _step_kernels(dtype):
+    cell_params = A.cell_param_types(dtype)[1]
+
     @wp.kernel(enable_backward=False, module="unique")
     def k_trial(mask: wp.array(dtype=wp.int32), x: wp.array2d(dtype=dtype),
                 d: wp.array2d(dtype=dtype), alpha: wp.array(dtype=f64),
@@ -271,9 +273,10 @@ def _step_kernels(dtype):
         r0 = f64(stepv[c, A.S_RWALL])
         if not wp.isfinite(r0):
             return
-        taper = f64(cellp[c, A.P_TAPER])
-        nw = int(cellp[c, A.P_WN])
-        bound = wp.max(deltas * f64(cellp[c, A.P_DELTA]), rel * r0)
+        cp = cell_params(cellp, c)
+        taper = f64(cp.taper)
+        nw = int(cp.wall_n)
+        bound = wp.max(deltas * f64(cp.delta), rel * r0)
         for I in range(nc):
             zI = f64(x[c, 4 * I + 1])
             rw = r0 + taper * zI
