@@ -13,8 +13,9 @@
 #   smoke       CPU/GPU agreement, host and graph loops (benchmarks/gpu_smoke.py)
 #   profile     per-kernel GPU time of 5 steps of 1e4 cells, f64 and f32 (gpu_profile.py), f64
 #               also with the row layout of the per-cell work arrays (batch.per_cell_zeros)
-#               and the block-per-cell linear algebra (WARP_METABOLY_FACTOR=block: k_factor_block
-#               and k_newton_dir_block, in the cell and the row layout), and L-BFGS
+#               and the block-per-cell kernels (WARP_METABOLY_FACTOR=block: k_factor_block and
+#               k_newton_dir_block; WARP_METABOLY_BAND=block: k_band_block) in the cell and the
+#               row layout, at 1e4 and at 32 cells
 #   scale       bench scale: 1e4 cells x 3 cycles, f32 and f64 (the Speed target)
 #   throughput  bench throughput, batches 1 … 1e5, f32 and f64, NumPy reference and JAX
 #   demo        the demo on cuda:0 and on the CPU, wall times
@@ -58,13 +59,14 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > 
 stage() {
   case "$1" in
     smoke) python benchmarks/gpu_smoke.py "$OUT/smoke.json" ;;
-    profile) # the default and the block linear algebra first (a stage cut by its limit keeps those)
+    profile) # the default and the block kernels first (a stage cut by its limit keeps those)
+             B="WARP_METABOLY_FACTOR=block WARP_METABOLY_BAND=block"
              python benchmarks/gpu_profile.py "$OUT/profile_f64.json" --device $DEV
-             WARP_METABOLY_FACTOR=block python benchmarks/gpu_profile.py "$OUT/profile_f64_block.json" --device $DEV
-             WARP_METABOLY_FACTOR=block WARP_METABOLY_LAYOUT=row python benchmarks/gpu_profile.py "$OUT/profile_f64_block_row.json" --device $DEV
+             env $B python benchmarks/gpu_profile.py "$OUT/profile_f64_block.json" --device $DEV
+             env $B WARP_METABOLY_LAYOUT=row python benchmarks/gpu_profile.py "$OUT/profile_f64_block_row.json" --device $DEV
              python benchmarks/gpu_profile.py "$OUT/profile_f64_small.json" --device $DEV --cells 32 --steps 20
-             WARP_METABOLY_FACTOR=block python benchmarks/gpu_profile.py "$OUT/profile_f64_block_small.json" --device $DEV --cells 32 --steps 20
-             WARP_METABOLY_FACTOR=block WARP_METABOLY_LAYOUT=row python benchmarks/gpu_profile.py "$OUT/profile_f32_block_row.json" --device $DEV --precision f32
+             env $B WARP_METABOLY_LAYOUT=row python benchmarks/gpu_profile.py "$OUT/profile_f64_block_row_small.json" --device $DEV --cells 32 --steps 20
+             env $B WARP_METABOLY_LAYOUT=row python benchmarks/gpu_profile.py "$OUT/profile_f32_block_row.json" --device $DEV --precision f32
              python benchmarks/gpu_profile.py "$OUT/profile_f32.json" --device $DEV --precision f32 ;;
     scale) $WM bench scale --device $DEV --cells 10000 --cycles 3 --out "$OUT" \
              --precision $SCALE_PREC --solver $SCALE_SOLVER ;;
