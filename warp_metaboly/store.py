@@ -26,7 +26,8 @@ Conventions:
   :data:`NOT_COMPUTED` (−1). Codes ≥ 0 belong to the solver.
 * **Commit order**: :meth:`StoreWriter.write_frame` writes ``status`` last, so a frame whose
   ``status`` is not −1 for every cell is complete; :func:`last_complete_frame` gives the end
-  of the complete prefix, where a resumed run restarts.
+  of the complete prefix; a resumed run restarts there, or before the first frame with a
+  damaged chunk (``integrity.verify_store``).
 * **Chunks**: one time index per chunk and all cells (and all nodes) in it, so each frame
   write fills whole chunks of its own; cell coordinates and summaries are one chunk.
 * Coordinates are declared through the ``coordinates`` attribute of every data variable
@@ -311,7 +312,8 @@ class StoreWriter:
     ``dtype`` (float64 or float32) is that of the per-frame float arrays; coordinates and
     ``t`` are always float64. All arguments are checked before the file system is touched;
     an existing ``path`` raises :class:`StoreExistsError` unless ``overwrite``, and
-    ``overwrite`` only ever deletes a zarr store or an empty directory.
+    ``overwrite`` only ever deletes a store this package wrote or an empty directory
+    (:func:`check_replaceable`).
     """
 
     def __init__(self, path, *, n_cells: int, n_times: int, n_nodes: int,
