@@ -872,6 +872,16 @@ def test_a_run_whose_cell_failed_exits_cells_failed(guard, tmp_path, capsys):
     assert read_store(str(out))["attrs"]["complete"] is True
 
 
+def test_a_sweep_with_a_failed_point_exits_cells_failed(guard, tmp_path, capsys):
+    spec = _write(tmp_path, "fail.toml", TINY_SWEEP_NUMERICS
+                  + '[[cell]]\nname = "ok"\nconfinement = 1.0\n'
+                    '[[cell]]\nname = "soft"\nconfinement = 0.7\nk_contact = 1e-6\n')
+    out = tmp_path / "f.zarr"
+    rc, _, err = cli(["sweep", spec, "--out", out, "--device", "cpu"], capsys)
+    assert rc == ExitCode.CELLS_FAILED, err
+    assert_message(err, "1 of 2 cells failed", "'soft'")
+
+
 def test_failed_cells_are_counted_from_the_status():
     from warp_metaboly.cli import _failed_cells
     from warp_metaboly.solver import CONVERGED, FAILED, PENETRATED, RECOVERED

@@ -69,6 +69,13 @@ def translate(e: BaseException, args) -> tuple[str, ExitCode] | None:
         return str(e), e.code
     if isinstance(e, KeyboardInterrupt):
         return f"interrupted; {_resume_hint(store)}", ExitCode.INTERRUPTED
+    if isinstance(e, BrokenPipeError):           # `… | head`: the reader went away
+        try:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        except (OSError, ValueError):
+            pass
+        return (f"stopped: its output pipe was closed; {_resume_hint(store)}",
+                ExitCode.INTERRUPTED)
     if isinstance(e, ConfigError):
         return str(e), ExitCode.BAD_INPUT
     from .simulate import ResumeError

@@ -3,7 +3,13 @@
 A phase diagram of thousands of points is planned before it is run: how many points along
 which axes, how many steps each, how the points fall into batches on the chosen device, and,
 for a store already there, how many points are done and what the rest should cost at the
-rate that store measured. Nothing is computed or written; a store is only read.
+rate that store measured, and the memory and time the sweep needs
+(:mod:`warp_metaboly.resources`). Nothing is computed or written; a store is only read.
+
+A spec of more than :data:`FULL_PLAN_POINTS` points is planned from its :func:`outline`:
+the points are counted from the axes, entries and replicates instead of expanded (a 10⁶-point
+grid in about a second, not minutes), and checked by every axis value and a random sample
+of points; the sweep itself validates every point before computing.
 """
 from __future__ import annotations
 
