@@ -340,3 +340,16 @@ def test_status_is_written_last(tmp_path):
     w._group = w._group.group
     w.write_frame(0, frame(0))
     assert last_complete_frame(path) == 0
+
+
+def test_read_store_names_a_damaged_chunk(store):
+    """A changed byte is a checksum error named by array and chunk, not another number."""
+    from warp_metaboly.exitcodes import ExitCode
+    from warp_metaboly.integrity import StoreIntegrityError
+    chunk = store / "rho" / "c" / "0" / "2" / "0"
+    data = bytearray(chunk.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    chunk.write_bytes(bytes(data))
+    with pytest.raises(StoreIntegrityError, match=r"rho chunk \(0, 2, 0\)") as e:
+        read_store(store)
+    assert e.value.code == ExitCode.STORE

@@ -37,7 +37,7 @@ from .store import (CELL_COORDS, FRAME_VARIABLES, NOT_COMPUTED, REQUIRED_CELL_CO
                     STORE_FORMAT)
 from .sweep_store import SUMMARIES
 
-__all__ = ["ChunkProblem", "IntegrityReport", "verify_store", "require_intact",
+__all__ = ["ChunkProblem", "IntegrityReport", "verify_store", "require_intact", "damaged_chunks",
            "StoreIntegrityError", "RUN_PREP_ARRAYS", "RUN_END_ARRAYS", "SWEEP_BATCH_ARRAYS"]
 
 #: run-store summaries written after the preparation, before frame 0
@@ -379,6 +379,22 @@ def verify_store(path, *, expect_complete: bool = False) -> IntegrityReport:
         rep.bad_batches = sorted({p.chunk[0] for p in rep.problems
                                   if p.array in SWEEP_BATCH_ARRAYS})
     return rep
+
+
+def damaged_chunks(path) -> list[ChunkProblem]:
+    """The chunk files present in the store that are truncated or corrupt (absent ones are
+    not judged: a quick check before reading a store, not :func:`verify_store`)."""
+    root = os.fspath(path)
+    out = []
+    for name in sorted(os.listdir(root)):
+        a = _array_meta(root, name) if os.path.isdir(os.path.join(root, name)) else None
+        if not isinstance(a, _Array):
+            continue
+        for idx in a.indices():
+            kind = _check_file(a.chunk_file(root, idx), a.crc, a.zstd)
+            if kind not in (None, "missing"):
+                out.append(ChunkProblem(name, tuple(int(i) for i in idx), kind))
+    return out
 
 
 def require_intact(path, *, expect_complete: bool = False) -> IntegrityReport:

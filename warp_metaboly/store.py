@@ -616,8 +616,16 @@ def open_store(path) -> zarr.Group:
 
 def read_store(path) -> dict:
     """Everything in the store as plain numpy: ``{name: array, ..., "attrs": root attrs,
-    "var_attrs": {name: attrs}}``; strings come back as numpy ``str_`` arrays."""
+    "var_attrs": {name: attrs}}``; strings come back as numpy ``str_`` arrays. A truncated or
+    corrupt chunk raises :class:`~warp_metaboly.integrity.StoreIntegrityError` naming it."""
     g = open_store(path)
+    from .integrity import StoreIntegrityError, damaged_chunks
+    bad = damaged_chunks(path)       # named here, not a checksum error from inside zarr
+    if bad:
+        p = os.fspath(path)
+        named = ", ".join(map(str, bad[:3])) + (", ..." if len(bad) > 3 else "")
+        raise StoreIntegrityError(f"store {p!r} has damaged chunks ({named}); 'warp-metaboly "
+                                  f"check {p}' lists them, --resume recomputes them")
     out: dict[str, Any] = {}
     var_attrs = {}
     for name, arr in g.arrays():
