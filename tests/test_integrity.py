@@ -383,3 +383,20 @@ def test_cli_resume_of_damaged_stores(tmp_path, sweep_ref, capsys):
                  "--resume"]) == ExitCode.STORE
     assert "speed" in capsys.readouterr().err
     assert {p: p.read_bytes() for p in sweep_out.rglob("*") if p.is_file()} == before
+
+
+def test_an_analysis_array_that_a_resume_cannot_recompute_is_refused(run_ref, tmp_path,
+                                                                      capsys):
+    """gait.analyze's arrays are found damaged like any other; a resume refuses them (it
+    recomputes the run, not analyses) and changes nothing."""
+    from warp_metaboly import gait
+    out = tmp_path / "s.zarr"
+    shutil.copytree(run_ref, out)
+    gait.analyze(str(out))
+    assert verify_store(out).ok
+    idx = _damage(out, "speed_last", "flip")
+    _assert_found(out, "speed_last", idx, "flip", capsys)
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    with pytest.raises(StoreIntegrityError, match="cannot recompute speed_last"):
+        simulate(CELLS, NUM, store=str(out), device="cpu", resume=True)
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
