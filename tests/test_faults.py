@@ -659,12 +659,14 @@ def test_a_million_replicates_print_at_once(guard, tmp_path, capsys):
 def test_a_run_that_does_not_fit_is_refused_before_any_allocation(guard, tmp_path, capsys,
                                                                    monkeypatch):
     import warp_metaboly.batch as batch
+    import warp_metaboly.simulate as simulate
     spec = _write(tmp_path, "rep.toml", GOOD.replace('name = "tube"',
                                                      'name = "tube"\nreplicates = 1000000'))
 
     def never(*a, **k):
         raise AssertionError("a batch was allocated")
-    monkeypatch.setattr(batch, "make_batch", never)
+    for mod in (batch, simulate):
+        monkeypatch.setattr(mod, "make_batch", never)
     t0 = time.perf_counter()
     rc, _, err = cli(["run", spec, "--out", tmp_path / "r.zarr", "--device", "cpu"], capsys)
     assert rc == ExitCode.RESOURCES and time.perf_counter() - t0 < 5.0
