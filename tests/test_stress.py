@@ -38,6 +38,9 @@ def test_ci_subset_runs_and_reports_every_scene(tmp_path):
         else:
             assert r["reason"] == "" and r["fail_step"] == -1
             assert 0 <= r["volume_error"] < 0.05 and r["penetration"] < 0.1
+            # a cycling cell's area changes over its frames (0 only if every kept value
+            # were one frame's)
+            assert r["area_variation"] > 0, r["scene"]
         if "confinement" not in r["cell"]:
             assert r["penetration"] == 0.0 and math.isnan(r["force_residual"])
     # confined with friction and plug, float64: the axial forces balance at every frame
