@@ -903,6 +903,75 @@ def build(dtype, features: Features):
                     k = b * (b + 1) // 2 + a
                     hxi[c, q, k] = hxi[c, q, k] + f64(0.5) * col
 
+    PTS = 3    # points per block of k_point_hess_block: 3 × 9 directions = 27 of 32 lanes
+
+    @wp.kernel(enable_backward=False, module="unique", module_options={"block_dim": 32})
+    def k_point_hess_block(mask: wp.array(dtype=wp.int32), nq: int, x: wp.array2d(dtype=dtype),
+                           first: wp.array(dtype=wp.int32), Nb: wp.array3d(dtype=dtype),
+                           cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype),
+                           red: wp.array2d(dtype=f64), refq: wp.array2d(dtype=vec6),
+                           oldq: wp.array2d(dtype=vec4), kappa: wp.array2d(dtype=dtype),
+                           v0q: wp.array2d(dtype=dtype), wall: wp.array3d(dtype=f64),
+                           hxi: wp.array3d(dtype=f64),
+                           d_vol: wp.array2d(dtype=vec9), d_flow: wp.array2d(dtype=vec9)):
+        """:func:`k_point_hess` with one lane per (point, direction): a block takes PTS
+        points of a cell, each of its 9 lanes per point differences the gradient along its
+        own direction (2 gradient evaluations instead of 18 in one thread), the columns meet
+        in shared memory and are symmetrized in k_point_hess's order, bit for bit."""
+        blk, lane = wp.tid()
+        G = (nq + PTS - 1) // PTS
+        c = blk // G
+        if mask[c] == 0:
+            return                     # the whole block: c is the block's
+        g0 = (blk - c * G) * PTS
+        nb = wp.block_dim()
+        T = wp.tile_zeros(shape=(wp.static(PTS * 9), 9), dtype=f64, storage="shared")
+        rounds = (PTS * 9 + nb - 1) // nb
+        for r in range(rounds):
+            l = r * nb + lane
+            pp = l // 9
+            a = l - 9 * pp
+            q = g0 + pp
+            act = l < PTS * 9 and q < nq
+            col = vec9d()
+            if act:
+                xi = local_xi(x, c, q, first, Nb)
+                pc = pack(c, q, xi[3], cellp, stepv, red, refq, oldq, kappa, v0q, wall)
+                if a == 0:
+                    gv, gpv = wp.grad(point_volume)(xi, pc)
+                    d_vol[c, q] = gv
+                    if wp.static(PLUG):
+                        gf, gpf = wp.grad(point_flow)(xi, pc)
+                        d_flow[c, q] = gf
+                h = dtype(HREL) * (dtype(1.0) + wp.abs(xi[a]))
+                xp = xi
+                xm = xi
+                xp[a] = xi[a] + h
+                xm[a] = xi[a] - h
+                gp, gpp = wp.grad(point_total)(xp, pc)
+                gm, gpm = wp.grad(point_total)(xm, pc)
+                hh = f64(xp[a] - xm[a])
+                for b in range(9):
+                    col[b] = f64(gp[b] - gm[b]) / hh
+            for b in range(9):
+                wp.tile_scatter_masked(T, wp.min(l, PTS * 9 - 1), b, col[b], act)
+        # entry (A, B), A > B: direction B's half first, then A's (k_point_hess's loop order)
+        for t in range(lane, PTS * NH, nb):
+            pp = t // NH
+            kk = t - NH * pp
+            q = g0 + pp
+            if q < nq:
+                A = int((wp.sqrt(f64(8 * kk + 1)) - f64(1.0)) * f64(0.5))
+                if A * (A + 1) // 2 > kk:
+                    A -= 1
+                if (A + 1) * (A + 2) // 2 <= kk:
+                    A += 1
+                B = kk - A * (A + 1) // 2
+                v = T[9 * pp + A, A]
+                if B < A:
+                    v = (f64(0.0) + f64(0.5) * T[9 * pp + B, A]) + f64(0.5) * T[9 * pp + A, B]
+                hxi[c, q, kk] = v
+
     def band_kernel(by_field: bool):
         @wp.kernel(enable_backward=False, module="unique")
         def k_band(mask: wp.array(dtype=wp.int32), n_el: int, ng: int,
@@ -1069,7 +1138,7 @@ def build(dtype, features: Features):
     return dict(k_set_time=k_set_time, k_set_time_arr=k_set_time_arr, k_beta=k_beta, k_v0=k_v0, k_old_values=k_old_values, k_kappa=k_kappa,
                 k_gauge=k_gauge, k_point=k_point, k_observe=k_observe, k_reduce=k_reduce, k_gather_grad=k_gather_grad,
                 k_gather=k_gather, k_project=k_project,
-                k_point_hess=k_point_hess, k_band=k_band, k_band_fields=k_band_fields,
+                k_point_hess=k_point_hess, k_point_hess_block=k_point_hess_block, k_band=k_band, k_band_fields=k_band_fields,
                 k_band_cells=k_band_cells, k_band_block=k_band_block, k_gather_cells=k_gather_cells,
                 k_gather_grad_cells=k_gather_grad_cells,
                 point_terms=point_terms,

@@ -64,7 +64,8 @@ def test_layout_view_and_override(monkeypatch):
 
 @pytest.mark.parametrize("name", ["WARP_METABOLY_BAND", "WARP_METABOLY_LAYOUT",
                                   "WARP_METABOLY_LOOP", "WARP_METABOLY_CHECK",
-                                  "WARP_METABOLY_FACTOR", "WARP_METABOLY_GATHER"])
+                                  "WARP_METABOLY_FACTOR", "WARP_METABOLY_GATHER",
+                                  "WARP_METABOLY_HESS"])
 def test_switches_read_alike(monkeypatch, name):
     """Every switch: empty is unset (the default), an unknown value names the variable and
     the allowed values."""
@@ -99,11 +100,13 @@ def test_band_loops_of_the_linear_algebra_are_unrolled():
 
 @pytest.mark.parametrize("solver", ["newton", "lbfgs"])
 def test_block_kernels_on_32_lanes_are_bit_identical(monkeypatch, solver):
-    """The block-per-cell kernels (k_band_block, k_factor_block, k_newton_dir_block) on 32
+    """The block kernels (k_point_hess_block, k_band_block, k_factor_block,
+    k_newton_dir_block) on 32
     lanes per cell — run as CPU fibers (wp.config.enable_cpu_blocks), so every barrier is
     exercised — in the cell-fastest layout give the CPU default's frames bit for bit
     (contact, the free cell, the factorization's retries on the way)."""
     ref = _run(monkeypatch, "row", solver, band="cells")
     monkeypatch.setenv("WARP_METABOLY_FACTOR", "block")
+    monkeypatch.setenv("WARP_METABOLY_HESS", "block")
     monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
     np.testing.assert_array_equal(_run(monkeypatch, "cell", solver, band="block"), ref)

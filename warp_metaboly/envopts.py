@@ -17,6 +17,7 @@ SWITCHES = {
     "WARP_METABOLY_CHECK": ("segment", "step"),
     "WARP_METABOLY_FACTOR": ("thread", "block"),
     "WARP_METABOLY_GATHER": ("rows", "cells"),
+    "WARP_METABOLY_HESS": ("point", "block"),
 }
 
 

@@ -320,6 +320,7 @@ class StepSolver:
         self.band_name = band_kernel(batch.device)   # resolved (and checked) before any compute
         self.gather_cells = gather_by_cell(batch.device)
         self.factor_block = factor_block()
+        self.hess_block = env_choice("WARP_METABOLY_HESS") == "block"
         self.LK = L.build(dt)
         self.SK = _step_kernels(dt)
         C, dev = batch.n_cells, batch.device
@@ -459,11 +460,15 @@ class StepSolver:
         b, K = self.b, self.K
         mask = self.all if mask is None else mask
         C, nq, n = b.n_cells, b.nq, b.n_dof
-        b["hxi"].zero_()
-        self._launch(K["k_point_hess"], (C, nq), [mask, b[x], b["first"], b["Nb"], b["cellp"],
-                     b["stepv"], b[red], b["refq"], b["oldq"], b["kappa"], b["v0q"], b["wall"],
-                     b["hxi"],
-                     b["d_vol"], b["d_flow"]])
+        pargs = [b[x], b["first"], b["Nb"], b["cellp"], b["stepv"], b[red], b["refq"],
+                 b["oldq"], b["kappa"], b["v0q"], b["wall"], b["hxi"], b["d_vol"], b["d_flow"]]
+        if self.hess_block:
+            # every entry of every masked cell's points is written: no zeroing needed
+            wp.launch_tiled(K["k_point_hess_block"], dim=[C * ((nq + 2) // 3)],
+                            inputs=[mask, nq] + pargs, block_dim=32, device=b.device)
+        else:
+            b["hxi"].zero_()
+            self._launch(K["k_point_hess"], (C, nq), [mask] + pargs)
         ne, ng = b.numerics.n_el, b.numerics.n_gauss
         bargs = [mask, ne, ng, b["Nb"], b["hxi"], b["band"]]
         if self.band_name == "k_band_block":
