@@ -14,7 +14,8 @@
 #   profile     per-kernel GPU time of 5 steps of 1e4 cells, f64 and f32 (gpu_profile.py), f64
 #               also with the row layout of the per-cell work arrays (batch.per_cell_zeros)
 #               and the block-per-cell kernels (WARP_METABOLY_FACTOR=block: k_factor_block and
-#               k_newton_dir_block; WARP_METABOLY_BAND=block: k_band_block) in the cell and the
+#               k_newton_dir_block; WARP_METABOLY_BAND=block: k_band_block; WARP_METABOLY_HESS=block:
+#               k_point_hess_block) in the cell and the
 #               row layout, at 1e4 and at 32 cells
 #   scale       bench scale: 1e4 cells x 3 cycles, f32 and f64 (the Speed target)
 #   throughput  bench throughput, batches 1 … 1e5, f32 and f64, NumPy reference and JAX
@@ -60,7 +61,7 @@ stage() {
   case "$1" in
     smoke) python benchmarks/gpu_smoke.py "$OUT/smoke.json" ;;
     profile) # the default and the block kernels first (a stage cut by its limit keeps those)
-             B="WARP_METABOLY_FACTOR=block WARP_METABOLY_BAND=block"
+             B="WARP_METABOLY_FACTOR=block WARP_METABOLY_BAND=block WARP_METABOLY_HESS=block"
              python benchmarks/gpu_profile.py "$OUT/profile_f64.json" --device $DEV
              env $B python benchmarks/gpu_profile.py "$OUT/profile_f64_block.json" --device $DEV
              env $B WARP_METABOLY_LAYOUT=row python benchmarks/gpu_profile.py "$OUT/profile_f64_block_row.json" --device $DEV
