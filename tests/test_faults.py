@@ -745,6 +745,30 @@ def test_the_rates_are_the_measured_files():
             assert RATES[(kind, prec)] == want, (kind, prec)
 
 
+def test_the_whole_run_share_is_the_work_precision_files():
+    """resources.WHOLE_RUN: a whole run's cell-steps per second over the steady rate, from
+    the work-precision benchmark's n_el runs (one cell, the default scene)."""
+    import dataclasses
+    import json
+    from warp_metaboly.batch import prep_steps, run_steps
+    from warp_metaboly.params import Numerics
+    from warp_metaboly.resources import WHOLE_RUN, rate
+    from warp_metaboly.simulate import REST_STEPS
+    root = os.path.join(os.path.dirname(__file__), "..", "benchmarks", "results")
+    names = {f.name for f in dataclasses.fields(Numerics)}
+    for kind, name in (("cpu", "work_precision_cpu.json"),
+                       ("cuda", "work_precision_gpu_h200.json")):
+        d = json.load(open(os.path.join(root, name)))
+        base = {k: v for k, v in d["base"].items() if k in names}
+        shares = []
+        for r in d["runs"]:
+            if r["knob"] == "n_el" and r["n_el"] >= 16:
+                n = Numerics(**dict(base, n_el=r["n_el"]))
+                steps = REST_STEPS + prep_steps(n) + run_steps(n)
+                shares.append(steps / r["wall_time"] / rate(kind, "f64", 1, r["n_el"]))
+        assert shares and all(abs(x / WHOLE_RUN[kind] - 1) < 0.15 for x in shares), shares
+
+
 # --------------------------------------------------------------------------- scheduler
 def _closed_port() -> int:
     s = socket.socket()

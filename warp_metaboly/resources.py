@@ -8,9 +8,12 @@ shapes (tests/test_faults.py checks the sum against the arrays Warp allocates) �
 host copies a run keeps (``simulate.Frames``: every frame of every cell, float64), plus the
 store's size uncompressed (an upper bound: zstd shrinks it). The time is the work in
 cell-steps over a rate measured by ``warp-metaboly bench throughput`` (:data:`RATES`, one
-core of this project's 2-core CPU, one NVIDIA H200), interpolated in the batch size and
-scaled by 20/n_el (the benchmark's n_el; a step's cost grows about linearly with it): a
-guide to within a factor of about two, not a promise (Newton iterations vary per scene).
+core of this project's 2-core CPU, one NVIDIA H200), interpolated in the batch size,
+scaled by 20/n_el (the benchmark's n_el; a step's cost grows linearly with it, as the
+work-precision runs at n_el 8–32 show) and by :data:`WHOLE_RUN` (a whole run steps slower
+than the benchmark's steady state): a guide to within a factor of about two, not a promise
+(Newton iterations vary per scene; the phase sweep of ``sweeps/`` is estimated at 25 min
+with ``--workers 2`` and took 30 on the shared 2-core CPU).
 
 ``warp-metaboly run`` and ``sweep`` print the estimate with ``--dry-run``, warn above
 :data:`WARN_SECONDS`, and refuse (exit code RESOURCES, before anything is allocated) a run
@@ -53,6 +56,11 @@ RATES: dict[tuple[str, str], tuple[tuple[int, float], ...]] = {
 RATE_SOURCES = {"cpu": "benchmarks/results/throughput_cpu.json (one core of a 2-core CPU)",
                 "cuda": "benchmarks/results/throughput_gpu_h200.json (one NVIDIA H200)"}
 RATE_N_EL = 20
+#: a whole run (rest relaxation, preparation, contact, output) steps at this share of the
+#: steady rate of :data:`RATES`: one cell of the work-precision benchmark at n_el 8–32
+#: (benchmarks/results/work_precision_cpu.json: 0.48–0.55; work_precision_gpu_h200.json:
+#: 0.59–0.74, 0.7 from n_el 16 on), its wall time against these rates at its n_el
+WHOLE_RUN = {"cpu": 0.5, "cuda": 0.7}
 
 
 def _quadrature_sizes(numerics: Numerics) -> tuple[int, int]:
@@ -240,7 +248,8 @@ def estimate(numerics_points: Sequence[tuple[Numerics, int]], device: str, *,
     else:
         store = sum(n * run_store_bytes_per_cell(m) for m, n in numerics_points)
     steps = sum(n * (REST_STEPS + prep_steps(m) + run_steps(m)) for m, n in numerics_points)
-    r = rate(device, big.precision, per_batch, big.n_el)
+    kind_ = "cuda" if device.startswith("cuda") else "cpu"
+    r = rate(device, big.precision, per_batch, big.n_el) * WHOLE_RUN[kind_]
     seconds = steps / (r * par)
     return Estimate(total, at_once, int(dev), int(host), int(store), int(steps), seconds, r,
                     device, par)
@@ -274,8 +283,8 @@ def describe(e: Estimate) -> list[str]:
              + f", {gib(e.host_bytes)} on the host; store ≤ {gib(e.store_bytes)} "
                f"(uncompressed)",
              f"time: ≈ {duration(e.seconds)} ({e.cell_steps:.3g} cell-steps at "
-             f"≈ {e.rate:.3g} cell-steps/s per batch, measured in {RATE_SOURCES[kind]}; "
-             f"within about 2x)"]
+             f"≈ {e.rate:.3g} cell-steps/s per batch: {WHOLE_RUN[kind]:g} × the steady rate "
+             f"in {RATE_SOURCES[kind]}; within about 2x)"]
     return lines
 
 
