@@ -127,6 +127,8 @@ CONFIG_CASES = [
     ("several-problems", "[numerics]\nn_el = 2\n[[cell]]\nY = -1.0\n[[cell]]\n"
                          "confinement = 0.1\n",
      ["3 problems", "numerics.n_el", "cell[0].Y", "cell[1].confinement"]),
+    ("sweep-options-and-cell", "[sweep]\nbatch_size = -1\n[[cell]]\nY = -1.0\n",
+     ["2 problems", "sweep.batch_size", "cell[0].Y"]),
     ("grid-negative", "[grid]\nmu_bar = [1e-5, -1.0]\n", ["grid.mu_bar[1]"]),
     ("grid-duplicate", "[grid]\nmu_bar = [1e-5, 1e-5]\n", ["grid.mu_bar[1]", "distinct"]),
     ("replicates-zero", "[[cell]]\nreplicates = 0\n", ["cell[0].replicates"]),

@@ -127,46 +127,67 @@ class SweepSpec:
 
 def sweep_from_dict(doc: Mapping[str, Any]) -> SweepSpec:
     """A :class:`SweepSpec` from a parsed TOML document; every problem raises
-    :class:`~warp_metaboly.params.ConfigError` naming the field, before any compute."""
+    :class:`~warp_metaboly.params.ConfigError` naming the field, before any compute (all of
+    them at once: ``config.ConfigErrors``, the [sweep] options' with the config's)."""
+    from .config import MAX_REPORTED, ConfigErrors
     if not isinstance(doc, Mapping):
         raise ConfigError("(spec)", doc, "must be a table")
+    errors: list[ConfigError] = []
     doc = dict(doc)
     opts = doc.pop("sweep", {})
     if not isinstance(opts, Mapping):
-        raise ConfigError("sweep", opts, "must be a table")
+        errors.append(ConfigError("sweep", opts, "must be a table"))
+        opts = {}
     for k in opts:
         if k not in SWEEP_KEYS:
-            raise ConfigError(f"sweep.{k}", opts[k], f"unknown key; allowed keys: "
-                              f"{', '.join(SWEEP_KEYS)}")
+            errors.append(ConfigError(f"sweep.{k}", opts[k], f"unknown key; allowed keys: "
+                                      f"{', '.join(SWEEP_KEYS)}"))
     bs = opts.get("batch_size", "auto")
     if bs == "auto":
         bs = None
     elif isinstance(bs, bool) or not isinstance(bs, int) or not 1 <= bs <= 1_000_000:
-        raise ConfigError("sweep.batch_size", bs, "must be \"auto\" or an integer in "
-                          "[1, 1000000]")
+        errors.append(ConfigError("sweep.batch_size", bs, "must be \"auto\" or an integer "
+                                  "in [1, 1000000]"))
+        bs = None
     traj = opts.get("trajectories", "none")
     if traj not in TRAJECTORIES:
-        raise ConfigError("sweep.trajectories", traj, f"must be one of {TRAJECTORIES}")
+        errors.append(ConfigError("sweep.trajectories", traj,
+                                  f"must be one of {TRAJECTORIES}"))
+        traj = "none"
     tol = opts.get("gait_tol", 1e-2)
     if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not 0 < tol < 1:
-        raise ConfigError("sweep.gait_tol", tol, "must be a number in (0, 1)")
+        errors.append(ConfigError("sweep.gait_tol", tol, "must be a number in (0, 1)"))
+        tol = 1e-2
     document = dict(doc)
     axes, blocks = (), ()
     grid = doc.get("grid")
+    cfg = None
+
+    def collect(e: ConfigError) -> None:
+        errors.extend(e.errors if isinstance(e, ConfigErrors) else [e])
     if isinstance(grid, Mapping) and "numerics" in grid:
         grid = dict(grid)
-        axes, blocks = _numerics_grid(grid.pop("numerics"), doc.get("numerics", {}))
+        try:
+            axes, blocks = _numerics_grid(grid.pop("numerics"), doc.get("numerics", {}))
+        except ConfigError as e:
+            collect(e)
         doc = dict(doc)
         if grid:
             doc["grid"] = grid
         else:
             doc.pop("grid")
-    cfg = config_from_dict(doc)
+    try:
+        cfg = config_from_dict(doc)
+    except ConfigError as e:
+        collect(e)
+    if traj == "frames" and len({b.n_nodes for b in blocks}) > 1:
+        errors.append(ConfigError("grid.numerics.n_nodes", [b.n_nodes for b in blocks],
+                                  "cannot vary with sweep.trajectories = \"frames\" (one "
+                                  "node axis)"))
+    if errors:
+        raise errors[0] if len(errors) == 1 else ConfigErrors(errors[:MAX_REPORTED])
     if opts:
         document["sweep"] = dict(opts)
-    if traj == "frames" and len({b.n_nodes for b in blocks}) > 1:
-        raise ConfigError("grid.numerics.n_nodes", [b.n_nodes for b in blocks],
-                          "cannot vary with sweep.trajectories = \"frames\" (one node axis)")
     return SweepSpec(cfg, bs, traj, float(tol), document, axes, blocks)
 
 
