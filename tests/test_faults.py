@@ -639,6 +639,16 @@ def test_dry_run_of_a_million_point_grid_is_quick_and_has_the_estimate(guard, tm
     assert not (tmp_path / "b.zarr").exists()
 
 
+def test_dry_run_of_a_million_point_grid_reads_a_store_there(guard, tmp_path, capsys):
+    store = _copy(guard["sweep"], tmp_path, "s.zarr")
+    before = snapshot(store)
+    rc, out, err = cli(["sweep", _big_grid(tmp_path), "--out", store, "--dry-run",
+                        "--device", "cpu"], capsys)
+    assert rc == ExitCode.OK and "Traceback" not in err
+    assert "2 of 2 points done; --resume would refuse it: it holds 2 points" in out
+    assert snapshot(store) == before
+
+
 def test_dry_run_of_a_million_point_grid_finds_a_bad_value(guard, tmp_path, capsys):
     spec = _big_grid(tmp_path)
     text = spec.read_text().replace("confinement = [0.9000", "confinement = [0.1000")

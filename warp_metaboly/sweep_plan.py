@@ -424,7 +424,10 @@ def describe(spec, store: str, device: str, workers: int | None = None,
     else:
         left = prog.total - prog.done
         head = f"store: {store}: exists, {prog.done} of {prog.total} points done"
-        if not prog.resumable and not isinstance(spec, Outline):
+        if isinstance(spec, Outline) and prog.total != spec.n_points:
+            lines.append(f"{head}; --resume would refuse it: it holds {prog.total} points, "
+                         f"this spec has {spec.n_points}")
+        elif not prog.resumable and not isinstance(spec, Outline):
             lines.append(f"{head}; --resume would refuse it: {prog.reason}")
         elif left == 0:
             lines.append(f"{head}; complete")
