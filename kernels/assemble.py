@@ -44,7 +44,7 @@ NR = 14
 # local quantities ξ at a point: (ρ, ρ', ρ'', z, z', z'', ψ, ψ', γ); field and derivative order
 XI_FIELD = (0, 0, 0, 1, 1, 1, 2, 2, 3)
 XI_DERIV = (0, 1, 2, 0, 1, 2, 0, 1, 0)
-# field f's derivatives sit at ξ[XI_START[f] : XI_START[f] + XI_COUNT[f]] (k_band by field)
+# field f's derivatives sit at ξ[XI_START[f] : XI_START[f] + XI_COUNT[f]] (the band kernels)
 XI_START = wp.constant(wp.vec4i(*[XI_FIELD.index(f) for f in range(4)]))
 XI_COUNT = wp.constant(wp.vec4i(*[XI_FIELD.count(f) for f in range(4)]))
 NXI = 9
@@ -972,68 +972,48 @@ def build(dtype, features: Features):
                     v = (f64(0.0) + f64(0.5) * T[9 * pp + B, A]) + f64(0.5) * T[9 * pp + A, B]
                 hxi[c, q, kk] = v
 
-    def band_kernel(by_field: bool):
-        @wp.kernel(enable_backward=False, module="unique")
-        def k_band(mask: wp.array(dtype=wp.int32), n_el: int, ng: int,
-                   Nb: wp.array3d(dtype=dtype), hxi: wp.array3d(dtype=f64),
-                   band: wp.array3d(dtype=f64)):
-            """Row i of the lower band of Σ_q Bᵀ ∇²f B (B: ξ from control points)."""
-            c, i = wp.tid()
-            if mask[c] == 0:
-                return
-            I = i // 4
-            fi = i % 4
-            for k in range(wp.static(NBAND)):
-                band[c, i, k] = f64(0.0)
-            # The k, e and q loops have runtime bounds. Inside, by default, the 9×9 (a, b)
-            # nest is unrolled and masked by field (a, b, the ξ-derivative and the packed
-            # index fold to constants): unrolling k too (16×81 bodies) took NVRTC ~4 minutes
-            # per variant; runtime a, b loops were 3.7× slower on the CPU. ``by_field``
-            # (k_band_fields) visits only row i's and column j's field offsets instead, a
-            # 3×3 masked nest: on a GPU a warp's lanes hold rows of all four fields, so the
-            # 9×9 nest diverges ~4-way; on the CPU it is 20–50 % slower (runtime packed
-            # indices). Both accumulate in the order of the masked 0..8 loops (a, then b
-            # ascending): the band is bit-identical. solver.band_kernel picks the fields
-            # nest on CUDA (4.5× faster on an H200); the CPU runs k_band_cells (below).
-            kmax = wp.min(16, i + 1)
-            for k in range(kmax):
-                j = i - k
-                J = j // 4
-                fj = j % 4
-                if I - J <= 3:
-                    acc = f64(0.0)
-                    e0 = wp.max(I - 3, 0)
-                    e1 = wp.min(J, n_el - 1)
-                    for e in range(e0, e1 + 1):
-                        for gq in range(ng):
-                            q = e * ng + gq
-                            if wp.static(by_field):
-                                for da in range(wp.static(3)):
-                                    if da < XI_COUNT[fi]:
-                                        a = XI_START[fi] + da
-                                        na = f64(Nb[q, I - e, da])
-                                        for db in range(wp.static(3)):
-                                            if db < XI_COUNT[fj]:
-                                                b = XI_START[fj] + db
-                                                nb = f64(Nb[q, J - e, db])
-                                                kk = wp.max(a, b) * (wp.max(a, b) + 1) // 2 \
-                                                    + wp.min(a, b)
-                                                acc += na * hxi[c, q, kk] * nb
-                            else:
-                                for a in range(9):
-                                    if field_of(a) == fi:
-                                        na = f64(Nb[q, I - e, deriv_of(a)])
-                                        for b in range(9):
-                                            if field_of(b) == fj:
-                                                nb = f64(Nb[q, J - e, deriv_of(b)])
-                                                kk = wp.max(a, b) * (wp.max(a, b) + 1) // 2 \
-                                                    + wp.min(a, b)
-                                                acc += na * hxi[c, q, kk] * nb
-                        band[c, i, k] = acc
-        return k_band
-
-    k_band = band_kernel(False)
-    k_band_fields = band_kernel(True)
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_band_fields(mask: wp.array(dtype=wp.int32), n_el: int, ng: int,
+                      Nb: wp.array3d(dtype=dtype), hxi: wp.array3d(dtype=f64),
+                      band: wp.array3d(dtype=f64)):
+        """Row i of the lower band of Σ_q Bᵀ ∇²f B (B: ξ from control points), one thread per
+        (cell, row): each entry gathers over the elements its two control points share,
+        visiting only row i's and column j's field offsets (a 3 × 3 masked nest; a warp's
+        lanes hold rows of all four fields, and a 9 × 9 nest masked by field diverged about
+        4-way: 4.5× slower on an H200). Each entry accumulates elements, points, then a, b
+        ascending: the band of :func:`k_band_cells`, bit for bit."""
+        c, i = wp.tid()
+        if mask[c] == 0:
+            return
+        I = i // 4
+        fi = i % 4
+        for k in range(wp.static(NBAND)):
+            band[c, i, k] = f64(0.0)
+        # runtime k, e, q loops: unrolling k too took NVRTC minutes per variant
+        kmax = wp.min(16, i + 1)
+        for k in range(kmax):
+            j = i - k
+            J = j // 4
+            fj = j % 4
+            if I - J <= 3:
+                acc = f64(0.0)
+                e0 = wp.max(I - 3, 0)
+                e1 = wp.min(J, n_el - 1)
+                for e in range(e0, e1 + 1):
+                    for gq in range(ng):
+                        q = e * ng + gq
+                        for da in range(wp.static(3)):
+                            if da < XI_COUNT[fi]:
+                                a = XI_START[fi] + da
+                                na = f64(Nb[q, I - e, da])
+                                for db in range(wp.static(3)):
+                                    if db < XI_COUNT[fj]:
+                                        b = XI_START[fj] + db
+                                        nb = f64(Nb[q, J - e, db])
+                                        kk = wp.max(a, b) * (wp.max(a, b) + 1) // 2 \
+                                            + wp.min(a, b)
+                                        acc += na * hxi[c, q, kk] * nb
+                band[c, i, k] = acc
 
     vecH = wp.types.vector(length=NH, dtype=f64)
     mat43 = wp.types.matrix(shape=(4, 3), dtype=f64)
@@ -1042,7 +1022,7 @@ def build(dtype, features: Features):
     def k_band_cells(mask: wp.array(dtype=wp.int32), n_el: int, ng: int,
                      Nb: wp.array3d(dtype=dtype), hxi: wp.array3d(dtype=f64),
                      band: wp.array3d(dtype=f64)):
-        """:func:`k_band`'s band, one thread per cell: each element's points are scattered
+        """:func:`k_band_fields`'s band, one thread per cell: each element's points are scattered
         onto the 16×16 block of its four control points, instead of every (row, column) pair
         gathering over the elements it shares. Each entry receives the same terms in the
         same order (elements, then their points ascending, then a, b ascending), so the band
@@ -1138,7 +1118,7 @@ def build(dtype, features: Features):
     return dict(k_set_time=k_set_time, k_set_time_arr=k_set_time_arr, k_beta=k_beta, k_v0=k_v0, k_old_values=k_old_values, k_kappa=k_kappa,
                 k_gauge=k_gauge, k_point=k_point, k_observe=k_observe, k_reduce=k_reduce, k_gather_grad=k_gather_grad,
                 k_gather=k_gather, k_project=k_project,
-                k_point_hess=k_point_hess, k_point_hess_block=k_point_hess_block, k_band=k_band, k_band_fields=k_band_fields,
+                k_point_hess=k_point_hess, k_point_hess_block=k_point_hess_block, k_band_fields=k_band_fields,
                 k_band_cells=k_band_cells, k_band_block=k_band_block, k_gather_cells=k_gather_cells,
                 k_gather_grad_cells=k_gather_grad_cells,
                 point_terms=point_terms,

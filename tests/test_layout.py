@@ -1,7 +1,7 @@
 """Per-cell work arrays in cell-fastest layout (batch.per_cell_zeros, the CUDA default) give
 bit-identical results to the row layout: only the addresses move, never the arithmetic; and
-the band assemblies (WARP_METABOLY_BAND=masked, fields, cells) and the gathers by row or by
-cell (WARP_METABOLY_GATHER) are bit-identical to one another."""
+the band assemblies (k_band_cells, k_band_fields, k_band_block) and the gathers by row or by
+cell are bit-identical to one another, and so are the block kernels on 32 lanes."""
 import numpy as np
 import pytest
 import warp as wp
@@ -11,9 +11,14 @@ from warp_metaboly.params import Cell, Numerics
 from warp_metaboly.simulate import simulate
 
 
-def _run(monkeypatch, layout, solver, band="masked"):
+def _run(monkeypatch, layout, solver, band="k_band_cells", gather_cells=True):
+    """A 3-cell run on the CPU with the given layout, band assembly and gathers (the
+    device defaults are chosen in solver.band_kernel and solver.gather_by_cell: replaced
+    here so that the CUDA choices run on the CPU)."""
+    import warp_metaboly.solver as S
     monkeypatch.setenv("WARP_METABOLY_LAYOUT", layout)
-    monkeypatch.setenv("WARP_METABOLY_BAND", band)
+    monkeypatch.setattr(S, "band_kernel", lambda device="cpu": band)
+    monkeypatch.setattr(S, "gather_by_cell", lambda device="cpu": gather_cells)
     num = Numerics(n_el=8, steps_per_cycle=40, cycles=0.25, output_every=5, solver=solver)
     fr = simulate([Cell(confinement=0.875), Cell(confinement=1.0), Cell()], num, device="cpu")
     return np.stack([fr["centroid_z"], fr["area"], fr["max_radius"]])
@@ -21,16 +26,14 @@ def _run(monkeypatch, layout, solver, band="masked"):
 
 @pytest.mark.parametrize("solver", ["newton", "lbfgs"])
 def test_cell_fastest_layout_is_bit_identical(monkeypatch, solver):
+    """The CPU default (row layout, k_band_cells, per-cell gathers) against the cell-fastest
+    layout and the CUDA defaults (k_band_fields, per-row gathers) on the CPU."""
     row = _run(monkeypatch, "row", solver)
-    cell = _run(monkeypatch, "cell", solver)
     assert np.isfinite(row).all()
-    np.testing.assert_array_equal(cell, row)
-    np.testing.assert_array_equal(_run(monkeypatch, "row", solver, band="fields"), row)
-    np.testing.assert_array_equal(_run(monkeypatch, "row", solver, band="cells"), row)
-    monkeypatch.setenv("WARP_METABOLY_GATHER", "rows")
-    np.testing.assert_array_equal(_run(monkeypatch, "row", solver, band="cells"), row)
-    monkeypatch.setenv("WARP_METABOLY_GATHER", "cells")
-    np.testing.assert_array_equal(_run(monkeypatch, "row", solver, band="cells"), row)
+    np.testing.assert_array_equal(_run(monkeypatch, "cell", solver), row)
+    np.testing.assert_array_equal(_run(monkeypatch, "row", solver, band="k_band_fields"), row)
+    np.testing.assert_array_equal(_run(monkeypatch, "cell", solver, band="k_band_fields",
+                                       gather_cells=False), row)
 
 
 def test_layout_view_and_override(monkeypatch):
@@ -43,20 +46,12 @@ def test_layout_view_and_override(monkeypatch):
     monkeypatch.setenv("WARP_METABOLY_LAYOUT", "columns")
     with pytest.raises(ValueError, match="WARP_METABOLY_LAYOUT"):
         cell_minor("cpu")
-    from warp_metaboly.solver import band_kernel
+    from warp_metaboly.solver import band_kernel, gather_by_cell
     monkeypatch.delenv("WARP_METABOLY_BAND", raising=False)
     assert band_kernel("cpu") == "k_band_cells"  # the fastest assembly on each device by default
-    monkeypatch.setenv("WARP_METABOLY_BAND", "fields")
-    assert band_kernel("cpu") == "k_band_fields"
-    monkeypatch.setenv("WARP_METABOLY_BAND", "masked")
-    assert band_kernel("cpu") == "k_band"
-    monkeypatch.setenv("WARP_METABOLY_BAND", "cells")
-    assert band_kernel("cpu") == "k_band_cells"
-    from warp_metaboly.solver import gather_by_cell
-    monkeypatch.delenv("WARP_METABOLY_GATHER", raising=False)
-    assert gather_by_cell("cpu")                  # per cell on the CPU by default
-    monkeypatch.setenv("WARP_METABOLY_GATHER", "rows")
-    assert not gather_by_cell("cpu")
+    assert gather_by_cell("cpu")                  # per cell on the CPU
+    monkeypatch.setenv("WARP_METABOLY_BAND", "block")
+    assert band_kernel("cpu") == "k_band_block"
     monkeypatch.setenv("WARP_METABOLY_BAND", "dense")
     with pytest.raises(ValueError, match="WARP_METABOLY_BAND"):
         band_kernel()
@@ -64,8 +59,7 @@ def test_layout_view_and_override(monkeypatch):
 
 @pytest.mark.parametrize("name", ["WARP_METABOLY_BAND", "WARP_METABOLY_LAYOUT",
                                   "WARP_METABOLY_LOOP", "WARP_METABOLY_CHECK",
-                                  "WARP_METABOLY_FACTOR", "WARP_METABOLY_GATHER",
-                                  "WARP_METABOLY_HESS"])
+                                  "WARP_METABOLY_FACTOR", "WARP_METABOLY_HESS"])
 def test_switches_read_alike(monkeypatch, name):
     """Every switch: empty is unset (the default), an unknown value names the variable and
     the allowed values."""
@@ -105,8 +99,9 @@ def test_block_kernels_on_32_lanes_are_bit_identical(monkeypatch, solver):
     lanes per cell — run as CPU fibers (wp.config.enable_cpu_blocks), so every barrier is
     exercised — in the cell-fastest layout give the CPU default's frames bit for bit
     (contact, the free cell, the factorization's retries on the way)."""
-    ref = _run(monkeypatch, "row", solver, band="cells")
+    ref = _run(monkeypatch, "row", solver)
     monkeypatch.setenv("WARP_METABOLY_FACTOR", "block")
     monkeypatch.setenv("WARP_METABOLY_HESS", "block")
     monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
-    np.testing.assert_array_equal(_run(monkeypatch, "cell", solver, band="block"), ref)
+    np.testing.assert_array_equal(_run(monkeypatch, "cell", solver, band="k_band_block",
+                                       gather_cells=False), ref)

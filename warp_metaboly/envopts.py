@@ -11,12 +11,11 @@ from __future__ import annotations
 import os
 
 SWITCHES = {
-    "WARP_METABOLY_BAND": ("masked", "fields", "cells", "block"),
+    "WARP_METABOLY_BAND": ("block",),
     "WARP_METABOLY_LAYOUT": ("cell", "row"),
     "WARP_METABOLY_LOOP": ("host", "device", "graph"),
     "WARP_METABOLY_CHECK": ("segment", "step"),
     "WARP_METABOLY_FACTOR": ("thread", "block"),
-    "WARP_METABOLY_GATHER": ("rows", "cells"),
     "WARP_METABOLY_HESS": ("point", "block"),
 }
 

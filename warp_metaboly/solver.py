@@ -36,30 +36,23 @@ from .status import (ST_CONVERGED, ST_LINESEARCH_FAILED, ST_MAX_ITER, ST_NONFINI
 
 def band_kernel(device="cpu") -> str:
     """Which band assembly runs (bit-identical; kernels/assemble.py says why each exists):
-    ``k_band_cells`` (one thread per cell scattering each element's block), ``k_band`` (a
-    thread per (cell, row), the masked 9 × 9 nest) or ``k_band_fields`` (the same threads,
-    the 3 × 3 field-offset nest). By default the fields nest on CUDA and the per-cell scatter
-    on the CPU, each the fastest where it runs: on an H200 (1e4 cells × 5 steps, f64;
-    benchmarks/results/profile_f64_masked_gpu_h200.json, profile_f64_gpu_h200.json) k_band
-    takes 322.5 ms of the step's 693 ms and k_band_fields 71.5 ms; on a 2-core CPU (64 cells)
-    a launch of k_band_cells takes ≈ 0.43× k_band's and k_band_fields ≈ 2.3×. ``WARP_METABOLY_BAND=cells|masked|fields`` overrides it."""
-    forced = env_choice("WARP_METABOLY_BAND")
-    if forced:
-        return {"fields": "k_band_fields", "masked": "k_band", "cells": "k_band_cells",
-                "block": "k_band_block"}[forced]
+    ``k_band_fields`` (a thread per (cell, row), the 3 × 3 field-offset gather) on CUDA,
+    ``k_band_cells`` (one thread per cell scattering each element's block) on the CPU, each
+    the fastest where it runs: on a 2-core CPU (64 cells) a launch of k_band_cells takes
+    ≈ 0.44× that of the gather masked by field and ≈ 0.2× k_band_fields's.
+    ``WARP_METABOLY_BAND=block`` runs ``k_band_block`` (a block per cell) instead, to measure
+    it against the default on a GPU."""
+    if env_choice("WARP_METABOLY_BAND") == "block":
+        return "k_band_block"
     return "k_band_fields" if wp.get_device(device).is_cuda else "k_band_cells"
 
 
 def gather_by_cell(device="cpu") -> bool:
     """Whether the gradient and the ∇V, ∇Q gathers run one thread per cell
     (``k_gather_grad_cells``, ``k_gather_cells``: each point scattered onto its element's
-    control points) instead of one per (cell, row) (``k_gather_grad``, ``k_gather``). Bit-
-    identical; by default per cell on the CPU, where one thread walks the whole launch
-    anyway, and per row on CUDA, which needs the threads. ``WARP_METABOLY_GATHER=cells|rows``
-    overrides it."""
-    forced = env_choice("WARP_METABOLY_GATHER")
-    if forced:
-        return forced == "cells"
+    control points, on the CPU, where one thread walks the whole launch anyway) or one per
+    (cell, row) (``k_gather_grad``, ``k_gather``: on CUDA, which needs the threads).
+    Bit-identical (tests/test_layout.py runs both on the CPU)."""
     return not wp.get_device(device).is_cuda
 
 
