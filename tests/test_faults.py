@@ -868,7 +868,7 @@ def _cmd(*args):
 
 
 def test_sigint_ends_a_run_with_one_line_and_130(guard, tmp_path):
-    cfg = _write(tmp_path, "long.toml", GOOD.replace("cycles = 0.4", "cycles = 400.0")
+    cfg = _write(tmp_path, "long.toml", GOOD.replace("cycles = 0.4", "cycles = 2000.0")
                  .replace("output_every = 1", "output_every = 10"))
     out = tmp_path / "sig.zarr"
     p = subprocess.Popen(_cmd("run", cfg, "--out", out, "--device", "cpu"),
@@ -876,6 +876,7 @@ def test_sigint_ends_a_run_with_one_line_and_130(guard, tmp_path):
     line = p.stdout.readline()                # the first progress line: the run is under way
     assert "step" in line, line
     time.sleep(0.5)
+    assert p.poll() is None, "the run ended before it could be interrupted"
     p.send_signal(signal.SIGINT)
     _, err = p.communicate(timeout=120)
     assert p.returncode == ExitCode.INTERRUPTED, err
