@@ -35,8 +35,8 @@ from .terms import (bulge, wall_radius, bend_density, contact_potential, contact
  P_VMAX, P_G0, P_COMP, P_ENV, P_TAPER, P_KIND, P_TABNT, P_WN) = range(32)
 NP = 32
 # per-step columns: clock, wall radius, activation ramp, gauge drag in force this step, β̇ [D7]
-S_T, S_RWALL, S_RAMP, S_CG, S_BDOT = range(5)
-NS = 5
+S_T, S_RWALL, S_RAMP, S_CG, S_BDOT, S_CGPSI = range(6)
+NS = 6
 # per-cell reductions (float64)
 (R_VAL, R_VOL, R_Q, R_LAMV, R_LAMQ, R_MZ, R_MPSI, R_ELOC, R_AEFF, R_FFRIC, R_E,
  R_AREA, R_ZC, R_CONTACT) = range(14)
@@ -525,7 +525,7 @@ def build(dtype, features: Features):
             if total > f64(0.0):
                 p = contact_pressure(oldq[c, q][0], dtype(wall_at(c, f64(oldq[c, q][1]), cellp, stepv, wall)), cp.k_c, cp.delta)
                 cq = f64(p * refq[c, q][2])
-                kappa[c, q] = dtype((acc + f64(0.5) * cq) / total)
+                kappa[c, q] = dtype((acc + f64(0.5) * cq) / total - f64(0.5))
             else:
                 kappa[c, q] = ZERO
             acc += cq
@@ -544,12 +544,22 @@ def build(dtype, features: Features):
             for q in range(nq):
                 p = contact_pressure(oldq[c, q][0], dtype(wall_at(c, f64(oldq[c, q][1]), cellp, stepv, wall)), cp.k_c, cp.delta)
                 total += f64(p * refq[c, q][2])
-        cg = cp.c_g_free
-        if total > f64(0.0) and f64(cp.mu_bar) > f64(0.0):
-            cg = cp.c_g
-        stepv[c, S_CG] = cg
-        S[c, 2] = f64(cg) / f64(cp.dt)
-        S[c, 3] = f64(cg) / f64(cp.dt)
+        # translation is held by friction or by the plug, rotation by friction alone: each
+        # mode gets the tiny drag only where something else holds it, the free one otherwise
+        # (which pins it exactly: R_Δt − W_gauge is invariant along a mode nothing holds)
+        cgz = cp.c_g_free
+        cgp = cp.c_g_free
+        if total > f64(0.0):
+            if f64(cp.mu_bar) > f64(0.0):
+                cgz = cp.c_g
+                cgp = cp.c_g
+            elif wp.static(PLUG):
+                if f64(cp.zeta) > f64(0.0):
+                    cgz = cp.c_g
+        stepv[c, S_CG] = cgz
+        stepv[c, S_CGPSI] = cgp
+        S[c, 2] = f64(cgz) / f64(cp.dt)
+        S[c, 3] = f64(cgp) / f64(cp.dt)
 
     # --- evaluation ------------------------------------------------------------------------
     @wp.kernel(enable_backward=False, module="unique")
@@ -609,10 +619,11 @@ def build(dtype, features: Features):
         mp = mp / f64(nc)
         K = f64(cp.K)
         dt = f64(cp.dt)
-        cg = f64(stepv[c, S_CG])
+        cgz = f64(stepv[c, S_CG])
+        cgp = f64(stepv[c, S_CGPSI])
         zeta = f64(cp.zeta)
         dv = vol - f64(cp.v_bar)
-        val = el + f64(0.5) * K * dv * dv + f64(0.5) * cg / dt * (mz * mz + mp * mp)
+        val = el + f64(0.5) * K * dv * dv + f64(0.5) / dt * (cgz * mz * mz + cgp * mp * mp)
         lq = f64(0.0)
         if wp.static(PLUG):
             val += dt * zeta / TWO_PI * Q * Q
@@ -680,11 +691,10 @@ def build(dtype, features: Features):
         """Row i of the gradient with the two gauge drags' terms [D6] added (z and ψ rows)."""
         cp = cell_params(cellp, c)
         f = i % 4
-        cg = f64(stepv[c, S_CG]) / f64(cp.dt) / f64(nc)
         if f == 1:
-            acc += cg * red[c, R_MZ]
+            acc += f64(stepv[c, S_CG]) / f64(cp.dt) / f64(nc) * red[c, R_MZ]
         if f == 2:
-            acc += cg * red[c, R_MPSI]
+            acc += f64(stepv[c, S_CGPSI]) / f64(cp.dt) / f64(nc) * red[c, R_MPSI]
         return acc
 
     @wp.kernel(enable_backward=False, module="unique")

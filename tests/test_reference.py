@@ -225,10 +225,13 @@ def test_contact_kappa():
     assert np.all(m.contact_kappa(x0, 10.0) == 0)
     assert np.all(m.contact_kappa(x0) == 0)              # Cell(rest_shear=0.0) has no wall
     k = m.contact_kappa(x0, R_WALL)
-    assert np.all(np.diff(k) >= 0) and k[0] == 0 and abs(k[-1] - 1) < 1e-14 and 0 < k[m.nq // 2] < 1
-    # κ_q = (Σ_{q'<q} c + c_q/2)/Σc, c = 𝒱'(ρⁿ) dS₀
+    assert (np.all(np.diff(k) >= 0) and k[0] == -0.5 and abs(k[-1] - 0.5) < 1e-14
+            and -0.5 < k[m.nq // 2] < 0.5)
+    # κ_q = (Σ_{q'<q} c + c_q/2)/Σc − 1/2, c = 𝒱'(ρⁿ) dS₀: the symmetric flux's weight
     c = contact_potential(m.N0 @ x0[:, geometry.RHO], R_WALL, 1.0, 0.1)[1] * m.dS0
-    np.testing.assert_allclose(k, (np.cumsum(c) - c / 2) / c.sum(), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(k, (np.cumsum(c) - c / 2) / c.sum() - 0.5, rtol=0, atol=1e-15)
+    # mirror symmetry u → 1 − u of a symmetric cell: κ is odd
+    np.testing.assert_allclose(k, -k[::-1], rtol=0, atol=1e-12)
 
 
 def test_rigid_translation_flow_rate():

@@ -202,31 +202,36 @@ def test_a_cell_through_the_wall_is_retried_then_failed_with_the_reason():
 
 
 
-def test_gauge_drag_is_tiny_only_where_friction_holds_the_cell():
-    """[D6] c_g = gauge_drag while the cell touches the wall *and* µ̄ > 0; a frictionless
-    confined cell (µ̄ = 0) keeps gauge_drag_free — in the kernels and in the reference — and
-    then runs in float32 (with the tiny c_g its rigid modes were rounding noise)."""
-    from warp_metaboly.kernels.assemble import S_CG
+def test_gauge_drag_is_tiny_only_on_a_mode_something_holds():
+    """[D6] c_g = gauge_drag on a rigid mode something else holds while the cell touches the
+    wall — friction (µ̄ > 0) both modes, the plug (ζ > 0) the translation — and
+    gauge_drag_free on a mode nothing holds (which it pins without bias), in the kernels and
+    in the reference; a frictionless confined cell then runs in float32 (with the tiny drag
+    on a free mode its rigid modes were rounding noise)."""
+    from warp_metaboly.kernels.assemble import S_CG, S_CGPSI
     from warp_metaboly.params import Numerics
     from warp_metaboly.reference import ReferenceModel
     from warp_metaboly.simulate import Simulation
     num = Numerics(n_el=8, steps_per_cycle=50, cycles=0.2, output_every=5,
                    squeeze_cycles=0.2, ramp_cycles=0.2, precision="f32")
-    cells = [Cell(confinement=0.875, mu_bar=0.0, zeta=0.0), Cell(confinement=0.875)]
+    cells = [Cell(confinement=0.875, mu_bar=0.0, zeta=0.0), Cell(confinement=0.875),
+             Cell(confinement=0.875, mu_bar=0.0)]
     sim = Simulation(cells, num, device="cpu")
     sim.relax_rest_shape()
     for k in range(sim.n_prep + sim.n_run):
         sim.solver.step(k)
         assert set(sim.solver.status.numpy().tolist()) <= {CONVERGED, 5}, k
-    cg = sim.batch["stepv"].numpy()[:, S_CG]
-    assert sim.batch["red"].numpy().shape[0] == 2
-    assert np.isclose(cg[0], cells[0].gauge_drag_free) and np.isclose(cg[1], cells[1].gauge_drag)
+    sv = sim.batch["stepv"].numpy()
+    tiny, free = cells[0].gauge_drag, cells[0].gauge_drag_free
+    expect = [(free, free), (tiny, tiny), (tiny, free)]       # (translation, rotation)
+    for c, (ez, ep) in enumerate(expect):
+        assert np.isclose(sv[c, S_CG], ez) and np.isclose(sv[c, S_CGPSI], ep), c
     x = sim.batch.state()
-    r = float(sim.batch["stepv"].numpy()[1, 1])
+    r = float(sv[1, 1])
     for c, cell in enumerate(cells):
         ref = ReferenceModel(cell, num)
         ctx = ref._ctx(r, x_old=x[c].reshape(-1, 4), t_new=1.0, dt=0.3)
-        assert ctx.cg == (cell.gauge_drag if cell.mu_bar > 0 else cell.gauge_drag_free)
+        assert (ctx.cg, ctx.cg_psi) == expect[c], c
 
 
 @pytest.mark.parametrize("solver", ["newton", "lbfgs"])

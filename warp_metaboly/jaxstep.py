@@ -86,7 +86,7 @@ class JaxStep:
         Q = jnp.sum(cq * rho * (d_rho * dz - drho * d_z))
         E += dt * par["zeta"] / (2.0 * jnp.pi) * Q * Q
         mz, mp = jnp.mean(DX[:, 1]), jnp.mean(DX[:, 2])
-        return E + cg / (2.0 * dt) * (mz * mz + mp * mp)
+        return E + (cg[0] * mz * mz + cg[1] * mp * mp) / (2.0 * dt)   # cg: (z, ψ) drags [D6]
 
     def step_data(self, x_old: np.ndarray, t_new, r_wall, ramp, dt, vbar):
         """Per-cell arrays of the step from the reference's context."""
@@ -95,7 +95,7 @@ class JaxStep:
             ref.V_bar = float(vbar[c])
             ctx = ref._ctx(float(r_wall[c]), x_old[c].reshape(-1, 4), float(t_new[c]),
                            float(dt[c]), float(ramp[c]))
-            rows.append((ctx.v0, ctx.kappa, ctx.r, ctx.dt, ctx.cg))
+            rows.append((ctx.v0, ctx.kappa, ctx.r, ctx.dt, np.array([ctx.cg, ctx.cg_psi])))
         return rows
 
     def functional(self, y, data, xold, vbar):

@@ -62,7 +62,8 @@ class _Ctx:
     dt: float = 1.0
     v0: np.ndarray | None = None         # (nq,)
     kappa: np.ndarray | None = None      # (nq,)
-    cg: float = 0.0                      # gauge drag of the step [D6]
+    cg: float = 0.0                      # gauge drag of the step on the mean Δz [D6]
+    cg_psi: float = 0.0                  # and on the mean Δψ
 
 
 class ReferenceModel:
@@ -183,12 +184,15 @@ class ReferenceModel:
         if kappa is None:
             kappa = self.contact_kappa(x_old, r_wall)
         kappa = np.asarray(kappa, dtype=float).reshape(self.nq)
-        # [D6] the gauge drag of the step: tiny while friction holds the rigid modes (Xⁿ
-        # touches the wall and µ̄ > 0), c_g,free otherwise
-        touching = bool(np.any(self.contact_kappa(x_old, r_wall) > 0.0))
-        held = touching and self.cell.mu_bar > 0.0
-        cg = self.cell.gauge_drag if held else self.cell.gauge_drag_free
-        return _Ctx(r=r, step=True, x_old=x_old, dt=dt, v0=v0, kappa=kappa, cg=cg)
+        # [D6] the gauge drags of the step: tiny on a rigid mode something else holds (Xⁿ
+        # touches the wall, and µ̄ > 0 for both modes or ζ > 0 for the translation),
+        # c_g,free otherwise
+        touching = self.contact_total(x_old, r_wall) > 0.0
+        friction = touching and self.cell.mu_bar > 0.0
+        plug = touching and self.cell.has_wall and self.cell.zeta > 0.0
+        tiny, free = self.cell.gauge_drag, self.cell.gauge_drag_free
+        return _Ctx(r=r, step=True, x_old=x_old, dt=dt, v0=v0, kappa=kappa,
+                    cg=tiny if (friction or plug) else free, cg_psi=tiny if friction else free)
 
     # ------------------------------------------------------------------ the evaluator
     def _evaluate(self, X, ctx: _Ctx, grad: bool = True, per_term: bool = False):
@@ -326,10 +330,10 @@ class ReferenceModel:
             # --- gauge [D6], on the control-point means
             mz = DX[..., Z].mean(-1)
             mpsi = DX[..., PSI].mean(-1)
-            cg = ctx.cg
-            vals["gauge"] = cg / (2.0 * dt) * (mz * mz + mpsi * mpsi)
+            cg, cgp = ctx.cg, ctx.cg_psi
+            vals["gauge"] = (cg * mz * mz + cgp * mpsi * mpsi) / (2.0 * dt)
             extras["gauge_force"] = cg * mz / dt
-            extras["gauge_torque"] = cg * mpsi / dt
+            extras["gauge_torque"] = cgp * mpsi / dt
 
         g_total = None
         g_terms = None
@@ -346,7 +350,7 @@ class ReferenceModel:
             if ctx.step:
                 gg = np.zeros((B, self.n_ctrl, N_FIELDS))
                 gg[..., Z] = (cg / dt * mz / self.n_ctrl)[:, None]
-                gg[..., PSI] = (cg / dt * mpsi / self.n_ctrl)[:, None]
+                gg[..., PSI] = (cgp / dt * mpsi / self.n_ctrl)[:, None]
                 g_total += gg
                 if per_term:
                     g_terms["gauge"] = gg
@@ -377,17 +381,26 @@ class ReferenceModel:
         _, g, _, _ = self._evaluate(self._single(x), self._ctx(r_wall), grad=True)
         return g[0]
 
-    def contact_kappa(self, x_old, r_wall=None) -> np.ndarray:
-        """[D5] κ_q = (Σ_{q'<q} c_q' + c_q/2)/Σ c, c_q = 𝒱'(ρⁿ_q) dS₀_q; zeros without contact."""
+    def _contact_weights(self, x_old, r_wall=None) -> np.ndarray:
+        """c_q = 𝒱'(ρⁿ_q) dS₀_q of the previous state [D5]."""
         x_old = np.asarray(x_old, dtype=float)
         rho_n = self.N0 @ x_old[:, RHO]
         _, Vc1, _ = contact_potential(rho_n, self._r(r_wall), self.cell.k_contact,
                                       self.cell.delta)
-        cq = Vc1 * self.dS0
+        return Vc1 * self.dS0
+
+    def contact_total(self, x_old, r_wall=None) -> float:
+        """Σ_q c_q: positive where the previous state touches the wall."""
+        return float(self._contact_weights(x_old, r_wall).sum())
+
+    def contact_kappa(self, x_old, r_wall=None) -> np.ndarray:
+        """[D5] κ_q = (Σ_{q'<q} c_q' + c_q/2)/Σ c − 1/2, c_q = 𝒱'(ρⁿ_q) dS₀_q: the weight of
+        the symmetric flux ½(Q_anterior − Q_posterior); zeros without contact."""
+        cq = self._contact_weights(x_old, r_wall)
         total = cq.sum()
         if not total > 0.0:
             return np.zeros(self.nq)
-        return (np.cumsum(cq) - 0.5 * cq) / total
+        return (np.cumsum(cq) - 0.5 * cq) / total - 0.5
 
     def step_terms(self, x, x_old, t_new, dt, r_wall=None, ramp=1.0, kappa=None) -> dict:
         ctx = self._ctx(r_wall, x_old, t_new, dt, ramp, kappa)
