@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import errno
 import hashlib
+import importlib
 import os
 import shutil
 import signal
@@ -671,7 +672,7 @@ def test_a_million_replicates_print_at_once(guard, tmp_path, capsys):
 def test_a_run_that_does_not_fit_is_refused_before_any_allocation(guard, tmp_path, capsys,
                                                                    monkeypatch):
     import warp_metaboly.batch as batch
-    import warp_metaboly.simulate as simulate
+    simulate = importlib.import_module("warp_metaboly.simulate")  # the module, not the function
     spec = _write(tmp_path, "rep.toml", GOOD.replace('name = "tube"',
                                                      'name = "tube"\nreplicates = 1000000'))
 

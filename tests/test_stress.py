@@ -1,4 +1,5 @@
 """The stress matrix: its coverage (full) and a CI subset run end to end on the CPU."""
+import importlib
 import json
 import math
 
@@ -94,7 +95,7 @@ class _ReusedBufferSimulation:
 def test_worst_values_are_over_all_frames_not_the_last(monkeypatch):
     """The kept observables are copies: a buffer reused by the next frame must not turn the
     worst volume error and the area variation into the last frame's (0 variation)."""
-    import warp_metaboly.simulate as simulate
+    simulate = importlib.import_module("warp_metaboly.simulate")  # the module, not the function
     from warp_metaboly.params import Cell, Numerics
     from warp_metaboly.stress import _run_group
     monkeypatch.setattr(simulate, "Simulation", _ReusedBufferSimulation)

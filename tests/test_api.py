@@ -1,0 +1,58 @@
+"""The package's public API: the names ``warp_metaboly`` exports, and that importing it is cheap."""
+import subprocess
+import sys
+
+import pytest
+
+import warp_metaboly
+
+API = ["Cell", "Numerics", "Activation", "simulate", "load_config", "run_sweep", "load_sweep",
+       "open_store", "Status", "__version__"]
+
+
+@pytest.mark.parametrize("name", API)
+def test_each_public_name_exists_and_is_listed(name):
+    assert name in warp_metaboly.__all__
+    assert name in dir(warp_metaboly)
+    assert getattr(warp_metaboly, name) is not None
+
+
+def test_the_public_names_are_the_defining_modules_objects():
+    from warp_metaboly import Activation, Cell, Numerics, simulate
+    from warp_metaboly import config, params, store, sweep
+    from warp_metaboly.simulate import simulate as simulate_function
+    from warp_metaboly.status import Status
+    assert (Cell, Numerics, Activation) == (params.Cell, params.Numerics, params.Activation)
+    assert simulate is simulate_function and callable(simulate)
+    assert warp_metaboly.load_config is config.load_config
+    assert (warp_metaboly.run_sweep, warp_metaboly.load_sweep) == (sweep.run_sweep,
+                                                                   sweep.load_sweep)
+    assert warp_metaboly.open_store is store.open_store
+    assert warp_metaboly.Status is Status
+    assert isinstance(Numerics(), Numerics) and isinstance(Cell(), Cell)
+
+
+def test_simulate_stays_the_function_after_its_module_is_imported():
+    """Importing the submodule first binds it on the package; the public function must win."""
+    code = ("import sys, types\n"
+            "import warp_metaboly.simulate\n"
+            "from warp_metaboly import simulate\n"
+            "module = sys.modules['warp_metaboly.simulate']\n"
+            "assert isinstance(module, types.ModuleType), module\n"
+            "assert simulate is module.simulate, simulate\n"
+            "from warp_metaboly.simulate import Simulation\n")
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_an_unknown_name_is_an_attribute_error():
+    with pytest.raises(AttributeError, match="no attribute 'Cel'"):
+        warp_metaboly.Cel  # noqa: B018
+
+
+def test_importing_the_package_loads_neither_warp_nor_scipy_nor_zarr():
+    code = ("import sys, warp_metaboly\n"
+            "heavy = [m for m in ('warp', 'scipy', 'zarr', 'numpy') if m in sys.modules]\n"
+            "print(','.join(heavy))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.strip()
+    assert out == ""
