@@ -114,7 +114,9 @@ def test_body_lengths_per_cycle_do_not_depend_on_the_start_phase(device):
     old body length) differ by more than 10 %."""
     from warp_metaboly.params import Activation
     from warp_metaboly.simulate import simulate
-    num = Numerics(n_el=8, steps_per_cycle=20, cycles=4, output_every=2,
+    # 6 cycles: the phase-0 cell settles by cycle 5 (a one-cycle excursion of 0.4 % in
+    # cycle 4), the phase-0.5 cell by cycle 3; both to 0.546710 µm/s
+    num = Numerics(n_el=8, steps_per_cycle=20, cycles=6, output_every=2,
                    squeeze_cycles=0.25, ramp_cycles=0.5)
     cells = [Cell(confinement=1.0, activation=Activation(phase=p)) for p in (0.0, 0.5)]
     fr = simulate(cells, num, device=device)
@@ -144,10 +146,11 @@ def test_direction_and_validity(analyzed):
 def test_failed_cell_is_masked(store, tmp_path):
     d = dict(read_store(store))
     d["status"] = d["status"].copy()
+    worst = max(2, int(d["status"][0].max()))    # the fixture's own frames may be recovered (5)
     d["status"][0, 3] = 2                        # max_iter in one frame of cell 0
     m = gait.measure(d)
     assert list(m["gait_valid"]) == [False, True]
-    assert m["worst_status"][0] == 2
+    assert m["worst_status"][0] == worst
     # analyze masks it: fake it through a copy of the store
     import shutil
     p = str(tmp_path / "copy.zarr")
