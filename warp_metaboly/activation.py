@@ -23,11 +23,12 @@ the device.
 """
 from __future__ import annotations
 
-import os
-
 import numpy as np
 
+from .errors import ConfigError
 from .params import Activation
+# re-exported: activation.load_pattern / write_pattern / pattern_digests are public paths
+from .pattern import load_pattern, pattern_digests, write_pattern  # noqa: F401
 
 IMAGES = (-2, -1, 0, 1)
 
@@ -47,47 +48,6 @@ def catmull_rom(p0, p1, p2, p3, f):
     b = 2.0 * p0 - 5.0 * p1 + 4.0 * p2 - p3
     c = -p0 + 3.0 * p1 - 3.0 * p2 + p3
     return 0.5 * (2.0 * p1 + a * f + b * f * f + c * f * f * f), 0.5 * (a + 2.0 * b * f + 3.0 * c * f * f)
-
-
-_TABLES: dict = {}
-
-
-def load_pattern(path: str) -> np.ndarray:
-    """The pattern P (n_t, n_s) of a ``kind = "table"`` activation: a ``.npy`` array or the
-    ``pattern`` array of a ``.npz`` (``write_pattern``). Rows are times t_i = i·T/n_t of one
-    period (periodic: no repeated end row), columns σ_j = j/(n_s − 1) from the posterior
-    (σ = 0) to the anterior pole. Cached per (path, mtime)."""
-    key = (os.path.abspath(path), os.path.getmtime(path))
-    if key not in _TABLES:
-        data = np.load(path, allow_pickle=False)
-        P = data["pattern"] if isinstance(data, np.lib.npyio.NpzFile) else data
-        _TABLES[key] = np.array(P, dtype=np.float64)
-    return _TABLES[key]
-
-
-def pattern_digests(cells) -> dict[str, str]:
-    """{path: sha256 of its bytes} of the user patterns (kind "table") of ``cells``: stores
-    record them, and a sweep's spec digest includes them, so that a changed file is not
-    mistaken for the one a store was made from."""
-    import hashlib
-    out = {}
-    for c in cells:
-        p = c.activation.table if c.activation.kind == "table" else None
-        if p and p not in out:
-            with open(p, "rb") as f:
-                out[p] = hashlib.sha256(f.read()).hexdigest()
-    return out
-
-
-def write_pattern(path: str, f, n_s: int = 65, n_t: int = 64) -> str:
-    """Sample a Python function ``f(sigma, t_frac) -> P`` (vectorized; t_frac = t/T in
-    [0, 1), periodic) onto the (n_t, n_s) grid of :func:`load_pattern` and save it as
-    ``.npz``; returns the path. Use it with ``Activation(kind="table", table=path)``."""
-    sig = np.linspace(0.0, 1.0, n_s)
-    tf = np.arange(n_t) / n_t
-    P = np.asarray(f(sig[None, :], tf[:, None]), dtype=np.float64) * np.ones((n_t, n_s))
-    np.savez(path, pattern=P, sigma=sig, t_frac=tf)
-    return path if path.endswith(".npz") else path + ".npz"
 
 
 def table_in_sigma(P: np.ndarray, sigma) -> np.ndarray:
@@ -202,7 +162,6 @@ def check_compensable(act: Activation, sigma, weights, rest_shear: float, n_time
     Σ W √(1 + (B + βe)²) is minimal over β at Σ W h e = 0; compensation needs that minimum
     below the resting volume Σ W √(1 + (γ₀e)²) at every time (γ₀ = 0 never allows it).
     """
-    from .params import ConfigError
     if act.kind == "none" or not act.compensate:
         return
     env = envelope(sigma, envelope_p)

@@ -11,6 +11,8 @@ from functools import lru_cache
 import numpy as np
 from scipy.interpolate import BSpline
 
+from .rest_shape import meridian_radius
+
 DEGREE = 3
 N_FIELDS = 4          # rho, z, psi, gamma, interleaved as DOF 4*I + f
 RHO, Z, PSI, GAMMA = range(N_FIELDS)
@@ -130,12 +132,6 @@ class Reference:
     sigma: np.ndarray     # (nq,) reference arc length fraction from the posterior pole
     volume: float         # V[Γ] with the discrete volume
     volume_weight: np.ndarray  # (nq,) W_q = π ρ₀² z₀' ω, the volume per point of Γ [D7]
-
-
-def meridian_radius(c: np.ndarray, b: float, n: float = 2.0) -> np.ndarray:
-    """[D10] ρ = b·(1 − |z/a|ⁿ)^½ at z/a = c: the superellipse meridian of exponent n (n = 2:
-    the prolate spheroid, b·sin πu at c = −cos πu; n > 2: blunter, fuller ends)."""
-    return b * np.sqrt(np.maximum(1.0 - np.abs(c) ** n, 0.0))
 
 
 def prolate_controls(quad: Quadrature, a: float, b: float, n: float = 2.0) -> np.ndarray:

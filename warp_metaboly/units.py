@@ -29,7 +29,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .params import ConfigError
+from .errors import ConfigError
 
 __all__ = ["QUANTITIES", "UNITS", "KT_300K", "to_kernel", "from_kernel", "parse_quantity",
            "normalize_unit", "known_units", "unit_quantity"]

@@ -18,13 +18,11 @@ from collections.abc import Callable, Mapping
 
 import numpy as np
 
-from .params import (
-    MAX_PROFILE_SAMPLES,
-    Cell,
-    ConfigError,
-    WallProfile,
-    wall_profile_from_dict,
-)
+from .errors import ConfigError
+from .params import Cell
+from .theory import hydraulic_resistance
+from .wall_profile import (MAX_PROFILE_SAMPLES, WallProfile, load_wall_profile,
+                           wall_profile_from_dict)
 
 __all__ = [
     "WallProfile",
@@ -72,51 +70,6 @@ def taper_as_profile(confinement: float, taper: float, b: float = 4.5, z0: float
                                       source=f"taper {taper:g} from r(0) = {r0:g} um")
 
 
-def load_wall_profile(path, unit: str = "um", field: str = "wall_profile.file") -> WallProfile:
-    """Samples (z, r) from a file: ``.npz`` with arrays ``z`` and ``r`` (what
-    :func:`write_wall_profile` writes), ``.npy`` of shape (n, 2) (columns z, r), or a text
-    file (``.csv``, ``.txt``: two columns z, r separated by commas or spaces, one header
-    line allowed, ``#`` comments). ``unit``: the length unit of the numbers (default µm).
-    Not validated here (``WallProfile.validate``)."""
-    from .units import to_kernel
-    if not isinstance(path, (str, os.PathLike)) or not os.fspath(path):
-        raise ConfigError(field, path, "must be the path of a .npz, .npy or .csv profile")
-    path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise ConfigError(field, path, "must be an existing .npz, .npy or .csv/.txt file "
-                          "with columns z, r")
-    factor = float(to_kernel(1.0, unit, "length", field=field.rsplit(".", 1)[0] + ".unit"))
-    try:
-        if path.endswith(".npz"):
-            with np.load(path, allow_pickle=False) as data:
-                z, r = np.asarray(data["z"], float), np.asarray(data["r"], float)
-        elif path.endswith(".npy"):
-            a = np.load(path, allow_pickle=False)
-            if a.ndim != 2 or a.shape[1] != 2:
-                raise ValueError(f"array of shape {a.shape}; expected (n, 2), columns z, r")
-            z, r = a[:, 0].astype(float), a[:, 1].astype(float)
-        else:
-            with open(path, encoding="utf-8") as fh:
-                lines = [ln.split("#", 1)[0].strip() for ln in fh]
-            rows = [ln.replace(",", " ").split() for ln in lines if ln]
-            try:
-                float(rows[0][0])
-            except (ValueError, IndexError):
-                rows = rows[1:]                         # one header line
-            if not rows or any(len(row) != 2 for row in rows):
-                raise ValueError("every data line must have two columns z, r")
-            a = np.array([[float(v) for v in row] for row in rows])
-            z, r = a[:, 0], a[:, 1]
-    except (OSError, ValueError, KeyError) as e:
-        raise ConfigError(field, path, f"cannot be read as a wall profile ({e})") from None
-    if z.ndim != 1 or z.shape != r.shape:
-        raise ConfigError(field, path, f"z {z.shape} and r {r.shape} must be 1-D of one length")
-    if z.size > MAX_PROFILE_SAMPLES:
-        raise ConfigError(field, path, f"{z.size} samples: must have at most "
-                          f"{MAX_PROFILE_SAMPLES}")
-    return WallProfile(tuple((z * factor).tolist()), tuple((r * factor).tolist()), path)
-
-
 def write_wall_profile(path, profile: WallProfile) -> str:
     """Save ``profile`` as ``.npz`` (arrays z, r in µm) for ``[cell.wall_profile] file =``;
     returns the path."""
@@ -151,7 +104,6 @@ def zeta_of_profile(profile: WallProfile, *, z0: float | None = None, z1: float 
     the contact region, ``theory.HydraulicResistance.contact_fraction``, negligible for a
     capillary much longer than the cell.
     """
-    from .theory import hydraulic_resistance
     profile.validate("profile")
     zs = np.asarray(profile.z, float)
     a = float(zs[0] if z0 is None else z0)
