@@ -329,10 +329,10 @@ def threads_note(nthreads: dict) -> str | None:
 
 
 #: below this many cells a GPU run gets :func:`gpu_small_note`: about where one CPU core
-#: overtakes the GPU. `bench throughput` on an H200 (stop 29, f64, n_el 20; docs/status.md
-#: "GPU, stop 29"): 1 cell 66 cell-steps/s, 100 cells 3.2e3, against ≈ 1.3e3 on one core of
-#: the 2-core CPU at any batch size (benchmarks/results/throughput_cpu.json); the GPU's rate
-#: grows about as n^0.84 there, so the two meet near 34 cells.
+#: overtakes the GPU. `bench throughput` on an H200 (f64, n_el 20;
+#: benchmarks/results/throughput_gpu_h200.json): 1 cell 86.7 cell-steps/s, 100 cells 3.9e3,
+#: against ≈ 2.75e3 on one core of a 2-core CPU (throughput_cpu_epyc.json); the two meet
+#: near 60–70 cells.
 GPU_SMALL_CELLS = 32
 
 
