@@ -372,7 +372,7 @@ class Numerics:
       only by ``"lbfgs"``); the solver floors ``xtol`` at 10·eps·max(a) of the precision,
       so an ``xtol`` below f32 resolution with ``precision = "f32"`` is not an error.
     """
-    n_el: int = 20              # knot spans per field (bench work-precision: ≤ 1 % speed error)
+    n_el: int = 20              # knot spans per field (bench work-precision: 1.03 % speed error)
     n_gauss: int = 4            # Gauss points per span
     pole_grading: float = 0.0   # 0: uniform knots; → 1: spans concentrated at the poles [D2]
     steps_per_cycle: int = 100  # Δt = T / steps_per_cycle, per cell
