@@ -20,10 +20,13 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from .config import cell_config  # re-exported: figures.cell_config is a public path
 from .gait import CONTACT_FACTOR, OK_STATUS
+from .plot import format_time
 
 __all__ = ["load", "kymograph", "activation_map", "speed_vs_confinement",
-           "speed_vs_local_confinement", "animation", "cell_config", "rho_on_z_grid"]
+           "speed_vs_local_confinement", "animation", "cell_config", "rho_on_z_grid",
+           "format_time"]
 
 WALL_COLOR = "0.6"
 
@@ -136,28 +139,6 @@ def kymograph(store, path, cell: int = 0, n_bins: int = 400) -> str:
 
 # ---------------------------------------------------------------------------------------
 
-def cell_config(attrs: Mapping, cell: int):
-    """(Cell, Numerics) of a cell from the store's root attrs (``attrs['config']``)."""
-    from .params import Numerics, cell_from_dict, numerics_from_dict
-    cfg = attrs["config"]
-    raw = dict(cfg["cell"][cell])
-    raw.pop("name", None)
-    raw.pop("replicates", None)
-
-    def clean(v):
-        if isinstance(v, Mapping):
-            return {k: clean(x) for k, x in v.items()}
-        if isinstance(v, str) and v.strip().lower() == "none":
-            return None
-        if isinstance(v, str) and v.strip().lower() in ("inf", "nan", "-inf"):
-            return float(v)
-        return v
-    raw = clean(raw)
-    num = cfg.get("numerics", {})
-    numerics = numerics_from_dict(num) if num else Numerics()
-    return cell_from_dict(raw), numerics
-
-
 def activation_map(store, path, cell: int = 0, n_times: int = 120) -> str:
     """The force-free sliding velocity v⁰(σ, t) [µm/s] of the motors of cell ``cell`` over
     one activation cycle t ∈ [0, T] (after the preparation ramp: ramp = 1), computed by
@@ -208,11 +189,14 @@ def activation_map(store, path, cell: int = 0, n_times: int = 120) -> str:
 def speed_vs_confinement(store, path, gait: Mapping | None = None) -> str:
     """``speed_last`` [µm/s] (mean speed over the last full cycle) against d_cap/d_cell.
 
-    Markers: filled circle — every frame converged; open circle — some steps needed
-    recovery (status 5) but none failed; red cross — a failed or unconverged frame
-    (status other than 1, 5: ``gait_valid`` False), drawn at its unmasked speed (or at 0,
-    on the axis, if that is not finite). Unconfined cells (no wall) are in the right-hand
-    panel, on the same speed axis. ``gait``: a precomputed :func:`gait.measure` dict."""
+    Markers say what the solver reported, not how accurate the speed is (a resolution
+    study tells that): filled circle — the solver converged at every step; open circle —
+    some steps needed recovery (status 5) but none failed; red cross — a failed or
+    unconverged step (status other than 1, 5: ``gait_valid`` False), drawn at its unmasked
+    speed (or at 0, on the axis, if that is not finite). The points are not joined: the
+    confinements of a run are a handful of values, and a line between them would invent the
+    speed in between. Unconfined cells (no wall) are in the right-hand panel, on the same
+    speed axis. ``gait``: a precomputed :func:`gait.measure` dict."""
     from .gait import measure
     d = load(store)
     g = measure(d) if gait is None else gait
@@ -228,14 +212,14 @@ def speed_vs_confinement(store, path, gait: Mapping | None = None) -> str:
     axf = fig.add_subplot(gs[1], sharey=ax)
     free = ~np.isfinite(conf)
     ypl = np.where(np.isfinite(v), v, 0.0)
-    kinds = [("converged", valid & ~recovered, dict(marker="o", color="C0", ls="none")),
-             ("recovered steps", recovered, dict(marker="o", mfc="none", color="C0", ls="none")),
-             ("failed / unconverged", ~valid, dict(marker="x", color="red", ms=9, mew=2,
-                                                   ls="none"))]
+    kinds = [("solver converged at every step", valid & ~recovered,
+              dict(marker="o", color="C0", ls="none")),
+             ("solver recovered some steps", recovered,
+              dict(marker="o", mfc="none", color="C0", ls="none")),
+             ("solver failed / did not converge", ~valid,
+              dict(marker="x", color="red", ms=9, mew=2, ls="none"))]
     order = np.argsort(np.where(free, np.inf, conf))
     cf = [i for i in order if not free[i]]
-    if cf:
-        ax.plot(conf[cf], ypl[cf], "-", color="0.8", zorder=0)
     for label, mask, kw in kinds:
         sel = mask & ~free
         ax.plot(conf[sel], ypl[sel], label=label if sel.any() else None, **kw)
@@ -251,18 +235,22 @@ def speed_vs_confinement(store, path, gait: Mapping | None = None) -> str:
     for a in (ax, axf):
         a.axhline(0.0, color="k", lw=0.5)
         a.grid(alpha=0.3)
+    marks = []
     if names is not None:
         for i in cf:
-            ax.annotate(str(names[i]), (conf[i], ypl[i]), textcoords="offset points",
-                        xytext=(4, 4), fontsize=7)
+            marks.append(ax.annotate(str(names[i]), (conf[i], ypl[i]),
+                                     textcoords="offset points", xytext=(4, 4), fontsize=7))
     if cf:
         span = float(np.ptp(conf[cf])) or 1.0
         ax.set_xlim(np.min(conf[cf]) - 0.08 * span, np.max(conf[cf]) + 0.15 * span)
     ax.set_xlabel("confinement d_cap / d_cell")
     ax.set_ylabel("speed over the last cycle [µm/s]")
     ax.legend(fontsize=7, loc="best")
-    ax.set_title("Crawling speed vs confinement", fontsize=9)
+    ax.set_title("Crawling speed vs confinement (markers: the solver's status)", fontsize=9)
     fig.subplots_adjust(left=0.11, right=0.97, bottom=0.17, top=0.9)
+    if marks:
+        from .benchio import declutter
+        declutter(fig, marks, offsets=((4, 4), (4, -11), (-30, 4), (-30, -11), (4, 14)))
     return _save(fig, path)
 
 
@@ -361,7 +349,7 @@ def animation(store, path, cell: int = 0, fps: int = 8, dpi: int = 100) -> str:
             dn.set_data(z[j], -rho[j])
             cen.set_data([zc[j]], [0.0])
             trace.set_data(zc[: j + 1], np.zeros(j + 1))
-            title.set_text(f"{_label(d, c)}   t = {t[j]:6.2f} s   "
+            title.set_text(f"{_label(d, c)}   t = {format_time(t[j]):>6} s   "
                            f"centroid z = {zc[j] - zc[0]:+.2f} µm from start")
             writer.grab_frame()
     return str(path)

@@ -22,11 +22,13 @@ from __future__ import annotations
 import os
 
 import numpy as np
+from matplotlib.collections import PatchCollection
 from matplotlib.colors import TwoSlopeNorm
+from matplotlib.patches import Rectangle
 from matplotlib.figure import Figure
 
 __all__ = ["MOVIE_S13_CONFINEMENTS", "SETTLE_RTOL", "SETTLE_FLOOR", "confinement_profile",
-           "changing_points", "phase_diagram", "still_changing"]
+           "changing_points", "grid_runs", "phase_diagram", "still_changing"]
 
 MOVIE_S13_CONFINEMENTS = (0.875, 1.0, 1.375, 1.8)
 
@@ -75,6 +77,19 @@ def _norm(v: np.ndarray) -> TwoSlopeNorm:
     m = float(np.max(np.abs(fin))) if fin.size else 1.0
     m = m or 1.0
     return TwoSlopeNorm(vmin=-m, vcenter=0.0, vmax=m)
+
+
+def grid_runs(x, gap: float = 1.5) -> list[np.ndarray]:
+    """Indices of the sorted values ``x`` split into runs of grid neighbours: a run breaks
+    where the step exceeds ``gap`` times the smallest step. A line is drawn only along a
+    run; across a wider step nothing was computed, and a line there would invent a trend."""
+    x = np.asarray(x, dtype=float)
+    if x.size < 2:
+        return [np.arange(x.size)]
+    d = np.diff(x)
+    step = d[d > 0].min() if np.any(d > 0) else 1.0
+    cut = np.flatnonzero(d > gap * step) + 1
+    return np.split(np.arange(x.size), cut)
 
 
 def _ring_s13(ax, x, y, keep):
@@ -133,9 +148,16 @@ def changing_points(store) -> np.ndarray:
 def _speed_against_confinement(ax, conf, bl, valid, walled, shear, changing):
     prof = confinement_profile(np.where(walled, conf, np.nan), bl, valid, changing)
     xs = prof["x"]
-    ax.fill_between(xs, prof["min"], prof["max"], color="C3", alpha=0.2, lw=0,
-                    label="range over the other swept parameters")
-    ax.plot(xs, prof["median"], "-o", color="C3", ms=3, lw=1.2, label="median")
+    band = dict(color="C3", alpha=0.2, lw=0, label="range over the other swept parameters")
+    line = dict(color="C3", ms=4, lw=1.2, label="median")
+    for run in grid_runs(xs):       # lines along runs of grid neighbours only
+        if run.size > 1:
+            ax.fill_between(xs[run], prof["min"][run], prof["max"][run], **band)
+        else:
+            ax.vlines(xs[run], prof["min"][run], prof["max"][run], color="C3", alpha=0.4,
+                      lw=4, label=band["label"])
+        ax.plot(xs[run], prof["median"][run], "-o", **line)
+        band["label"] = line["label"] = None
     ax.axhline(0.0, color="0.5", lw=0.6)
     f = prof["failed"]
     if f.any():
@@ -166,14 +188,20 @@ def _amplitude_map(ax2, conf, bl, valid, walled, shear, xs, ys, norm, changing):
         grid[i, j], counts[i, j], failed[i, j] = prof["median"], prof["n"], prof["failed"]
         moving[i, j] = prof["flagged"]
     if xs.size and ys.size:
-        def edges(v):
-            if v.size == 1:
-                return np.array([v[0] - 0.5 * max(abs(v[0]), 1) * 0.1,
-                                 v[0] + 0.5 * max(abs(v[0]), 1) * 0.1])
-            mid = 0.5 * (v[1:] + v[:-1])
-            return np.concatenate([[2 * v[0] - mid[0]], mid, [2 * v[-1] - mid[-1]]])
-        ax2.pcolormesh(edges(xs), edges(ys), np.ma.masked_invalid(grid), cmap="RdBu_r",
-                       norm=norm, shading="flat", edgecolors="0.6", linewidth=0.3)
+        # one tile per computed (confinement, amplitude), as wide as the grid's smallest
+        # step: no colour spreads over values where nothing was computed
+        def size(v):
+            d = np.diff(v)
+            return 0.85 * (d.min() if d.size else 0.1 * max(abs(v[0]), 1.0))
+        wx, wy = size(xs), size(ys)
+        fi_, fj_ = np.nonzero(np.isfinite(grid))
+        tiles = PatchCollection([Rectangle((xs[j] - wx / 2, ys[i] - wy / 2), wx, wy)
+                                 for i, j in zip(fi_, fj_)], cmap="RdBu_r", norm=norm,
+                                edgecolors="0.6", linewidths=0.3)
+        tiles.set_array(grid[fi_, fj_])
+        ax2.add_collection(tiles)
+        ax2.set_xlim(xs[0] - wx, xs[-1] + wx)
+        ax2.set_ylim(ys[0] - wy, ys[-1] + wy)
         fi, fj = np.nonzero(failed)
         if fi.size:
             ax2.plot(xs[fj], ys[fi], "x", color="red", ms=9, mew=2,
@@ -186,7 +214,8 @@ def _amplitude_map(ax2, conf, bl, valid, walled, shear, xs, ys, norm, changing):
     agg = int(counts.max()) if counts.size else 0
     ax2.set_xlabel("confinement d_cap / d_cell")
     ax2.set_ylabel("activation shear amplitude A")
-    ax2.set_title(f"confinement × amplitude (median of {agg} points per cell)", fontsize=9)
+    ax2.set_title(f"confinement × amplitude (median of up to {agg} points per tile;\n"
+                  "blank: nothing computed or no valid gait)", fontsize=9)
 
 
 def phase_diagram(store, path) -> str:
@@ -234,7 +263,7 @@ def _figure(store) -> Figure:
         pad = 0.06 * (hi - lo or 1.0)
         ax1.set_xlim(lo - pad, hi + pad)
     ax1.set_xlabel("confinement d_cap / d_cell")
-    ax1.set_ylabel("ξ (friction / hydraulic resistance, measured)")
+    ax1.set_ylabel("ξ, measured (friction / hydraulic resistance)")
     ax1.set_title(f"confinement × ξ ({int(ok.sum())} points"
                   + (f", {no_xi} without ξ (no contact or ζ = 0)" if no_xi else "") + ")",
                   fontsize=9)
@@ -252,18 +281,21 @@ def _figure(store) -> Figure:
             right = line_panel and ax is ax2      # the line panel is empty beyond the wall's reach
             ax.legend(fontsize=7, loc="center right" if right else "best", framealpha=0.7)
     if line_panel:      # the colours are the left panel's only: its colour bar beside it
-        fig.subplots_adjust(left=0.07, right=0.97, bottom=0.12, top=0.86, wspace=0.42)
+        fig.subplots_adjust(left=0.08, right=0.97, bottom=0.12, top=0.84, wspace=0.42)
         p1 = ax1.get_position()
         cax = fig.add_axes([p1.x1 + 0.01, p1.y0, 0.012, p1.height])
     else:
-        fig.subplots_adjust(left=0.07, right=0.89, bottom=0.12, top=0.86, wspace=0.25)
-        cax = fig.add_axes([0.91, 0.12, 0.015, 0.74])
+        fig.subplots_adjust(left=0.08, right=0.89, bottom=0.12, top=0.84, wspace=0.25)
+        cax = fig.add_axes([0.91, 0.12, 0.015, 0.72])
     cb = fig.colorbar(sc, cax=cax)
     cb.set_label("body lengths per cycle")
     desc = d["attrs"].get("description") or os.path.basename(os.path.normpath(str(store)))
     from .convergence import numerics_keys
     mixed = numerics_keys(d["attrs"])      # the medians then run over resolutions too
-    fig.suptitle(f"{desc}: {int(done.sum())}/{len(conf)} points done"
+    from .benchio import store_device_label
+    devices = d["device"][done] if "device" in d else None
+    fig.suptitle(f"{desc}: {int(done.sum())}/{len(conf)} points done on "
+                 f"{store_device_label(d['attrs'], devices)}"
                  + (f", {n_free} unconfined not drawn" if n_free else "")
                  + (f", {int(changing.sum())} still changing" if changing.any() else "")
                  + (f"; all {', '.join(mixed)} blocks together (see --kind convergence)"

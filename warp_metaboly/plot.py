@@ -5,11 +5,20 @@ import numpy as np
 from matplotlib.figure import Figure
 
 
+def format_time(t: float, digits: int = 2) -> str:
+    """``t`` with ``digits`` decimals and no negative zero: a time a rounding error below 0
+    (the first frame of a run) reads "0.00", not "-0.00"."""
+    s = f"{t:.{digits}f}"
+    return s[1:] if s.startswith("-") and float(s) == 0.0 else s
+
+
 def _load(source):
-    """Frames, or a store path → dict of arrays."""
+    """Frames, or a store path → dict of arrays; the dict ``read_store`` gives as is."""
     if isinstance(source, (str, bytes)) or hasattr(source, "__fspath__"):
         from .store import read_store
         return read_store(source)
+    if isinstance(source, dict):
+        return source
     d = {k: source[k] for k in ("t", "rho", "z", "centroid_z")}
     d["capillary_radius"] = source.attrs.get("capillary_radius")
     d["name"] = source.attrs.get("names")
@@ -32,7 +41,7 @@ def plot_shapes(source, path, n_shapes: int = 8, cycle: int = -1) -> str:
     radius = np.asarray(d.get("capillary_radius"), dtype=float) if d.get("capillary_radius") is not None else np.full(C, np.nan)
     names = d.get("name")
     period = np.asarray(d.get("period"), dtype=float) if d.get("period") is not None else None
-    fig = Figure(figsize=(9, 1.6 * C + 0.6))
+    fig = Figure(figsize=(9, 1.6 * C + 1.0), layout="constrained")
     axes = fig.subplots(C, 1, squeeze=False)[:, 0]
     for c, ax in enumerate(axes):
         tc = t[c]
@@ -49,7 +58,7 @@ def plot_shapes(source, path, n_shapes: int = 8, cycle: int = -1) -> str:
                   for i in range(len(sel))]
         for col, j in zip(colors, sel):
             ax.plot(z[c, j], rho[c, j], color=col, lw=1.0)
-            ax.plot(z[c, j], -rho[c, j], color=col, lw=1.0, label=f"t = {tc[j]:.1f} s")
+            ax.plot(z[c, j], -rho[c, j], color=col, lw=1.0, label=f"t = {format_time(tc[j], 1)} s")
         r = radius[c] if c < len(radius) else np.nan
         lo, hi = np.nanmin(z[c, sel]) - 3, np.nanmax(z[c, sel]) + 3
         if np.isfinite(r):
@@ -63,7 +72,9 @@ def plot_shapes(source, path, n_shapes: int = 8, cycle: int = -1) -> str:
         ax.set_ylabel(f"{label}\nρ [µm]", fontsize=8)
         ax.tick_params(labelsize=7)
     axes[-1].set_xlabel("z [µm]")
-    axes[0].legend(fontsize=6, ncol=min(len(sel), 8), loc="upper left", bbox_to_anchor=(0, 1.6))
-    fig.tight_layout()
+    handles, labels = axes[0].get_legend_handles_labels()
+    if handles:     # above the panels, inside the canvas whatever the number of cells
+        fig.legend(handles, labels, fontsize=6, ncol=min(len(handles), 8),
+                   loc="outside upper left", frameon=False)
     fig.savefig(path, dpi=130)
     return str(path)

@@ -1033,30 +1033,35 @@ def strip_sliding(x, y, *, width: float | None = None, smoothing: float = 0.0,
 
 def plot_strip(target, result: StripSliding, points=None):
     """The fitted strip (and optional input ``points`` (n, 2), same units) beside κ(s),
-    γ(s) and w·γ(s). target: PNG path (returns it) or a pair of Axes (returns them)."""
+    γ(s) and w·γ(s), lengths drawn in µm whatever ``result.units``. target: PNG path
+    (returns it) or a pair of Axes (returns them)."""
     if _is_path(target):
         fig, axes = _new_figure(2, figsize=(10.0, 4.0))
     else:
         fig, axes = None, list(target)
-    L_u = unit_system(result.units).labels["length"]
+    # lengths drawn in µm whatever the result's units: metres would need a 1e-5 offset
+    um = convert(1.0, "length", result.units, "um-s-nN")
     ax0, ax1 = axes
     if points is not None:
-        pts = np.asarray(points, dtype=float)
+        pts = np.asarray(points, dtype=float) * um
         ax0.plot(pts[:, 0], pts[:, 1], ".", ms=2, color="0.5", label="input")
-    ax0.plot(result.x, result.y, "-", color="C0", label="spline")
-    ax0.plot(result.x[:1], result.y[:1], "o", color="C3", label="anterior (s = 0)")
+    ax0.plot(result.x * um, result.y * um, "-", color="C0", label="spline")
+    ax0.plot(result.x[:1] * um, result.y[:1] * um, "o", color="C3", label="anterior (s = 0)")
     ax0.set_aspect("equal")
-    ax0.set_xlabel(f"x ({L_u})")
-    ax0.set_ylabel(f"y ({L_u})")
+    ax0.set_xlabel("x (µm)")
+    ax0.set_ylabel("y (µm)")
     ax0.legend(fontsize=8)
-    ax1.plot(result.s, result.gamma, color="C0", label="γ(s) = ∫κ ds")
-    ax1.plot(result.s, result.kappa * result.length, color="C1", lw=0.8,
+    ax1.plot(result.s * um, result.gamma, color="C0", label="γ(s) = ∫κ ds")
+    ax1.plot(result.s * um, result.kappa * result.length, color="C1", lw=0.8,
              label="κ(s)·L")
-    ax1.set_xlabel(f"s ({L_u})")
+    ax1.set_xlabel("s (µm)")
+    ax1.set_ylabel("γ(s), κ(s)·L (dimensionless)")
     ax1.legend(fontsize=8, loc="upper left")
     ax2 = ax1.twinx()
-    ax2.plot(result.s, result.sliding, "--", color="C2")
-    ax2.set_ylabel(f"sliding w·γ ({L_u}), dashed")
+    ax2.plot(result.s * um, result.sliding * um, "--", color="C2")
+    ax2.set_ylabel("sliding w·γ (µm), dashed")
+    for ax in (ax0, ax1, ax2):
+        ax.ticklabel_format(useOffset=False)
     if fig is not None:
         fig.suptitle("SI Note 1: strip curvature, shear and sliding")
         return _save(fig, target)

@@ -35,6 +35,9 @@ from .params import LBFGS_MAX_ITER, Cell, Numerics
 
 __all__ = ["reference_numerics", "knob_points", "run_work_precision", "observed_order"]
 
+#: the relative speed error a default choice must stay within
+SPEED_TARGET = 1e-2
+
 PLAN = {
     "full": {"n_el": (8, 10, 12, 16, 20, 24, 32), "steps_per_cycle": (25, 50, 100, 200, 400),
              "tol": (1e-3, 1e-4, 1e-6, 1e-8), "precision": ("f32", "f64"),
@@ -193,7 +196,7 @@ def run_work_precision(subset: str = "full", out_dir: str | None = None, device:
         x = np.array([1.0 / r["value"] for r in sel])
         orders[xkey] = observed_order(x, np.array([r["speed_error"] for r in sel]),
                                       floor=1e-6)
-    good = [r for r in rows if r["speed_error"] <= 1e-2 and r["all_converged"]]
+    good = [r for r in rows if r["speed_error"] <= SPEED_TARGET and r["all_converged"]]
     choice = min(good, key=lambda r: r["wall_time"]) if good else None
     report = {**head, "complete": True, "observed_order": orders, "default_choice": choice,
               "runs": rows, "wall_time": time.perf_counter() - t0}
@@ -202,28 +205,55 @@ def run_work_precision(subset: str = "full", out_dir: str | None = None, device:
 
 
 def _figure(report: dict, path: str) -> str:
+    """Wall time against the speed and the shape error, one line per knob (each point
+    labelled with the knob's value where there is room); red crosses: some step did not
+    converge; open squares: the speed error is above the 1 % target. The device is named in
+    the title."""
     from matplotlib.figure import Figure
-    from .benchio import device_label
-    fig = Figure(figsize=(10, 4.2))
+    from matplotlib.ticker import LogFormatter
+    from .benchio import declutter, device_label
+    fig = Figure(figsize=(11, 4.8), layout="constrained")
+    labels, handles = [], {}
+    runs = report["runs"]
+    knobs = list(dict.fromkeys(r["knob"] for r in runs))
     for i, metric in enumerate(("speed_error", "shape_error")):
         ax = fig.add_subplot(1, 2, i + 1)
-        for j, knob in enumerate(dict.fromkeys(r["knob"] for r in report["runs"])):
-            sel = [r for r in report["runs"] if r["knob"] == knob]
+        for j, knob in enumerate(knobs):
+            sel = [r for r in runs if r["knob"] == knob]
             e = np.array([max(r[metric], 1e-16) for r in sel])
             w = np.array([r["wall_time"] for r in sel])
-            ax.loglog(e, w, "o-", color=f"C{j}", label=knob)
+            (ln,) = ax.loglog(e, w, "o-", color=f"C{j}", ms=5)
+            handles.setdefault(knob, ln)
             for r, x, y in zip(sel, e, w):
-                ax.annotate(str(r["value"]), (x, y), fontsize=6, xytext=(3, 3),
-                            textcoords="offset points")
+                labels.append(ax.annotate(f"{r['value']:g}" if isinstance(r["value"], float)
+                                          else str(r["value"]), (x, y), fontsize=6,
+                                          xytext=(3, 3), textcoords="offset points",
+                                          color=f"C{j}"))
+        bad = [r for r in runs if not r.get("all_converged", True)]
+        if bad:
+            (h,) = ax.loglog([max(r[metric], 1e-16) for r in bad],
+                             [r["wall_time"] for r in bad], "x", color="red", ms=9, mew=2)
+            handles.setdefault("solver did not converge at some step", h)
         if metric == "speed_error":
-            ax.axvline(1e-2, color="k", lw=0.6, ls="--")
-        ax.set_xlabel(metric.replace("_", " ") + " (relative)")
+            far = [r for r in runs if r["speed_error"] > SPEED_TARGET]
+            if far:
+                (h,) = ax.loglog([r["speed_error"] for r in far], [r["wall_time"] for r in far],
+                                 "s", mfc="none", mec="k", ms=9, mew=0.8)
+                handles.setdefault(f"speed error above the {SPEED_TARGET:.0%} target", h)
+            h = ax.axvline(SPEED_TARGET, color="k", lw=0.6, ls="--")
+            handles.setdefault(f"{SPEED_TARGET:.0%} speed-error target", h)
+        ax.set_xlabel(metric.replace("_", " ") + " (relative, against the reference)")
         ax.set_ylabel("wall time [s]")
+        ax.yaxis.set_major_formatter(LogFormatter())       # "2", not "2 × 10⁰"
+        ax.yaxis.set_minor_formatter(LogFormatter(labelOnlyBase=False,
+                                                  minor_thresholds=(1, 0.4)))
         ax.grid(alpha=0.3, which="both")
-        ax.legend(fontsize=7)
+    fig.legend(list(handles.values()), list(handles), loc="outside lower center",
+               ncol=min(len(handles), 5), fontsize=7, frameon=False)
     o = report["observed_order"]
-    fig.suptitle(f"work-precision, d = {report['scene']['confinement']:g}, {device_label(report)}: order in h {o['h']:.2f}, "
+    fig.suptitle(f"work-precision on {device_label(report)}, d = "
+                 f"{report['scene']['confinement']:g}: observed order in h {o['h']:.2f}, "
                  f"in Δt {o['dt']:.2f}", fontsize=9)
-    fig.subplots_adjust(left=0.08, right=0.98, bottom=0.13, top=0.88, wspace=0.25)
+    declutter(fig, labels)
     fig.savefig(path, dpi=120)
     return path
