@@ -18,6 +18,8 @@
 #               k_point_hess_block) in the cell and the
 #               row layout, at 1e4 and at 32 cells
 #   scale       bench scale: 1e4 cells x 3 cycles, f32 and f64 (the Speed target)
+#   scale_block the same with the block kernels in the row layout (into block/)
+#   demo_block  the demo on cuda:0 with the block kernels and on the CPU, wall times
 #   throughput  bench throughput, batches 1 … 1e5, f32 and f64, NumPy reference and JAX
 #   demo        the demo on cuda:0 and on the CPU, wall times
 #   stress      bench stress, the full 245-scene matrix on cuda:0 (Robustness issue)
@@ -71,6 +73,16 @@ stage() {
              python benchmarks/gpu_profile.py "$OUT/profile_f32.json" --device $DEV --precision f32 ;;
     scale) $WM bench scale --device $DEV --cells 10000 --cycles 3 --out "$OUT" \
              --precision $SCALE_PREC --solver $SCALE_SOLVER ;;
+    scale_block)   # the same with the block kernels (row layout), into $OUT/block
+      mkdir -p "$OUT/block"
+      WARP_METABOLY_FACTOR=block WARP_METABOLY_BAND=block WARP_METABOLY_HESS=block \
+        WARP_METABOLY_LAYOUT=row $WM bench scale --device $DEV --cells 10000 --cycles 3 \
+        --out "$OUT/block" --precision $SCALE_PREC --solver $SCALE_SOLVER ;;
+    demo_block)   # the demo on cuda:0 with the block kernels, then on the CPU
+      rm -rf /tmp/demo_gpu /tmp/demo_cpu
+      { time env WARP_METABOLY_FACTOR=block WARP_METABOLY_BAND=block WARP_METABOLY_HESS=block \
+          WARP_METABOLY_LAYOUT=row $WM demo --out /tmp/demo_gpu --device $DEV; } 2>&1 | tail -14
+      { time $WM demo --out /tmp/demo_cpu --device cpu; } 2>&1 | tail -14 ;;
     throughput) $WM bench throughput --out "$OUT" --device $DEV \
                   --sizes $TP_SIZES ;;
     demo)
