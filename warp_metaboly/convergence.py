@@ -102,16 +102,24 @@ def convergence_figure(store, path) -> str:
     tab = convergence_table(store)
     fig = Figure(figsize=(7, 6.4))
     ax1, ax2 = fig.add_subplot(2, 1, 1), fig.add_subplot(2, 1, 2, sharex=None)
+    from .phase import grid_runs
     n = len(tab["labels"])
     colors = [f"C{b % 10}" for b in range(n)]
+    runs = grid_runs(tab["x"])      # lines only between neighbours on the confinement grid
     for b, lab in enumerate(tab["labels"]):
         ref = b == n - 1
-        ax1.plot(tab["x"], tab["median"][b], "o-" if not ref else "s-", color=colors[b],
-                 lw=2.2 if ref else 1.2, ms=4, label=lab + (" (reference)" if ref else ""))
+        label = lab + (" (reference)" if ref else "")
+        for run in runs:
+            ax1.plot(tab["x"][run], tab["median"][b][run], "o-" if not ref else "s-",
+                     color=colors[b], lw=2.2 if ref else 1.2, ms=4, label=label)
+            label = None
         if not ref:
-            r = tab["rel"][b]
-            ok = np.isfinite(r) & (r > 0)
-            ax2.semilogy(tab["x"][ok], r[ok], "o-", color=colors[b], ms=4, lw=1.2, label=lab)
+            r = np.where(tab["rel"][b] > 0, tab["rel"][b], np.nan)   # log axis: 0 not drawn
+            label = lab
+            for run in runs:
+                ax2.semilogy(tab["x"][run], r[run], "o-", color=colors[b], ms=4, lw=1.2,
+                             label=label)
+                label = None
     ax1.set_ylabel("body lengths / cycle (median)")
     ax1.set_title(f"{os.path.basename(os.path.normpath(store))}: speed per numerics block",
                   fontsize=9)
