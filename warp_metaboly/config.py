@@ -77,7 +77,7 @@ from .units import parse_quantity
 
 __all__ = ["RunConfig", "load_config", "load_document", "config_from_dict", "demo_config",
            "dump_toml", "read_config_file", "ConfigErrors", "ConfigFileError",
-           "FIELD_QUANTITIES", "TOP_LEVEL_KEYS"]
+           "FIELD_QUANTITIES", "TOP_LEVEL_KEYS", "cell_config"]
 
 TOP_LEVEL_KEYS = ("description", "device", "numerics", "defaults", "cell", "grid")
 #: most problems one :class:`ConfigErrors` lists
@@ -553,6 +553,28 @@ def _lookup_dotted(values: Mapping, key: str) -> Any:
     if key.startswith("activation."):
         return values.get("activation", {}).get(key[11:])
     return values.get(key)
+
+
+def cell_config(attrs: Mapping, cell: int):
+    """(Cell, Numerics) of cell ``cell`` of a store, from its root attrs (``attrs['config']``;
+    the strings "none", "inf" and "nan" it records read back as None and floats)."""
+    cfg = attrs["config"]
+    raw = dict(cfg["cell"][cell])
+    raw.pop("name", None)
+    raw.pop("replicates", None)
+
+    def clean(v):
+        if isinstance(v, Mapping):
+            return {k: clean(x) for k, x in v.items()}
+        if isinstance(v, str) and v.strip().lower() == "none":
+            return None
+        if isinstance(v, str) and v.strip().lower() in ("inf", "nan", "-inf"):
+            return float(v)
+        return v
+    raw = clean(raw)
+    num = cfg.get("numerics", {})
+    numerics = numerics_from_dict(num) if num else Numerics()
+    return cell_from_dict(raw), numerics
 
 
 def load_config(source: str | bytes | os.PathLike) -> RunConfig:

@@ -33,9 +33,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .exitcodes import ExitCode, UserFacingError
-from .store import (CELL_COORDS, FRAME_VARIABLES, NOT_COMPUTED, REQUIRED_CELL_COORDS,
-                    STORE_FORMAT)
-from .sweep_store import SUMMARIES
+from .store_layout import (CELL_COORDS, FRAME_VARIABLES, NOT_COMPUTED, REQUIRED_CELL_COORDS,
+                           STORE_FORMAT, SUMMARIES)
 
 __all__ = ["ChunkProblem", "IntegrityReport", "verify_store", "require_intact", "damaged_chunks",
            "StoreIntegrityError", "RUN_PREP_ARRAYS", "RUN_END_ARRAYS", "SWEEP_BATCH_ARRAYS"]

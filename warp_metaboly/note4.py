@@ -33,6 +33,11 @@ from typing import Mapping
 
 import numpy as np
 
+from .config import cell_config
+from .gait_measure import load_run, measure, wall_sliding
+from .reference import contact_potential
+from .theory import power_phase
+
 __all__ = ["measure_note4", "note4_table", "contact_xi"]
 
 CONTACT = 0.995
@@ -53,7 +58,6 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
 
 def contact_xi(rho, z, radius, cell, r_frames) -> float:
     """Eq. (33) with µ_wall ℓ_c = µ̄ ∫ V'(ρ) dz on the node grid, mean over frames."""
-    from .reference import contact_potential
     if not math.isfinite(radius) or cell.zeta <= 0:
         return math.nan
     vals = []
@@ -70,10 +74,7 @@ def contact_xi(rho, z, radius, cell, r_frames) -> float:
 def measure_note4(store, cell_params: Mapping | None = None) -> dict[str, np.ndarray]:
     """The quantities of the module doc for every cell of a run store (path or the dict of
     ``store.read_store``)."""
-    from .gait import _load, measure, wall_sliding
-    from .figures import cell_config
-    from .theory import power_phase
-    d = _load(store)
+    d = load_run(store)
     g = measure(d)
     t, rho, z = (np.asarray(d[k], dtype=float) for k in ("t", "rho", "z"))
     C = t.shape[0]
@@ -125,8 +126,7 @@ def measure_note4(store, cell_params: Mapping | None = None) -> dict[str, np.nda
 
 def note4_table(store) -> str:
     """A Markdown table of :func:`measure_note4` for the confined cells of a store."""
-    from .gait import _load
-    d = _load(store)
+    d = load_run(store)
     m = measure_note4(d)
     names = d.get("name", [str(i) for i in range(len(m["c"]))])
     conf = np.asarray(d["confinement"], dtype=float)

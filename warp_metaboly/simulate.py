@@ -8,7 +8,9 @@ iteration too).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import os
+import sys
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
@@ -17,9 +19,17 @@ import numpy as np
 import warp as wp
 
 from . import __version__, geometry
-from .batch import Batch, make_batch, prep_steps, run_steps
+from .activation import pattern_digests
+from .batch import SQUEEZE_CLEARANCE, Batch, make_batch, prep_steps, run_steps
+from .budget_terms import BudgetAccumulator, write_budget
+from .integrity import (RUN_END_ARRAYS, RUN_PREP_ARRAYS, StoreIntegrityError, damage_message,
+                        require_intact, verify_store)
+from .kernels import assemble as A
 from .params import Cell, Numerics, to_dict
 from .solver import StepSolver, STATUS_NAMES, CONVERGED
+from .store import (CELL_COORDS, FRAME_VARIABLES, StoreWriter, cell_coords, check_replaceable,
+                    json_safe, open_store, refuse_resume_overwrite, store_lock, writable)
+from .warpinit import device_lock
 
 #: [D10] the rest-shape relaxation takes steps of T / REST_STEPS_PER_CYCLE, whatever the run's Δt
 REST_STEPS_PER_CYCLE = 100
@@ -97,7 +107,6 @@ class Simulation:
         Returns ``n_steps``.
         """
         b, s = self.batch, self.solver
-        from .kernels import assemble as A
         if self.numerics.precision == "f32":
             return self._relax_in_f64(n_steps)
         cp0 = b["cellp"].numpy().copy()
@@ -128,7 +137,6 @@ class Simulation:
         x = b.state().reshape(b.n_cells, b.n_ctrl, geometry.N_FIELDS)
         rmax = np.max(self._Bn @ x[:, :, geometry.RHO].T, axis=0)
         r = cp0[:, A.P_R]
-        from .batch import SQUEEZE_CLEARANCE
         cp0[:, A.P_RSTART] = np.where(np.isfinite(r), np.maximum(r, SQUEEZE_CLEARANCE * rmax), r)
         b["cellp"].assign(cp0)
         self.rest_volume = cp0[:, A.P_VBAR].copy()
@@ -141,8 +149,6 @@ class Simulation:
         and cast: the rest cell is one cell whatever the run's precision (measured: a float32
         relaxation with 10·D leaves a state from which no step converges, in either
         precision)."""
-        import dataclasses
-        from .kernels import assemble as A
         twin = Simulation(self.cells, dataclasses.replace(self.numerics, precision="f64"),
                           self.batch.device)
         twin.relax_rest_shape(n_steps)
@@ -189,7 +195,6 @@ class Simulation:
                 squeeze_radius: np.ndarray) -> None:
         """Continue from stored frame ``frame``: its solver state and the preparation's
         outputs (V̄ and the squeeze's start radius) — the run then repeats nothing."""
-        from .kernels import assemble as A
         b = self.batch
         cp = b["cellp"].numpy().copy()
         cp[:, A.P_VBAR] = rest_volume
@@ -265,7 +270,6 @@ class Simulation:
 
 
 def run_attrs(config_raw: dict | None, cells, numerics: Numerics, device: str) -> dict:
-    from .activation import pattern_digests
     tables = pattern_digests(cells)
     extra = {"pattern_sha256": tables} if tables else {}
     return {**extra, "config": config_raw if config_raw is not None else
@@ -309,15 +313,12 @@ def simulate(cells: Sequence[Cell], numerics: Numerics, *, names: Sequence[str] 
     if budget and resume:
         raise ValueError("budget: the power budget needs every step of the run; it cannot be "
                          "combined with resume")
-    from .store import refuse_resume_overwrite
     refuse_resume_overwrite(resume, overwrite)
     for i, c in enumerate(cells):
         if budget and (c.taper != 0.0 or c.wall_profile is not None):
             raise ValueError(f"budget: cell[{i}] has a non-uniform wall (taper or "
                              f"wall_profile); the power budget is evaluated by the NumPy "
                              f"reference, which implements uniform capillaries only")
-    from .store import check_replaceable, store_lock
-    from .warpinit import device_lock
     if overwrite and store is not None and os.path.lexists(store):
         check_replaceable(store)          # refused before the lock file or any compute
     # one writer per store (a second one is refused, not mixed in), then one run at a time
@@ -330,7 +331,6 @@ def simulate(cells: Sequence[Cell], numerics: Numerics, *, names: Sequence[str] 
 
 def _simulate(cells, numerics, names, store, device, config_raw, overwrite, resume,
               on_progress, budget=False) -> Frames:
-    from .store import StoreWriter, cell_coords, json_safe, open_store
     attrs = run_attrs(config_raw, cells, numerics, str(wp.get_device(device)))
     existing = report = None
     if resume and store is not None and os.path.exists(os.path.join(store, "zarr.json")):
@@ -369,10 +369,8 @@ def _simulate(cells, numerics, names, store, device, config_raw, overwrite, resu
 
     def on_prepared(s):
         if budget:
-            from .budget import BudgetAccumulator
             accumulator.append(BudgetAccumulator(s))
         if writer is not None:
-            from .kernels import assemble as A
             cp = s.batch["cellp"].numpy()
             r = cp[:, A.P_R]
             writer.write_cell_summary("rest_volume", cp[:, A.P_VBAR].astype(np.float64))
@@ -409,12 +407,10 @@ def _simulate(cells, numerics, names, store, device, config_raw, overwrite, resu
         frames.budget = accumulator[0].result()
     if writer is not None:
         if accumulator:
-            from .budget import write_budget
             write_budget(writer, frames.budget)
         writer.write_cell_summary("final_status", frames.status[:, -1].astype(np.int8))
         writer.write_cell_summary("steps_done", np.full(C, sim.n_run, dtype=np.int64))
         writer.write_cell_summary("wall_time", np.full(C, frames.wall_time))
-        from .integrity import StoreIntegrityError, require_intact
         try:
             require_intact(store, expect_complete=True)
         except StoreIntegrityError:
@@ -428,10 +424,6 @@ def _resumable(store: str):
     """The verification of a store to resume (:func:`integrity.verify_store`): refused
     with StoreIntegrityError when its metadata is lost or a damaged array is one a resume
     does not rewrite; a note on stderr when chunks will be recomputed."""
-    import sys
-    from .integrity import (RUN_END_ARRAYS, RUN_PREP_ARRAYS, StoreIntegrityError,
-                            damage_message, verify_store)
-    from .store import CELL_COORDS, FRAME_VARIABLES
     rep = verify_store(store)
     rewritten = set(CELL_COORDS) | {"u"} | set(RUN_PREP_ARRAYS) | set(RUN_END_ARRAYS)
     other = sorted(a for a in rep.bad_arrays
@@ -453,7 +445,6 @@ def _resumable(store: str):
 
 def _rewrite_coords(writer, report, coords: dict, u: np.ndarray) -> None:
     """Coordinates found damaged are written again (they follow from the cells)."""
-    from .store import writable
     g = writer._group
     for name in sorted(report.bad_arrays):
         if name == "u":

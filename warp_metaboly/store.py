@@ -59,6 +59,10 @@ import zarr
 from zarr.codecs import Crc32cCodec, ZstdCodec
 
 from .exitcodes import ExitCode, UserFacingError
+from .integrity import StoreIntegrityError, damaged_chunks
+# the layout's names are re-exported: store.VARIABLES, store.CELL_COORDS, ... are public paths
+from .store_layout import (CELL_COORDS, FRAME_VARIABLES, NOT_COMPUTED,  # noqa: F401
+                           REQUIRED_CELL_COORDS, STORE_FORMAT, SUMMARY_VARIABLES, VARIABLES)
 
 __all__ = ["VARIABLES", "CELL_COORDS", "REQUIRED_CELL_COORDS", "FRAME_VARIABLES",
            "SUMMARY_VARIABLES", "NOT_COMPUTED", "STORE_FORMAT", "StoreExistsError",
@@ -67,68 +71,13 @@ __all__ = ["VARIABLES", "CELL_COORDS", "REQUIRED_CELL_COORDS", "FRAME_VARIABLES"
            "writable", "remove_store", "check_replaceable", "ResumeOverwriteError",
            "refuse_resume_overwrite"]
 
-STORE_FORMAT = "warp_metaboly.store/1"
 #: the bytes→bytes codecs of every array: zstd, then the crc32c checksum of the compressed
 #: chunk (a flipped byte or a cut file is found when the chunk is read or verified)
 COMPRESSORS = (ZstdCodec(), Crc32cCodec())
 #: every chunk written becomes a file, also one equal to the fill value, so that a chunk file
 #: that is missing is a chunk lost, not one left at its fill (integrity.verify_store)
 WRITE_CONFIG = {"write_empty_chunks": True}
-NOT_COMPUTED = -1
-
-_C, _CT, _CTN = ("cell",), ("cell", "time"), ("cell", "time", "node")
-
-#: name → (dims, units, long description) of every variable a store may hold. Units "" mean
-#: no ``units`` attribute (strings, codes).
-VARIABLES: dict[str, tuple[tuple[str, ...], str, str]] = {
-    # cell coordinates
-    "confinement": (_C, "1", "confinement d_cap/d_cell (capillary over reference cell "
-                             "diameter 2b) at z = 0; NaN: no wall"),
-    "capillary_radius": (_C, "um", "capillary (wall) radius r at z = 0; NaN: no wall"),
-    "mu_bar": (_C, "s/um", "wall friction per contact pressure mu_bar"),
-    "zeta": (_C, "nN*s/um^5", "hydraulic resistance zeta of the plug"),
-    "activation": (_C, "", "activation pattern kind (params.Activation.kind)"),
-    "name": (_C, "", "cell label from the run config"),
-    "period": (_C, "s", "activation period T"),
-    # node coordinate
-    "u": (("node",), "1", "spline parameter u of the stored node grid (0: posterior pole, "
-                          "1: anterior pole)"),
-    # time coordinate
-    "t": (_CT, "s", "time of the frame; t = 0 at the end of the preparation [D9]"),
-    # per frame
-    "centroid_z": (_CT, "um", "axial centroid of the enclosed volume"),
-    "volume": (_CT, "um^3", "enclosed volume V"),
-    "area": (_CT, "um^2", "surface area"),
-    "max_radius": (_CT, "um", "max of rho over the node grid"),
-    "contact_length": (_CT, "um", "axial length in wall contact"),
-    "flow_rate": (_CT, "um^3/s", "flow rate Q of the hydraulic plug over the last step [D5]"),
-    "friction_force": (_CT, "nN", "axial wall friction drag on the cell [D5]"),
-    "hydraulic_force": (_CT, "nN", "axial hydraulic drag zeta*A_eff*Q on the cell [D5]"),
-    "energy": (_CT, "nN*um", "elastic + contact + volume energy E"),
-    "iterations": (_CT, "1", "max solver iterations of a step since the previous frame (-1: not computed)"),
-    "status": (_CT, "", "worst solver status code of the steps since the previous frame (-1: not computed)"),
-    # per frame and node
-    "rho": (_CTN, "um", "radius rho(u) of the generating curve"),
-    "z": (_CTN, "um", "axial coordinate z(u) of the generating curve"),
-    "psi": (_CTN, "rad", "twist angle psi(u)"),
-    "gamma": (_CTN, "1", "pellicle shear gamma(u)"),
-    # per (cell, time, dof): the solver state, so that a killed run resumes exactly
-    "state": (("cell", "time", "dof"), "", "control points (rho [um], z [um], psi [rad], gamma) "
-              "interleaved as 4*I + field: the solver state at the frame"),
-    # per cell summaries
-    "rest_volume": (_C, "um^3", "target volume set by the rest-shape preparation [D10]"),
-    "squeeze_radius": (_C, "um", "wall radius at the start of the squeeze [D9] (NaN: no wall)"),
-    "final_status": (_C, "", "status code of the last step attempted (-1: not computed)"),
-    "steps_done": (_C, "1", "time steps completed after preparation (-1: not computed)"),
-    "wall_time": (_C, "s", "wall-clock time spent on the cell's batch"),
-}
-
-CELL_COORDS = ("confinement", "capillary_radius", "mu_bar", "zeta", "activation", "name",
-               "period")
-REQUIRED_CELL_COORDS = CELL_COORDS[:6]
 _STRING_VARS = ("activation", "name")
-FRAME_VARIABLES = tuple(k for k, v in VARIABLES.items() if v[0] in (_CT, _CTN)) + ("state",)
-SUMMARY_VARIABLES = ("final_status", "steps_done", "wall_time", "rest_volume", "squeeze_radius")
 _COORDS = CELL_COORDS + ("u", "t")
 _INT_DTYPES = {"iterations": np.int32, "status": np.int8, "final_status": np.int8,
                "steps_done": np.int64}
@@ -296,7 +245,7 @@ def _as_float(name: str, values: Any, dtype, shape: tuple[int, ...]) -> np.ndarr
     return arr.astype(dtype)
 
 
-def _quiet_consolidate(path: str) -> None:
+def quiet_consolidate(path: str) -> None:
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="Consolidated metadata is currently not")
         zarr.consolidate_metadata(path)
@@ -416,7 +365,7 @@ class StoreWriter:
         if name in VARIABLES:
             dims, units, long_name = VARIABLES[name]
         else:
-            dims = _C
+            dims = ("cell",)
         shape = tuple({"cell": self.n_cells, "time": self.n_times, "node": self.n_nodes,
                        "dof": self.n_dof}[d] for d in dims)
         chunks = tuple(1 if d == "time" else s for d, s in zip(dims, shape))
@@ -566,7 +515,7 @@ class StoreWriter:
         if self._closed:
             return
         self._group.attrs["complete"] = bool(complete)
-        _quiet_consolidate(self.path)
+        quiet_consolidate(self.path)
         self._closed = True
 
     def __enter__(self) -> "StoreWriter":
@@ -619,7 +568,6 @@ def read_store(path) -> dict:
     "var_attrs": {name: attrs}}``; strings come back as numpy ``str_`` arrays. A truncated or
     corrupt chunk raises :class:`~warp_metaboly.integrity.StoreIntegrityError` naming it."""
     g = open_store(path)
-    from .integrity import StoreIntegrityError, damaged_chunks
     bad = damaged_chunks(path)       # named here, not a checksum error from inside zarr
     if bad:
         p = os.fspath(path)

@@ -40,47 +40,14 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import zarr
 
-from .store import (COMPRESSORS, NOT_COMPUTED, STORE_FORMAT, WRITE_CONFIG, _quiet_consolidate,
-                    json_safe, writable)
+from .integrity import require_intact
+from .store import (COMPRESSORS, NOT_COMPUTED, STORE_FORMAT, WRITE_CONFIG, json_safe,
+                    quiet_consolidate, writable)
+from .store_layout import SUMMARIES, SWEEP_LAYOUT as LAYOUT
 
 __all__ = ["LAYOUT", "SUMMARIES", "create_sweep_store", "open_sweep", "write_batch",
            "point_status", "finalize", "is_sweep_store"]
 
-LAYOUT = "sweep"
-
-#: name → (dtype, units, long_name) of the per-point summaries (status excluded: written last)
-SUMMARIES: dict[str, tuple[Any, str, str]] = {
-    "speed": (np.float64, "um/s", "mean axial centroid speed over the last full cycle"),
-    "body_lengths_per_cycle": (np.float64, "1", "centroid displacement over the last cycle / "
-                                                "body length"),
-    "body_length": (np.float64, "um", "body length: mean of max z - min z over the last cycle"),
-    "cycles_to_limit": (np.float64, "1", "first cycle k whose shape at kT and (k+1)T agree "
-                                         "within gait_tol * body length (NaN: never)"),
-    "contact_length": (np.float64, "um", "mean wall contact length over the last cycle"),
-    "contact_fraction": (np.float64, "1", "fraction of node samples in wall contact over the "
-                                          "last cycle"),
-    "wall_sliding_velocity": (np.float64, "um/s", "mean lab-frame axial velocity of the nodes "
-                                                  "in wall contact over the last cycle"),
-    "flow_rate": (np.float64, "um^3/s", "mean plug flow rate over the last cycle"),
-    "xi": (np.float64, "1", "friction over hydraulic resistance of the simulated contact, "
-                            "xi = 2 mu_bar int V'(rho) dz / (zeta r^3) averaged over the last "
-                            "cycle (SI Eq. 33 with mu_wall l_c = mu_bar int V' dz); NaN: no "
-                            "wall, no plug or no contact"),
-    "direction": (np.int8, "1", "sign of the net displacement over the last cycle (0: |speed| "
-                                "< 1e-3 um/s)"),
-    "volume_variation": (np.float64, "1", "(max - min) / mean of the volume over the last "
-                                          "cycle"),
-    "area_variation": (np.float64, "1", "(max - min) / mean of the area over the last cycle"),
-    "gait_valid": (np.bool_, "", "no solver failure and at least one full cycle"),
-    "iterations_max": (np.int32, "1", "max solver iterations of a step"),
-    "iterations_mean": (np.float64, "1", "mean over stored frames of the max iterations of "
-                                         "a step since the previous frame"),
-    "wall_time": (np.float64, "s", "wall-clock time of the point's batch / points in it"),
-    "batch": (np.int64, "1", "index of the batch (chunk) that computed the point"),
-    "session": (np.int64, "1", "index of the sweep invocation that computed the point "
-                               "(root attr 'sessions')"),
-    "device": (str, "", "device that computed the point"),
-}
 _TRAJ = {"t": ("s", "time of the frame; t = 0 at the end of the preparation"),
          "centroid_z": ("um", "axial centroid of the enclosed volume"),
          "rho": ("um", "radius rho(u) of the generating curve"),
@@ -221,8 +188,7 @@ def finalize(path) -> None:
     """Mark the store complete, after a verification of every chunk
     (:func:`warp_metaboly.integrity.require_intact`: raises, leaving it incomplete, when a
     chunk is missing or bad)."""
-    from .integrity import require_intact
     require_intact(path, expect_complete=True)
     g = zarr.open_group(os.fspath(path), mode="r+", zarr_format=3)
     g.attrs["complete"] = True
-    _quiet_consolidate(os.fspath(path))
+    quiet_consolidate(os.fspath(path))
