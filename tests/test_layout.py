@@ -105,3 +105,46 @@ def test_block_kernels_on_32_lanes_are_bit_identical(monkeypatch, solver):
     monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
     np.testing.assert_array_equal(_run(monkeypatch, "cell", solver, band="k_band_block",
                                        gather_cells=False), ref)
+
+
+def _recover_and_fail(monkeypatch, block: bool):
+    """A batch with a cell that recovers by sub-steps (iteration cap 6 at d = 0.7), one that
+    converges, and one whose physics blows up at step 5 (FAILED, frozen): states and status
+    codes of every step."""
+    from warp_metaboly.kernels.assemble import P_Y
+    from warp_metaboly.simulate import Simulation
+    import warp_metaboly.solver as S
+    for name in ("WARP_METABOLY_FACTOR", "WARP_METABOLY_HESS"):
+        monkeypatch.setenv(name, "block" if block else "")
+    monkeypatch.setattr(S, "band_kernel", lambda device="cpu": "k_band_block" if block
+                        else "k_band_cells")
+    monkeypatch.setattr(S, "gather_by_cell", lambda device="cpu": not block)
+    monkeypatch.setenv("WARP_METABOLY_LAYOUT", "cell" if block else "row")
+    monkeypatch.setattr(wp.config, "enable_cpu_blocks", block)
+    num = Numerics(n_el=8, steps_per_cycle=20, cycles=0.5, squeeze_cycles=0.1,
+                   ramp_cycles=0.1, max_iter=6)
+    sim = Simulation([Cell(confinement=0.7), Cell(confinement=1.0), Cell(confinement=0.9)],
+                     num, device="cpu")
+    sim.relax_rest_shape()
+    states, codes = [], []
+    for k in range(sim.n_prep + sim.n_run):
+        if k == 5:
+            cp = sim.batch["cellp"].numpy().copy()
+            cp[2, P_Y] = np.nan
+            sim.batch["cellp"].assign(cp)
+        sim.solver.step(k)
+        states.append(sim.batch.state().copy())
+        codes.append(sim.solver.status.numpy().copy())
+    return np.array(states), np.array(codes)
+
+
+def test_block_kernels_recover_and_fail_cells_bit_identically(monkeypatch):
+    """The CUDA layout of the block kernels (32 CPU fibers per cell, cell-fastest arrays,
+    per-row gathers) through sub-step recoveries and a failing cell: every state and every
+    status code equal the CPU default's."""
+    from warp_metaboly.solver import FAILED, RECOVERED
+    ref_x, ref_st = _recover_and_fail(monkeypatch, block=False)
+    assert RECOVERED in ref_st[:, 0] and FAILED in ref_st[:, 2]      # both paths exercised
+    x, st = _recover_and_fail(monkeypatch, block=True)
+    np.testing.assert_array_equal(st, ref_st)
+    np.testing.assert_array_equal(x, ref_x)
