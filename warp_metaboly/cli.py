@@ -238,12 +238,19 @@ def build_parser() -> argparse.ArgumentParser:
                                 description="Batched simulation of euglenid metaboly in capillaries")
     p.add_argument("--version", action="version", version=__version__)
     sub = p.add_subparsers(dest="command", required=True)
-    r = sub.add_parser("run", help="simulate the cells of a TOML config into a zarr store")
-    r.add_argument("config")
+    r = sub.add_parser("run", help="simulate the cells of a TOML config into a zarr store",
+                       description="Simulate the cells of a TOML config into a zarr store; "
+                                   "then 'warp-metaboly plot STORE --out DIR' draws it.",
+                       epilog="example: warp-metaboly run my_cell.toml --out my_cell.zarr")
+    r.add_argument("config", help="the run's TOML file: [numerics] and one [[cell]] table per "
+                                   "cell, or a [grid] of them (README: 'your own cell')")
     r.add_argument("--out", required=True, help="output store (directory, .zarr)")
     r.add_argument("--device", help="cpu, cuda or cuda:N (default: cuda:0 when present)")
-    r.add_argument("--precision", choices=("f32", "f64"))
-    r.add_argument("--overwrite", action="store_true")
+    r.add_argument("--precision", choices=("f32", "f64"),
+                   help="floating-point precision, instead of the config's [numerics] "
+                        "precision (default there: f64)")
+    r.add_argument("--overwrite", action="store_true",
+                   help="replace the store at --out if it exists (default: refuse)")
     r.add_argument("--resume", action="store_true",
                    help="complete an interrupted store of the same config")
     r.add_argument("--budget", action="store_true",
@@ -257,7 +264,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=cmd_run)
     d = sub.add_parser("demo", help="the SI's four confinements and a free cell, 3 cycles")
     d.add_argument("--out", default="warp_metaboly_demo", help="output directory")
-    d.add_argument("--device")
+    d.add_argument("--device", help="cpu, cuda or cuda:N (default: cuda:0 when present)")
     d.set_defaults(func=cmd_demo)
     from . import cli_bench, cli_plot, cli_sweep, cli_theory
     cli_sweep.add_parser(sub)

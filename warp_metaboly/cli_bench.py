@@ -31,7 +31,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     w.add_argument("--confinement", type=float, default=1.0,
                    help="d_cap/d_cell of the scene (default 1.0, the standard scene)")
     w.add_argument("--out", default="bench_work_precision", help="output directory")
-    w.add_argument("--device", default=None)
+    w.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda:0 when present)")
     w.add_argument("--reference-device", default=None,
                    help="where the reference run goes (default: --device); 'cpu' for a GPU "
                         "benchmark, where one cell is latency-bound")
@@ -40,22 +40,25 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                                           "NumPy reference one cell at a time")
     t.add_argument("--sizes", type=int, nargs="+", default=None,
                    help="batch sizes (default: 1 … 64 on a CPU, 1 … 1e5 on a GPU)")
-    t.add_argument("--precision", nargs="+", choices=("f32", "f64"), default=["f64", "f32"])
+    t.add_argument("--precision", nargs="+", choices=("f32", "f64"), default=["f64", "f32"],
+                   help="floating-point precisions to time, one row each (default: f64 f32)")
     t.add_argument("--steps", type=int, default=10, help="timed steps per batch")
     t.add_argument("--out", default="bench_throughput", help="output directory")
-    t.add_argument("--device", default=None)
+    t.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda:0 when present)")
     t.set_defaults(func=run_tp_cmd)
     c = sub.add_parser("scale", help="one whole run of many cells (preparation and cycles), "
                                      "timed: the 1e4 cells x 3 cycles target")
     c.add_argument("--cells", type=int, default=None,
                    help="cells (default: 10000 on a GPU, 64 on a CPU)")
-    c.add_argument("--cycles", type=float, default=3.0)
-    c.add_argument("--precision", nargs="+", choices=("f32", "f64"), default=["f32", "f64"])
+    c.add_argument("--cycles", type=float, default=3.0,
+                   help="activation cycles after the preparation (default 3)")
+    c.add_argument("--precision", nargs="+", choices=("f32", "f64"), default=["f32", "f64"],
+                   help="floating-point precisions, one row each (default: f32 f64)")
     c.add_argument("--solver", nargs="+", choices=("newton", "lbfgs"), default=["newton"],
                    help="one row per solver and precision; later rows' speeds are compared "
                         "with the first's")
     c.add_argument("--out", default="bench_scale", help="output directory")
-    c.add_argument("--device", default=None)
+    c.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda:0 when present)")
     c.set_defaults(func=run_scale_cmd)
     return p
 
