@@ -18,14 +18,11 @@ import os
 import numpy as np
 from matplotlib.figure import Figure
 
+from .phase import SETTLE_FLOOR, confinement_profile, grid_runs, point_masks
+# numerics_keys is re-exported: convergence.numerics_keys is a public path
+from .sweep_store import load_points, numerics_keys
+
 __all__ = ["convergence_table", "convergence_figure", "format_table", "numerics_keys"]
-
-
-def numerics_keys(attrs: dict) -> list[str]:
-    """The numerics keys a sweep store's spec varies ([grid.numerics]), in spec order."""
-    grid = (attrs.get("spec") or {}).get("grid") or {}
-    num = grid.get("numerics") if isinstance(grid, dict) else None
-    return list(num) if isinstance(num, dict) else []
 
 
 def convergence_table(store) -> dict:
@@ -35,13 +32,12 @@ def convergence_table(store) -> dict:
     missing), the number of points without a valid gait (``failed``) and of points still
     changing between the last two cycles (``changing``). Raises ValueError for a store whose
     spec has no [grid.numerics]."""
-    from .phase import SETTLE_FLOOR, _load, _masks, confinement_profile
-    d = _load(store)
+    d = load_points(store)
     keys = numerics_keys(d["attrs"])
     if not keys:
         raise ValueError("the store's spec has no [grid.numerics] table: there is one "
                          "numerics, nothing to compare (see sweeps/edge_resolution.toml)")
-    valid, done, walled, changing = _masks(d)
+    valid, done, walled, changing = point_masks(d)
     conf = d["confinement"].astype(float)
     bl = d["body_lengths_per_cycle"].astype(float)
     # the points run block by block, the numerics the slowest axis (sweep.SweepSpec.blocks)
@@ -102,7 +98,6 @@ def convergence_figure(store, path) -> str:
     tab = convergence_table(store)
     fig = Figure(figsize=(7, 6.4))
     ax1, ax2 = fig.add_subplot(2, 1, 1), fig.add_subplot(2, 1, 2, sharex=None)
-    from .phase import grid_runs
     n = len(tab["labels"])
     colors = [f"C{b % 10}" for b in range(n)]
     runs = grid_runs(tab["x"])      # lines only between neighbours on the confinement grid

@@ -20,9 +20,15 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from .activation import bulge, v0
+from .benchio import declutter
 from .config import cell_config  # re-exported: figures.cell_config is a public path
-from .gait import CONTACT_FACTOR, OK_STATUS
+from .gait import CONTACT_FACTOR, OK_STATUS, measure
+from .gait import speed_vs_local_confinement as gait_speed_vs_local_confinement
+from .geometry import reference
 from .plot import format_time
+from .store import read_store
+from .wall import store_wall_radius
 
 __all__ = ["load", "kymograph", "activation_map", "speed_vs_confinement",
            "speed_vs_local_confinement", "animation", "cell_config", "rho_on_z_grid",
@@ -35,7 +41,6 @@ def load(store) -> dict:
     """``read_store(store)`` for a path; a mapping is returned as is."""
     if isinstance(store, Mapping):
         return store
-    from .store import read_store
     return read_store(store)
 
 
@@ -114,8 +119,7 @@ def kymograph(store, path, cell: int = 0, n_bins: int = 400) -> str:
     cb = fig.colorbar(m, ax=ax)
     cb.set_label("ρ [µm]")
     if np.isfinite(r):
-        from .plot import _wall
-        rz = _wall(d, c)(mids)                            # r(z) of the wall at the bins
+        rz = store_wall_radius(d, c)(mids)                            # r(z) of the wall at the bins
         contact = np.where(np.isfinite(img), img, 0.0) > CONTACT_FACTOR * rz[None, :]
         if contact.any() and len(t) > 1:
             ax.contour(mids, t, contact.astype(float), levels=[0.5], colors="k",
@@ -146,8 +150,6 @@ def activation_map(store, path, cell: int = 0, n_times: int = 120) -> str:
     (σ: reference arc-length fraction, 0 posterior pole, 1 anterior pole) with the volume
     weights W_q of ``geometry.reference`` — what the solver uses. The cell's Cell and
     Numerics come from the store's config attrs."""
-    from .activation import bulge, v0
-    from .geometry import reference
     d = load(store)
     c = _check_cell(d, cell)
     cellp, num = cell_config(d["attrs"], c)
@@ -197,7 +199,6 @@ def speed_vs_confinement(store, path, gait: Mapping | None = None) -> str:
     confinements of a run are a handful of values, and a line between them would invent the
     speed in between. Unconfined cells (no wall) are in the right-hand panel, on the same
     speed axis. ``gait``: a precomputed :func:`gait.measure` dict."""
-    from .gait import measure
     d = load(store)
     g = measure(d) if gait is None else gait
     conf = np.asarray(d["confinement"], float)
@@ -249,7 +250,6 @@ def speed_vs_confinement(store, path, gait: Mapping | None = None) -> str:
     ax.set_title("Crawling speed vs confinement (markers: the solver's status)", fontsize=9)
     fig.subplots_adjust(left=0.11, right=0.97, bottom=0.17, top=0.9)
     if marks:
-        from .benchio import declutter
         declutter(fig, marks, offsets=((4, 4), (4, -11), (-30, 4), (-30, -11), (4, 14)))
     return _save(fig, path)
 
@@ -262,10 +262,8 @@ def speed_vs_local_confinement(store, path, local: Mapping | None = None) -> str
     cell with a wall (arrows: the order of the cycles), failed cells left out (named in the
     title); below, the walls r(z) over the cells' excursions with the centroid path
     marked. ``local``: a precomputed ``gait.speed_vs_local_confinement`` dict."""
-    from .gait import speed_vs_local_confinement as svl
-    from .plot import _wall
     d = load(store)
-    s = svl(d) if local is None else local
+    s = gait_speed_vs_local_confinement(d) if local is None else local
     names = d.get("name")
     C = s["speed"].shape[0]
     fig = Figure(figsize=(7, 6.4))
@@ -290,9 +288,9 @@ def speed_vs_local_confinement(store, path, local: Mapping | None = None) -> str
         if zc.size:
             lo, hi = float(zc.min()) - 30.0, float(zc.max()) + 30.0
             zz = np.linspace(lo, hi, 241)
-            axw.plot(zz, _wall(d, c)(zz), color=ln.get_color(), lw=1.2)
+            axw.plot(zz, store_wall_radius(d, c)(zz), color=ln.get_color(), lw=1.2)
             zb = s["cycle_centroid"][c][ok]
-            axw.plot(zb, _wall(d, c)(zb), "o", color=ln.get_color(), ms=4)
+            axw.plot(zb, store_wall_radius(d, c)(zb), "o", color=ln.get_color(), ms=4)
     ax.axhline(0.0, color="k", lw=0.5)
     ax.grid(alpha=0.3)
     ax.set_xlabel("local confinement d_cap / d_cell = 2 r(z̄) / d_cell")
@@ -325,9 +323,8 @@ def animation(store, path, cell: int = 0, fps: int = 8, dpi: int = 100) -> str:
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
     if np.isfinite(r):
-        from .plot import _wall
         zz = np.linspace(lo, hi, 241)
-        rz = _wall(d, c)(zz)                              # the wall's r(z)
+        rz = store_wall_radius(d, c)(zz)                              # the wall's r(z)
         ymax = max(ymax, float(np.max(rz)) + 1.5)
         ax.fill_between(zz, rz, ymax, color=WALL_COLOR)
         ax.fill_between(zz, -ymax, -rz, color=WALL_COLOR)

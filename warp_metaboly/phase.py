@@ -27,6 +27,9 @@ from matplotlib.colors import TwoSlopeNorm
 from matplotlib.patches import Rectangle
 from matplotlib.figure import Figure
 
+from .benchio import store_device_label
+from .sweep_store import load_points, numerics_keys
+
 __all__ = ["MOVIE_S13_CONFINEMENTS", "SETTLE_RTOL", "SETTLE_FLOOR", "confinement_profile",
            "changing_points", "grid_runs", "phase_diagram", "still_changing"]
 
@@ -62,14 +65,8 @@ def still_changing(speed_cycle, period, body_length, rtol: float = SETTLE_RTOL,
         return np.abs(last - prev) > rtol * np.maximum(np.abs(last), floor)
 
 
-def _load(store) -> dict:
-    from .sweep_store import open_sweep
-    g = open_sweep(store)
-    out = {k: np.asarray(a[...]) for k, a in g.arrays()
-           if a.ndim == 1 and a.shape[0] == g.attrs["n_points"]}
-    out["speed_cycle"] = np.asarray(g["speed_cycle"][...])
-    out["attrs"] = dict(g.attrs)
-    return out
+# the figure's data source (tests replace it)
+_load = load_points
 
 
 def _norm(v: np.ndarray) -> TwoSlopeNorm:
@@ -127,7 +124,7 @@ def confinement_profile(conf, value, valid, flag=None) -> dict[str, np.ndarray]:
     return out
 
 
-def _masks(d: dict):
+def point_masks(d: dict):
     """(valid, done, walled, changing) of a loaded store: a valid gait, computed, in a wall,
     and valid in a wall with a speed still changing."""
     conf, status = d["confinement"].astype(float), d["status"]
@@ -142,7 +139,7 @@ def _masks(d: dict):
 def changing_points(store) -> np.ndarray:
     """Indices of the points of a sweep store, in a wall with a valid gait, whose speed is
     still changing between the last two cycles (:func:`still_changing`)."""
-    return np.flatnonzero(_masks(_load(store))[3])
+    return np.flatnonzero(point_masks(_load(store))[3])
 
 
 def _speed_against_confinement(ax, conf, bl, valid, walled, shear, changing):
@@ -232,7 +229,7 @@ def _figure(store) -> Figure:
     bl = d["body_lengths_per_cycle"].astype(float)
     xi = d["xi"].astype(float)
     shear = d["activation_shear"].astype(float)
-    valid, done, walled, changing = _masks(d)
+    valid, done, walled, changing = point_masks(d)
     n_free = int(np.sum(~np.isfinite(conf)))
     norm = _norm(bl[valid & walled])
     fig = Figure(figsize=(11, 4.6))
@@ -290,9 +287,7 @@ def _figure(store) -> Figure:
     cb = fig.colorbar(sc, cax=cax)
     cb.set_label("body lengths per cycle")
     desc = d["attrs"].get("description") or os.path.basename(os.path.normpath(str(store)))
-    from .convergence import numerics_keys
     mixed = numerics_keys(d["attrs"])      # the medians then run over resolutions too
-    from .benchio import store_device_label
     devices = d["device"][done] if "device" in d else None
     fig.suptitle(f"{desc}: {int(done.sum())}/{len(conf)} points done on "
                  f"{store_device_label(d['attrs'], devices)}"

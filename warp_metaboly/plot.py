@@ -4,6 +4,9 @@ from __future__ import annotations
 import numpy as np
 from matplotlib.figure import Figure
 
+from .store import read_store
+from .wall import store_wall_radius
+
 
 def format_time(t: float, digits: int = 2) -> str:
     """``t`` with ``digits`` decimals and no negative zero: a time a rounding error below 0
@@ -15,7 +18,6 @@ def format_time(t: float, digits: int = 2) -> str:
 def _load(source):
     """Frames, or a store path → dict of arrays; the dict ``read_store`` gives as is."""
     if isinstance(source, (str, bytes)) or hasattr(source, "__fspath__"):
-        from .store import read_store
         return read_store(source)
     if isinstance(source, dict):
         return source
@@ -24,12 +26,6 @@ def _load(source):
     d["name"] = source.attrs.get("names")
     d["period"] = source.attrs.get("period")
     return d
-
-
-def _wall(d, c: int):
-    """r(z) of cell c's wall (uniform, taper or profile; ``wall.store_wall_radius``)."""
-    from .wall import store_wall_radius
-    return store_wall_radius(d, c)
 
 
 def plot_shapes(source, path, n_shapes: int = 8, cycle: int = -1) -> str:
@@ -63,7 +59,7 @@ def plot_shapes(source, path, n_shapes: int = 8, cycle: int = -1) -> str:
         lo, hi = np.nanmin(z[c, sel]) - 3, np.nanmax(z[c, sel]) + 3
         if np.isfinite(r):
             zz = np.linspace(lo, hi, 241)
-            rz = _wall(d, c)(zz)                          # the wall's r(z)
+            rz = store_wall_radius(d, c)(zz)                          # the wall's r(z)
             ax.fill_between(zz, rz, rz + 1.0, color="0.7")
             ax.fill_between(zz, -rz - 1.0, -rz, color="0.7")
         ax.set_xlim(lo, hi)

@@ -46,7 +46,7 @@ from .store import (COMPRESSORS, NOT_COMPUTED, STORE_FORMAT, WRITE_CONFIG, json_
 from .store_layout import SUMMARIES, SWEEP_LAYOUT as LAYOUT
 
 __all__ = ["LAYOUT", "SUMMARIES", "create_sweep_store", "open_sweep", "write_batch",
-           "point_status", "finalize", "is_sweep_store"]
+           "point_status", "finalize", "is_sweep_store", "load_points", "numerics_keys"]
 
 _TRAJ = {"t": ("s", "time of the frame; t = 0 at the end of the preparation"),
          "centroid_z": ("um", "axial centroid of the enclosed volume"),
@@ -192,3 +192,21 @@ def finalize(path) -> None:
     g = zarr.open_group(os.fspath(path), mode="r+", zarr_format=3)
     g.attrs["complete"] = True
     quiet_consolidate(os.fspath(path))
+
+
+def load_points(store) -> dict:
+    """The per-point (1-D) arrays of a sweep store, ``speed_cycle`` (point, cycle) and the root
+    ``attrs``, as NumPy."""
+    g = open_sweep(store)
+    out = {k: np.asarray(a[...]) for k, a in g.arrays()
+           if a.ndim == 1 and a.shape[0] == g.attrs["n_points"]}
+    out["speed_cycle"] = np.asarray(g["speed_cycle"][...])
+    out["attrs"] = dict(g.attrs)
+    return out
+
+
+def numerics_keys(attrs: dict) -> list[str]:
+    """The numerics keys a sweep store's spec varies ([grid.numerics]), in spec order."""
+    grid = (attrs.get("spec") or {}).get("grid") or {}
+    num = grid.get("numerics") if isinstance(grid, dict) else None
+    return list(num) if isinstance(num, dict) else []
