@@ -6,53 +6,36 @@ import os
 import sys
 import time
 
-
-def _device(arg: str | None, flag: str = "--device") -> str:
-    """The device to run on (default: cuda:0 when present); a device this machine lacks
-    stops the command here with exit code 2, before anything is computed or written
-    (``flag`` names the option in the message)."""
-    from .warpinit import resolve_device
-    try:
-        return resolve_device(arg)
-    except ValueError as e:
-        print(f"warp-metaboly: {flag}: {e}", file=sys.stderr)
-        raise SystemExit(2) from None
+# cli's own names for the shared helpers (tests replace cli._gpu_small_note)
+from .cli_common import device_arg as _device
+from .cli_common import failed_cells as _failed_cells
+from .cli_common import print_gpu_small_note as _gpu_small_note
+from .cli_common import quiet_warp as _quiet_warp
+from .cli_common import refuse_existing  # noqa: F401 - public path cli.refuse_existing
 
 
 def _progress(label: str):
-    """Steps done, elapsed and ETA: one updating line on a terminal, a line per 25 % else."""
+    """The progress of a run (:class:`warp_metaboly.progress.Progress`): a bar on a terminal,
+    a line per 25 % else; the ETA once it means something."""
+    from .progress import Progress
+    return Progress(label)
+
+
+def _simulate_with_progress(label: str, device: str, **kw):
+    """``simulate(**kw)`` with its progress and, on a machine's first run, the kernel
+    compile announced (:class:`warp_metaboly.warpinit.compile_notice`); returns the frames
+    and the wall time of the whole call (compile, preparation, run and store), the one
+    time a command prints."""
+    from .simulate import simulate
+    from .warpinit import compile_notice
+    progress = _progress(label)
     t0 = time.perf_counter()
-    last = [-1]
-    tty = sys.stdout.isatty()
-    every = 5 if tty else 25
-
-    def report(done: int, total: int) -> None:
-        pct = int(100 * done / total)
-        if pct // every != last[0] // every or done == total:
-            last[0] = pct
-            el = time.perf_counter() - t0
-            eta = el / done * (total - done) if done else float("nan")
-            line = f"{label}: step {done}/{total} ({pct:3d} %), {el:6.1f} s, ETA {eta:6.1f} s"
-            if tty:
-                print("\r" + line, end="\n" if done == total else "", flush=True)
-            else:
-                print(line, flush=True)
-    return report
-
-
-def refuse_existing(command: str, args) -> bool:
-    """True (with the message on stderr) when ``args.out`` exists and neither --resume nor
-    --overwrite was given: nothing is computed or written then."""
-    if os.path.exists(args.out) and not (args.overwrite or args.resume):
-        print(f"warp-metaboly {command}: {args.out} exists (use --resume to complete it, "
-              f"--overwrite to replace it)", file=sys.stderr)
-        return True
-    return False
-
-
-def _quiet_warp():
-    from .warpinit import init_warp
-    return init_warp()
+    try:
+        with compile_notice(device):
+            fr = simulate(device=device, on_progress=progress, **kw)
+    finally:
+        progress.close()
+    return fr, time.perf_counter() - t0
 
 
 def cmd_run(args) -> int:
@@ -111,20 +94,21 @@ def cmd_run(args) -> int:
         print(hint, file=sys.stderr, flush=True)
     if (args.device or cfg.device) in (None, "auto"):
         _gpu_small_note(cfg.n_cells, device)
-    from .simulate import ResumeError, simulate
+    from .simulate import ResumeError
     raw = dict(cfg.raw)
     raw["numerics"] = dict(raw.get("numerics", {}), precision=numerics.precision)
     try:
-        fr = simulate(cfg.cells, numerics, names=cfg.names, store=args.out, device=device,
-                      config_raw=raw, overwrite=overwrite, resume=resume,
-                      on_progress=_progress("run"), budget=args.budget)
+        fr, wall = _simulate_with_progress("run", device, cells=cfg.cells, numerics=numerics,
+                                           names=cfg.names, store=args.out, config_raw=raw,
+                                           overwrite=overwrite, resume=resume,
+                                           budget=args.budget)
     except ResumeError as e:
         raise UserFacingError(str(e) + _config_diff(args.out, raw), ExitCode.STORE) from None
     except ValueError as e:             # a store it cannot use, or its argument checks
         from .cli_errors import from_value_error
         raise from_value_error(e, args.out, args) from None
     _summary(fr, cfg.names)
-    print(f"store: {args.out} ({fr.wall_time:.1f} s on {device})")
+    print(f"store: {args.out} (wall time {wall:.1f} s on {device})")
     return _failed_cells("run", fr.status, cfg.names, args.out)
 
 
@@ -164,30 +148,6 @@ def _run_estimate(args, numerics, n_cells: int, device: str, warn: bool = False)
     return [f"cells: {n_cells} on {device}"] + resources.describe(est) + warnings
 
 
-def _failed_cells(command: str, status, names, store: str) -> int:
-    """CELLS_FAILED, with a line naming how many and which, when a cell's worst status is
-    neither converged nor recovered; else OK."""
-    import numpy as np
-    from .exitcodes import ExitCode
-    from .solver import CONVERGED, RECOVERED, STATUS_NAMES
-    worst = np.max(np.asarray(status), axis=-1) if np.ndim(status) > 1 else np.asarray(status)
-    bad = [i for i, w in enumerate(worst) if w >= 0 and w not in (CONVERGED, RECOVERED)]
-    if not bad:
-        return ExitCode.OK
-    shown = ", ".join(f"{names[i]!r} ({STATUS_NAMES.get(int(worst[i]), int(worst[i]))})"
-                      for i in bad[:3]) + (", …" if len(bad) > 3 else "")
-    print(f"warp-metaboly {command}: {len(bad)} of {len(worst)} cells failed: {shown}; their "
-          f"status is in {store} (the frames after a failure are frozen)", file=sys.stderr)
-    return ExitCode.CELLS_FAILED
-
-
-def _gpu_small_note(n_cells: int, device: str) -> None:
-    from .sweep_plan import gpu_small_note
-    note = gpu_small_note(n_cells, device)
-    if note:
-        print(note, file=sys.stderr, flush=True)
-
-
 def _edge_note(cells, numerics) -> None:
     from .resolution import cells_note
     note = cells_note(cells, numerics)
@@ -213,7 +173,6 @@ def cmd_demo(args) -> int:
     _quiet_warp()
     from .config import demo_config
     from .plot import plot_shapes
-    from .simulate import simulate
     cfg = demo_config()
     device = _device(args.device)
     os.makedirs(args.out, exist_ok=True)
@@ -224,11 +183,12 @@ def cmd_demo(args) -> int:
     _edge_note(cfg.cells, cfg.numerics)
     if args.device in (None, "auto"):
         _gpu_small_note(cfg.n_cells, device)
-    fr = simulate(cfg.cells, cfg.numerics, names=cfg.names, store=store, device=device,
-                  config_raw=cfg.raw, overwrite=True, on_progress=_progress("demo"))
+    fr, wall = _simulate_with_progress("demo", device, cells=cfg.cells,
+                                       numerics=cfg.numerics, names=cfg.names, store=store,
+                                       config_raw=cfg.raw, overwrite=True)
     _summary(fr, cfg.names)
     png = plot_shapes(store, os.path.join(args.out, "demo_shapes.png"))
-    print(f"store: {store}\nfigure: {png}\nwall time: {fr.wall_time:.1f} s on {device}")
+    print(f"store: {store}\nfigure: {png}\nwall time: {wall:.1f} s on {device}")
     return 0
 
 

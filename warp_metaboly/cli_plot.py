@@ -118,22 +118,31 @@ def run(args) -> int:
     os.makedirs(args.out, exist_ok=True)
     stem = os.path.splitext(os.path.basename(os.path.normpath(store)))[0]
     out = lambda name: os.path.join(args.out, f"{stem}_{name}")  # noqa: E731
-    written = []
+    jobs = []           # (figure function, its arguments): counted first, for the bar
     for kind in kinds:
         if kind == "shapes":
-            written.append(plot_shapes(store, out("shapes.png")))
+            jobs.append((plot_shapes, (store, out("shapes.png"))))
         elif kind == "speed":
-            written.append(F.speed_vs_confinement(d, out("speed_vs_confinement.png")))
+            jobs.append((F.speed_vs_confinement, (d, out("speed_vs_confinement.png"))))
         elif kind == "local":
-            written.append(F.speed_vs_local_confinement(d, out("speed_vs_local_confinement.png")))
+            jobs.append((F.speed_vs_local_confinement, (d, out("speed_vs_local_confinement.png"))))
         else:
             for c in cells:
                 if kind == "kymograph":
-                    written.append(F.kymograph(d, out(f"kymograph_cell{c}.png"), c))
+                    jobs.append((F.kymograph, (d, out(f"kymograph_cell{c}.png"), c)))
                 elif kind == "activation":
-                    written.append(F.activation_map(d, out(f"activation_cell{c}.png"), c))
+                    jobs.append((F.activation_map, (d, out(f"activation_cell{c}.png"), c)))
                 elif kind == "animation":
-                    written.append(F.animation(d, out(f"animation_cell{c}.gif"), c))
+                    jobs.append((F.animation, (d, out(f"animation_cell{c}.gif"), c)))
+    from .progress import Progress
+    progress = Progress("plot", unit="figure", plain=False)     # stdout: the paths only
+    written = []
+    try:
+        for i, (fn, fargs) in enumerate(jobs):
+            written.append(fn(*fargs))
+            progress(i + 1, len(jobs))
+    finally:
+        progress.close()
     for w in written:
         print(w)
     return 0

@@ -15,6 +15,8 @@ import argparse
 import sys
 import time
 
+from .cli_common import failed_cells, print_gpu_small_note, quiet_warp, refuse_existing
+
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser("sweep", help="a parameter sweep (TOML spec) into a resumable "
@@ -42,39 +44,30 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     return p
 
 
+def _nothing():
+    import contextlib
+    return contextlib.nullcontext()
+
+
 def _progress():
-    """One line per batch at most every 5 s (0.5 s, updating in place, on a terminal)."""
-    tty = sys.stdout.isatty()
-    state = {"last": -1e9, "first": None}
-
-    def report(done: int, total: int, failed: int, elapsed: float) -> None:
-        if state["first"] is None:
-            state["first"] = done          # points already done when this call began
-        now = time.perf_counter()
-        if done < total and now - state["last"] < (0.5 if tty else 5.0):
-            return
-        state["last"] = now
-        new = done - state["first"]
-        rate = new / elapsed if elapsed > 0 else 0.0
-        # before the first new point (a resumed store reports what it holds) there is no rate
-        rate_s = f"{rate:6.2f}" if rate > 0 else f"{'-':>6}"
-        eta_s = f"{(total - done) / rate:7.1f}" if rate > 0 else f"{'-':>7}"
-        line = (f"sweep: {done}/{total} points ({100 * done / max(total, 1):3.0f} %), "
-                f"{rate_s} points/s, ETA {eta_s} s, {failed} failed")
-        print(("\r" + line) if tty else line, end="\n" if (done == total or not tty) else "",
-              flush=True)
-    return report
-
-
-def _step_progress():
-    """Inside a long batch (in this process): its step count, at most every 10 s."""
+    """The sweep's progress (:class:`warp_metaboly.progress.Progress`, points): a bar on a
+    terminal, a line per 10 % else, with the failures so far; and, inside a long batch, its
+    step count at most every 10 s (``report.steps``, for ``run_sweep``'s ``on_step``)."""
+    from .progress import Progress
+    failed = [0]
+    bar = Progress("sweep", unit="point", every=10, extra=lambda: f"{failed[0]} failed")
     last = [time.perf_counter()]
 
-    def report(lo: int, hi: int, done: int, total: int) -> None:
+    def report(done: int, total: int, failed_now: int, elapsed: float) -> None:
+        failed[0] = failed_now
+        bar.update(done, total)
+
+    def steps(lo: int, hi: int, done: int, total: int) -> None:
         now = time.perf_counter()
         if now - last[0] >= 10.0 and done < total:
             last[0] = now
-            print(f"sweep: points {lo}-{hi - 1}: step {done}/{total}", flush=True)
+            bar.note(f"points {lo}-{hi - 1}: step {done}/{total}")
+    report.steps, report.close = steps, bar.close
     return report
 
 
@@ -85,7 +78,7 @@ def run(args) -> int:
     from pathlib import Path
     from .config import load_document
     from .exitcodes import ExitCode, UserFacingError
-    from .sweep import SweepSpecError, load_sweep, run_sweep
+    from .sweep import SweepSpecError, default_device, load_sweep, run_sweep
     from .sweep_plan import FULL_PLAN_POINTS, outline
     if args.workers is not None and args.workers < 1:
         raise UserFacingError(f"--workers = {args.workers}: must be >= 1")
@@ -93,11 +86,9 @@ def run(args) -> int:
         raise UserFacingError(f"--batch-size = {args.batch_size}: must be >= 1")
     doc = load_document(Path(args.spec))        # a path, never TOML text
     rough = outline(doc, check=False)           # counted, not expanded: prompt for 1e6 points
-    from .cli import _quiet_warp, refuse_existing
-    from .sweep import _default_device
-    _quiet_warp()
+    quiet_warp()
     try:        # the device the batches run on, checked here unless the cluster's workers
-        device = _default_device(args.device or (rough.config.device if rough else None),
+        device = default_device(args.device or (rough.config.device if rough else None),
                                  local=args.scheduler is None)
     except ValueError as e:
         raise UserFacingError(str(e)) from None
@@ -149,8 +140,7 @@ def run(args) -> int:
     if hint:
         print(hint, file=sys.stderr, flush=True)
     if (args.device or spec.config.device) in (None, "auto") and args.scheduler is None:
-        from .cli import _gpu_small_note      # a sweep's point is one cell of a batch
-        _gpu_small_note(spec.n_points, device)
+        print_gpu_small_note(spec.n_points, device)  # a sweep's point is one cell of a batch
     resume, overwrite = args.resume, args.overwrite
     if resume and skeleton(args.out):
         # its creation stopped before the status array (a full disk, a kill): made anew
@@ -158,11 +148,15 @@ def run(args) -> int:
               f"it is made anew", file=sys.stderr, flush=True)
         resume, overwrite = False, True
     created = not os.path.exists(args.out)
+    progress = _progress()
+    from .warpinit import compile_notice
     try:
-        res = run_sweep(spec, args.out, resume=resume, overwrite=overwrite,
-                        workers=args.workers, scheduler=args.scheduler, device=args.device,
-                        batch_size=args.batch_size, progress=_progress(),
-                        on_step=_step_progress())
+        # workers compile in their own processes: only an in-process sweep is watched
+        with compile_notice(device) if not (args.workers or args.scheduler) else _nothing():
+            res = run_sweep(spec, args.out, resume=resume, overwrite=overwrite,
+                            workers=args.workers, scheduler=args.scheduler,
+                            device=args.device, batch_size=args.batch_size,
+                            progress=progress, on_step=progress.steps)
     except SweepSpecError as e:
         raise UserFacingError(str(e) + _spec_diff(args.out, spec), ExitCode.STORE) from None
     except ValueError as e:             # a store it cannot use, or its argument checks
@@ -176,6 +170,8 @@ def run(args) -> int:
             import shutil
             shutil.rmtree(args.out, ignore_errors=True)
         raise
+    finally:
+        progress.close()
     print(f"store: {res.store}: {res.computed} points computed, {res.skipped} already done, "
           f"{res.failed} without a valid gait; batch size {res.batch_size}; "
           f"{res.wall_time:.1f} s on {res.device}")
@@ -222,10 +218,9 @@ def _estimate(spec, device: str, args) -> None:
 def _failed_points(store: str) -> int:
     """CELLS_FAILED with a line when a point's solver status is a failure; else OK."""
     import numpy as np
-    from .cli import _failed_cells
     from .sweep_store import open_sweep
     g = open_sweep(store, "r")
     status = np.asarray(g["status"][:])
     names = [str(x) for x in g["name"][:]] if "name" in g else [str(i) for i in
                                                                  range(status.size)]
-    return _failed_cells("sweep", status, names, store)
+    return failed_cells("sweep", status, names, store)

@@ -8,6 +8,8 @@ device they run on, and asking for ``cuda`` without one still fails with Warp's 
 Everything else native init prints is passed on unchanged. The Python API
 (:func:`warp_metaboly.simulate.simulate`, :func:`warp_metaboly.batch.make_batch`) starts Warp
 here too, with the caller's log level left as it is.
+
+:class:`compile_notice` says so while Warp compiles the kernels on a machine's first run.
 """
 from __future__ import annotations
 
@@ -94,3 +96,58 @@ def device_lock(device: str | None) -> threading.RLock:
         if lock is None:
             lock = _DEVICE_LOCKS[key] = threading.RLock()
     return lock
+
+
+class compile_notice:
+    """A context manager that says, once, on stderr ``"compiling kernels for <device>, once
+    per machine (Warp caches them in <dir>) …"`` as soon as Warp starts building a module
+    during the block: a first run on a machine spends its first seconds to a minute there
+    (≈ 35 s for the demo on a 2-core CPU) and would otherwise print nothing. The sign is a
+    new entry in Warp's kernel cache directory (Warp builds each module into it), polled
+    every ``poll`` seconds from a daemon thread; Warp's compilers run in native code without
+    the interpreter lock, so the thread speaks while they work. A run whose kernels are
+    cached adds nothing to the cache and prints nothing. ``cache_dir``: the directory to
+    watch (default: Warp's ``kernel_cache_dir``); ``stream``: where to say it (stderr).
+    ``printed`` tells afterwards whether it spoke."""
+
+    def __init__(self, device: str, cache_dir: str | None = None, poll: float = 0.25,
+                 stream=None):
+        self.device, self.poll = device, poll
+        self.cache_dir, self.stream = cache_dir, stream
+        self.printed = False
+        self._stop = threading.Event()
+        self._thread = None
+
+    def _entries(self) -> set:
+        try:
+            return set(os.listdir(self.cache_dir))
+        except OSError:
+            return set()
+
+    def __enter__(self):
+        if self.cache_dir is None:
+            self.cache_dir = init_warp(quiet=False).config.kernel_cache_dir
+        if not self.cache_dir:
+            return self
+        before = self._entries()
+
+        def watch():
+            while not self._stop.wait(self.poll):
+                if self._entries() - before:
+                    print(f"compiling kernels for {self.device}, once per machine (Warp "
+                          f"caches them in {self.cache_dir}) …",
+                          file=self.stream or sys.stderr, flush=True)
+                    self.printed = True
+                    return
+        self._thread = threading.Thread(target=watch, name="compile-notice", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        """Stop watching (idempotent)."""
+        self._stop.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
