@@ -63,6 +63,7 @@ def test_run_of_many_cells_on_a_multicore_cpu_hints_at_sweep_workers(tmp_path, c
 def test_a_small_batch_on_a_default_gpu_gets_a_note_and_an_explicit_device_does_not(
         tmp_path, capsys, monkeypatch):
     import warp_metaboly.cli as cli
+    import warp_metaboly.cli_sweep as cli_sweep
     from warp_metaboly.sweep_plan import GPU_SMALL_CELLS, gpu_small_note
     assert gpu_small_note(5, "cpu") is None
     assert gpu_small_note(GPU_SMALL_CELLS, "cuda:0") is None
@@ -72,6 +73,7 @@ def test_a_small_batch_on_a_default_gpu_gets_a_note_and_an_explicit_device_does_
     # a GPU, only the note's condition (device not given) is tested
     seen = []
     monkeypatch.setattr(cli, "_gpu_small_note", lambda n, dev: seen.append((n, dev)))
+    monkeypatch.setattr(cli_sweep, "print_gpu_small_note", lambda n, dev: seen.append((n, dev)))
     cfg = tmp_path / "c.toml"
     cfg.write_text("[numerics]\nn_el = 6\nsteps_per_cycle = 4\ncycles = 0.5\noutput_every = 1\n"
                    "[[cell]]\nconfinement = 1.0\n")

@@ -519,7 +519,7 @@ def test_cpu_hint_only_where_other_cores_would_help():
 
 
 def test_the_device_is_checked_here_only_when_the_batches_run_here():
-    from warp_metaboly.sweep import _default_device
+    from warp_metaboly.sweep import default_device as _default_device
     with pytest.raises(ValueError, match="cuda:99"):
         _default_device("cuda:99")
     # --scheduler: the workers' GPUs, not the submitting machine's (a login node)

@@ -8,6 +8,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from .cli_common import device_arg, quiet_warp
+
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser("bench", help="benchmarks: stress (numerical stability matrix), "
@@ -64,10 +66,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run_scale_cmd(args) -> int:
-    from .cli import _device, _quiet_warp
-    _quiet_warp()
+    quiet_warp()
     from .throughput import run_scale
-    device = _device(args.device)
+    device = device_arg(args.device)
     n = args.cells or (10_000 if device.startswith("cuda") else 64)
     if n < 1 or not args.cycles > 0:
         print("warp-metaboly bench scale: --cells must be >= 1 and --cycles > 0",
@@ -80,10 +81,9 @@ def run_scale_cmd(args) -> int:
 
 
 def run_tp_cmd(args) -> int:
-    from .cli import _device, _quiet_warp
-    _quiet_warp()
+    quiet_warp()
     from .throughput import CPU_SIZES, GPU_SIZES, run_throughput
-    device = _device(args.device)
+    device = device_arg(args.device)
     sizes = args.sizes or (GPU_SIZES if device.startswith("cuda") else CPU_SIZES)
     if min(sizes) < 1 or args.steps < 1:
         print("warp-metaboly bench throughput: --sizes and --steps must be >= 1",
@@ -108,12 +108,11 @@ def run_tp_cmd(args) -> int:
 
 
 def run_wp_cmd(args) -> int:
-    from .cli import _device, _quiet_warp
     from .params import ConfigError
-    _quiet_warp()
+    quiet_warp()
     from .workprecision import run_work_precision
-    device = _device(args.device)
-    ref_device = (_device(args.reference_device, "--reference-device")
+    device = device_arg(args.device)
+    ref_device = (device_arg(args.reference_device, "--reference-device")
                   if args.reference_device else None)
     try:                # run_work_precision validates its scene before computing anything
         rep = run_work_precision(args.subset, args.out, device, confinement=args.confinement,
@@ -136,10 +135,9 @@ def run_wp_cmd(args) -> int:
 
 
 def run_stress_cmd(args) -> int:
-    from .cli import _device, _quiet_warp
-    _quiet_warp()
+    quiet_warp()
     from .stress import run_stress
-    device = _device(args.device)
+    device = device_arg(args.device)
     try:
         rep = run_stress(args.subset, args.out, device, groups=args.numerics)
     except ValueError as e:

@@ -22,7 +22,11 @@ import socket
 import sys
 from urllib.parse import urlsplit
 
+import numpy as np
+
+from .errors import ConfigError, ResumeError, SweepSpecError
 from .exitcodes import ExitCode, UserFacingError
+from .store_layout import NOT_COMPUTED, STORE_FORMAT
 
 PROG = "warp-metaboly"
 
@@ -63,7 +67,6 @@ def _resume_hint(store: str | None) -> str:
 def translate(e: BaseException, args) -> tuple[str, ExitCode] | None:
     """(message, exit code) for an exception a user can cause or meet; None for the others
     (they keep their traceback)."""
-    from .params import ConfigError
     store = _store_of(args)
     if isinstance(e, UserFacingError):
         return str(e), e.code
@@ -78,10 +81,7 @@ def translate(e: BaseException, args) -> tuple[str, ExitCode] | None:
                 ExitCode.INTERRUPTED)
     if isinstance(e, ConfigError):
         return str(e), ExitCode.BAD_INPUT
-    from .simulate import ResumeError
-    from .store import StoreExistsError, StoreLockedError
-    from .sweep import SweepSpecError
-    if isinstance(e, (ResumeError, SweepSpecError, StoreLockedError, StoreExistsError)):
+    if isinstance(e, (ResumeError, SweepSpecError)):
         return str(e), ExitCode.STORE
     if isinstance(e, json.JSONDecodeError) or (
             isinstance(e, UnicodeDecodeError) and store and os.path.isdir(store)):
@@ -206,9 +206,7 @@ def nothing_computed(store: str) -> bool:
     if not os.path.isfile(os.path.join(store, "status", "zarr.json")):
         return False
     try:
-        import numpy as np
-        import zarr
-        from .store import NOT_COMPUTED
+        import zarr  # here, not at the top: the CLI starts without loading zarr
         st = np.asarray(zarr.open_array(os.path.join(store, "status"), mode="r")[...])
     except Exception:  # noqa: BLE001 - unreadable: not provably empty, so kept
         return False
@@ -230,7 +228,6 @@ def skeleton(store: str) -> bool:
             attrs = json.loads(f.read().decode("utf-8")).get("attributes", {})
     except (OSError, ValueError):
         return False
-    from .store import STORE_FORMAT
     if attrs.get("store_format") != STORE_FORMAT:
         return False
     return not os.path.isfile(os.path.join(store, "status", "zarr.json"))

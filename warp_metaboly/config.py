@@ -224,7 +224,7 @@ def parse_toml(text: str, where: str) -> dict:
 # ---------------------------------------------------------------------------------------
 # value conversion
 
-def _convert(cls_name: str, key: str, value: Any, path: str) -> Any:
+def convert_field(cls_name: str, key: str, value: Any, path: str) -> Any:
     """One table value → its Python value in kernel units (no range checks here)."""
     base, optional = _KINDS[cls_name][key]
     if optional and isinstance(value, str) and value.strip().lower() == "none":
@@ -256,7 +256,7 @@ def _unknown(path: str, tbl: Mapping, allowed) -> None:
 def _convert_flat(cls_name: str, tbl: Mapping, path: str) -> dict:
     keys = tuple(_KINDS[cls_name])
     _unknown(path, tbl, keys)
-    return {k: _convert(cls_name, k, v, f"{path}.{k}") for k, v in tbl.items()}
+    return {k: convert_field(cls_name, k, v, f"{path}.{k}") for k, v in tbl.items()}
 
 
 def _convert_cell_table(tbl: Any, path: str, extra: bool) -> tuple[dict, dict, dict]:
@@ -283,12 +283,12 @@ def _convert_cell_table(tbl: Any, path: str, extra: bool) -> tuple[dict, dict, d
                 raise ConfigError(p, value, f"must be an integer in [1, {MAX_REPLICATES}]")
             extras["replicates"] = value
         else:
-            values[key] = _convert("Cell", key, value, p)
+            values[key] = convert_field("Cell", key, value, p)
             prov[key] = p
     return values, prov, extras
 
 
-def _convert_grid(tbl: Any) -> list[tuple[str, list, list[str]]]:
+def convert_grid(tbl: Any) -> list[tuple[str, list, list[str]]]:
     """[grid] → axes [(field key, values, source paths)] in file order."""
     tbl = _require_table(tbl, "grid")
     _unknown("grid", tbl, CELL_KEYS)
@@ -305,7 +305,7 @@ def _convert_grid(tbl: Any) -> list[tuple[str, list, list[str]]]:
         path = f"grid.{dotted}"
         if not isinstance(values, list) or not values:
             raise ConfigError(path, values, "must be a non-empty array of values")
-        conv = [_convert(cls_name, key, v, f"{path}[{j}]") for j, v in enumerate(values)]
+        conv = [convert_field(cls_name, key, v, f"{path}[{j}]") for j, v in enumerate(values)]
         seen: dict = {}             # a set, not a scan of the values before: O(n) for long axes
         for j, v in enumerate(conv):
             h = _hashable(v)
@@ -400,7 +400,7 @@ def config_from_dict(d: Mapping[str, Any]) -> RunConfig:
         if got is not failed:
             entries.append(got + (f"cell[{i}]",))
 
-    axes = attempt(_convert_grid, d["grid"]) if "grid" in d else []
+    axes = attempt(convert_grid, d["grid"]) if "grid" in d else []
     grid_ok = axes is not failed
     if not grid_ok:
         axes, base_ok = [], False

@@ -1,7 +1,9 @@
-"""The error a bad parameter raises, and the range checks that raise it.
+"""The errors of bad input, and the range checks that raise them.
 
 Every check names the field, the value and the allowed range (``ConfigError``, a
-``ValueError``), before any compute; the CLI reports it with exit code 2 (``BAD_INPUT``).
+``ValueError``), before any compute; the CLI reports it with exit code 2 (``BAD_INPUT``). A
+store that cannot be resumed with the config or spec given raises :class:`ResumeError` (a run)
+or :class:`SweepSpecError` (a sweep); the CLI reports those with exit code 3 (``STORE``).
 """
 from __future__ import annotations
 
@@ -42,3 +44,11 @@ def check_int(name: str, value: Any, lo: int, hi: int) -> int:
     if not lo <= value <= hi:
         raise ConfigError(name, value, f"must be an integer in [{lo}, {hi}]")
     return value
+
+
+class ResumeError(ValueError):
+    """A store cannot be resumed with this configuration."""
+
+
+class SweepSpecError(ValueError):
+    """A store cannot be resumed with this spec (or by this version)."""

@@ -22,6 +22,7 @@ from . import __version__, geometry
 from .activation import pattern_digests
 from .batch import SQUEEZE_CLEARANCE, Batch, make_batch, prep_steps, run_steps
 from .budget_terms import BudgetAccumulator, write_budget
+from .errors import ResumeError
 from .integrity import (RUN_END_ARRAYS, RUN_PREP_ARRAYS, StoreIntegrityError, damage_message,
                         require_intact, verify_store)
 from .kernels import assemble as A
@@ -454,11 +455,6 @@ def _rewrite_coords(writer, report, coords: dict, u: np.ndarray) -> None:
             if name == "capillary_radius":
                 vals = np.where(np.isinf(vals), np.nan, vals)
             writable(g[name])[...] = vals.astype(object) if vals.dtype.kind in "UO" else vals
-
-
-class ResumeError(ValueError):
-    """A store cannot be resumed with this configuration."""
-
 
 
 def _fill_from_store(frames: Frames, g, j: int) -> None:

@@ -47,16 +47,30 @@ import math
 import os
 import sys
 import time
+import itertools
 import tomllib
 from dataclasses import dataclass
 from typing import Any, Callable, Mapping
 
 import numpy as np
+import warp as wp
 
-from . import __version__
-from .config import (FIELD_QUANTITIES, RunConfig, config_from_dict, dump_toml)
-from .params import ConfigError, to_dict
+from . import __version__, gait, geometry
+from .activation import pattern_digests
+from .batch import make_batch, run_steps
+from .config import (FIELD_QUANTITIES, MAX_REPORTED, NUMERICS_KEYS, ConfigErrors, RunConfig,
+                     config_from_dict, convert_field, dump_toml, load_document)
+from .errors import SweepSpecError
+from .integrity import SWEEP_BATCH_ARRAYS, StoreIntegrityError, damage_message, verify_store
+from .note4 import contact_xi
+from .params import ConfigError, numerics_from_dict, to_dict
+from .simulate import prep_protocol, simulate
+from .solver import STATUS_NAMES
+from .store import (check_replaceable, json_safe, refuse_resume_overwrite, remove_store,
+                    store_lock, writable)
+from .sweep_store import create_sweep_store, finalize, open_sweep, point_status, write_batch
 from .units import QUANTITIES
+from .warpinit import init_warp, resolve_device
 
 __all__ = ["SweepSpec", "load_sweep", "sweep_from_dict", "point_coords", "plan_batches",
            "auto_batch_size", "run_sweep", "run_batch", "SweepResult", "SweepSpecError",
@@ -68,10 +82,6 @@ MAX_AUTO_BATCH_GPU = 4096
 AUTO_BATCH_CPU = 16
 #: coordinates every sweep store has, varied or not (the phase diagrams' axes)
 ALWAYS_COORDS = ("confinement", "mu_bar", "zeta", "activation_shear", "activation_period")
-
-
-class SweepSpecError(ValueError):
-    """A store cannot be resumed with this spec (or by this version)."""
 
 
 @dataclass(frozen=True)
@@ -112,8 +122,6 @@ class SweepSpec:
 
     def digest(self) -> str:
         """sha256 over the expanded configuration and the options that change numbers."""
-        from .store import json_safe
-        from .activation import pattern_digests
         payload = {"config": self.config.raw, "trajectories": self.trajectories,
                    "gait_tol": self.gait_tol}
         if self.blocks:
@@ -129,7 +137,6 @@ def sweep_from_dict(doc: Mapping[str, Any]) -> SweepSpec:
     """A :class:`SweepSpec` from a parsed TOML document; every problem raises
     :class:`~warp_metaboly.params.ConfigError` naming the field, before any compute (all of
     them at once: ``config.ConfigErrors``, the [sweep] options' with the config's)."""
-    from .config import MAX_REPORTED, ConfigErrors
     if not isinstance(doc, Mapping):
         raise ConfigError("(spec)", doc, "must be a table")
     errors: list[ConfigError] = []
@@ -194,9 +201,6 @@ def sweep_from_dict(doc: Mapping[str, Any]) -> SweepSpec:
 def _numerics_grid(tbl, base_tbl) -> tuple[tuple, tuple]:
     """[grid.numerics] → (axes ((key, values), …), blocks (Numerics, …)) in product order
     (first key slowest), each block the spec's [numerics] with that combination."""
-    import itertools
-    from .config import NUMERICS_KEYS, _convert
-    from .params import numerics_from_dict
     if not isinstance(tbl, Mapping) or not tbl:
         raise ConfigError("grid.numerics", tbl, "must be a table of arrays of values")
     axes = []
@@ -206,11 +210,11 @@ def _numerics_grid(tbl, base_tbl) -> tuple[tuple, tuple]:
             raise ConfigError(path, values, f"unknown key; allowed keys: {', '.join(NUMERICS_KEYS)}")
         if not isinstance(values, list) or not values:
             raise ConfigError(path, values, "must be a non-empty array of values")
-        conv = [_convert("Numerics", key, v, f"{path}[{j}]") for j, v in enumerate(values)]
+        conv = [convert_field("Numerics", key, v, f"{path}[{j}]") for j, v in enumerate(values)]
         if len(set(map(repr, conv))) != len(conv):
             raise ConfigError(path, values, "grid values must be distinct")
         axes.append((key, tuple(conv)))
-    base = {k: _convert("Numerics", k, v, f"numerics.{k}") for k, v in dict(base_tbl).items()} \
+    base = {k: convert_field("Numerics", k, v, f"numerics.{k}") for k, v in dict(base_tbl).items()} \
         if isinstance(base_tbl, Mapping) else {}
     blocks = []
     for combo in itertools.product(*[v for _, v in axes]):
@@ -228,7 +232,6 @@ def _numerics_grid(tbl, base_tbl) -> tuple[tuple, tuple]:
 def load_sweep(source) -> SweepSpec:
     """A sweep spec from a TOML path or TOML text (as :func:`config.load_config`; a
     ``PathLike`` is always a path)."""
-    from .config import load_document
     return sweep_from_dict(load_document(source))
 
 
@@ -251,7 +254,6 @@ def _flat(cell) -> dict:
     if p is None:
         d["wall_profile"] = ""
     else:
-        import hashlib
         digest = hashlib.sha256(repr((p.z, p.r)).encode()).hexdigest()[:8]
         d["wall_profile"] = f"{p.source or 'profile'} [{digest}]"
         d["confinement"] = cell.wall_confinement
@@ -309,7 +311,7 @@ def point_coords(spec: SweepSpec) -> dict[str, tuple[np.ndarray, str, str]]:
     nb = len(spec.blocks)
     tiled = {k: (np.tile(v, nb), u, d) for k, (v, u, d) in out.items()}
     tiled["point"] = (np.arange(n * nb, dtype=np.int64),) + out["point"][1:]
-    labels = [", ".join(f"{k}={_num_label(getattr(b, k))}" for k, _ in spec.numerics_axes)
+    labels = [", ".join(f"{k}={numerics_label(getattr(b, k))}" for k, _ in spec.numerics_axes)
               for b in spec.blocks]
     tiled["name"] = (np.array([f"{lab}, {nm}" if nm else lab for lab in labels
                                for nm in cfg.names], dtype=str),) + out["name"][1:]
@@ -321,7 +323,7 @@ def point_coords(spec: SweepSpec) -> dict[str, tuple[np.ndarray, str, str]]:
     return tiled
 
 
-def _num_label(v) -> str:
+def numerics_label(v) -> str:
     return f"{v:g}" if isinstance(v, float) else str(v)
 
 
@@ -331,7 +333,6 @@ def plan_batches(n_points: int, batch_size: int) -> list[tuple[int, int]]:
 
 
 def _bytes_per_cell(spec: SweepSpec) -> int:
-    from .batch import make_batch
     num = max(spec.all_numerics, key=lambda m: m.n_el * m.n_gauss)
     b = make_batch([spec.config.cells[0]], num, device="cpu")
     return int(sum(a.capacity for a in b.arrays.values())) * 4
@@ -359,7 +360,6 @@ def auto_batch_size(spec: SweepSpec, device: str, n_workers: int = 1) -> int:
     n = spec.n_points
     per_worker = max(1, math.ceil(n / max(1, n_workers)))
     if device.startswith("cuda"):
-        import warp as wp
         free = wp.get_device(device).free_memory
         cap = max(1, min(MAX_AUTO_BATCH_GPU, int(0.5 * free // _bytes_per_cell(spec))))
     else:
@@ -374,8 +374,6 @@ def summarize(frames, cells, gait_tol: float) -> dict[str, np.ndarray]:
     """(values, status): the per-point summaries (:data:`sweep_store.SUMMARIES`) and
     ``speed_cycle`` of a batch's frames, through the gait module (cells without a valid
     gait get NaN), and the worst status per point."""
-    from . import gait
-    from .note4 import contact_xi
     C = len(cells)
     radius = np.array([c.capillary_radius if c.has_wall else math.nan for c in cells])
     d = {"t": frames.t, "rho": frames.fields["rho"], "z": frames.fields["z"],
@@ -421,7 +419,6 @@ def _task_device(device: str) -> str:
     """Worker k of a LocalCluster takes GPU k mod n (dask_cuda workers see one GPU)."""
     if device != "cuda":
         return device
-    import warp as wp
     n = wp.get_cuda_device_count()
     # dask-cuda gives each worker its own CUDA_VISIBLE_DEVICES with its GPU first
     if n <= 1 or os.environ.get("WM_DASK_CUDA") == "1":
@@ -439,10 +436,7 @@ def run_batch(store: str, spec_text: str, lo: int, hi: int, device: str,
               session: int, batch: int = 0, on_step=None) -> dict:
     """Simulate points lo..hi−1 of the spec and write them (status last). Returns
     ``{"lo", "hi", "failed", "wall_time", "device"}``. Runs in any process."""
-    from .warpinit import init_warp
     init_warp()
-    from .simulate import simulate
-    from .sweep_store import write_batch
     spec = _spec_from_text(spec_text)
     cfg = spec.config
     dev = _task_device(device)
@@ -480,21 +474,17 @@ class SweepResult:
     device: str
 
 
-def _default_device(device: str | None, local: bool = True) -> str:
+def default_device(device: str | None, local: bool = True) -> str:
     """"cuda" (every GPU, shared out by :func:`_task_device`) when present, else "cpu"; a
     named device is checked against this machine (ValueError) when the batches run here
     (``local``): with ``--scheduler`` they run on the cluster's workers, which may have GPUs
     that the submitting machine (a login node) lacks."""
-    from .warpinit import resolve_device
     if device in (None, "auto"):
         return "cuda" if resolve_device(None) != "cpu" else "cpu"
     return resolve_device(device) if local else device
 
 
 def _store_attrs(spec: SweepSpec, device: str, batch_size: int) -> dict:
-    import warp as wp
-    from .simulate import prep_protocol
-    from .solver import STATUS_NAMES
     return {"kind": "sweep", "spec": spec.document, "spec_toml": spec.text,
             "spec_digest": spec.digest(), "description": spec.config.raw.get("description", ""),
             "numerics": to_dict(spec.config.numerics), "package_version": __version__,
@@ -507,7 +497,7 @@ def _store_attrs(spec: SweepSpec, device: str, batch_size: int) -> dict:
             "sessions": []}
 
 
-def _check_resumable(g, spec: SweepSpec, store: str) -> None:
+def check_resumable(g, spec: SweepSpec, store: str) -> None:
     a = g.attrs
     if a.get("spec_digest") != spec.digest():
         raise SweepSpecError(f"store {store!r} was made from a different spec (digest "
@@ -531,14 +521,9 @@ def run_sweep(spec: SweepSpec, store: str, *, resume: bool = False, overwrite: b
     ``progress(done, total, failed, elapsed)`` after every batch; ``on_batch(info)`` with
     :func:`run_batch`'s return; ``on_step(lo, hi, step, steps)`` inside each batch (in this
     process only: a Dask worker reports per batch). ``batch_size`` overrides the spec's (new stores only)."""
-    from .store import check_replaceable, remove_store, store_lock
-    from .sweep_store import (create_sweep_store, finalize, open_sweep, point_status)
-    from . import geometry
-    from .batch import run_steps
     store = os.fspath(store)
-    device = _default_device(device or spec.config.device, local=scheduler is None)
+    device = default_device(device or spec.config.device, local=scheduler is None)
     n = spec.n_points
-    from .store import refuse_resume_overwrite
     refuse_resume_overwrite(resume, overwrite)
     exists = os.path.lexists(store)
     if exists and not (resume or overwrite):
@@ -550,7 +535,7 @@ def run_sweep(spec: SweepSpec, store: str, *, resume: bool = False, overwrite: b
     with store_lock(store):
         if exists and resume:
             g = open_sweep(store, "r+")
-            _check_resumable(g, spec, store)
+            check_resumable(g, spec, store)
             bs = int(g.attrs["batch_size"])
             bad_batches = _repair_for_resume(g, spec, store)
         else:
@@ -601,9 +586,6 @@ def _repair_for_resume(g, spec: SweepSpec, store: str) -> set[int]:
     """Verify a store to resume: damaged coordinates are written again from the spec, and
     the batches (point-axis chunk indices) with a missing or bad chunk are returned, to be
     recomputed; lost metadata is refused (integrity.StoreIntegrityError)."""
-    from . import geometry
-    from .integrity import SWEEP_BATCH_ARRAYS, StoreIntegrityError, damage_message, verify_store
-    from .store import writable
     rep = verify_store(store)
     if rep.metadata:
         raise StoreIntegrityError(damage_message(rep).split("\n")[0] + "\nA resume cannot "
@@ -649,7 +631,6 @@ def _execute(todo, bs, store, text, device, session, workers, scheduler, on_step
     cluster = None
     if scheduler is not None:
         client = Client(scheduler)
-        from .sweep_plan import threads_note
         note = threads_note(client.nthreads())
         if note:
             print(note, file=sys.stderr, flush=True)
@@ -666,6 +647,20 @@ def _execute(todo, bs, store, text, device, session, workers, scheduler, on_step
         client.close()
         if cluster is not None:
             cluster.close()
+
+
+def threads_note(nthreads: dict) -> str | None:
+    """A note when a scheduler's workers have several threads (``dask worker``'s default is
+    one per core): a worker's batches then take turns on its device
+    (:func:`warp_metaboly.warpinit.device_lock`, since Warp's graph capture is per device),
+    so only processes add speed. ``nthreads``: ``Client.nthreads()``, worker → threads."""
+    many = sorted(n for n in nthreads.values() if n > 1)
+    if not many:
+        return None
+    return (f"note: {len(many)} of the scheduler's {len(nthreads)} workers have several "
+            f"threads (up to {many[-1]}); a worker runs one batch at a time per device (Warp's "
+            f"graph capture is per device), so its other threads only wait: start workers "
+            f"with --nthreads 1 (and more of them) to use more cores")
 
 
 def _local_cluster(workers: int, device: str):

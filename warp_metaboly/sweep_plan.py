@@ -14,13 +14,22 @@ of points; the sweep itself validates every point before computing.
 from __future__ import annotations
 
 import os
+import random
+import re
 from dataclasses import dataclass
 from typing import Mapping
 
 import numpy as np
 
+from . import resources
 from .batch import prep_steps, run_steps
+from .cli_errors import skeleton
+from .config import MAX_REPLICATES, ConfigErrors, config_from_dict, convert_grid
+from .errors import ConfigError, SweepSpecError
+from .resolution import spec_note
 from .simulate import REST_STEPS, REST_STEPS_PER_CYCLE
+from .sweep import batch_size_for, check_resumable, numerics_label, sweep_from_dict
+from .sweep_store import open_sweep, point_status
 
 
 @dataclass(frozen=True)
@@ -115,7 +124,6 @@ def _entries_raw(doc) -> list | None:
 
 
 def _replicates(entry) -> int:
-    from .config import MAX_REPLICATES
     r = entry.get("replicates", 1)
     ok = isinstance(r, int) and not isinstance(r, bool) and 1 <= r <= MAX_REPLICATES
     return r if ok else 1
@@ -145,8 +153,6 @@ def _reduced(doc, axes, values: dict[int, list], sweep_opts: bool) -> dict:
 
 def _remap(errors, axes, index_maps: dict[int, list[int]]) -> list:
     """Errors of a reduced document with their grid indices as in the full one."""
-    import re
-    from .params import ConfigError
     names = {".".join(p): i for i, (p, _) in enumerate(axes)}
     out = []
     for e in errors:
@@ -167,10 +173,6 @@ def outline(doc, check: bool = True, sample: int = SAMPLE_POINTS, seed: int = 0)
     at random, every problem found raised at once (``config.ConfigErrors``); the options,
     the numerics blocks and the entries are validated either way (``base``). A spec that
     passes may still hold a bad combination elsewhere: the run validates every point."""
-    import random
-    from .config import ConfigErrors, _convert_grid, config_from_dict
-    from .params import ConfigError
-    from .sweep import sweep_from_dict
     if not isinstance(doc, Mapping):
         return None
     axes, entries = _grid_axes_raw(doc), _entries_raw(doc)
@@ -197,7 +199,7 @@ def outline(doc, check: bool = True, sample: int = SAMPLE_POINTS, seed: int = 0)
         grid = {k: v for k, v in dict(doc.get("grid", {})).items() if k != "numerics"}
         if grid:
             try:                                  # units and distinctness of every value
-                _convert_grid(grid)
+                convert_grid(grid)
             except ConfigError as e:
                 errors.append(e)
         for i, (_, vals) in enumerate(axes):
@@ -234,19 +236,17 @@ def outline(doc, check: bool = True, sample: int = SAMPLE_POINTS, seed: int = 0)
 def grid_axes(spec) -> list[tuple[str, int]]:
     """(axis, length) of the spec's [grid] product in expansion order (first slowest),
     [grid.numerics] first (its blocks are the slowest axis of all); the axes as the config
-    parser reads them (``config._convert_grid``)."""
-    from .config import _convert_grid
+    parser reads them (``config.convert_grid``)."""
     out = [(f"numerics.{k}", len(v)) for k, v in spec.numerics_axes]
     grid = {k: v for k, v in (spec.document.get("grid") or {}).items() if k != "numerics"}
     if grid:
-        out += [(key, len(values)) for key, values, _ in _convert_grid(grid)]
+        out += [(key, len(values)) for key, values, _ in convert_grid(grid)]
     return out
 
 
 def sweep_estimate(spec, device: str, batch_size: int, workers: int | None = None):
     """:func:`resources.estimate` of a sweep (a spec or an :class:`Outline`): batches of
     ``batch_size`` points, ``workers`` at once (one on a device of its own otherwise)."""
-    from . import resources
     return resources.estimate([(m, spec.n_cells) for m in spec.all_numerics], device,
                               batch_size=batch_size, parallel=workers or 1, kind="sweep",
                               trajectories=spec.trajectories)
@@ -261,9 +261,6 @@ def store_progress(spec, store: str) -> StoreProgress | None:
     """The progress of an existing sweep store (None: no store there)."""
     if not os.path.exists(store):
         return None
-    from .sweep import SweepSpecError, _check_resumable
-    from .sweep_store import open_sweep, point_status
-    from .cli_errors import skeleton
     if skeleton(store):
         # its creation stopped before the status array (a full disk, a kill): no point done
         return StoreProgress(0, spec.n_points, True, "its creation was interrupted before "
@@ -275,7 +272,7 @@ def store_progress(spec, store: str) -> StoreProgress | None:
                           f"expanded); --resume checks it")
     else:
         try:
-            _check_resumable(g, spec, store)
+            check_resumable(g, spec, store)
             ok, why = True, ""
         except SweepSpecError as e:
             ok, why = False, str(e)
@@ -302,7 +299,6 @@ def cpu_hint(spec, device: str, workers: int | None, scheduler: str | None = Non
     """A hint to use the other cores: Warp's CPU backend runs a launch on one thread, so a
     CPU sweep in this process uses one core however many the machine has; ``--workers N``
     runs N batches at once, with the same numbers (tests/test_sweep.py)."""
-    from .sweep import batch_size_for
     cores = cores if cores is not None else (os.cpu_count() or 1)
     if device != "cpu" or workers or scheduler or cores < 2:
         return None
@@ -312,20 +308,6 @@ def cpu_hint(spec, device: str, workers: int | None, scheduler: str | None = Non
     n = min(cores, batches)
     return (f"{_ONE_CORE.format(cores=cores)}: --workers {n} runs {n} of the {batches} "
             f"batches at once (same numbers)")
-
-
-def threads_note(nthreads: dict) -> str | None:
-    """A note when a scheduler's workers have several threads (``dask worker``'s default is
-    one per core): a worker's batches then take turns on its device
-    (:func:`warp_metaboly.warpinit.device_lock`, since Warp's graph capture is per device),
-    so only processes add speed. ``nthreads``: ``Client.nthreads()``, worker → threads."""
-    many = sorted(n for n in nthreads.values() if n > 1)
-    if not many:
-        return None
-    return (f"note: {len(many)} of the scheduler's {len(nthreads)} workers have several "
-            f"threads (up to {many[-1]}); a worker runs one batch at a time per device (Warp's "
-            f"graph capture is per device), so its other threads only wait: start workers "
-            f"with --nthreads 1 (and more of them) to use more cores")
 
 
 #: below this many cells a GPU run gets :func:`gpu_small_note`: about where one CPU core
@@ -369,8 +351,6 @@ _BLOCK_SHOWN = ("n_el", "steps_per_cycle", "precision", "solver", "cycles")
 def describe(spec, store: str, device: str, workers: int | None = None,
              batch_size: int | None = None, source: str = "") -> str:
     """The plan, as the lines ``--dry-run`` prints."""
-    from .sweep import _num_label, batch_size_for
-    from .resolution import spec_note
     lines = []
     desc = spec.document.get("description", "")
     lines.append(f"spec: {source}" + (f" ({desc})" if desc else ""))
@@ -390,7 +370,7 @@ def describe(spec, store: str, device: str, workers: int | None = None,
         cell_steps += per * n_pts
         tag = f"block {b}: " if spec.blocks else ""
         # the other swept numerics (n_gauss, tolerances …), else two blocks read the same
-        other = "".join(f", {k} {_num_label(getattr(num, k))}" for k, _ in spec.numerics_axes
+        other = "".join(f", {k} {numerics_label(getattr(num, k))}" for k, _ in spec.numerics_axes
                         if k not in _BLOCK_SHOWN)
         lines.append(
             f"{tag}n_el {num.n_el}, Δt = T/{num.steps_per_cycle}, {num.precision}, "
@@ -407,7 +387,6 @@ def describe(spec, store: str, device: str, workers: int | None = None,
     except Exception as e:  # noqa: BLE001 - e.g. no such CUDA device: say so, plan the rest
         lines.append(f"batches: not planned for {device}: {e}")
     if bs is not None:
-        from . import resources
         est = sweep_estimate(spec, device, bs, workers)
         lines += resources.describe(est)
         lines += resources.check(est, store, dry_run=True)
