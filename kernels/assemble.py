@@ -1,8 +1,11 @@
 """Batched energy, gradient and banded-Hessian kernels of the step functional R_Δt (Eq. 49).
 
-``build(dtype, features)`` returns the kernels of one compiled variant; terms a scene does not
-need (no wall, no friction, no plug, no activity, no wall profile) are removed with
-``wp.static`` rather than multiplied by zero. Variants are cached per (dtype, features).
+Kernel families, each a factory cached per (dtype, features): ``point_funcs`` (the point-level
+densities and types every family shares), ``prep_kernels`` (per step), ``eval_kernels`` (R_Δt
+and its gradient), ``observe_kernels`` and ``hessian_kernels`` (point Hessians and the band);
+``build(dtype, features)`` returns all of one variant by name. Terms a scene does not need (no
+wall, no friction, no plug, no activity, no wall profile) are removed with ``wp.static``
+rather than multiplied by zero.
 
 Layout (one batch = C cells with the same knot vector):
 - state ``x[c, 4·I + f]``, control point I, field f ∈ (ρ, z, ψ, γ) = 0..3;
@@ -12,7 +15,7 @@ Layout (one batch = C cells with the same knot vector):
   previous state (ρⁿ, zⁿ, ψⁿ, γⁿ), ``kappa[c, q]`` [D5], ``v0q[c, q]`` [D7];
 - wall profiles [D8]: ``wall[c, i]`` = (z_i, r_i − r(0), m_i), the samples of cell c's
   r(z), their offsets from r(0) and the PCHIP node slopes (``batch.wall_table``), n_c =
-  ``cp.wall_n`` of them (0: no profile);
+  ``CellParams.wall_n`` of them (0: no profile);
 - basis: ``first[q]`` (first of the 4 nonzero basis functions) and ``Nb[q, j, d]``.
 Evaluation is three passes: per point (values and local partials), per cell (sums, the
 global multipliers of the volume and flow-rate terms), per DOF (gather, no atomics, so sums
@@ -175,7 +178,10 @@ def cell_param_types(dtype):
 
 
 @functools.cache
-def build(dtype, features: Features):
+def point_funcs(dtype, features: Features):
+    """The point-level funcs and types of one (dtype, features) variant: ξ from the
+    control points, a point's constants (:class:`PointConsts`), the densities of every
+    term and their sums (what ``wp.grad`` differentiates), the wall at a point."""
     WALL, FRICTION, PLUG, ACTIVE = features.wall, features.friction, features.plug, features.activity
     PROFILE = features.profile
     vec9 = wp.types.vector(length=NXI, dtype=dtype)
@@ -394,6 +400,18 @@ def build(dtype, features: Features):
             pc = wall_local(c, z, int(cp.wall_n), wall, pc)
         return pc
 
+    return dict(WALL=WALL, FRICTION=FRICTION, PLUG=PLUG, ACTIVE=ACTIVE, PROFILE=PROFILE, vec9=vec9, vec9d=vec9d, vec6=vec6, vec4=vec4, vecT=vecT, f64=f64, ZERO=ZERO, PointConsts=PointConsts, CellParams=CellParams, cell_params=cell_params, wall_at_point=wall_at_point, wall_at=wall_at, point_terms=point_terms, point_local=point_local, point_volume=point_volume, point_flow=point_flow, point_total=point_total, local_xi=local_xi, wall_local=wall_local, pack=pack)
+
+
+@functools.cache
+def prep_kernels(dtype, features: Features):
+    """The per-step preparation [D5–D9]: clock, wall and ramp, the activation's β̇ and v⁰, the previous state at the points, κ and the gauge drags."""
+    P = point_funcs(dtype, features)
+    (WALL, FRICTION, PLUG, ACTIVE, PROFILE, vec9, vec9d, vec6, vec4, vecT, f64, ZERO) = (
+        P["WALL"], P["FRICTION"], P["PLUG"], P["ACTIVE"], P["PROFILE"], P["vec9"], P["vec9d"], P["vec6"], P["vec4"], P["vecT"], P["f64"], P["ZERO"])
+    (PointConsts, CellParams, cell_params, wall_at_point, wall_at, point_terms, point_local, point_volume, point_flow, point_total, local_xi, wall_local, pack) = (
+        P["PointConsts"], P["CellParams"], P["cell_params"], P["wall_at_point"], P["wall_at"], P["point_terms"], P["point_local"], P["point_volume"], P["point_flow"], P["point_total"], P["local_xi"], P["wall_local"], P["pack"])
+
     # --- per-step preparation ------------------------------------------------------------
     @wp.func
     def set_time(c: int, step: int, cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype)):
@@ -560,6 +578,18 @@ def build(dtype, features: Features):
         stepv[c, S_CGPSI] = cgp
         S[c, 2] = f64(cgz) / f64(cp.dt)
         S[c, 3] = f64(cgp) / f64(cp.dt)
+
+    return dict(k_set_time=k_set_time, k_set_time_arr=k_set_time_arr, k_beta=k_beta, k_v0=k_v0, k_old_values=k_old_values, k_kappa=k_kappa, k_gauge=k_gauge)
+
+
+@functools.cache
+def eval_kernels(dtype, features: Features):
+    """The evaluation of R_Δt and its gradient: per point, per cell, the gathers onto the control points (per row on CUDA, per cell on the CPU) and the BC projection."""
+    P = point_funcs(dtype, features)
+    (WALL, FRICTION, PLUG, ACTIVE, PROFILE, vec9, vec9d, vec6, vec4, vecT, f64, ZERO) = (
+        P["WALL"], P["FRICTION"], P["PLUG"], P["ACTIVE"], P["PROFILE"], P["vec9"], P["vec9d"], P["vec6"], P["vec4"], P["vecT"], P["f64"], P["ZERO"])
+    (PointConsts, CellParams, cell_params, wall_at_point, wall_at, point_terms, point_local, point_volume, point_flow, point_total, local_xi, wall_local, pack) = (
+        P["PointConsts"], P["CellParams"], P["cell_params"], P["wall_at_point"], P["wall_at"], P["point_terms"], P["point_local"], P["point_volume"], P["point_flow"], P["point_total"], P["local_xi"], P["wall_local"], P["pack"])
 
     # --- evaluation ------------------------------------------------------------------------
     @wp.kernel(enable_backward=False, module="unique")
@@ -801,6 +831,18 @@ def build(dtype, features: Features):
         g[c, a] = m2
         g[c, a + 4] = m2
 
+    return dict(k_point=k_point, k_reduce=k_reduce, k_gather_grad=k_gather_grad, k_gather=k_gather, k_gather_grad_cells=k_gather_grad_cells, k_gather_cells=k_gather_cells, k_project=k_project)
+
+
+@functools.cache
+def observe_kernels(dtype, features: Features):
+    """The per-cell observables of a step (``k_observe``)."""
+    P = point_funcs(dtype, features)
+    (WALL, FRICTION, PLUG, ACTIVE, PROFILE, vec9, vec9d, vec6, vec4, vecT, f64, ZERO) = (
+        P["WALL"], P["FRICTION"], P["PLUG"], P["ACTIVE"], P["PROFILE"], P["vec9"], P["vec9d"], P["vec6"], P["vec4"], P["vecT"], P["f64"], P["ZERO"])
+    (PointConsts, CellParams, cell_params, wall_at_point, wall_at, point_terms, point_local, point_volume, point_flow, point_total, local_xi, wall_local, pack) = (
+        P["PointConsts"], P["CellParams"], P["cell_params"], P["wall_at_point"], P["wall_at"], P["point_terms"], P["point_local"], P["point_volume"], P["point_flow"], P["point_total"], P["local_xi"], P["wall_local"], P["pack"])
+
     @wp.kernel(enable_backward=False, module="unique")
     def k_observe(nq: int, x: wp.array2d(dtype=dtype), first: wp.array(dtype=wp.int32),
                   Nb: wp.array3d(dtype=dtype), cellp: wp.array2d(dtype=dtype),
@@ -868,6 +910,18 @@ def build(dtype, features: Features):
         out[c, 11] = co
         out[c, 12] = fr
         out[c, 13] = mo
+
+    return dict(k_observe=k_observe)
+
+
+@functools.cache
+def hessian_kernels(dtype, features: Features):
+    """The banded Hessian: the point Hessians (per point; by lanes on CUDA) and the band assembly (per row, per cell, or by block)."""
+    P = point_funcs(dtype, features)
+    (WALL, FRICTION, PLUG, ACTIVE, PROFILE, vec9, vec9d, vec6, vec4, vecT, f64, ZERO) = (
+        P["WALL"], P["FRICTION"], P["PLUG"], P["ACTIVE"], P["PROFILE"], P["vec9"], P["vec9d"], P["vec6"], P["vec4"], P["vecT"], P["f64"], P["ZERO"])
+    (PointConsts, CellParams, cell_params, wall_at_point, wall_at, point_terms, point_local, point_volume, point_flow, point_total, local_xi, wall_local, pack) = (
+        P["PointConsts"], P["CellParams"], P["cell_params"], P["wall_at_point"], P["wall_at"], P["point_terms"], P["point_local"], P["point_volume"], P["point_flow"], P["point_total"], P["local_xi"], P["wall_local"], P["pack"])
 
     # --- Hessian -------------------------------------------------------------------------
     HREL = 1e-5 if dtype == wp.float64 else 3e-3
@@ -1125,12 +1179,17 @@ def build(dtype, features: Features):
                 band[c, i, k] = acc
             block_sync_a()
 
-    return dict(k_set_time=k_set_time, k_set_time_arr=k_set_time_arr, k_beta=k_beta, k_v0=k_v0, k_old_values=k_old_values, k_kappa=k_kappa,
-                k_gauge=k_gauge, k_point=k_point, k_observe=k_observe, k_reduce=k_reduce, k_gather_grad=k_gather_grad,
-                k_gather=k_gather, k_project=k_project,
-                k_point_hess=k_point_hess, k_point_hess_block=k_point_hess_block, k_band_fields=k_band_fields,
-                k_band_cells=k_band_cells, k_band_block=k_band_block, k_gather_cells=k_gather_cells,
-                k_gather_grad_cells=k_gather_grad_cells,
-                point_terms=point_terms,
-                local_xi=local_xi, pack=pack, wall_at=wall_at, vec9=vec9, vec6=vec6, vec4=vec4,
-                vecT=vecT)
+    return dict(k_point_hess=k_point_hess, k_point_hess_block=k_point_hess_block, k_band_fields=k_band_fields, k_band_cells=k_band_cells, k_band_block=k_band_block)
+
+
+@functools.cache
+def build(dtype, features: Features):
+    """Every kernel of one (dtype, features) variant by name, with the vector types
+    ``vec9``, ``vec6``, ``vec4``, ``vecT`` (the families are cached on their own)."""
+    P = point_funcs(dtype, features)
+    K = dict(point_terms=P["point_terms"], local_xi=P["local_xi"], pack=P["pack"],
+             wall_at=P["wall_at"], vec9=P["vec9"], vec6=P["vec6"], vec4=P["vec4"],
+             vecT=P["vecT"])
+    for family in (prep_kernels, eval_kernels, observe_kernels, hessian_kernels):
+        K.update(family(dtype, features))
+    return K
