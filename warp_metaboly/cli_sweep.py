@@ -50,24 +50,49 @@ def _nothing():
 
 
 def _progress():
-    """The sweep's progress (:class:`warp_metaboly.progress.Progress`, points): a bar on a
-    terminal, a line per 10 % else, with the failures so far; and, inside a long batch, its
-    step count at most every 10 s (``report.steps``, for ``run_sweep``'s ``on_step``)."""
-    from .progress import Progress
+    """The sweep's progress: a bar (:class:`warp_metaboly.progress.Progress`, points, the
+    failures so far) when stderr is a terminal; else one line per batch at most every 5 s,
+    with the rate and ETA once a point of this call is done (a resumed store's first report
+    gives neither). Inside a long batch, its step count at most every 10 s (``report.steps``,
+    for ``run_sweep``'s ``on_step``)."""
+    from .progress import Progress, stderr_is_terminal
     failed = [0]
-    bar = Progress("sweep", unit="point", every=10, extra=lambda: f"{failed[0]} failed")
-    last = [time.perf_counter()]
+    bar = Progress("sweep", unit="point", extra=lambda: f"{failed[0]} failed") \
+        if stderr_is_terminal() else None
+    state = {"last": -1e9, "first": None, "step": time.perf_counter()}
 
     def report(done: int, total: int, failed_now: int, elapsed: float) -> None:
         failed[0] = failed_now
-        bar.update(done, total)
+        if bar is not None:
+            bar.update(done, total)
+            return
+        if state["first"] is None:
+            state["first"] = done          # points already done when this call began
+        now = time.perf_counter()
+        if done < total and now - state["last"] < 5.0:
+            return
+        state["last"] = now
+        new = done - state["first"]
+        rate = new / elapsed if elapsed > 0 else 0.0
+        rate_s = f"{rate:6.2f}" if rate > 0 else f"{'-':>6}"
+        eta_s = f"{(total - done) / rate:7.1f}" if rate > 0 else f"{'-':>7}"
+        print(f"sweep: {done}/{total} points ({100 * done / max(total, 1):3.0f} %), "
+              f"{rate_s} points/s, ETA {eta_s} s, {failed_now} failed", flush=True)
 
     def steps(lo: int, hi: int, done: int, total: int) -> None:
         now = time.perf_counter()
-        if now - last[0] >= 10.0 and done < total:
-            last[0] = now
-            bar.note(f"points {lo}-{hi - 1}: step {done}/{total}")
-    report.steps, report.close = steps, bar.close
+        if now - state["step"] >= 10.0 and done < total:
+            state["step"] = now
+            text = f"points {lo}-{hi - 1}: step {done}/{total}"
+            if bar is not None:
+                bar.note(text)
+            else:
+                print(f"sweep: {text}", flush=True)
+
+    def close() -> None:
+        if bar is not None:
+            bar.close()
+    report.steps, report.close = steps, close
     return report
 
 
