@@ -331,6 +331,7 @@ def test_convergence(numerics_store, tmp_path, capture):
     from warp_metaboly.convergence import convergence_figure
     convergence_figure(numerics_store, tmp_path / "c.png")
     assert_clean(capture[-1])
+    assert "cpu" in capture[-1].axes[0].get_title()
 
 
 # ---------------------------------------------------------------------------------------

@@ -30,8 +30,9 @@ def convergence_table(store) -> dict:
     body lengths per cycle at each confinement ``x`` (``median``, blocks × x), the relative
     difference from the reference (``rel``; NaN for the reference itself and where either is
     missing), the number of points without a valid gait (``failed``) and of points still
-    changing between the last two cycles (``changing``). Raises ValueError for a store whose
-    spec has no [grid.numerics]."""
+    changing between the last two cycles (``changing``) and the devices that computed them
+    (``device``, for a title). Raises ValueError for a store whose spec has no
+    [grid.numerics]."""
     d = load_points(store)
     keys = numerics_keys(d["attrs"])
     if not keys:
@@ -60,8 +61,10 @@ def convergence_table(store) -> dict:
     rel = np.abs(med - ref) / np.maximum(np.abs(ref), SETTLE_FLOOR)
     rel[-1] = np.nan
     labels = [", ".join(f"{k} {_fmt(_scalar(d[k][i]))}" for k in keys) for i in firsts]
+    from .benchio import store_device_label
+    device = store_device_label(d["attrs"], d["device"][done] if "device" in d else None)
     return {"keys": keys, "labels": labels, "x": xs, "median": med, "rel": rel,
-            "failed": failed, "changing": n_changing}
+            "failed": failed, "changing": n_changing, "device": device}
 
 
 def _scalar(v):
@@ -116,8 +119,8 @@ def convergence_figure(store, path) -> str:
                              label=label)
                 label = None
     ax1.set_ylabel("body lengths / cycle (median)")
-    ax1.set_title(f"{os.path.basename(os.path.normpath(store))}: speed per numerics block",
-                  fontsize=9)
+    ax1.set_title(f"{os.path.basename(os.path.normpath(store))}: speed per numerics block, "
+                  f"computed on {tab['device']}", fontsize=9)
     ax2.set_xlabel("confinement d_cap / d_cell")
     ax2.set_ylabel("|Δ| / max(|ref|, floor)")
     ax2.axhline(0.01, color="0.5", ls=":", lw=1)
