@@ -18,6 +18,7 @@ import os
 import numpy as np
 from matplotlib.figure import Figure
 
+from .benchio import store_device_label
 from .phase import SETTLE_FLOOR, confinement_profile, grid_runs, point_masks
 # numerics_keys is re-exported: convergence.numerics_keys is a public path
 from .sweep_store import load_points, numerics_keys
@@ -61,7 +62,6 @@ def convergence_table(store) -> dict:
     rel = np.abs(med - ref) / np.maximum(np.abs(ref), SETTLE_FLOOR)
     rel[-1] = np.nan
     labels = [", ".join(f"{k} {_fmt(_scalar(d[k][i]))}" for k in keys) for i in firsts]
-    from .benchio import store_device_label
     device = store_device_label(d["attrs"], d["device"][done] if "device" in d else None)
     return {"keys": keys, "labels": labels, "x": xs, "median": med, "rel": rel,
             "failed": failed, "changing": n_changing, "device": device}
