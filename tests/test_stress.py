@@ -1,5 +1,4 @@
 """The stress matrix: its coverage (full) and a CI subset run end to end on the CPU."""
-import importlib
 import json
 import math
 
@@ -95,10 +94,10 @@ class _ReusedBufferSimulation:
 def test_worst_values_are_over_all_frames_not_the_last(monkeypatch):
     """The kept observables are copies: a buffer reused by the next frame must not turn the
     worst volume error and the area variation into the last frame's (0 variation)."""
-    simulate = importlib.import_module("warp_metaboly.simulate")  # the module, not the function
+    from warp_metaboly import stress
     from warp_metaboly.params import Cell, Numerics
     from warp_metaboly.stress import _run_group
-    monkeypatch.setattr(simulate, "Simulation", _ReusedBufferSimulation)
+    monkeypatch.setattr(stress, "Simulation", _ReusedBufferSimulation)
     (r,) = _run_group([Cell()], Numerics(), "cpu")
     last_volume_error = abs(101.0 - 100.0) / 100.0
     assert r["volume_error"] != last_volume_error

@@ -61,7 +61,9 @@ and every Cell key (None as "none"). ``load_config(dump_toml(cfg.raw)) == cfg``.
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import functools
+import hashlib
 import importlib.resources
 import itertools
 import math
@@ -71,6 +73,8 @@ import tomllib
 from dataclasses import dataclass, fields
 from typing import Any, Mapping
 
+from . import geometry
+from .activation import check_compensable
 from .params import (Activation, Cell, ConfigError, Numerics, cell_from_dict,
                      numerics_from_dict, to_dict)
 from .units import parse_quantity
@@ -186,7 +190,6 @@ def read_config_file(path: str | os.PathLike) -> str:
         hint = ""
         folder = os.path.dirname(where) or "."
         if os.path.isdir(folder):
-            import difflib
             near = difflib.get_close_matches(os.path.basename(where),
                                              [f for f in os.listdir(folder)
                                               if f.endswith(".toml")], n=1)
@@ -341,7 +344,6 @@ def _fmt(v: Any) -> str:
     if isinstance(v, Mapping):          # a wall profile table: its file, or a digest
         if "file" in v:
             return f"profile:{os.path.basename(str(v['file']))}"
-        import hashlib
         return "profile:" + hashlib.sha256(repr(sorted(v.items())).encode()).hexdigest()[:8]
     if isinstance(v, float):
         return f"{v:g}"
@@ -538,8 +540,6 @@ def _check_compensable(cell: Cell, numerics: Numerics, prefix: str) -> None:
 @functools.lru_cache(maxsize=1024)
 def _compensable(act: Activation, axes: tuple, rest_shear: float, envelope_p: float,
                  n_el: int, n_gauss: int, grading: float):
-    from . import geometry
-    from .activation import check_compensable
     ref = geometry.reference(n_el, n_gauss, grading, *axes)   # (a_Γ, b_Γ, n)
     try:
         check_compensable(act, ref.sigma, ref.volume_weight, rest_shear, prefix="",

@@ -28,7 +28,15 @@ import shutil
 from dataclasses import dataclass
 from typing import Sequence
 
+import warp as wp
+
+from . import geometry
+from .batch import prep_steps, run_steps
+from .exitcodes import ExitCode, UserFacingError
+from .kernels import assemble as A
+from .kernels import linalg as L
 from .params import Numerics
+from .simulate import OBS_NAMES, REST_STEPS
 
 #: a run or sweep estimated longer than this gets a warning (seconds)
 WARN_SECONDS = 3600.0
@@ -65,7 +73,6 @@ WHOLE_RUN = {"cpu": 0.5, "cuda": 0.7}
 
 def _quadrature_sizes(numerics: Numerics) -> tuple[int, int]:
     """(quadrature points, control points) of a cell at these numerics."""
-    from . import geometry
     q = geometry.quadrature(numerics.n_el, numerics.n_gauss, numerics.pole_grading)
     return q.nq, q.n_ctrl
 
@@ -78,8 +85,6 @@ def device_bytes_per_cell(numerics: Numerics, pattern_rows: int = 1,
     counted: the float64 rescue batches of float32 runs (only cells that failed a step) and
     Warp's graphs. ``pattern_rows``: time rows of the longest user pattern (kind "table"),
     ``profile_samples``: samples of the longest wall profile."""
-    from .kernels import assemble as A
-    from .kernels import linalg as L
     nq, n_ctrl = _quadrature_sizes(numerics)
     n = 4 * n_ctrl                                   # degrees of freedom (geometry.N_FIELDS)
     s = 8 if numerics.precision == "f64" else 4      # the state's float
@@ -102,7 +107,6 @@ def device_bytes_per_cell(numerics: Numerics, pattern_rows: int = 1,
 def snapshot_bytes_per_cell(numerics: Numerics) -> int:
     """Bytes of one cell's copy of the step arrays that a deferred segment keeps to replay
     a failed one (``solver._STEP_ARRAYS``: x, xold, g, stepv, red, oldq, kappa, v0q)."""
-    from .kernels import assemble as A
     nq, n_ctrl = _quadrature_sizes(numerics)
     n, s = 4 * n_ctrl, (8 if numerics.precision == "f64" else 4)
     return int(3 * n * s + A.NS * s + A.NR * 8 + 4 * nq * s + 2 * nq * s)
@@ -110,14 +114,12 @@ def snapshot_bytes_per_cell(numerics: Numerics) -> int:
 
 def frames_per_run(numerics: Numerics) -> int:
     """Frames a run stores: t = 0 and every ``output_every`` steps of the run."""
-    from .batch import run_steps
     return run_steps(numerics) // numerics.output_every + 1
 
 
 def host_bytes_per_cell(numerics: Numerics) -> int:
     """Bytes of one cell's frames kept by ``simulate`` (``Frames``): t, the observables and
     the maximal radius, the four fields on the node grid (float64), status and iterations."""
-    from .simulate import OBS_NAMES
     T, Nn = frames_per_run(numerics), numerics.n_nodes
     return T * ((1 + len(OBS_NAMES) + 1) * 8 + 4 * Nn * 8 + 2 * 4)
 
@@ -165,7 +167,7 @@ def available_memory() -> int | None:
     """Bytes of memory available to a new allocation (psutil, else /proc/meminfo's
     MemAvailable, else the physical pages); None when none of them answers."""
     try:
-        import psutil
+        import psutil          # optional (the test extra); /proc/meminfo stands in
         return int(psutil.virtual_memory().available)
     except Exception:  # noqa: BLE001 - psutil absent or unsupported here
         pass
@@ -186,7 +188,6 @@ def device_free_memory(device: str) -> int | None:
     """Free bytes of a CUDA device (None on the CPU: its arrays are host memory)."""
     if not device.startswith("cuda"):
         return None
-    import warp as wp
     try:
         return int(wp.get_device(device if ":" in device else "cuda:0").free_memory)
     except Exception:  # noqa: BLE001 - no such device: resolved and reported elsewhere
@@ -232,8 +233,6 @@ def estimate(numerics_points: Sequence[tuple[Numerics, int]], device: str, *,
     """The estimate of a run (``kind="run"``: one batch of every cell) or a sweep
     (``kind="sweep"``: batches of ``batch_size`` points, ``parallel`` of them at once).
     ``numerics_points``: (numerics, points) per numerics block."""
-    from .batch import prep_steps, run_steps
-    from .simulate import REST_STEPS
     total = sum(n for _, n in numerics_points)
     big = max((m for m, _ in numerics_points), key=lambda m: device_bytes_per_cell(
         m, pattern_rows, profile_samples) + host_bytes_per_cell(m))
@@ -294,7 +293,6 @@ def check(e: Estimate, store: str | None = None, force: bool = False,
     :class:`~warp_metaboly.exitcodes.UserFacingError` (RESOURCES) when the memory needed
     exceeds what is available, unless ``force`` (or ``dry_run``: then it is a line saying
     that the run would be refused)."""
-    from .exitcodes import ExitCode, UserFacingError
     warnings = []
     avail = available_memory()
     need = e.memory_bytes

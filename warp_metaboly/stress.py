@@ -34,8 +34,13 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import warp as wp
 
+from . import __version__
+from .benchio import save_report
 from .params import Activation, Cell, ConfigError, Numerics
+from .simulate import Simulation
+from .solver import CONVERGED, FAILED, RECOVERED, STATUS_NAMES
 
 __all__ = ["Scene", "scenes", "run_stress", "summarize_counts"]
 
@@ -101,8 +106,6 @@ def _make_cell(kw: dict) -> Cell:
 
 
 def _run_group(cells: list[Cell], numerics: Numerics, device: str) -> list[dict]:
-    from .simulate import Simulation
-    from .solver import CONVERGED, FAILED, RECOVERED, STATUS_NAMES
     sim = Simulation(cells, numerics, device)
     rec = {k: [] for k in ("volume", "area", "max_radius", "friction_force",
                            "hydraulic_force", "contact_length", "status", "finite")}
@@ -193,8 +196,6 @@ def run_stress(subset: str = "full", out_dir: str | None = None, device: str = "
                log=print, groups=None) -> dict:
     """Run the matrix; returns ``{"device", "subset", "summary", "scenes": [...]}`` and, with
     ``out_dir``, writes ``stress.json`` and ``stress.md`` there."""
-    import warp as wp
-    from . import __version__
     nums = _numerics(subset)
     if groups:
         unknown = [g for g in groups if g not in nums]
@@ -234,7 +235,6 @@ def run_stress(subset: str = "full", out_dir: str | None = None, device: str = "
               "numerics": {k: dataclasses.asdict(v) for k, v in nums.items()},
               "summary": summary, "scenes": results}
     if out_dir is not None:
-        from .benchio import save_report
         save_report(out_dir, "stress", report)
         lines = [f"# Stress matrix ({subset}, {report['device']}, "
                  f"{report['wall_time']:.0f} s)", "",

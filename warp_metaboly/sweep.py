@@ -55,7 +55,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 import warp as wp
 
-from . import __version__, gait, geometry
+from . import __version__, gait, geometry, sweep_store
 from .activation import pattern_digests
 from .batch import make_batch, run_steps
 from .config import (FIELD_QUANTITIES, MAX_REPORTED, NUMERICS_KEYS, ConfigErrors, RunConfig,
@@ -68,7 +68,7 @@ from .simulate import prep_protocol, simulate
 from .solver import STATUS_NAMES
 from .store import (check_replaceable, json_safe, refuse_resume_overwrite, remove_store,
                     store_lock, writable)
-from .sweep_store import create_sweep_store, finalize, open_sweep, point_status, write_batch
+from .sweep_store import create_sweep_store, finalize, open_sweep, point_status
 from .units import QUANTITIES
 from .warpinit import init_warp, resolve_device
 
@@ -454,7 +454,7 @@ def run_batch(store: str, spec_text: str, lo: int, hi: int, device: str,
                   session=np.full(n, session), device=np.array([dev] * n, dtype=str),
                   t=fr.t, centroid_z=fr.obs["centroid_z"], rho=fr.fields["rho"],
                   z=fr.fields["z"])
-    write_batch(store, lo, hi, values, status)
+    sweep_store.write_batch(store, lo, hi, values, status)   # looked up here: tests replace it
     return {"lo": lo, "hi": hi, "failed": int(np.sum(~values["gait_valid"])),
             "wall_time": wall, "device": dev}
 

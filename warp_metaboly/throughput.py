@@ -27,10 +27,17 @@ import dataclasses
 import time
 
 import numpy as np
+import warp as wp
 from threadpoolctl import threadpool_info, threadpool_limits
 
-from .jaxstep import available as jax_available
+from . import __version__
+from .benchio import device_label, device_name, save_report
+from .jaxstep import JaxStep, available as jax_available
+from .kernels.assemble import S_RAMP, S_RWALL, S_T
 from .params import LBFGS_MAX_ITER, Cell, Numerics
+from .reference import ReferenceModel
+from .simulate import Simulation
+from .solver import STATUS_NAMES
 
 __all__ = ["scene_cells", "run_throughput"]
 
@@ -51,7 +58,6 @@ def scene_cells(n: int, confinements=CONFINEMENTS) -> list[Cell]:
 
 def _warp_rate(n: int, num: Numerics, device: str, warm: int, steps: int,
                confinements=CONFINEMENTS, record: bool = True):
-    from .simulate import Simulation
     sim = Simulation(scene_cells(n, confinements), num, device)
     sim.relax_rest_shape()
     for k in range(warm):
@@ -84,8 +90,6 @@ def _reference_rate(cells, num, x0, stepv, rest_volume, steps):
 
 
 def _reference_steps(cells, num, x0, stepv, rest_volume, steps):
-    from .kernels.assemble import S_RAMP, S_RWALL, S_T
-    from .reference import ReferenceModel
     out, t0 = [], time.perf_counter()
     for c, cell in enumerate(cells):
         ref = ReferenceModel(cell, num)
@@ -104,8 +108,6 @@ def _reference_steps(cells, num, x0, stepv, rest_volume, steps):
 def _jax_rate(n, num, x0, stepv, states, vbar, steps):
     """JAX vmap + L-BFGS on the same steps (from the same states); the first solve compiles
     and is not timed. Returns (cell-steps/s, max |x_jax − x_kernels| after each step, µm)."""
-    from .kernels.assemble import S_RAMP, S_RWALL, S_T
-    from .jaxstep import JaxStep
     cells = scene_cells(n)
     js = JaxStep(cells, num)
     dt = np.array([c.activation.period / num.steps_per_cycle for c in cells])
@@ -123,9 +125,6 @@ def _jax_rate(n, num, x0, stepv, states, vbar, steps):
 def _report_head(device: str) -> dict:
     """What every throughput and scale report starts with: device, versions, the default
     numerics and the scene."""
-    import warp as wp
-    from . import __version__
-    from .benchio import device_name
     return {"device": str(wp.get_device(device)), "device_name": device_name(device),
             "package_version": __version__,
             "warp_version": wp.config.version, "numerics": dataclasses.asdict(Numerics()),
@@ -136,7 +135,6 @@ def run_throughput(sizes=CPU_SIZES, precisions=("f64", "f32"), device: str = "cp
                    steps: int = 10, warm: int = 5, out_dir: str | None = None,
                    ref_cells: int = 4, log=print, jax_max_batch: int = 64,
                    jax_steps: int = 3) -> dict:
-    from .benchio import save_report
     base = Numerics()
     rows = []
     ref = None
@@ -208,8 +206,7 @@ def run_throughput(sizes=CPU_SIZES, precisions=("f64", "f32"), device: str = "cp
 
 
 def _figure(report: dict, path: str) -> str:
-    from matplotlib.figure import Figure
-    from .benchio import device_label
+    from matplotlib.figure import Figure     # matplotlib only for the figure, not the benchmark
     fig = Figure(figsize=(6, 4))
     ax = fig.add_subplot(1, 1, 1)
     for j, prec in enumerate(dict.fromkeys(r["precision"] for r in report["rows"])):
@@ -251,11 +248,7 @@ def run_scale(n_cells: int = 10_000, cycles: float = 3.0, precisions=("f32", "f6
     cell-steps per second of the cycles, the worst status each cell reached, and each cell's
     mean speed over the cycles, compared with the first row's (``speed_difference``: max over
     cells of |v − v₁|, over max |v₁|): run time beside error, side by side in one run."""
-    import warp as wp
 
-    from .benchio import save_report
-    from .simulate import Simulation
-    from .solver import STATUS_NAMES
     head = _report_head(device)
     rows = []
     first_speed = None

@@ -15,9 +15,12 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 import sys
 import tempfile
 import threading
+
+from .config import DEVICE_PATTERN
 
 #: the native lines dropped (exact text, Warp 1.19); any other output is re-emitted
 DROPPED = ("Warp CUDA warning: Could not find or load the NVIDIA CUDA driver. "
@@ -60,8 +63,6 @@ def resolve_device(device: str | None) -> str:
     wp = init_warp(quiet=False)     # the caller's Warp settings stay as they are
     if device in (None, "auto"):
         return "cuda:0" if wp.is_cuda_available() else "cpu"
-    import re
-    from .config import DEVICE_PATTERN
     n = wp.get_cuda_device_count() if wp.is_cuda_available() else 0
     have = ["cpu"] + [f"cuda:{k}" for k in range(n)]
     if not re.fullmatch(DEVICE_PATTERN, device):

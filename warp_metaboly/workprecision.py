@@ -29,9 +29,14 @@ import time
 from typing import Any
 
 import numpy as np
+import warp as wp
 
+from . import __version__
+from .batch import features_for
+from .benchio import declutter, device_label, device_name, save_report
 from .gait import cycle_speeds, frames_per_cycle, mean_body_length
 from .params import LBFGS_MAX_ITER, Cell, Numerics
+from .simulate import Simulation
 
 __all__ = ["reference_numerics", "knob_points", "run_work_precision", "observed_order"]
 
@@ -88,8 +93,6 @@ def knob_points(subset: str = "full") -> list[tuple[str, Any, Numerics]]:
 
 
 def _run(cell: Cell, num: Numerics, device: str, warm: set) -> dict:
-    from .simulate import Simulation
-    from .batch import features_for
     key = (num.precision, num.solver, features_for([cell]), device)
     if key not in warm:       # compile this variant outside the timing
         w = dataclasses.replace(num, n_el=6, steps_per_cycle=20, output_every=1, cycles=0.05,
@@ -151,9 +154,6 @@ def run_work_precision(subset: str = "full", out_dir: str | None = None, device:
     rounding (the kernels agree to ~1e-12 µm across devices), but one cell is latency-bound
     on a GPU: on an H200 the full plan's reference (n_el 80, T/800) ran past 120 s, against
     8.8 s on one CPU core, so a GPU benchmark takes its reference from the CPU."""
-    import warp as wp
-    from . import __version__
-    from .benchio import device_name, save_report
     cell = Cell(confinement=confinement).validate()
     base = base_numerics(subset)
     ref_num = reference_numerics(base, subset).validate()
@@ -209,9 +209,9 @@ def _figure(report: dict, path: str) -> str:
     labelled with the knob's value where there is room); red crosses: some step did not
     converge; open squares: the speed error is above the 1 % target. The device is named in
     the title."""
+    # matplotlib only for the figure, not the benchmark
     from matplotlib.figure import Figure
     from matplotlib.ticker import LogFormatter
-    from .benchio import declutter, device_label
     fig = Figure(figsize=(11, 4.8), layout="constrained")
     labels, handles = [], {}
     runs = report["runs"]
