@@ -176,6 +176,11 @@ def test_own_cell_commands_run(tmp_path, monkeypatch, capsys):
     for argv in lines[1:]:
         assert main(argv[1:]) == 0, argv
     out = capsys.readouterr().out
+    # run again, as the README says: refused with exit 2 and the store kept, then replaced
+    assert main(lines[1][1:]) == 2
+    assert "my_cell.zarr exists (use --resume to complete it, --overwrite to replace it)" in \
+        capsys.readouterr().err
+    assert main(lines[1][1:] + ["--overwrite"]) == 0
     assert "narrow" in out and "wide, slippery" in out and "converged" in out, out
     assert (tmp_path / "my_cell.zarr" / "zarr.json").exists()
     assert list((tmp_path / "figs").glob("*.png")), "plot drew no figure"
