@@ -236,6 +236,23 @@ def test_speed_vs_local_confinement(run_store, tmp_path, capture):
     assert_clean(capture[-1])
 
 
+def test_local_confinement_marks_the_first_cycle(run_store, tmp_path, capture):
+    from warp_metaboly import figures as F
+    from warp_metaboly.gait import speed_vs_local_confinement
+    d = run_store[1]
+    s = speed_vs_local_confinement(d)
+    C = s["speed"].shape[0]
+    three = dict(s)                        # three cycles per cell, in the shape gait gives
+    three["speed"] = np.stack([[1.5, 1.0, 0.9]] * C) * np.arange(1, C + 1)[:, None]
+    three["local_confinement"] = np.stack([[1.0, 1.02, 1.04]] * C) + 0.1 * np.arange(C)[:, None]
+    three["cycle_centroid"] = np.stack([[0.0, 10.0, 20.0]] * C)
+    F.speed_vs_local_confinement(d, tmp_path / "l3.png", local=three)
+    fig = capture[-1]
+    assert_clean(fig)
+    labels = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
+    assert any(lab.startswith("first cycle") for lab in labels)
+
+
 def test_animation_frames(run_store, tmp_path, monkeypatch):
     from matplotlib.animation import PillowWriter
     from warp_metaboly import figures as F

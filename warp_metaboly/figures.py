@@ -259,9 +259,12 @@ def speed_vs_confinement(store, path, gait: Mapping | None = None) -> str:
 def speed_vs_local_confinement(store, path, local: Mapping | None = None) -> str:
     """Speed of every cycle [µm/s] against the local confinement d_cap/d_cell = 2r(z̄)/d_cell
     at the cycle's mean centroid z̄ (``gait.speed_vs_local_confinement``), one line per
-    cell with a wall (arrows: the order of the cycles), failed cells left out (named in the
-    title); below, the walls r(z) over the cells' excursions with the centroid path
-    marked. ``local``: a precomputed ``gait.speed_vs_local_confinement`` dict."""
+    cell with a wall (arrows: the order of the cycles; the first cycle, a transient from the
+    rest shape, hollow), failed cells left out (named in the title); below, the walls r(z)
+    over the cells' excursions with the centroid path marked. z̄ is one point of a cell some
+    60 µm long: where the wall changes within a cell length, the confinement the cell feels
+    is not the local value at z̄. ``local``: a precomputed ``gait.speed_vs_local_confinement``
+    dict."""
     d = load(store)
     s = gait_speed_vs_local_confinement(d) if local is None else local
     names = d.get("name")
@@ -269,6 +272,7 @@ def speed_vs_local_confinement(store, path, local: Mapping | None = None) -> str
     fig = Figure(figsize=(7, 6.4))
     ax, axw = fig.subplots(2, 1, gridspec_kw=dict(height_ratios=[3, 2]))
     failed = []
+    transient = False
     for c in range(C):
         lab = str(names[c]) if names is not None else f"cell {c}"
         if not s["gait_valid"][c]:
@@ -280,6 +284,9 @@ def speed_vs_local_confinement(store, path, local: Mapping | None = None) -> str
             continue
         (ln,) = ax.plot(x[ok], v[ok], "o-", ms=4, lw=1.0, label=lab)
         xs, vs = x[ok], v[ok]
+        if xs.size > 1:     # the first cycle starts from the rest shape: not yet the gait
+            ax.plot(xs[:1], vs[:1], "o", ms=5, mfc="white", mec=ln.get_color(), zorder=3)
+            transient = True
         for k in range(len(xs) - 1):
             ax.annotate("", (xs[k + 1], vs[k + 1]), (xs[k], vs[k]),
                         arrowprops=dict(arrowstyle="->", color=ln.get_color(), lw=0.8))
@@ -299,6 +306,9 @@ def speed_vs_local_confinement(store, path, local: Mapping | None = None) -> str
     if failed:
         title += f"\nleft out (solver failure): {', '.join(failed)}"
     ax.set_title(title, fontsize=9)
+    if transient:
+        ax.plot([], [], "o", ms=5, mfc="white", mec="0.3",
+                label="first cycle (a transient from the rest shape)")
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=7, loc="best")
     axw.set_xlabel("z [µm] (lab frame)")
