@@ -6,9 +6,9 @@ from warp_metaboly.params import Cell, Numerics
 
 
 def test_power_budget_closes_first_order_in_dt():
-    """Measured (n_el 10, d = 1.0 and free, 1 cycle): closure 16 %, 9.0 %, 4.9 % (confined)
-    and 7.9 %, 4.6 %, 2.4 % (free) at T/25, T/50, T/100; the motors dissipate nearly all the
-    active work (1549 nN·µm per cycle, friction 0.011, plug 0.001 at T/100)."""
+    """The closure falls about as Δt (n_el 10, d = 1.0 and free, 1 cycle); the motors
+    dissipate nearly all the active work (at T/100: 1788 nN·µm per cycle, motors 1688,
+    friction 0.019, plug 0.0016; closure 5.2 %, free cell 2.4 %; docs/status.md)."""
     out = {}
     for spc in (25, 50):
         out[spc] = power_budget([Cell(confinement=1.0), Cell()],

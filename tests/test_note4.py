@@ -19,7 +19,7 @@ def test_note4_quantities_of_a_crawling_cell(tmp_path):
     assert m["c"][0] < 0 and m["v_sim"][0] > 0
     assert 0 < m["theta_star"][0] < math.pi / 2 and m["xi"][0] > 0
     assert m["v_note4"][0] > 0
-    # the ratio is a finding, not a test (docs/status.md): 0.12 here, 0.46 at n_el 20
+    # the ratio is a finding, not a test (docs/status.md: 0.49 at d = 1.0, n_el 20)
     # unconfined: nothing to compare
     assert all(math.isnan(m[k][1]) for k in ("c", "theta_star", "v_note4"))
     table = note4_table(store)
