@@ -9,7 +9,7 @@ from typing import Callable
 def device_name(device) -> str:
     """The model of ``device`` as Warp reports it ("NVIDIA H200", "CPU"): reports name the
     card beside the alias ("cuda:0"), which says nothing about which GPU gave a figure."""
-    import warp as wp
+    import warp as wp      # only to name a device: the figures that label one do not load it
     return wp.get_device(device).name
 
 
@@ -41,7 +41,7 @@ def declutter(fig, labels, offsets=((3, 3), (3, -10), (-20, 3), (-20, -10), (3, 
     for t in labels:
         t.set_in_layout(False)
     if fig.canvas is None or not hasattr(fig.canvas, "get_renderer"):
-        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.backends.backend_agg import FigureCanvasAgg   # a figure without a canvas
         FigureCanvasAgg(fig)
     fig.canvas.draw()
     r = fig.canvas.get_renderer()

@@ -2,9 +2,11 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import time
+from pathlib import Path
 
 # cli's own names for the shared helpers (tests replace cli._gpu_small_note)
 from .cli_common import device_arg as _device
@@ -41,7 +43,6 @@ def _simulate_with_progress(label: str, device: str, **kw):
 def cmd_run(args) -> int:
     """``warp-metaboly run``: its failures are raised and become messages and exit codes in
     :func:`warp_metaboly.cli_errors.run_command`."""
-    from pathlib import Path
     from .config import load_document
     from .exitcodes import ExitCode, UserFacingError
     from .params import ConfigError
@@ -118,7 +119,7 @@ def _config_diff(store: str, raw: dict) -> str:
     from .config import differences
     from .store import json_safe
     try:
-        import zarr
+        import zarr     # the CLI starts without zarr and NumPy: they load in the command
         stored = zarr.open_group(store, mode="r").attrs.get("config")
     except Exception:  # noqa: BLE001 - the difference is a courtesy; the refusal stands
         return ""
@@ -130,7 +131,6 @@ def _config_diff(store: str, raw: dict) -> str:
 
 def _numerics(args, numerics):
     if args.precision:
-        import dataclasses
         return dataclasses.replace(numerics, precision=args.precision).validate()
     return numerics
 
@@ -156,7 +156,7 @@ def _edge_note(cells, numerics) -> None:
 
 
 def _summary(fr, names) -> None:
-    import numpy as np
+    import numpy as np      # as zarr above
     from .solver import STATUS_NAMES
     w = max(12, max(len(n) for n in names))
     print(f"{'cell':>{w}} {'net dz [µm]':>12} {'vol var':>8} {'max ρ':>7} {'status':>10} {'max it':>6}")

@@ -48,7 +48,7 @@ def _fail(msg: str, code: int = 2) -> int:
 def _incomplete(store: str, sweep: bool) -> str | None:
     """A warning when the store is not complete (an interrupted run or sweep): how much
     of it was computed, and how to complete it."""
-    import numpy as np
+    import numpy as np      # the CLI starts without NumPy and zarr: they load in the command
     import zarr
     g = zarr.open_group(store, mode="r")
     if g.attrs.get("complete") is True:

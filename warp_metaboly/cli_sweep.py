@@ -12,8 +12,12 @@ stops.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
+import shutil
 import sys
 import time
+from pathlib import Path
 
 from .cli_common import failed_cells, print_gpu_small_note, quiet_warp, refuse_existing
 
@@ -45,7 +49,6 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def _nothing():
-    import contextlib
     return contextlib.nullcontext()
 
 
@@ -99,8 +102,6 @@ def _progress():
 def run(args) -> int:
     """``warp-metaboly sweep``: its failures are raised and become messages and exit codes
     in :func:`warp_metaboly.cli_errors.run_command`."""
-    import os
-    from pathlib import Path
     from .config import load_document
     from .exitcodes import ExitCode, UserFacingError
     from .sweep import SweepSpecError, default_device, load_sweep, run_sweep
@@ -137,7 +138,7 @@ def run(args) -> int:
     check_out(args.out)
     if args.workers or args.scheduler:
         try:
-            import distributed  # noqa: F401
+            import distributed  # noqa: F401 - optional (warp_metaboly[dask]): checked first
         except ImportError:
             raise UserFacingError("--workers/--scheduler need Dask: pip install "
                                   "'warp_metaboly[dask]' (dask[distributed]); without them "
@@ -187,12 +188,10 @@ def run(args) -> int:
     except ValueError as e:             # a store it cannot use, or its argument checks
         from .cli_errors import from_value_error
         if created and nothing_computed(args.out):
-            import shutil
             shutil.rmtree(args.out, ignore_errors=True)
         raise from_value_error(e, args.out, args) from None
     except BaseException:
         if created and nothing_computed(args.out):    # made by this call, nothing in it yet
-            import shutil
             shutil.rmtree(args.out, ignore_errors=True)
         raise
     finally:
@@ -215,7 +214,7 @@ def _spec_diff(store: str, spec) -> str:
     from .config import differences
     from .store import json_safe
     try:
-        import zarr
+        import zarr     # the CLI starts without zarr and NumPy: they load in the command
         stored = zarr.open_group(store, mode="r").attrs.get("spec")
     except Exception:  # noqa: BLE001 - the difference is a courtesy; the refusal stands
         return ""
@@ -242,7 +241,7 @@ def _estimate(spec, device: str, args) -> None:
 
 def _failed_points(store: str) -> int:
     """CELLS_FAILED with a line when a point's solver status is a failure; else OK."""
-    import numpy as np
+    import numpy as np      # as zarr above
     from .sweep_store import open_sweep
     g = open_sweep(store, "r")
     status = np.asarray(g["status"][:])

@@ -30,7 +30,9 @@ import math
 import os
 from dataclasses import dataclass, field
 
+import google_crc32c
 import numpy as np
+import zarr
 
 from .exitcodes import ExitCode, UserFacingError
 from .store_layout import (CELL_COORDS, FRAME_VARIABLES, NOT_COMPUTED, REQUIRED_CELL_COORDS,
@@ -172,7 +174,6 @@ def _check_file(fname: str, crc: bool, zstd: bool) -> str | None:
     if crc:
         if len(data) < 4:
             return "truncated"
-        import google_crc32c
         if google_crc32c.value(body) == int.from_bytes(data[-4:], "little"):
             return None
     if zstd:
@@ -230,7 +231,6 @@ def _array_meta(root: str, name: str) -> _Array | str | None:
 
 def _status_values(root: str, arr: _Array, good: list[tuple[int, ...]]) -> dict:
     """chunk index → the decoded status values of the chunks that verified intact."""
-    import zarr
     z = zarr.open_array(os.path.join(root, arr.name), mode="r", zarr_format=3)
     out = {}
     if len(good) == math.prod(arr.grid):

@@ -51,6 +51,8 @@ import math
 import operator
 import os
 import shutil
+import socket
+import time
 import warnings
 from typing import Any, Mapping, Sequence
 
@@ -652,8 +654,7 @@ class store_lock:
         return self.path[:-5]
 
     def __enter__(self) -> "store_lock":
-        import fcntl
-        import socket
+        import fcntl   # POSIX only: taking the lock needs it, reading a store does not
         me = {"host": socket.gethostname(), "pid": os.getpid()}
         for _ in range(100):
             fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
@@ -709,7 +710,6 @@ class store_lock:
     @staticmethod
     def _wait_owner(fd: int) -> dict:
         """The holder's record; it writes it right after taking the flock."""
-        import time
         for _ in range(50):
             owner = _read_owner(fd)
             if owner and _pid_alive(owner["pid"]):

@@ -424,7 +424,7 @@ def _task_device(device: str) -> str:
     if n <= 1 or os.environ.get("WM_DASK_CUDA") == "1":
         return "cuda:0"
     try:
-        from distributed import get_worker
+        from distributed import get_worker     # optional dependency (warp_metaboly[dask])
         name = get_worker().name
         k = int(name) if str(name).isdigit() else abs(hash(name))
     except (ImportError, ValueError):
@@ -624,7 +624,7 @@ def _execute(todo, bs, store, text, device, session, workers, scheduler, on_step
             yield run_batch(store, text, lo, hi, device, session, lo // bs, on_step)
         return
     try:
-        from distributed import Client, as_completed
+        from distributed import Client, as_completed   # optional (warp_metaboly[dask])
     except ImportError:
         raise RuntimeError("--workers/--scheduler need Dask: pip install "
                            "'warp_metaboly[dask]' (dask[distributed])") from None
@@ -664,10 +664,10 @@ def threads_note(nthreads: dict) -> str | None:
 
 
 def _local_cluster(workers: int, device: str):
-    from distributed import LocalCluster
+    from distributed import LocalCluster       # optional (warp_metaboly[dask])
     if device == "cuda":
         try:
-            from dask_cuda import LocalCUDACluster
+            from dask_cuda import LocalCUDACluster     # optional: Dask's GPU workers
             os.environ["WM_DASK_CUDA"] = "1"        # inherited by the workers it spawns
             return LocalCUDACluster(n_workers=workers, threads_per_worker=1,
                                     dashboard_address=None)

@@ -370,6 +370,8 @@ def power_phase_curves(theta_stars: Sequence[float], xi: Sequence[float],
 # ----------------------------------------------------------------------------------------
 
 def _new_figure(ncols: int = 1, figsize=(6.0, 4.0)):
+    # matplotlib and SciPy load in the functions that use them: `warp-metaboly --help`
+    # imports this module (the theory command)
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
     fig = Figure(figsize=figsize, layout="constrained")
@@ -552,7 +554,7 @@ def hydraulic_resistance_fn(radius: Callable[[float], float], L: float, *, x0: f
     split at the contact edges. Raises if r(x) ≤ 0 at any point it is evaluated.
     Other arguments as in :func:`hydraulic_resistance`.
     """
-    from scipy.integrate import quad
+    from scipy.integrate import quad      # not at the top: `--help` imports this module
 
     us = unit_system(units)
     L_u = us.labels["length"]
@@ -969,7 +971,7 @@ def strip_sliding(x, y, *, width: float | None = None, smoothing: float = 0.0,
     integral of the spline's own κ (no quadrature error); arc length is 8-point
     Gauss–Legendre per output interval.
     """
-    from scipy.interpolate import make_interp_spline, make_splprep
+    from scipy.interpolate import make_interp_spline, make_splprep   # as quad above
 
     us = unit_system(units)
     L_u = us.labels["length"]

@@ -29,10 +29,10 @@ DROPPED = ("Warp CUDA warning: Could not find or load the NVIDIA CUDA driver. "
 
 def init_warp(quiet: bool = True):
     """``wp.init()`` (idempotent) with :data:`DROPPED` filtered from its native stderr."""
-    import warp as wp
+    import warp as wp      # Warp loads when it is started, not when this module is imported
     if quiet:
         wp.config.log_level = logging.WARNING   # no banner, no per-module load lines
-    from warp._src import context
+    from warp._src import context      # as above
     if getattr(context, "runtime", None) is not None:
         return wp
     sys.stderr.flush()
