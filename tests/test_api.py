@@ -56,3 +56,19 @@ def test_importing_the_package_loads_neither_warp_nor_scipy_nor_zarr():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True).stdout.strip()
     assert out == ""
+
+
+def test_no_module_takes_a_public_name_for_the_submodule_of_that_name():
+    """``from . import simulate`` inside the package gives the function, not the module:
+    the package's own modules import ``from .simulate import ...`` instead."""
+    import ast
+    from pathlib import Path
+    clash = {n for n in warp_metaboly._API if (Path(warp_metaboly.__file__).parent
+                                              / f"{n}.py").exists()}
+    assert clash == {"simulate"}
+    found = []
+    for p in sorted(Path(warp_metaboly.__file__).parent.glob("*.py")):
+        for node in ast.walk(ast.parse(p.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.ImportFrom) and node.level == 1 and node.module is None:
+                found += [f"{p.name}:{node.lineno}" for a in node.names if a.name in clash]
+    assert found == []
