@@ -323,7 +323,7 @@ def animation(store, path, cell: int = 0, fps: int = 8, dpi: int = 100) -> str:
     """GIF (``matplotlib.animation.PillowWriter``) of the generating curve ±ρ(z) of cell
     ``cell`` over all stored frames, in the lab frame, inside its capillary (grey walls at
     ±r), with the centroid marked and the time in the title."""
-    from matplotlib.animation import PillowWriter
+    from matplotlib.animation import PillowWriter   # loaded only for a GIF
     d = load(store)
     c = _check_cell(d, cell)
     t, rho, z, zc, r = _frames_of(d, c)
