@@ -1,4 +1,9 @@
-"""Command line: ``warp-metaboly run | demo | sweep | plot | theory``."""
+"""Command line: ``warp-metaboly run | demo | sweep | plot | theory``.
+
+The ``cli*`` modules import the package's compute modules inside the commands, so that
+``warp-metaboly --help`` and a mistyped option load neither Warp nor zarr nor matplotlib
+(``tests/test_imports.py`` lists them as the deferred imports).
+"""
 from __future__ import annotations
 
 import argparse
