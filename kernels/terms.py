@@ -56,7 +56,7 @@ def wall_radius(r0: Any, taper: Any, z: Any):
 @wp.func
 def hermite_value(t: Any, h: Any, d0: Any, d1: Any, m0: Any, m1: Any):
     """[D8] Cubic Hermite on one interval of a wall profile, t = (z − z_i)/h ∈ [0, 1]:
-    values d0, d1 and slopes m0, m1 (per µm) at its ends (``params.hermite_eval``). Written
+    values d0, d1 and slopes m0, m1 (per µm) at its ends (``interp.hermite_eval``). Written
     in z through t so that ``wp.grad`` gives the wall's dr/dz to the contact terms."""
     one = type(t)(1.0)
     two = type(t)(2.0)

@@ -264,8 +264,8 @@ def pattern_table(cells: list[Cell], refs) -> np.ndarray:
 def wall_table(cells: list[Cell]) -> np.ndarray:
     """[D8] (C, n_max, 3) float64 wall profiles for the kernels: row i of cell c is (z_i,
     r_i − r(0), m_i) — the samples, their offsets from the radius at z = 0 (the squeeze
-    moves r(0), D9) and the PCHIP node slopes (``params.pchip_slopes``); zeros for cells
-    without a profile (their ``P_WN`` is 0). n_max ≥ 1, so the array is never empty."""
+    moves r(0), D9) and the PCHIP node slopes (``interp.pchip_slopes``); zeros for cells
+    without a profile (their ``CellParams.wall_n`` is 0). n_max ≥ 1, so the array is never empty."""
     n = max([c.wall_profile.n for c in cells if c.wall_profile is not None] + [1])
     out = np.zeros((len(cells), n, 3))
     for i, c in enumerate(cells):
