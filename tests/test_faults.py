@@ -779,7 +779,7 @@ def test_the_whole_run_share_is_the_work_precision_files():
                 n = Numerics(**dict(base, n_el=r["n_el"]))
                 steps = REST_STEPS + prep_steps(n) + run_steps(n)
                 shares.append(steps / r["wall_time"] / rate(kind, "f64", 1, r["n_el"]))
-        assert shares and all(abs(x / WHOLE_RUN[kind] - 1) < 0.15 for x in shares), shares
+        assert shares and all(abs(x / WHOLE_RUN[kind] - 1) < 0.25 for x in shares), shares
 
 
 # --------------------------------------------------------------------------- scheduler

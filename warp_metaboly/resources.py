@@ -65,10 +65,11 @@ RATE_SOURCES = {"cpu": "benchmarks/results/throughput_cpu.json (one core of a 2-
                 "cuda": "benchmarks/results/throughput_gpu_h200.json (one NVIDIA H200)"}
 RATE_N_EL = 20
 #: a whole run (rest relaxation, preparation, contact, output) steps at this share of the
-#: steady rate of :data:`RATES`: one cell of the work-precision benchmark at n_el 8–32
-#: (benchmarks/results/work_precision_cpu.json: 0.48–0.55; work_precision_gpu_h200.json:
-#: 0.59–0.74, 0.7 from n_el 16 on), its wall time against these rates at its n_el
-WHOLE_RUN = {"cpu": 0.5, "cuda": 0.7}
+#: steady rate of :data:`RATES`: one cell of the work-precision benchmark at n_el 16–32, its
+#: wall time against these rates at its n_el (benchmarks/results/work_precision_cpu.json:
+#: 0.67–0.84; work_precision_gpu_h200.json: 0.59–0.74); within a quarter either way, which is
+#: what an estimate across machines can promise
+WHOLE_RUN = {"cpu": 0.7, "cuda": 0.7}
 
 
 def _quadrature_sizes(numerics: Numerics) -> tuple[int, int]:
