@@ -31,8 +31,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="complete an interrupted store of the same spec")
     p.add_argument("--overwrite", action="store_true", help="replace an existing store")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--workers", type=int, default=None,
-                   help="Dask LocalCluster of N worker processes (default: this process)")
+    g.add_argument("--workers", type=_workers, default=None,
+                   help="Dask LocalCluster of N worker processes, or 'auto' (as many as "
+                        "cores where the sweep is long enough to gain; default: this process)")
     g.add_argument("--scheduler", default=None, help="address of a running Dask scheduler")
     p.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: the spec's, "
                                                   "else cuda when present)")
@@ -99,6 +100,16 @@ def _progress():
     return report
 
 
+def _workers(text: str):
+    """``--workers``: a count ≥ 1 or "auto"."""
+    if text == "auto":
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: a number of workers or 'auto'") from None
+
+
 def run(args) -> int:
     """``warp-metaboly sweep``: its failures are raised and become messages and exit codes
     in :func:`warp_metaboly.cli_errors.run_command`."""
@@ -106,7 +117,7 @@ def run(args) -> int:
     from .exitcodes import ExitCode, UserFacingError
     from .sweep import SweepSpecError, default_device, load_sweep, run_sweep
     from .sweep_plan import FULL_PLAN_POINTS, outline
-    if args.workers is not None and args.workers < 1:
+    if isinstance(args.workers, int) and args.workers < 1:
         raise UserFacingError(f"--workers = {args.workers}: must be >= 1")
     if args.batch_size is not None and args.batch_size < 1:
         raise UserFacingError(f"--batch-size = {args.batch_size}: must be >= 1")
@@ -118,6 +129,13 @@ def run(args) -> int:
                                  local=args.scheduler is None)
     except ValueError as e:
         raise UserFacingError(str(e)) from None
+    if args.workers is not None and args.scheduler is None:
+        from .sweep_plan import choose_workers
+        whole = rough if rough is not None and rough.n_points > FULL_PLAN_POINTS \
+            else load_sweep(Path(args.spec))
+        args.workers, note = choose_workers(whole, device, args.workers, args.batch_size)
+        if note:
+            print(note, file=sys.stderr, flush=True)
     if args.dry_run:
         from .sweep_plan import describe
         if rough is not None and rough.n_points > FULL_PLAN_POINTS:

@@ -310,6 +310,62 @@ def cpu_hint(spec, device: str, workers: int | None, scheduler: str | None = Non
             f"batches at once (same numbers)")
 
 
+#: a CPU sweep estimated to take less than this in one process runs there under
+#: ``--workers auto``, and an explicit ``--workers N`` gets a note: every worker process starts
+#: Warp and loads (or, the first time, compiles) the kernels itself. Measured on the 2-core
+#: CPU: sweeps/quick.toml (16 points, ≈ 9 s in one process) took 2.3× as long with 2 workers;
+#: the phase spec (2223 points, ≈ 1 h in one process) 38 min with 2.
+WORKERS_MIN_SECONDS = 120.0
+
+
+def choose_workers(spec, device: str, requested, batch_size: int | None = None,
+                   cores: int | None = None) -> tuple[int | None, str | None]:
+    """The worker processes a sweep runs with (None: this process) and a note for stderr.
+
+    ``requested`` "auto": this process on a GPU (one device: batches would take turns on
+    it), on a single core, for a single batch, or when the sweep is estimated shorter than
+    :data:`WORKERS_MIN_SECONDS` in one process; else as many workers as cores (at most one a
+    batch). An explicit N is kept, with a note where it cannot gain. ``spec``: a
+    :class:`~warp_metaboly.sweep.SweepSpec`, or an :class:`Outline` (a sweep too large to
+    expand, which always has the batches to share)."""
+    if requested is None:
+        return None, None
+    if requested == "auto" and device != "cpu":
+        return None, "note: --workers auto: runs in this process (a GPU is one device)"
+    cores = cores if cores is not None else (os.cpu_count() or 1)
+    if isinstance(spec, Outline):
+        batches, seconds = spec.n_points, float("inf")
+    else:
+        bs = batch_size_for(spec, device, None if requested == "auto" else requested,
+                            batch_size)
+        batches = -(-spec.n_points // bs)
+        seconds = sweep_estimate(spec, device, bs, None).seconds
+    if requested == "auto":
+        why = None
+        if cores < 2:
+            why = "one core"
+        elif batches < 2:
+            why = "one batch"
+        elif seconds < WORKERS_MIN_SECONDS:
+            why = (f"about {seconds:.0f} s in one process, less than the workers' start-up "
+                   f"would save")
+        if why:
+            return None, f"note: --workers auto: runs in this process ({why})"
+        n = min(cores, batches)
+        return n, f"note: --workers auto: {n} worker processes ({batches} batches)"
+    reasons = []
+    if batches < requested:
+        reasons.append(f"{batches} batch(es) for {requested} workers")
+    if device == "cpu" and seconds < WORKERS_MIN_SECONDS:
+        reasons.append(f"about {seconds:.0f} s in one process")
+    if not reasons:
+        return requested, None
+    return requested, (f"note: --workers {requested} is unlikely to gain ({'; '.join(reasons)}:"
+                       f" every worker starts Warp and loads its kernels; sweeps/quick.toml"
+                       f" took 2.3× as long with 2 workers as in one process); --workers"
+                       f" auto chooses")
+
+
 #: below this many cells a GPU run gets :func:`gpu_small_note`: about where one CPU core
 #: overtakes the GPU. `bench throughput` on an H200 (f64, n_el 20;
 #: benchmarks/results/throughput_gpu_h200.json): 1 cell 86.7 cell-steps/s, 100 cells 3.9e3,
