@@ -32,8 +32,11 @@ def test_the_public_names_are_the_defining_modules_objects():
     assert isinstance(Numerics(), Numerics) and isinstance(Cell(), Cell)
 
 
-def test_simulate_stays_the_function_after_its_module_is_imported():
-    """Importing the submodule first binds it on the package; the public function must win."""
+def test_simulate_stays_the_function_after_its_module_is_imported(tmp_path):
+    """Importing the submodule first binds it on the package; the public function must win.
+    (The children run from a scratch directory: python -c puts the cwd first on sys.path,
+    and from a source checkout that is the tree, where warp_metaboly.kernels does not
+    exist — pyproject maps it from kernels/ into the installed package.)"""
     code = ("import sys, types\n"
             "import warp_metaboly.simulate\n"
             "from warp_metaboly import simulate\n"
@@ -41,7 +44,7 @@ def test_simulate_stays_the_function_after_its_module_is_imported():
             "assert isinstance(module, types.ModuleType), module\n"
             "assert simulate is module.simulate, simulate\n"
             "from warp_metaboly.simulate import Simulation\n")
-    subprocess.run([sys.executable, "-c", code], check=True)
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=tmp_path)
 
 
 def test_an_unknown_name_is_an_attribute_error():
@@ -49,12 +52,12 @@ def test_an_unknown_name_is_an_attribute_error():
         warp_metaboly.Cel  # noqa: B018
 
 
-def test_importing_the_package_loads_neither_warp_nor_scipy_nor_zarr():
+def test_importing_the_package_loads_neither_warp_nor_scipy_nor_zarr(tmp_path):
     code = ("import sys, warp_metaboly\n"
             "heavy = [m for m in ('warp', 'scipy', 'zarr', 'numpy') if m in sys.modules]\n"
             "print(','.join(heavy))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         check=True).stdout.strip()
+                         check=True, cwd=tmp_path).stdout.strip()
     assert out == ""
 
 

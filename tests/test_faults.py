@@ -872,7 +872,9 @@ def test_sigint_ends_a_run_with_one_line_and_130(guard, tmp_path):
     cfg = _write(tmp_path, "long.toml", GOOD.replace("cycles = 0.4", "cycles = 2000.0")
                  .replace("output_every = 1", "output_every = 10"))
     out = tmp_path / "sig.zarr"
-    p = subprocess.Popen(_cmd("run", cfg, "--out", out, "--device", "cpu"),
+    # from a scratch cwd, as every child here: from a source checkout python -m would import
+    # the unbuilt tree (kernels/ is mapped into the package only when installed)
+    p = subprocess.Popen(_cmd("run", cfg, "--out", out, "--device", "cpu"), cwd=tmp_path,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     line = p.stdout.readline()                # the first progress line: the run is under way
     assert "step" in line, line
