@@ -403,14 +403,26 @@ def point_funcs(dtype, features: Features):
     return dict(WALL=WALL, FRICTION=FRICTION, PLUG=PLUG, ACTIVE=ACTIVE, PROFILE=PROFILE, vec9=vec9, vec9d=vec9d, vec6=vec6, vec4=vec4, vecT=vecT, f64=f64, ZERO=ZERO, PointConsts=PointConsts, CellParams=CellParams, cell_params=cell_params, wall_at_point=wall_at_point, wall_at=wall_at, point_terms=point_terms, point_local=point_local, point_volume=point_volume, point_flow=point_flow, point_total=point_total, local_xi=local_xi, wall_local=wall_local, pack=pack)
 
 
+#: the names every kernel family binds from :func:`point_funcs` (closure variables of its
+#: kernels), in the order :func:`point_names` returns them
+POINT_NAMES = ("WALL", "FRICTION", "PLUG", "ACTIVE", "PROFILE", "vec9", "vec9d", "vec6", "vec4",
+               "vecT", "f64", "ZERO", "PointConsts", "CellParams", "cell_params", "wall_at_point",
+               "wall_at", "point_terms", "point_local", "point_volume", "point_flow",
+               "point_total", "local_xi", "wall_local", "pack")
+
+
+def point_names(dtype, features: Features) -> tuple:
+    """:func:`point_funcs`'s values in :data:`POINT_NAMES` order (for a family to bind)."""
+    P = point_funcs(dtype, features)
+    return tuple(P[n] for n in POINT_NAMES)
+
+
 @functools.cache
 def prep_kernels(dtype, features: Features):
     """The per-step preparation [D5–D9]: clock, wall and ramp, the activation's β̇ and v⁰, the previous state at the points, κ and the gauge drags."""
-    P = point_funcs(dtype, features)
-    (WALL, FRICTION, PLUG, ACTIVE, PROFILE, vec9, vec9d, vec6, vec4, vecT, f64, ZERO) = (
-        P["WALL"], P["FRICTION"], P["PLUG"], P["ACTIVE"], P["PROFILE"], P["vec9"], P["vec9d"], P["vec6"], P["vec4"], P["vecT"], P["f64"], P["ZERO"])
-    (PointConsts, CellParams, cell_params, wall_at_point, wall_at, point_terms, point_local, point_volume, point_flow, point_total, local_xi, wall_local, pack) = (
-        P["PointConsts"], P["CellParams"], P["cell_params"], P["wall_at_point"], P["wall_at"], P["point_terms"], P["point_local"], P["point_volume"], P["point_flow"], P["point_total"], P["local_xi"], P["wall_local"], P["pack"])
+    (WALL, FRICTION, PLUG, ACTIVE, PROFILE, vec9, vec9d, vec6, vec4, vecT, f64, ZERO, PointConsts,
+     CellParams, cell_params, wall_at_point, wall_at, point_terms, point_local, point_volume,
+     point_flow, point_total, local_xi, wall_local, pack) = point_names(dtype, features)
 
     # --- per-step preparation ------------------------------------------------------------
     @wp.func
@@ -585,11 +597,9 @@ def prep_kernels(dtype, features: Features):
 @functools.cache
 def eval_kernels(dtype, features: Features):
     """The evaluation of R_Δt and its gradient: per point, per cell, the gathers onto the control points (per row on CUDA, per cell on the CPU) and the BC projection."""
-    P = point_funcs(dtype, features)
-    (WALL, FRICTION, PLUG, ACTIVE, PROFILE, vec9, vec9d, vec6, vec4, vecT, f64, ZERO) = (
-        P["WALL"], P["FRICTION"], P["PLUG"], P["ACTIVE"], P["PROFILE"], P["vec9"], P["vec9d"], P["vec6"], P["vec4"], P["vecT"], P["f64"], P["ZERO"])
-    (PointConsts, CellParams, cell_params, wall_at_point, wall_at, point_terms, point_local, point_volume, point_flow, point_total, local_xi, wall_local, pack) = (
-        P["PointConsts"], P["CellParams"], P["cell_params"], P["wall_at_point"], P["wall_at"], P["point_terms"], P["point_local"], P["point_volume"], P["point_flow"], P["point_total"], P["local_xi"], P["wall_local"], P["pack"])
+    (WALL, FRICTION, PLUG, ACTIVE, PROFILE, vec9, vec9d, vec6, vec4, vecT, f64, ZERO, PointConsts,
+     CellParams, cell_params, wall_at_point, wall_at, point_terms, point_local, point_volume,
+     point_flow, point_total, local_xi, wall_local, pack) = point_names(dtype, features)
 
     # --- evaluation ------------------------------------------------------------------------
     @wp.kernel(enable_backward=False, module="unique")
@@ -837,11 +847,9 @@ def eval_kernels(dtype, features: Features):
 @functools.cache
 def observe_kernels(dtype, features: Features):
     """The per-cell observables of a step (``k_observe``)."""
-    P = point_funcs(dtype, features)
-    (WALL, FRICTION, PLUG, ACTIVE, PROFILE, vec9, vec9d, vec6, vec4, vecT, f64, ZERO) = (
-        P["WALL"], P["FRICTION"], P["PLUG"], P["ACTIVE"], P["PROFILE"], P["vec9"], P["vec9d"], P["vec6"], P["vec4"], P["vecT"], P["f64"], P["ZERO"])
-    (PointConsts, CellParams, cell_params, wall_at_point, wall_at, point_terms, point_local, point_volume, point_flow, point_total, local_xi, wall_local, pack) = (
-        P["PointConsts"], P["CellParams"], P["cell_params"], P["wall_at_point"], P["wall_at"], P["point_terms"], P["point_local"], P["point_volume"], P["point_flow"], P["point_total"], P["local_xi"], P["wall_local"], P["pack"])
+    (WALL, FRICTION, PLUG, ACTIVE, PROFILE, vec9, vec9d, vec6, vec4, vecT, f64, ZERO, PointConsts,
+     CellParams, cell_params, wall_at_point, wall_at, point_terms, point_local, point_volume,
+     point_flow, point_total, local_xi, wall_local, pack) = point_names(dtype, features)
 
     @wp.kernel(enable_backward=False, module="unique")
     def k_observe(nq: int, x: wp.array2d(dtype=dtype), first: wp.array(dtype=wp.int32),
@@ -917,11 +925,9 @@ def observe_kernels(dtype, features: Features):
 @functools.cache
 def hessian_kernels(dtype, features: Features):
     """The banded Hessian: the point Hessians (per point; by lanes on CUDA) and the band assembly (per row, per cell, or by block)."""
-    P = point_funcs(dtype, features)
-    (WALL, FRICTION, PLUG, ACTIVE, PROFILE, vec9, vec9d, vec6, vec4, vecT, f64, ZERO) = (
-        P["WALL"], P["FRICTION"], P["PLUG"], P["ACTIVE"], P["PROFILE"], P["vec9"], P["vec9d"], P["vec6"], P["vec4"], P["vecT"], P["f64"], P["ZERO"])
-    (PointConsts, CellParams, cell_params, wall_at_point, wall_at, point_terms, point_local, point_volume, point_flow, point_total, local_xi, wall_local, pack) = (
-        P["PointConsts"], P["CellParams"], P["cell_params"], P["wall_at_point"], P["wall_at"], P["point_terms"], P["point_local"], P["point_volume"], P["point_flow"], P["point_total"], P["local_xi"], P["wall_local"], P["pack"])
+    (WALL, FRICTION, PLUG, ACTIVE, PROFILE, vec9, vec9d, vec6, vec4, vecT, f64, ZERO, PointConsts,
+     CellParams, cell_params, wall_at_point, wall_at, point_terms, point_local, point_volume,
+     point_flow, point_total, local_xi, wall_local, pack) = point_names(dtype, features)
 
     # --- Hessian -------------------------------------------------------------------------
     HREL = 1e-5 if dtype == wp.float64 else 3e-3
