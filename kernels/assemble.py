@@ -57,9 +57,21 @@ NBAND = wp.constant(20)
 
 
 @wp.func_native("WP_TILE_SYNC();")
-def block_sync_a():
+def block_sync():
     """Barrier of the thread block (a no-op for one lane, the CPU's default block)."""
     ...
+
+
+@wp.func
+def tri_split(t: int):
+    """(r, s) with t = r(r + 1)/2 + s, 0 ≤ s ≤ r: the t-th entry of a lower triangle stored
+    row by row (a block kernel's lane index over the entries it shares out)."""
+    r = int((wp.sqrt(wp.float64(8 * t + 1)) - wp.float64(1.0)) * wp.float64(0.5))
+    if r * (r + 1) // 2 > t:          # guard the float root at exact triangular numbers
+        r -= 1
+    if (r + 1) * (r + 2) // 2 <= t:
+        r += 1
+    return wp.vec2i(r, t - r * (r + 1) // 2)
 
 
 def packed(a: int, b: int) -> int:
@@ -1031,12 +1043,9 @@ def hessian_kernels(dtype, features: Features):
             kk = t - NH * pp
             q = g0 + pp
             if q < nq:
-                A = int((wp.sqrt(f64(8 * kk + 1)) - f64(1.0)) * f64(0.5))
-                if A * (A + 1) // 2 > kk:
-                    A -= 1
-                if (A + 1) * (A + 2) // 2 <= kk:
-                    A += 1
-                B = kk - A * (A + 1) // 2
+                AB = tri_split(kk)
+                A = AB[0]
+                B = AB[1]
                 v = T[9 * pp + A, A]
                 if B < A:
                     v = (f64(0.0) + f64(0.5) * T[9 * pp + B, A]) + f64(0.5) * T[9 * pp + A, B]
@@ -1155,15 +1164,12 @@ def hessian_kernels(dtype, features: Features):
         for e in range(lane, n * NBAND, nb):
             i = e // NBAND
             band[c, i, e - i * NBAND] = f64(0.0)
-        block_sync_a()
+        block_sync()
         for e in range(n_el):
             for t in range(lane, 136, nb):
-                r = int((wp.sqrt(f64(8 * t + 1)) - f64(1.0)) * f64(0.5))
-                if r * (r + 1) // 2 > t:
-                    r -= 1
-                if (r + 1) * (r + 2) // 2 <= t:
-                    r += 1
-                s2 = t - r * (r + 1) // 2
+                rs = tri_split(t)
+                r = rs[0]
+                s2 = rs[1]
                 li = r // 4
                 fi = r - 4 * li
                 lj = s2 // 4
@@ -1183,7 +1189,7 @@ def hessian_kernels(dtype, features: Features):
                                     kk = wp.max(a, b) * (wp.max(a, b) + 1) // 2 + wp.min(a, b)
                                     acc += na * hxi[c, q, kk] * f64(Nb[q, lj, db])
                 band[c, i, k] = acc
-            block_sync_a()
+            block_sync()
 
     return dict(k_point_hess=k_point_hess, k_point_hess_block=k_point_hess_block, k_band_fields=k_band_fields, k_band_cells=k_band_cells, k_band_block=k_band_block)
 

@@ -14,7 +14,7 @@ import functools
 
 import warp as wp
 
-from .assemble import BAND, NBAND
+from .assemble import BAND, NBAND, block_sync, tri_split
 
 f64 = wp.float64
 NW = wp.constant(4)  # rank-one columns: ∇V, ∇Q, gauge z, gauge ψ
@@ -56,20 +56,6 @@ class vecband(wp.types.vector(length=BAND, dtype=wp.float64)):
 # each load waited on the one before (one L1/L2 latency per multiply-add, ~4 ms per Newton
 # iteration at any batch size); on the CPU the unrolled loops vectorize. Band storage slots
 # with k > i (columns before the first) are zero, so they may be read freely.
-
-
-@wp.func
-def band_matvec(A: wp.array3d(dtype=f64), c: int, n: int, shift: f64, v: wp.array3d(dtype=f64),
-                vs: int, out: wp.array3d(dtype=f64), os: int):
-    for i in range(n):
-        acc = shift * v[c, vs, i]
-        for k in range(wp.static(NBAND)):
-            j = i - k
-            if j >= 0:
-                acc += A[c, i, k] * v[c, vs, j]
-            if k > 0 and i + k < n:
-                acc += A[c, i + k, k] * v[c, vs, i + k]
-        out[c, os, i] = acc
 
 
 @wp.func
@@ -147,12 +133,6 @@ def band_cholesky(L: wp.array3d(dtype=f64), c: int, n: int):
 # The block kernels (``k_factor_block``, ``k_newton_dir_block``) run one thread block per
 # cell: on a GPU one thread walking a cell's whole factorization leaves a batch of 10⁴ cells
 # at ~2.4 warps per SM, latency-bound on chains of global-memory updates.
-@wp.func_native("WP_TILE_SYNC();")
-def block_sync():
-    """Barrier of the thread block (a no-op for one lane, the CPU's default block)."""
-    ...
-
-
 NPAIR = wp.constant(BAND * (BAND - 1) // 2)   # the strict triangle updated per column
 # lanes per cell of the block kernels on CUDA: one warp (Warp runs one lane per CPU block
 # unless wp.config.enable_cpu_blocks is on, which the tests use to run 32 lanes on the CPU)
@@ -162,12 +142,8 @@ BLOCK_LANES = 32
 @wp.func
 def pair_of(p: int):
     """The p-th (a, b), b < a < BAND, of the column update, p = a(a − 1)/2 + b."""
-    a = int((f64(1.0) + wp.sqrt(f64(1.0) + f64(8.0) * f64(p))) * f64(0.5))
-    if a * (a - 1) // 2 > p:          # guard the float root at exact triangular numbers
-        a -= 1
-    if (a + 1) * a // 2 <= p:
-        a += 1
-    return wp.vec2i(a, p - a * (a - 1) // 2)
+    rs = tri_split(p)
+    return wp.vec2i(rs[0] + 1, rs[1])
 
 
 @wp.func
@@ -225,10 +201,11 @@ def band_solve_window(L: wp.array3d(dtype=f64), c: int, n: int, b: wp.array3d(dt
 
 
 @wp.func
-def band_matvec_rows(A: wp.array3d(dtype=f64), c: int, n: int, shift: f64,
+def band_matvec(A: wp.array3d(dtype=f64), c: int, n: int, shift: f64,
                      v: wp.array3d(dtype=f64), vs: int, out: wp.array3d(dtype=f64), os: int,
                      lane: int, nb: int):
-    """:func:`band_matvec` of the rows lane, lane + nb, … (each row's sum in its order)."""
+    """out = (A + shift·I) v on the rows lane, lane + nb, … (one thread: lane 0, nb 1), each
+    row's sum in its order."""
     for i in range(lane, n, nb):
         acc = shift * v[c, vs, i]
         for k in range(wp.static(NBAND)):
@@ -321,13 +298,15 @@ NWORK = 7
 @functools.cache
 def build(dtype):
     @wp.func
-    def hv(A: wp.array3d(dtype=f64), c: int, n: int, shift: f64, U: wp.array3d(dtype=f64),
-           S: wp.array2d(dtype=f64), v: wp.array3d(dtype=f64), vs: int,
-           out: wp.array3d(dtype=f64), os: int):
-        """out = (A + shift·I + Σ_k s_k u_k u_kᵀ) v."""
-        band_matvec(A, c, n, shift, v, vs, out, os)
-        # the four dot products in one pass (independent chains), then the four updates in
-        # the order k = 0…3: each column's arithmetic is that of one column at a time
+    def hv(A: wp.array3d(dtype=f64), c: int, n: int, shift: f64,
+                U: wp.array3d(dtype=f64), S: wp.array2d(dtype=f64), v: wp.array3d(dtype=f64),
+                vs: int, out: wp.array3d(dtype=f64), os: int, lane: int, nb: int):
+        """out = (A + shift·I + Σ_k s_k u_k u_kᵀ) v on the rows lane, lane + nb, … (one
+        thread: lane 0, nb 1; each row's sum in its order). The four dot products Uᵀv are
+        formed in one pass (independent chains) by every lane alike (the same value, no
+        broadcast needed), then the updates in the order k = 0…3: each column's arithmetic
+        is that of one column at a time."""
+        band_matvec(A, c, n, shift, v, vs, out, os, lane, nb)
         dot = wp.vec4d()
         for i in range(n):
             vi = v[c, vs, i]
@@ -335,7 +314,7 @@ def build(dtype):
                                  U[c, 3, i] * vi)
         sk = wp.vec4d(S[c, 0], S[c, 1], S[c, 2], S[c, 3])
         sd = wp.cw_mul(sk, dot)
-        for i in range(n):
+        for i in range(lane, n, nb):
             o = out[c, os, i]
             for k in range(NW):
                 if sk[k] != f64(0.0):
@@ -365,7 +344,7 @@ def build(dtype):
                 work[c, 3 + m, i] = f64(0.0)
                 if i % 4 == 1 + m:
                     work[c, 3 + m, i] = f64(1.0)
-            hv(band, c, n, f64(0.0), U, S, work, 3 + m, work, 5 + m)
+            hv(band, c, n, f64(0.0), U, S, work, 3 + m, work, 5 + m, 0, 1)
         a00 = f64(0.0)
         a01 = f64(0.0)
         a11 = f64(0.0)
@@ -583,7 +562,7 @@ def build(dtype):
                     acc -= Z[c, l, i] * S[c, l] * tt[l]
                 work[c, 0, i] = work[c, 0, i] + acc
             for pass_ in range(2):
-                hv(band, c, n, f64(0.0), U, S, work, 0, work, 1)
+                hv(band, c, n, f64(0.0), U, S, work, 0, work, 1, 0, 1)
                 for i in range(n):
                     work[c, 1, i] = work[c, 2, i] - work[c, 1, i]
                 if pass_ == 0 and det > f64(0.0):
@@ -693,28 +672,6 @@ def build(dtype):
         finish(c, n, nc, g, x, xold, d, info, conv, rigid_scale, pre, work, xtol, rtol, eps)
 
     @wp.func
-    def hv_rows(A: wp.array3d(dtype=f64), c: int, n: int, shift: f64,
-                U: wp.array3d(dtype=f64), S: wp.array2d(dtype=f64), v: wp.array3d(dtype=f64),
-                vs: int, out: wp.array3d(dtype=f64), os: int, lane: int, nb: int):
-        """:func:`hv` shared by the lanes: each lane its rows (the same sums in the same
-        order); the four dot products Uᵀv are formed by every lane alike (the same value, no
-        broadcast needed)."""
-        band_matvec_rows(A, c, n, shift, v, vs, out, os, lane, nb)
-        dot = wp.vec4d()
-        for i in range(n):
-            vi = v[c, vs, i]
-            dot = dot + wp.vec4d(U[c, 0, i] * vi, U[c, 1, i] * vi, U[c, 2, i] * vi,
-                                 U[c, 3, i] * vi)
-        sk = wp.vec4d(S[c, 0], S[c, 1], S[c, 2], S[c, 3])
-        sd = wp.cw_mul(sk, dot)
-        for i in range(lane, n, nb):
-            o = out[c, os, i]
-            for k in range(NW):
-                if sk[k] != f64(0.0):
-                    o = o + sd[k] * U[c, k, i]
-            out[c, os, i] = o
-
-    @wp.func
     def precondition_rows(c: int, n: int, band: wp.array3d(dtype=f64),
                           fact: wp.array3d(dtype=f64), U: wp.array3d(dtype=f64),
                           S: wp.array2d(dtype=f64), Z: wp.array3d(dtype=f64),
@@ -749,7 +706,7 @@ def build(dtype):
                 work[c, 0, i] = work[c, 0, i] + acc
             block_sync()
             for pass_ in range(2):
-                hv_rows(band, c, n, f64(0.0), U, S, work, 0, work, 1, lane, nb)
+                hv(band, c, n, f64(0.0), U, S, work, 0, work, 1, lane, nb)
                 for i in range(lane, n, nb):
                     work[c, 1, i] = work[c, 2, i] - work[c, 1, i]
                 block_sync()
