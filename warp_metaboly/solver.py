@@ -63,6 +63,13 @@ def factor_block() -> bool:
     return env_choice("WARP_METABOLY_FACTOR") == "block"
 
 
+def hess_block() -> bool:
+    """Whether the point Hessian runs one lane per (point, direction)
+    (``WARP_METABOLY_HESS=block``, ``k_point_hess_block``, bit-identical) instead of one thread
+    per point (``k_point_hess``, the default), to measure the two on a GPU."""
+    return env_choice("WARP_METABOLY_HESS") == "block"
+
+
 RUNNING, CONVERGED, MAX_ITER, LINESEARCH_FAILED, NONFINITE, RECOVERED, FAILED, PENETRATED = (
     Status.RUNNING, Status.CONVERGED, Status.MAX_ITER, Status.LINESEARCH_FAILED,
     Status.NONFINITE, Status.RECOVERED, Status.FAILED, Status.PENETRATED)
@@ -313,7 +320,7 @@ class StepSolver:
         self.band_name = band_kernel(batch.device)   # resolved (and checked) before any compute
         self.gather_cells = gather_by_cell(batch.device)
         self.factor_block = factor_block()
-        self.hess_block = env_choice("WARP_METABOLY_HESS") == "block"
+        self.hess_block = hess_block()
         self.LK = L.build(dt)
         self.SK = _step_kernels(dt)
         C, dev = batch.n_cells, batch.device
@@ -872,7 +879,7 @@ class StepSolver:
         """(cells,) bool: a control point beyond the wall by more than the bound (above)."""
         b = self.b
         x = b["x"].numpy().reshape(b.n_cells, b.n_ctrl, 4)
-        r0 = b["stepv"].numpy()[:, 1].astype(np.float64)
+        r0 = b["stepv"].numpy()[:, A.S_RWALL].astype(np.float64)
         taper = self._taper
         r = r0[:, None] + taper[:, None] * x[:, :, 1]
         for c, p in enumerate(self._profiles):       # r(z) = r0 + the profile's offset [D8]
