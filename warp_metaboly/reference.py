@@ -53,6 +53,14 @@ def contact_potential(rho, r: float, k: float, delta: float):
     return (k / 3.0) * d ** 3, (k / delta) * d * d, (2.0 * k / delta ** 2) * d
 
 
+def _kappa(cq: np.ndarray) -> np.ndarray:
+    """[D5] κ_q of the contact weights c_q (zeros without contact)."""
+    total = cq.sum()
+    if not total > 0.0:
+        return np.zeros_like(cq)
+    return (np.cumsum(cq) - 0.5 * cq) / total - 0.5
+
+
 @dataclass
 class _Ctx:
     """What a step evaluation needs besides X: the frozen data of the step."""
@@ -181,13 +189,14 @@ class ReferenceModel:
                                       strip_width=c.strip_width, v_max=c.v_max,
                                       weights=self.ref.volume_weight, rest_shear=c.rest_shear,
                                       ramp=ramp, envelope_p=c.rest_shear_envelope), dtype=float)
+        cq = self._contact_weights(x_old, r_wall)
         if kappa is None:
-            kappa = self.contact_kappa(x_old, r_wall)
+            kappa = _kappa(cq)
         kappa = np.asarray(kappa, dtype=float).reshape(self.nq)
         # [D6] the gauge drags of the step: tiny on a rigid mode something else holds (Xⁿ
         # touches the wall, and µ̄ > 0 for both modes or ζ > 0 for the translation),
         # c_g,free otherwise
-        touching = self.contact_total(x_old, r_wall) > 0.0
+        touching = cq.sum() > 0.0
         friction = touching and self.cell.mu_bar > 0.0
         plug = touching and self.cell.has_wall and self.cell.zeta > 0.0
         tiny, free = self.cell.gauge_drag, self.cell.gauge_drag_free
@@ -389,18 +398,10 @@ class ReferenceModel:
                                       self.cell.delta)
         return Vc1 * self.dS0
 
-    def contact_total(self, x_old, r_wall=None) -> float:
-        """Σ_q c_q: positive where the previous state touches the wall."""
-        return float(self._contact_weights(x_old, r_wall).sum())
-
     def contact_kappa(self, x_old, r_wall=None) -> np.ndarray:
         """[D5] κ_q = (Σ_{q'<q} c_q' + c_q/2)/Σ c − 1/2, c_q = 𝒱'(ρⁿ_q) dS₀_q: the weight of
         the symmetric flux ½(Q_anterior − Q_posterior); zeros without contact."""
-        cq = self._contact_weights(x_old, r_wall)
-        total = cq.sum()
-        if not total > 0.0:
-            return np.zeros(self.nq)
-        return (np.cumsum(cq) - 0.5 * cq) / total - 0.5
+        return _kappa(self._contact_weights(x_old, r_wall))
 
     def step_terms(self, x, x_old, t_new, dt, r_wall=None, ramp=1.0, kappa=None) -> dict:
         ctx = self._ctx(r_wall, x_old, t_new, dt, ramp, kappa)
