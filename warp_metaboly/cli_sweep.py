@@ -129,10 +129,12 @@ def run(args) -> int:
                                  local=args.scheduler is None)
     except ValueError as e:
         raise UserFacingError(str(e)) from None
+    loaded = None     # the expanded spec, once: a sweep too large to expand early is counted
     if args.workers is not None and args.scheduler is None:
         from .sweep_plan import choose_workers
-        whole = rough if rough is not None and rough.n_points > FULL_PLAN_POINTS \
-            else load_sweep(Path(args.spec))
+        if rough is None or rough.n_points <= FULL_PLAN_POINTS:
+            loaded = load_sweep(Path(args.spec))
+        whole = loaded if loaded is not None else rough
         args.workers, note = choose_workers(whole, device, args.workers, args.batch_size)
         if note:
             print(note, file=sys.stderr, flush=True)
@@ -141,7 +143,7 @@ def run(args) -> int:
         if rough is not None and rough.n_points > FULL_PLAN_POINTS:
             plan = outline(doc)                  # checked by axis values and a sample
         else:
-            plan = load_sweep(Path(args.spec))
+            plan = loaded if loaded is not None else load_sweep(Path(args.spec))
         try:
             text = describe(plan, args.out, device, args.workers, args.batch_size,
                             source=args.spec)
@@ -171,7 +173,7 @@ def run(args) -> int:
               + ("; expanding and validating them" if n > FULL_PLAN_POINTS else ""),
               flush=True)
         _estimate(rough, device, args)
-    spec = load_sweep(Path(args.spec))
+    spec = loaded if loaded is not None else load_sweep(Path(args.spec))
     if n is None:
         print(f"warp-metaboly sweep: {spec.n_points} points from {args.spec}", flush=True)
         _estimate(spec, device, args)
