@@ -1,0 +1,338 @@
+"""Exact gradients of per-cell objectives with respect to cell parameters, through every step.
+
+``gradients(cells, numerics, objective="speed", wrt=("mu_bar", "zeta"))`` runs the batch once
+— the rest shape [D10], the preparation [D9] and the run, step for step the protocol of
+:class:`warp_metaboly.simulate.Simulation` — and returns each cell's objective and, for each
+name in ``wrt``, its derivative over the cells.
+
+Method: every step is X^{n+1} = argmin R_Δt(X; Xⁿ, θ), so at the converged step
+P∇ₓR(X^{n+1}; Xⁿ, θ) = 0 and its sensitivity s = dX^{n+1}/dθ solves
+
+    P H P s^{n+1} = −P [∂(∇ₓR)/∂Xⁿ · sⁿ + ∂(∇ₓR)/∂θ],
+
+H the step's Hessian at X^{n+1} (``StepSolver.solve_with_hessian``: the factorization the
+Newton step builds, band + rank-one terms, solved against the unshifted H). The bracket is one
+directional derivative of the step's projected gradient, taken as a central difference of the
+solver's own gradient kernels in the direction (sⁿ, e_θ): a batch of 2·len(wrt) copies of the
+cells evaluates ∇ₓR at X^{n+1} with Xⁿ ± h·sⁿ and θ ± h (relative step ``rel_step``), each copy
+prepared as a step is (clock, squeeze radius, activation ramp, the previous state at the points,
+the plug weights κ [D5] and the gauge coefficients [D6] from the perturbed Xⁿ, the motor
+pattern and its volume compensation β̇ [D7] from the perturbed θ). So every path by which a
+step depends on θ and on its previous state is differentiated with the kernels that define it,
+and none has to be written twice. The rest shape's outputs enter the later steps as
+parameters: dV̄/dθ = ∇V·s at the rest cell, and the squeeze's start radius 1.02·max ρ follows
+its node. The gauge coefficients are piecewise constant in Xⁿ (zero derivative).
+
+This is forward (tangent) propagation: its cost grows with ``len(wrt)`` and not with the
+number of objectives, and it needs no stored states (memory: len(wrt) sensitivity vectors per
+cell). Measured accuracy: tests/test_adjoint.py, each parameter against central differences
+of the forward run at d = 0.875, 1.0, 1.375 and unconfined.
+
+Objectives (per cell):
+
+- ``"speed"``: mean axial centroid speed over the last ``cycles`` cycles of the run,
+  (z_c(t_end) − z_c(t_end − cycles·T)) / (cycles·T) in µm/s, z_c the volume centroid
+  (``centroid_z`` of the store; ``gait``'s ``speed`` of a cycle for ``cycles = 1``).
+
+Parameters: :data:`PARAMETERS`; ``activation.period`` changes Δt = T/steps_per_cycle, the
+clock, the squeeze and ramp durations, Δt_rest = T/100 of the rest shape and the speed's T.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+from . import geometry
+from .batch import SQUEEZE_CLEARANCE, make_batch
+from .errors import ConfigError
+from .kernels import assemble as A
+from .params import Cell, Numerics
+from .simulate import REST_STEPS, REST_STEPS_PER_CYCLE, Simulation
+from .solver import CONVERGED, StepSolver
+
+#: the parameters ``wrt`` may name (a cell's field, or ``activation.<field>``)
+PARAMETERS = ("mu_bar", "zeta", "Y", "D", "K", "tau_stall", "v_max", "activation.shear",
+              "activation.width", "activation.wavelength", "activation.period")
+#: the objectives ``gradients`` computes
+OBJECTIVES = ("speed",)
+#: relative step, per parameter, of the central differences of the step gradient: 1e-5
+#: balances rounding (∝ 1/h) against curvature (∝ h²) for most; K's term (K/2)(V − V̄)² is
+#: tiny and R is linear in K, so its step is larger; the wavelength moves the bulge's phase
+#: along the whole cell (x ∝ Λt/T) and needs a smaller one (tests/test_adjoint.py measures
+#: each against the forward run's differences)
+REL_STEP = {**dict.fromkeys(PARAMETERS, 1e-5), "K": 1e-4, "activation.wavelength": 1e-6}
+#: correction passes of each step's sensitivity solve (``_Tangents.step``)
+REFINE = 2
+#: the step index the rest shape is relaxed at (long before the ramp: activation off)
+REST_STEP = -10**6
+
+
+@dataclass
+class Gradients:
+    """``value[c]`` the objective of cell c, ``grad[name][c]`` its derivative by parameter
+    ``name`` (units: the objective's over the parameter's), ``valid[c]`` whether every step of
+    cell c converged (a recovered or failed step has no sensitivity here: NaN)."""
+    objective: str
+    value: np.ndarray
+    grad: dict[str, np.ndarray] = field(default_factory=dict)
+    valid: np.ndarray | None = None
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.grad[name]
+
+
+def parameter_value(cell: Cell, name: str) -> float:
+    """The value of parameter ``name`` (:data:`PARAMETERS`) of ``cell``."""
+    if name.startswith("activation."):
+        return float(getattr(cell.activation, name.split(".", 1)[1]))
+    return float(getattr(cell, name))
+
+
+def _columns(cell: Cell, numerics: Numerics, name: str, rest: bool) -> dict[int, float]:
+    """∂(the cell's ``cellp`` row)/∂θ in the rest-shape relaxation (``rest``) or the run
+    (``batch.cell_parameter_row``; the rest shape runs with K = 0, no wall and Δt_rest)."""
+    act = cell.activation
+    active = act.kind != "none"
+    if name in ("mu_bar", "zeta"):
+        return {A.P_MU if name == "mu_bar" else A.P_ZETA: 1.0} if cell.has_wall else {}
+    if name == "K":
+        return {} if rest else {A.P_K: 1.0}
+    if name in ("Y", "D", "tau_stall"):
+        return {{"Y": A.P_Y, "D": A.P_D, "tau_stall": A.P_TAU}[name]: 1.0}
+    if name == "v_max":
+        cols = {A.P_VMAX: 1.0}
+        if cell.motor_v_eps is None:          # v_ε = 1e-3·v_max [D4]
+            cols[A.P_VEPS] = 1e-3
+        return cols
+    if name == "activation.shear":
+        return {A.P_SHEAR: 1.0} if active else {}
+    if name == "activation.width":
+        return {A.P_WIDTH: 1.0}
+    if name == "activation.wavelength":
+        return {A.P_WAVE: 1.0}
+    if name == "activation.period":
+        spc = REST_STEPS_PER_CYCLE if rest else numerics.steps_per_cycle
+        return {A.P_PERIOD: 1.0, A.P_DT: 1.0 / spc, A.P_TSQ: numerics.squeeze_cycles,
+                A.P_TRAMP: numerics.ramp_cycles}
+    raise ConfigError("wrt", name, f"must be one of {PARAMETERS}")
+
+
+def centroid_and_grad(quad: geometry.Quadrature, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(C,) volume centroids z_c = Σ πρ²z z′ω / Σ πρ²z′ω of the states ``x`` (C, n_dof) and
+    (C, n_dof) their gradients by the controls."""
+    N, N1, _ = quad.dense()
+    C = x.shape[0]
+    xc = x.reshape(C, -1, geometry.N_FIELDS)
+    rho = xc[:, :, geometry.RHO] @ N.T
+    z = xc[:, :, geometry.Z] @ N.T
+    dz = xc[:, :, geometry.Z] @ N1.T
+    w = np.pi * quad.weight
+    V = np.sum(w * rho * rho * dz, axis=1)
+    M = np.sum(w * rho * rho * z * dz, axis=1)
+    zc = M / V
+    dV_rho = (2.0 * w * rho * dz) @ N
+    dV_z = (w * rho * rho) @ N1
+    dM_rho = (2.0 * w * rho * z * dz) @ N
+    dM_z = (w * rho * rho * dz) @ N + (w * rho * rho * z) @ N1
+    g = np.zeros_like(xc)
+    g[:, :, geometry.RHO] = (dM_rho - zc[:, None] * dV_rho) / V[:, None]
+    g[:, :, geometry.Z] = (dM_z - zc[:, None] * dV_z) / V[:, None]
+    return zc, g.reshape(C, -1)
+
+
+class _Tangents:
+    """The sensitivities dX/du (u = θ/scale per parameter) of one batch, step by step."""
+
+    def __init__(self, sim: Simulation, wrt: Sequence[str], rel_step: dict[str, float],
+                 refine: int):
+        b = sim.batch
+        self.sim, self.wrt, self.refine = sim, list(wrt), int(refine)
+        C, P, n = b.n_cells, len(wrt), b.n_dof
+        self.h = np.array([rel_step[k] for k in wrt])[:, None, None]     # (P, 1, 1)
+        vals = np.array([[parameter_value(c, k) for k in wrt] for c in b.cells]).reshape(C, P)
+        # derivatives by u = θ/scale: sensitivities of the state's own size, steps ± h
+        self.scale = np.where(vals != 0.0, np.abs(vals), 1.0)
+        self.dcol = {}
+        for rest in (True, False):
+            d = np.zeros((C, P, A.NP))
+            for i, cell in enumerate(b.cells):
+                for k, name in enumerate(wrt):
+                    for col, v in _columns(cell, sim.numerics, name, rest).items():
+                        d[i, k, col] = v * self.scale[i, k]
+            self.dcol[rest] = d
+        self.s = np.zeros((C, P, n))
+        self.dvbar = np.zeros((C, P))
+        self.drstart = np.zeros((C, P))
+        if P:
+            copies = [c for _ in range(2 * P) for c in b.cells]
+            self.pb = make_batch(copies, sim.numerics, b.device, features=b.features)
+            self.ps = StepSolver(self.pb)
+
+    def step(self, step: int, xn: np.ndarray, rest: bool) -> None:
+        """Propagate the sensitivities over the step just taken from ``xn`` (C, n_dof): the
+        linearized optimality F(s) = d/dε P∇ₓR(X^{n+1} + εs; Xⁿ + εsⁿ, θ + εe_θ) = 0, solved
+        by ``1 + refine`` passes s ← s − H⁻¹F(s) from s = 0 (the first pass is the plain
+        solve; each further one corrects the Newton model's H by the exact product)."""
+        P = len(self.wrt)
+        if P == 0:
+            return
+        b, pb, h = self.sim.batch, self.pb, self.h
+        C, n = b.n_cells, b.n_dof
+        x1 = b.state()
+        d = self.dcol[rest].copy()
+        if not rest:
+            d[:, :, A.P_VBAR] += self.dvbar
+            d[:, :, A.P_RSTART] += self.drstart
+        cp = b["cellp"].numpy().astype(np.float64)
+        sign = np.array([1.0, -1.0])[:, None, None, None]
+        pcp = cp[None, None] + sign * h[None] * d.transpose(1, 0, 2)[None]
+        pxold = xn[None, None] + sign * h[None] * self.s.transpose(1, 0, 2)[None]
+        pb["cellp"].assign(pcp.reshape(2 * P * C, A.NP))
+        pb.set_state(pxold.reshape(2 * P * C, n), "xold")
+        self.ps.prepare(step)
+        s_new = np.zeros((C, P, n))
+        for it in range(1 + self.refine):
+            px = x1[None, None] + sign * h[None] * s_new.transpose(1, 0, 2)[None]
+            pb.set_state(px.reshape(2 * P * C, n))
+            self.ps.evaluate()
+            g = pb["g"].numpy().astype(np.float64).reshape(2, P, C, n)
+            F = (g[0] - g[1]) / (2.0 * h)
+            for k in range(P):
+                s_new[:, k] -= self.sim.solver.solve_with_hessian(F[k], factor=(it == 0 and k == 0))
+        self.s = s_new
+
+    def rest_outputs(self, rmax_node: np.ndarray, finite_r: np.ndarray, start_from_rmax: np.ndarray):
+        """dV̄/du = ∇V·s at the rest cell (∇V of the last Hessian, assembled there) and the
+        squeeze's start radius 1.02·ρ(u*) at the node u* of the max radius, where it is the
+        start (r < 1.02·max ρ)."""
+        if not self.wrt:
+            return
+        b = self.sim.batch
+        gv = b["gradV"].numpy().astype(np.float64)
+        self.dvbar = np.einsum("cn,ckn->ck", gv, self.s)
+        sr = self.s.reshape(b.n_cells, len(self.wrt), b.n_ctrl, geometry.N_FIELDS)[..., geometry.RHO]
+        drm = np.einsum("cj,ckj->ck", rmax_node, sr)
+        self.drstart = np.where((finite_r & start_from_rmax)[:, None],
+                                SQUEEZE_CLEARANCE * drm, 0.0)
+
+
+def _check(cells, numerics: Numerics, objective: str, wrt, cycles: float) -> None:
+    if objective not in OBJECTIVES:
+        raise ConfigError("objective", objective, f"must be one of {OBJECTIVES}")
+    for name in wrt:
+        if name not in PARAMETERS:
+            raise ConfigError("wrt", name, f"must be one of {PARAMETERS}")
+    if len(set(wrt)) != len(wrt):
+        raise ConfigError("wrt", list(wrt), "names a parameter twice")
+    if numerics.precision != "f64":
+        raise ConfigError("numerics.precision", numerics.precision,
+                          "gradients are computed in float64 only: use \"f64\"")
+    steps = cycles * numerics.steps_per_cycle
+    if not (0.0 < cycles <= numerics.cycles) or abs(steps - round(steps)) > 1e-9 * max(1.0, steps):
+        raise ConfigError("cycles", cycles, f"must be > 0, <= numerics.cycles = "
+                                            f"{numerics.cycles:g} and a whole number of steps "
+                                            f"(a multiple of 1/steps_per_cycle)")
+    if not cells:
+        raise ConfigError("cells", [], "at least one cell is needed")
+
+
+def gradients(cells: Sequence[Cell], numerics: Numerics, objective: str = "speed",
+              wrt: Sequence[str] = ("mu_bar", "zeta"), device: str | None = None,
+              cycles: float = 1.0, rel_step: float | dict[str, float] | None = None,
+              refine: int = REFINE) -> Gradients:
+    """Each cell's ``objective`` and its derivatives by the parameters ``wrt`` (module doc).
+
+    ``cycles``: the speed is measured over the last ``cycles`` cycles of the run
+    (``numerics.cycles`` long, after the preparation). Inputs are checked before any compute
+    (``ConfigError`` naming the argument). ``wrt = ()`` runs the objective alone."""
+    cells = [c.validate(f"cell[{i}]") for i, c in enumerate(cells)]
+    numerics = numerics.validate()
+    wrt = tuple(wrt)
+    _check(cells, numerics, objective, wrt, cycles)
+    sim = Simulation(cells, numerics, device)
+    b, solver = sim.batch, sim.solver
+    steps = dict(REL_STEP)
+    if isinstance(rel_step, dict):
+        steps.update(rel_step)
+    elif rel_step is not None:
+        steps = dict.fromkeys(PARAMETERS, float(rel_step))
+    tan = _Tangents(sim, wrt, steps, refine)
+    C = b.n_cells
+    ok = np.ones(C, dtype=bool)
+
+    def advance(step, rest, max_iter=None):
+        xn = b.state()
+        solver.step(step, max_iter)
+        ok[:] &= solver.status.numpy() == CONVERGED
+        tan.step(step, xn, rest)
+
+    _relax_rest_shape(sim, tan, lambda: advance(REST_STEP, True, 400))
+    n_prep, n_run = sim.n_prep, sim.n_run
+    spc = numerics.steps_per_cycle
+    last = n_prep + n_run - 1
+    start = last - int(round(cycles * spc))       # the state after this step opens the window
+    snaps = {}
+    if start < 0:
+        snaps[start] = (b.state(), tan.s.copy())
+    for j in range(n_prep + n_run):
+        advance(j, False)
+        if j in (start, last):
+            snaps[j] = (b.state(), tan.s.copy())
+    period = np.array([c.activation.period for c in cells])
+    (xa, sa), (xb, sb) = snaps[start], snaps[last]
+    za, ga = centroid_and_grad(b.quad, xa)
+    zb, gb = centroid_and_grad(b.quad, xb)
+    span = cycles * period
+    value = (zb - za) / span
+    out = Gradients(objective, np.where(ok, value, np.nan), valid=ok.copy())
+    for k, name in enumerate(wrt):
+        du = (np.einsum("cn,cn->c", gb, sb[:, k]) - np.einsum("cn,cn->c", ga, sa[:, k])) / span
+        if name == "activation.period":
+            du = du - value                  # ∂/∂u of 1/(cycles·T) at u = T/scale, scale = T
+        out.grad[name] = np.where(ok, du / tan.scale[:, k], np.nan)
+    return out
+
+
+def _relax_rest_shape(sim: Simulation, tan: _Tangents, advance) -> None:
+    """[D10] :meth:`Simulation.relax_rest_shape`'s protocol, one step at a time so that the
+    sensitivities follow it: ``REST_STEPS`` steps of Δt_rest = T/100 with K = 0 (energy and
+    Newton model), no wall, no activation, Newton without recovery; then V̄ and the squeeze's
+    start radius from the rest cell, with their derivatives."""
+    b, s = sim.batch, sim.solver
+    cp0 = b["cellp"].numpy().copy()
+    cp = cp0.copy()
+    cp[:, A.P_K] = 0.0
+    cp[:, A.P_R] = np.inf
+    dt_rest = np.array([c.activation.period / REST_STEPS_PER_CYCLE for c in sim.cells])
+    scale = dt_rest / cp0[:, A.P_DT]
+    cp[:, A.P_DT] = dt_rest
+    S0 = b["S"].numpy().copy()
+    S = S0.copy()
+    S[:, 0] = 0.0
+    S[:, 1] *= scale
+    b["S"].assign(S)
+    b["cellp"].assign(cp)
+    (lbfgs, recover), s.lbfgs, s.recover = (s.lbfgs, s.recover), False, False
+    try:
+        for _ in range(REST_STEPS):
+            advance()
+    finally:
+        s.lbfgs, s.recover = lbfgs, recover
+        b["S"].assign(S0)
+    cp0[:, A.P_VBAR] = b["red"].numpy()[:, A.R_VOL]
+    x = b.state().reshape(b.n_cells, b.n_ctrl, geometry.N_FIELDS)
+    Bn = sim._Bn
+    rho_nodes = np.einsum("nk,ck->cn", Bn, x[:, :, geometry.RHO])
+    arg = np.argmax(rho_nodes, axis=1)
+    rmax = rho_nodes[np.arange(b.n_cells), arg]
+    r = cp0[:, A.P_R]
+    finite = np.isfinite(r)
+    from_rmax = SQUEEZE_CLEARANCE * rmax > r
+    cp0[:, A.P_RSTART] = np.where(finite, np.maximum(r, SQUEEZE_CLEARANCE * rmax), r)
+    b["cellp"].assign(cp0)
+    tan.rest_outputs(Bn[arg], finite, from_rmax)
+    sim.rest_volume = cp0[:, A.P_VBAR].copy()
+    sim.rest_radius = rmax
