@@ -65,7 +65,7 @@ OBJECTIVES = ("speed",)
 #: each against the forward run's differences)
 REL_STEP = {**dict.fromkeys(PARAMETERS, 1e-5), "K": 1e-4, "activation.wavelength": 1e-6}
 #: correction passes of each step's sensitivity solve (``_Tangents.step``)
-REFINE = 2
+REFINE = 1
 #: the step index the rest shape is relaxed at (long before the ramp: activation off)
 REST_STEP = -10**6
 
