@@ -164,12 +164,20 @@ def _summary(fr, names) -> None:
     import numpy as np      # as zarr above
     from .solver import STATUS_NAMES
     w = max(12, max(len(n) for n in names))
-    print(f"{'cell':>{w}} {'net dz [µm]':>12} {'vol var':>8} {'max ρ':>7} {'status':>10} {'max it':>6}")
+    print(f"{'cell':>{w}} {'net dz [µm]':>12} {'last cycle [µm]':>16} {'± est [µm]':>11} "
+          f"{'settled':>7} {'vol var':>8} {'max ρ':>7} {'status':>10} {'max it':>6}")
+    err = fr.error
     for c, name in enumerate(names):
         zc = fr["centroid_z"][c]
         V = fr["volume"][c]
         worst = int(np.max(fr.status[c]))
-        print(f"{name:>{w}} {zc[-1] - zc[0]:12.3f} {(V.max() - V.min()) / V[0]:8.1e} "
+        # the last whole cycle's displacement and its error bar, in µm (speed × period)
+        T = err["period"][c] if err is not None else float("nan")
+        per = err["speed"][c] * T if err is not None else float("nan")
+        est = err["speed_error_estimate"][c] * T if err is not None else float("nan")
+        flag = ("yes" if err["settled"][c] else "no") if err is not None else "-"
+        print(f"{name:>{w}} {zc[-1] - zc[0]:12.3f} {per:16.3f} {est:11.3f} {flag:>7} "
+              f"{(V.max() - V.min()) / V[0]:8.1e} "
               f"{np.nanmax(fr['max_radius'][c]):7.3f} {STATUS_NAMES.get(worst, worst):>10} "
               f"{int(fr.iterations[c].max()):6d}")
 

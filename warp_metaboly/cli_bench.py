@@ -1,4 +1,4 @@
-"""``warp-metaboly bench stress | work-precision | throughput | scale [options] [--out DIR] [--device D]``.
+"""``warp-metaboly bench stress | work-precision | throughput | scale | adjoint [options] [--out DIR] [--device D]``.
 
 Benchmarks are commands, not timed tests: each prints its table and writes JSON (and a
 Markdown table or PNG) into ``--out``.
@@ -25,6 +25,17 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     s.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda:0 "
                                                   "when present)")
     s.set_defaults(func=run_stress_cmd)
+    a = sub.add_parser("adjoint", help="cost of all parameters' speed gradients "
+                                       "(warp_metaboly.adjoint) against the forward run")
+    a.add_argument("--cells", type=int, default=64, help="cells in the batch (default 64)")
+    a.add_argument("--n-el", type=int, default=20, help="knot spans (default 20)")
+    a.add_argument("--steps-per-cycle", type=int, default=100, help="default 100")
+    a.add_argument("--cycles", type=float, default=1.0,
+                   help="cycles after the preparation (default 1)")
+    a.add_argument("--out", default="bench_adjoint", help="output directory")
+    a.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda:0 "
+                                                  "when present)")
+    a.set_defaults(func=run_adjoint_cmd)
     w = sub.add_parser("work-precision", help="error of the gait (speed per cycle, final "
                                               "shape) against wall time per knob")
     w.add_argument("--subset", choices=("full", "ci"), default="full",
@@ -62,7 +73,48 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     c.add_argument("--out", default="bench_scale", help="output directory")
     c.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda:0 when present)")
     c.set_defaults(func=run_scale_cmd)
+    e = sub.add_parser("error-estimate", help="the speed-error estimate of every cell "
+                                              "against a run at 2x n_el and 2x steps")
+    e.add_argument("--subset", choices=("full", "ci"), default="full",
+                   help="full: 36 cells over d 0.6-2.5 and 3 frictions (default); ci: 2 "
+                        "small cells")
+    e.add_argument("--out", default="bench_error_estimate", help="output directory")
+    e.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda:0 "
+                                                  "when present)")
+    e.set_defaults(func=run_error_estimate_cmd)
     return p
+
+
+def run_error_estimate_cmd(args) -> int:
+    quiet_warp()
+    from .error_bench import run_error_bench, table
+    rep = run_error_bench(args.subset, args.out, device_arg(args.device))
+    print("\n".join(table(rep)))
+    print(f"written: {args.out}/error_estimate.json, {args.out}/error_estimate.png "
+          f"({rep['wall_time']['total']:.0f} s on {rep['device']})")
+    return 0
+
+
+def run_adjoint_cmd(args) -> int:
+    from .params import ConfigError, Numerics
+    quiet_warp()
+    from .adjoint_bench import run_adjoint_bench
+    try:
+        if args.cells < 1:
+            raise ConfigError("--cells", args.cells, "must be >= 1")
+        num = Numerics(n_el=args.n_el, steps_per_cycle=args.steps_per_cycle,
+                       cycles=args.cycles, output_every=1).validate()
+    except ConfigError as e:
+        print(f"warp-metaboly bench adjoint: {e}", file=sys.stderr)
+        return 2
+    rep = run_adjoint_bench(args.cells, num, device_arg(args.device), args.out)
+    print(f"{rep['cells']} cells, n_el {args.n_el}, T/{args.steps_per_cycle}, "
+          f"{args.cycles:g} cycles after the preparation, {len(rep['parameters'])} parameters: "
+          f"forward {rep['forward_s']:.2f} s, gradients {rep['gradients_s']:.2f} s, "
+          f"{rep['ratio']:.2f}x ({rep['per_parameter']:.3f}x per parameter); "
+          f"{rep['valid_cells']} cells valid")
+    print(f"written: {rep['file']} ({rep['device']})")
+    return 0
 
 
 def run_scale_cmd(args) -> int:

@@ -131,7 +131,8 @@ def _field_kinds(cls) -> dict[str, tuple[str, bool]]:
     for f in fields(cls):
         t = f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
         optional = "None" in t
-        base = t.replace("| None", "").replace("None |", "").strip()
+        # "float | str": a number or a keyword (Numerics.cycles = "auto")
+        base = t.replace("| None", "").replace("None |", "").replace("| str", "").strip()
         out[f.name] = (base if base in ("float", "int", "str", "bool") else "table", optional)
     return out
 
@@ -232,6 +233,11 @@ def convert_field(cls_name: str, key: str, value: Any, path: str) -> Any:
     base, optional = _KINDS[cls_name][key]
     if optional and isinstance(value, str) and value.strip().lower() == "none":
         return None
+    if (cls_name, key) == ("Numerics", "cycles") and isinstance(value, str):
+        if value.strip().lower() == "auto":
+            return "auto"
+        raise ConfigError(path, value, 'must be a number > 0 and <= 10000, or "auto" (until '
+                          'the displacement per cycle settles, at most numerics.max_cycles)')
     if base == "float":
         quantity = FIELD_QUANTITIES.get((cls_name, key))
         if quantity is None and not isinstance(value, (int, float)):

@@ -35,8 +35,8 @@ import numpy as np
 import zarr
 
 from .exitcodes import ExitCode, UserFacingError
-from .store_layout import (CELL_COORDS, FRAME_VARIABLES, NOT_COMPUTED, REQUIRED_CELL_COORDS,
-                           STORE_FORMAT, SUMMARIES)
+from .store_layout import (CELL_COORDS, FRAME_VARIABLES, NOT_COMPUTED, OPTIONAL_SUMMARIES,
+                           REQUIRED_CELL_COORDS, STORE_FORMAT, SUMMARIES)
 
 __all__ = ["ChunkProblem", "IntegrityReport", "verify_store", "require_intact", "damaged_chunks",
            "StoreIntegrityError", "RUN_PREP_ARRAYS", "RUN_END_ARRAYS", "SWEEP_BATCH_ARRAYS"]
@@ -279,7 +279,8 @@ def verify_store(path, *, expect_complete: bool = False) -> IntegrityReport:
     if rep.layout == "run":
         required = set(REQUIRED_CELL_COORDS) | {"u"} | (set(FRAME_VARIABLES) - {"state"})
     else:
-        required = {"point", "name", "status", "speed_cycle", "cycle"} | set(SUMMARIES)
+        required = ({"point", "name", "status", "speed_cycle", "cycle"}
+                    | (set(SUMMARIES) - set(OPTIONAL_SUMMARIES)))
         traj = attrs.get("trajectories")
         if traj in ("centroid", "frames"):
             required |= {"t", "centroid_z"}

@@ -346,6 +346,8 @@ SOLVERS = ("newton", "lbfgs")
 #: bench work-precision): its iterations are cheap (no Hessian) and many more than Newton's
 LBFGS_MAX_ITER = 300
 PRECISIONS = ("f64", "f32")
+#: Numerics.error_estimate: "embedded" (a coarser twin solve, warp_metaboly.error_estimate) or "none"
+ERROR_ESTIMATES = ("embedded", "none")
 
 
 def _divisors(n: int, limit: int = 24) -> str:
@@ -362,6 +364,8 @@ class Numerics:
     sample the run as documented (``simulate``: a frame every ``output_every`` steps from
     t = 0 to the end; ``gait``: F = steps_per_cycle/output_every frames per period):
 
+    - ``cycles`` is a number or ``"auto"`` (then ``max_cycles``, an integer in [2, 10000],
+      is the most it runs; :mod:`warp_metaboly.error_estimate` says when it stops).
     - ``cycles`` · ``steps_per_cycle`` is a whole number of steps (to 1e-9 relative): the run
       is ``round(cycles·steps_per_cycle)`` steps, so another value would not simulate
       ``cycles`` periods.
@@ -376,7 +380,7 @@ class Numerics:
     n_gauss: int = 4            # Gauss points per span
     pole_grading: float = 0.0   # 0: uniform knots; → 1: spans concentrated at the poles [D2]
     steps_per_cycle: int = 100  # Δt = T / steps_per_cycle, per cell
-    cycles: float = 2.0         # simulated cycles after preparation
+    cycles: float | str = 2.0   # simulated cycles after preparation, or "auto": until settled (error_estimate), at most max_cycles
     output_every: int = 5       # steps between stored frames
     squeeze_cycles: float = 0.5  # [D9] wall brought down, activation off
     ramp_cycles: float = 1.0     # [D9] activation ramped in
@@ -388,13 +392,22 @@ class Numerics:
     translation_rtol: float = 1e-6  # bound on the error of the step's rigid translation and rotation, relative [D6]
     lbfgs_history: int = 8      # pairs kept per cell by the L-BFGS variant
     substeps: int = 3           # levels of sub-stepping (2, 4, 8 sub-steps) for a failed step
+    max_cycles: int = 12        # the cap of cycles = "auto"
+    error_estimate: str = "embedded"  # "embedded": a coarser twin solve gives each speed an error bar (error_estimate.py); "none"
 
     def validate(self, prefix: str = "numerics") -> "Numerics":
         check_int(f"{prefix}.n_el", self.n_el, 4, 512)
         check_int(f"{prefix}.n_gauss", self.n_gauss, 2, 8)
         check_number(f"{prefix}.pole_grading", self.pole_grading, 0.0, 1.0)
         check_int(f"{prefix}.steps_per_cycle", self.steps_per_cycle, 4, 1_000_000)
-        check_number(f"{prefix}.cycles", self.cycles, 0.0, 1e4, lo_open=True)
+        check_int(f"{prefix}.max_cycles", self.max_cycles, 2, 10_000)
+        if isinstance(self.cycles, str):
+            if self.cycles != "auto":
+                raise ConfigError(f"{prefix}.cycles", self.cycles, 'must be a number > 0 and '
+                                  '<= 10000, or "auto" (until the displacement per cycle '
+                                  'settles, at most max_cycles)')
+        else:
+            check_number(f"{prefix}.cycles", self.cycles, 0.0, 1e4, lo_open=True)
         check_int(f"{prefix}.output_every", self.output_every, 1, 1_000_000)
         check_number(f"{prefix}.squeeze_cycles", self.squeeze_cycles, 0.0, 100.0)
         check_number(f"{prefix}.ramp_cycles", self.ramp_cycles, 0.0, 100.0)
@@ -408,8 +421,11 @@ class Numerics:
         check_number(f"{prefix}.translation_rtol", self.translation_rtol, 0.0, 1.0, lo_open=True)
         check_int(f"{prefix}.lbfgs_history", self.lbfgs_history, 1, 64)
         check_int(f"{prefix}.substeps", self.substeps, 0, 8)
+        if self.error_estimate not in ERROR_ESTIMATES:
+            raise ConfigError(f"{prefix}.error_estimate", self.error_estimate,
+                              f"must be one of {ERROR_ESTIMATES}")
         spc = self.steps_per_cycle
-        steps = self.cycles * spc
+        steps = self.run_cycles * spc
         n_run = round(steps)
         if n_run < 1 or abs(steps - n_run) > 1e-9 * max(1.0, steps):
             raise ConfigError(f"{prefix}.cycles", self.cycles,
@@ -427,6 +443,21 @@ class Numerics:
     @property
     def n_ctrl(self) -> int:
         return self.n_el + 3
+
+    @property
+    def auto(self) -> bool:
+        """``cycles = "auto"``: the run stops once every cell's limit cycle has settled."""
+        return self.cycles == "auto"
+
+    @property
+    def run_cycles(self) -> float:
+        """The cycles to allocate and at most simulate: ``max_cycles`` when ``auto``."""
+        return float(self.max_cycles) if self.auto else float(self.cycles)
+
+    def resolved(self) -> "Numerics":
+        """These numerics with ``cycles`` a number (``run_cycles``): what the batch, the
+        resource estimates and the store's sizes are made for."""
+        return dataclasses.replace(self, cycles=self.run_cycles) if self.auto else self
 
 
 def check_contact_calibration(cell: Cell, pressure: float = 1.0) -> dict:

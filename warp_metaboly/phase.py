@@ -15,7 +15,11 @@ counted in the title, not drawn; the SI's Movie S13 confinements 0.875, 1.0, 1.3
 ringed in black where the sweep has them. Points whose speed is still changing between the
 last two cycles (:func:`still_changing`: not yet on the limit cycle, so the colour is a
 transient's speed) are outlined by orange diamonds, and a confinement or grid cell that holds
-one is marked the same way on the right.
+one is marked the same way on the right. Points whose speed-error estimate
+(``speed_error_estimate``, :mod:`warp_metaboly.error_estimate`) exceeds the target
+:data:`~warp_metaboly.error_estimate.SPEED_RTOL` of their speed are framed by purple
+squares (:func:`over_target`), and so are the confinements or tiles on the right that hold
+one; a store written without the estimate marks none.
 """
 from __future__ import annotations
 
@@ -28,10 +32,11 @@ from matplotlib.patches import Rectangle
 from matplotlib.figure import Figure
 
 from .benchio import store_device_label
+from .error_estimate import SPEED_RTOL
 from .sweep_store import load_points, numerics_keys
 
 __all__ = ["MOVIE_S13_CONFINEMENTS", "SETTLE_RTOL", "SETTLE_FLOOR", "confinement_profile",
-           "changing_points", "grid_runs", "phase_diagram", "still_changing"]
+           "changing_points", "grid_runs", "phase_diagram", "still_changing", "over_target"]
 
 MOVIE_S13_CONFINEMENTS = (0.875, 1.0, 1.375, 1.8)
 
@@ -48,6 +53,21 @@ SETTLE_RTOL = 0.05
 SETTLE_FLOOR = 0.05
 _CHANGING = dict(marker="D", mfc="none", mec="darkorange", ms=8, mew=1.4, ls="none",
                  label=f"speed still changing (> {SETTLE_RTOL:.0%} between the last 2 cycles)")
+
+_OVER = dict(marker="s", mfc="none", mec="purple", ms=12, mew=1.2, ls="none",
+             label=f"speed error estimate > {SPEED_RTOL:.0%} of the speed")
+
+
+def over_target(d: dict, rtol: float = SPEED_RTOL) -> np.ndarray:
+    """(point,) bool of a loaded sweep store: ``speed_error_estimate > rtol·|speed|`` (False
+    where either is NaN, and everywhere in a store without the estimate)."""
+    n = len(d["status"])
+    if "speed_error_estimate" not in d:
+        return np.zeros(n, dtype=bool)
+    est = np.asarray(d["speed_error_estimate"], dtype=float)
+    v = np.abs(np.asarray(d["speed"], dtype=float))
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(est) & np.isfinite(v) & (est > rtol * v)
 
 
 def still_changing(speed_cycle, period, body_length, rtol: float = SETTLE_RTOL,
@@ -142,8 +162,9 @@ def changing_points(store) -> np.ndarray:
     return np.flatnonzero(point_masks(_load(store))[3])
 
 
-def _speed_against_confinement(ax, conf, bl, valid, walled, shear, changing):
+def _speed_against_confinement(ax, conf, bl, valid, walled, shear, changing, over):
     prof = confinement_profile(np.where(walled, conf, np.nan), bl, valid, changing)
+    above = confinement_profile(np.where(walled, conf, np.nan), bl, valid, over)["flagged"]
     xs = prof["x"]
     band = dict(color="C3", alpha=0.2, lw=0, label="range over the other swept parameters")
     line = dict(color="C3", ms=4, lw=1.2, label="median")
@@ -163,6 +184,8 @@ def _speed_against_confinement(ax, conf, bl, valid, walled, shear, changing):
     ch = prof["flagged"]
     if ch.any():
         ax.plot(xs[ch], np.nan_to_num(prof["median"][ch]), **_CHANGING)
+    if above.any():
+        ax.plot(xs[above], np.nan_to_num(prof["median"][above]), **_OVER)
     _ring_s13(ax, xs, prof["median"], np.isfinite(prof["median"]))
     ax.set_xlabel("confinement d_cap / d_cell")
     ax.set_ylabel("body lengths per cycle")
@@ -171,19 +194,22 @@ def _speed_against_confinement(ax, conf, bl, valid, walled, shear, changing):
                  "points per confinement)", fontsize=9)
 
 
-def _amplitude_map(ax2, conf, bl, valid, walled, shear, xs, ys, norm, changing):
+def _amplitude_map(ax2, conf, bl, valid, walled, shear, xs, ys, norm, changing, over):
     """The (confinement, amplitude) heat map: each cell the median over the other swept
     parameters."""
     grid = np.full((len(ys), len(xs)), np.nan)
     counts = np.zeros_like(grid, dtype=int)
     failed = np.zeros_like(grid, dtype=bool)
     moving = np.zeros_like(grid, dtype=bool)
+    above = np.zeros_like(grid, dtype=bool)
     for i, y in enumerate(ys):      # each row: the profile over the confinements it holds
         prof = confinement_profile(np.where(walled & (shear == y), conf, np.nan), bl, valid,
                                    changing)
         j = np.searchsorted(xs, prof["x"])
         grid[i, j], counts[i, j], failed[i, j] = prof["median"], prof["n"], prof["failed"]
         moving[i, j] = prof["flagged"]
+        above[i, j] = confinement_profile(np.where(walled & (shear == y), conf, np.nan), bl,
+                                          valid, over)["flagged"]
     if xs.size and ys.size:
         # one tile per computed (confinement, amplitude), as wide as the grid's smallest
         # step: no colour spreads over values where nothing was computed
@@ -206,6 +232,9 @@ def _amplitude_map(ax2, conf, bl, valid, walled, shear, xs, ys, norm, changing):
         mi, mj = np.nonzero(moving)
         if mi.size:
             ax2.plot(xs[mj], ys[mi], **_CHANGING)
+        oi, oj = np.nonzero(above)
+        if oi.size:
+            ax2.plot(xs[oj], ys[oi], **_OVER)
         X, Y = np.meshgrid(xs, ys)
         _ring_s13(ax2, X.ravel(), Y.ravel(), np.isfinite(grid.ravel()))
     agg = int(counts.max()) if counts.size else 0
@@ -246,6 +275,9 @@ def _figure(store) -> Figure:
     mark = changing & ok
     if mark.any():
         ax1.plot(conf[mark], xi[mark], **_CHANGING)
+    over = over_target(d) & valid & walled
+    if (over & ok).any():
+        ax1.plot(conf[over & ok], xi[over & ok], **_OVER)
     _ring_s13(ax1, conf, xi, ok)
     nox = valid & walled & ~(np.isfinite(xi) & (xi > 0))
     no_xi = int(np.sum(nox))
@@ -255,6 +287,10 @@ def _figure(store) -> Figure:
         ax1.scatter(conf[nox], np.full(no_xi, 0.0), c=bl[nox], cmap="RdBu_r", norm=norm,
                     marker="v", s=50, edgecolors="0.3", linewidths=0.3, clip_on=False,
                     transform=ax1.get_xaxis_transform(), label="no contact (ξ undefined)")
+        if (over & nox).any():
+            ax1.plot(conf[over & nox], np.zeros(int((over & nox).sum())), clip_on=False,
+                     transform=ax1.get_xaxis_transform(),
+                     **(dict(_OVER, label=None) if (over & ok).any() else _OVER))
     if walled.any():
         lo, hi = float(conf[walled].min()), float(conf[walled].max())
         pad = 0.06 * (hi - lo or 1.0)
@@ -268,9 +304,9 @@ def _figure(store) -> Figure:
     xs, ys = np.unique(conf[walled]), np.unique(shear[walled])
     line_panel = ys.size == 1       # one amplitude: no second axis to map
     if line_panel:
-        _speed_against_confinement(ax2, conf, bl, valid, walled, shear, changing)
+        _speed_against_confinement(ax2, conf, bl, valid, walled, shear, changing, over)
     else:
-        _amplitude_map(ax2, conf, bl, valid, walled, shear, xs, ys, norm, changing)
+        _amplitude_map(ax2, conf, bl, valid, walled, shear, xs, ys, norm, changing, over)
     for ax in (ax1, ax2):
         ax.grid(alpha=0.3)
         handles, labels = ax.get_legend_handles_labels()
@@ -293,6 +329,8 @@ def _figure(store) -> Figure:
                  f"{store_device_label(d['attrs'], devices)}"
                  + (f", {n_free} unconfined not drawn" if n_free else "")
                  + (f", {int(changing.sum())} still changing" if changing.any() else "")
+                 + (f", {int(over.sum())} over the {SPEED_RTOL:.0%} error target"
+                    if over.any() else "")
                  + (f"; all {', '.join(mixed)} blocks together (see --kind convergence)"
                     if mixed else ""),
                  fontsize=10)

@@ -18,7 +18,7 @@ from typing import Callable, Sequence
 import numpy as np
 import warp as wp
 
-from . import __version__, geometry
+from . import __version__, error_estimate, geometry
 from .activation import pattern_digests
 from .batch import SQUEEZE_CLEARANCE, Batch, make_batch, prep_steps, run_steps
 from .budget_terms import BudgetAccumulator, write_budget
@@ -28,6 +28,7 @@ from .integrity import (RUN_END_ARRAYS, RUN_PREP_ARRAYS, StoreIntegrityError, da
 from .kernels import assemble as A
 from .params import Cell, Numerics, to_dict
 from .solver import StepSolver, STATUS_NAMES, CONVERGED
+from .store_layout import ERROR_SUMMARIES
 from .store import (CELL_COORDS, FRAME_VARIABLES, StoreWriter, cell_coords, check_replaceable,
                     json_safe, open_store, refuse_resume_overwrite, store_lock, writable)
 from .warpinit import device_lock
@@ -53,6 +54,7 @@ class Frames:
     wall_time: float = 0.0
     attrs: dict = field(default_factory=dict)
     budget: dict | None = None      # simulate(budget=True): budget.BUDGET_META per (cell, cycle)
+    error: dict | None = None       # error_estimate.summarize: speed, speed_coarse, speed_error_estimate, settled
 
     def __getitem__(self, name):
         if name in self.obs:
@@ -209,9 +211,12 @@ class Simulation:
     def run(self, on_frame: Callable[[int, dict, dict, np.ndarray, np.ndarray], None],
             on_progress: Callable[[int, int], None] | None = None,
             on_prepared: Callable[["Simulation"], None] | None = None,
-            on_step: Callable[[int, np.ndarray], None] | None = None) -> None:
+            on_step: Callable[[int, np.ndarray], None] | None = None,
+            stop: Callable[[int], bool] | None = None) -> int:
         """Advance through preparation and the run; call ``on_frame`` at each output time
-        (after :meth:`restore`, from the frame after the restored one)."""
+        (after :meth:`restore`, from the frame after the restored one). ``stop(j)``, asked
+        after frame j (and, after a restore, of the restored frame), ends the run there.
+        Returns the last frame's index."""
         total = self.n_prep + self.n_run
         C = self.batch.n_cells
         start = getattr(self, "start_frame", None)
@@ -222,6 +227,8 @@ class Simulation:
             first = 0
         else:
             first = self.n_prep + start * self.numerics.output_every
+            if stop is not None and stop(start):
+                return start
         worst = np.zeros(C, dtype=np.int32)
         iters = np.zeros(C, dtype=np.int32)
         if self.n_prep == 0 and start is None:
@@ -263,11 +270,14 @@ class Simulation:
                 if j < self.n_times:
                     obs, fields = self.observe()
                     on_frame(j, obs, fields, worst.copy(), iters.copy())
+                    if stop is not None and stop(j):
+                        return j
                 worst[:] = 0
                 iters[:] = 0
             if on_progress is not None:
                 on_progress(done, total)
             k = end
+        return self.n_times - 1
 
 
 def run_attrs(config_raw: dict | None, cells, numerics: Numerics, device: str) -> dict:
@@ -278,6 +288,7 @@ def run_attrs(config_raw: dict | None, cells, numerics: Numerics, device: str) -
             "package_version": __version__, "warp_version": wp.config.version,
             "device": device, "precision": numerics.precision,
             "preparation": prep_protocol(numerics),
+            "error_estimate": error_estimate.protocol(numerics),
             "status_codes": {str(k): v for k, v in STATUS_NAMES.items()}}
 
 
@@ -314,6 +325,9 @@ def simulate(cells: Sequence[Cell], numerics: Numerics, *, names: Sequence[str] 
     if budget and resume:
         raise ValueError("budget: the power budget needs every step of the run; it cannot be "
                          "combined with resume")
+    if budget and numerics.auto:
+        raise ValueError('budget: the power budget needs a fixed number of cycles; it cannot '
+                         'be combined with numerics.cycles = "auto"')
     refuse_resume_overwrite(resume, overwrite)
     for i, c in enumerate(cells):
         if budget and (c.taper != 0.0 or c.wall_profile is not None):
@@ -342,7 +356,7 @@ def _simulate(cells, numerics, names, store, device, config_raw, overwrite, resu
                                   f"refusing to resume it (nothing was changed)")
         report = _resumable(store)
         existing = g
-    sim = Simulation(cells, numerics, device)
+    sim = Simulation(cells, numerics.resolved(), device)
     C, T, Nn = len(cells), sim.n_times, numerics.n_nodes
     frames = Frames(t=np.full((C, T), np.nan),
                     obs={k: np.full((C, T), np.nan) for k in OBS_NAMES + ("max_radius",)},
@@ -352,8 +366,11 @@ def _simulate(cells, numerics, names, store, device, config_raw, overwrite, resu
     writer = None
     if existing is not None:
         j = report.resume_frame
-        if existing.attrs.get("complete") and report.ok and j == T - 1:
-            _fill_from_store(frames, existing, T - 1)
+        stored = existing["t"].shape[1]     # fewer than T: an "auto" run that settled
+        if existing.attrs.get("complete") and report.ok and j == stored - 1:
+            _fill_from_store(frames, existing, j)
+            _truncate(frames, stored)
+            frames.error = _error_bars_from_store(frames, cells, existing)
             return frames
         writer = StoreWriter.reopen(store)
         _rewrite_coords(writer, report, cell_coords(cells, names), sim.u)
@@ -398,19 +415,29 @@ def _simulate(cells, numerics, names, store, device, config_raw, overwrite, resu
     t0 = time.perf_counter()
     try:
         on_step = (lambda k, xold: accumulator[0].step(k, xold)) if budget else None
-        sim.run(on_frame, on_progress, on_prepared, on_step)
+        last = sim.run(on_frame, on_progress, on_prepared, on_step,
+                       stop=_settled_stop(frames, numerics) if numerics.auto else None)
+        if last < T - 1:
+            _truncate(frames, last + 1)
+            if writer is not None:
+                writer.truncate_time(last + 1)
     except BaseException:
         if writer is not None:
             writer.close(complete=False)
         raise
+    n_run = last * numerics.output_every
+    frames.error = _error_bars(frames, cells, numerics, device,
+                               cycles=n_run / numerics.steps_per_cycle)
     frames.wall_time = time.perf_counter() - t0
     if accumulator:
         frames.budget = accumulator[0].result()
     if writer is not None:
         if accumulator:
             write_budget(writer, frames.budget)
+        for name in ERROR_SUMMARIES:
+            writer.write_cell_summary(name, frames.error[name])
         writer.write_cell_summary("final_status", frames.status[:, -1].astype(np.int8))
-        writer.write_cell_summary("steps_done", np.full(C, sim.n_run, dtype=np.int64))
+        writer.write_cell_summary("steps_done", np.full(C, n_run, dtype=np.int64))
         writer.write_cell_summary("wall_time", np.full(C, frames.wall_time))
         try:
             require_intact(store, expect_complete=True)
@@ -421,12 +448,81 @@ def _simulate(cells, numerics, names, store, device, config_raw, overwrite, resu
     return frames
 
 
+def _settled_stop(frames: Frames, numerics: Numerics) -> Callable[[int], bool]:
+    """``stop`` of ``cycles = "auto"``: after a whole cycle, from the second on, whether every
+    cell's displacement per cycle has settled (:func:`error_estimate.settled`)."""
+    F = numerics.steps_per_cycle // numerics.output_every
+
+    def stop(j: int) -> bool:
+        if j % F or j // F < 2:
+            return False
+        disp = np.diff(frames.obs["centroid_z"][:, 0:j + 1:F], axis=1)
+        return bool(np.all(error_estimate.settled(disp)))
+    return stop
+
+
+def _truncate(frames: Frames, n: int) -> None:
+    """Keep the first ``n`` frames (a settled "auto" run)."""
+    frames.t = frames.t[:, :n]
+    frames.obs = {k: v[:, :n] for k, v in frames.obs.items()}
+    frames.fields = {k: v[:, :n] for k, v in frames.fields.items()}
+    frames.status = frames.status[:, :n]
+    frames.iterations = frames.iterations[:, :n]
+
+
+def coarse_run(cells, numerics: Numerics, device, cycles: float | None = None
+               ) -> tuple[np.ndarray, np.ndarray] | None:
+    """The embedded coarser solve of :func:`error_estimate.coarse_numerics` (over ``cycles``,
+    default the run's): its frame times and centroids (cells, frames), or None when the run
+    has no whole cycle."""
+    num = error_estimate.coarse_numerics(numerics, cycles)
+    if num is None:
+        return None
+    sim = Simulation(cells, num, device)
+    t = np.full((len(cells), sim.n_times), np.nan)
+    zc = np.full_like(t, np.nan)
+
+    def on_frame(j, obs, fields, status, iters):
+        t[:, j] = obs["t"]
+        zc[:, j] = obs["centroid_z"]
+
+    sim.run(on_frame)
+    return t, zc
+
+
+def _error_bars(frames: Frames, cells, numerics: Numerics, device, cycles: float) -> dict:
+    """[error_estimate] speed, the coarse twin's, the error estimate and the settled flag
+    per cell, for a run of ``cycles``; NaN estimates with ``error_estimate = "none"`` or no
+    whole cycle."""
+    periods = [c.activation.period for c in cells]
+    ratio = error_estimate.coarse_ratio(numerics)
+    coarse = (coarse_run(cells, numerics, device, cycles)
+              if numerics.error_estimate == "embedded" and np.isfinite(ratio) else None)
+    if coarse is None:
+        coarse = (np.full_like(frames.t, np.nan), np.full_like(frames.t, np.nan))
+    return error_estimate.summarize(frames.t, frames.obs["centroid_z"], *coarse, periods, ratio)
+
+
+def _error_bars_from_store(frames: Frames, cells, g) -> dict:
+    """The error bars of a complete store (a store without them: NaN, not settled)."""
+    C = len(cells)
+    periods = [c.activation.period for c in cells]
+    speed = error_estimate.last_cycle_speed(
+        error_estimate.cell_speeds(frames.t, frames.obs["centroid_z"], periods))
+    out = {"period": np.asarray(periods, dtype=float), "speed": speed}
+    for name in ERROR_SUMMARIES:
+        out[name] = (np.asarray(g[name][...]) if name in g else
+                     np.zeros(C, dtype=bool) if name == "settled" else np.full(C, np.nan))
+    return out
+
+
 def _resumable(store: str):
     """The verification of a store to resume (:func:`integrity.verify_store`): refused
     with StoreIntegrityError when its metadata is lost or a damaged array is one a resume
     does not rewrite; a note on stderr when chunks will be recomputed."""
     rep = verify_store(store)
-    rewritten = set(CELL_COORDS) | {"u"} | set(RUN_PREP_ARRAYS) | set(RUN_END_ARRAYS)
+    rewritten = (set(CELL_COORDS) | {"u"} | set(RUN_PREP_ARRAYS) | set(RUN_END_ARRAYS)
+                 | set(ERROR_SUMMARIES))
     other = sorted(a for a in rep.bad_arrays
                    if a not in rewritten and a not in FRAME_VARIABLES)
     if rep.metadata or other:

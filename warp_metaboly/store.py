@@ -80,6 +80,7 @@ COMPRESSORS = (ZstdCodec(), Crc32cCodec())
 #: that is missing is a chunk lost, not one left at its fill (integrity.verify_store)
 WRITE_CONFIG = {"write_empty_chunks": True}
 _STRING_VARS = ("activation", "name")
+_BOOL_VARS = ("settled",)
 _COORDS = CELL_COORDS + ("u", "t")
 _INT_DTYPES = {"iterations": np.int32, "status": np.int8, "final_status": np.int8,
                "steps_done": np.int64}
@@ -450,7 +451,7 @@ class StoreWriter:
                                  f"{SUMMARY_VARIABLES}")
             if units is not None or long_name is not None:
                 raise ValueError(f"{name!r} has documented units/long_name (VARIABLES)")
-            dtype = _INT_DTYPES.get(name, np.float64)
+            dtype = _INT_DTYPES.get(name, np.bool_ if name in _BOOL_VARS else np.float64)
         else:
             if not isinstance(name, str) or not name.isidentifier() or name in _RESERVED_NAMES:
                 raise ValueError(f"summary name {name!r} must be an identifier, not "
@@ -525,6 +526,20 @@ class StoreWriter:
 
     def __exit__(self, exc_type, exc, tb) -> None:
         self.close(complete=exc_type is None)
+
+    def truncate_time(self, n_times: int) -> None:
+        """Cut every array with a ``time`` axis to its first ``n_times`` frames (a run of
+        ``cycles = "auto"`` that settled before its cap); the frames cut must not have been
+        written."""
+        self._check_open()
+        n_times = operator.index(n_times)
+        if not 1 <= n_times <= self.n_times:
+            raise ValueError(f"n_times {n_times} outside [1, {self.n_times}]")
+        for name, arr in list(self._group.arrays()):
+            dims = arr.metadata.dimension_names or ()
+            if len(dims) > 1 and dims[1] == "time":
+                arr.resize((arr.shape[0], n_times) + arr.shape[2:])
+        self.n_times = n_times
 
     @classmethod
     def reopen(cls, path) -> "StoreWriter":

@@ -57,13 +57,26 @@ VARIABLES: dict[str, tuple[tuple[str, ...], str, str]] = {
     "final_status": (_C, "", "status code of the last step attempted (-1: not computed)"),
     "steps_done": (_C, "1", "time steps completed after preparation (-1: not computed)"),
     "wall_time": (_C, "s", "wall-clock time spent on the cell's batch"),
+    # per cell error bars (error_estimate)
+    "speed_coarse": (_C, "um/s", "mean axial centroid speed over the last whole cycle from "
+                                 "the embedded coarser solve (3/4 n_el, 2 dt; NaN: "
+                                 "numerics.error_estimate = none)"),
+    "speed_error_estimate": (_C, "um/s", "estimated discretization error of the last "
+                                         "whole cycle's mean speed v, |v - speed_coarse| / "
+                                         "(r^p - 1) (root attr error_estimate)"),
+    "settled": (_C, "", "the displacement per cycle of the last two whole cycles agrees "
+                        "within root attr error_estimate.settle_rtol (relative) or "
+                        "settle_atol (um)"),
 }
 
 CELL_COORDS = ("confinement", "capillary_radius", "mu_bar", "zeta", "activation", "name",
                "period")
 REQUIRED_CELL_COORDS = CELL_COORDS[:6]
 FRAME_VARIABLES = tuple(k for k, v in VARIABLES.items() if v[0] in (_CT, _CTN)) + ("state",)
-SUMMARY_VARIABLES = ("final_status", "steps_done", "wall_time", "rest_volume", "squeeze_radius")
+#: the per-cell error bars of a run store, written with the end-of-run summaries
+ERROR_SUMMARIES = ("speed_coarse", "speed_error_estimate", "settled")
+SUMMARY_VARIABLES = ("final_status", "steps_done", "wall_time", "rest_volume",
+                     "squeeze_radius") + ERROR_SUMMARIES
 
 #: the ``layout`` attribute of a sweep store (a run store has "run")
 SWEEP_LAYOUT = "sweep"
@@ -92,6 +105,13 @@ SUMMARIES: dict[str, tuple[Any, str, str]] = {
                                           "cycle"),
     "area_variation": (np.float64, "1", "(max - min) / mean of the area over the last cycle"),
     "gait_valid": (np.bool_, "", "no solver failure and at least one full cycle"),
+    "speed_coarse": (np.float64, "um/s", "speed from the embedded coarser solve (3/4 n_el, "
+                                         "2 dt; NaN: numerics.error_estimate = none)"),
+    "speed_error_estimate": (np.float64, "um/s", "estimated discretization error of speed, "
+                                                 "|speed - speed_coarse| / (r^p - 1) "
+                                                 "(root attr error_estimate)"),
+    "settled": (np.bool_, "", "the displacement per cycle of the last two whole cycles "
+                              "agrees within root attr error_estimate.settle_rtol"),
     "iterations_max": (np.int32, "1", "max solver iterations of a step"),
     "iterations_mean": (np.float64, "1", "mean over stored frames of the max iterations of "
                                          "a step since the previous frame"),
@@ -101,3 +121,5 @@ SUMMARIES: dict[str, tuple[Any, str, str]] = {
                                "(root attr 'sessions')"),
     "device": (str, "", "device that computed the point"),
 }
+#: per-point summaries that stores of earlier versions lack: they open and verify without them
+OPTIONAL_SUMMARIES = ("speed_coarse", "speed_error_estimate", "settled")

@@ -55,7 +55,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 import warp as wp
 
-from . import __version__, gait, geometry, sweep_store
+from . import __version__, error_estimate, gait, geometry, sweep_store
 from .activation import pattern_digests
 from .batch import make_batch, run_steps
 from .config import (FIELD_QUANTITIES, MAX_REPORTED, NUMERICS_KEYS, ConfigErrors, RunConfig,
@@ -409,6 +409,12 @@ def summarize(frames, cells, gait_tol: float) -> dict[str, np.ndarray]:
             out[k] = v
     out["direction"] = np.nan_to_num(m["direction"]).astype(np.int8)
     out["gait_valid"] = valid.astype(np.bool_)
+    err = frames.error or {}
+    for k in ("speed_coarse", "speed_error_estimate"):
+        v = np.array(err.get(k, np.full(C, math.nan)), dtype=np.float64)
+        v[~valid] = np.nan
+        out[k] = v
+    out["settled"] = np.asarray(err.get("settled", np.zeros(C, bool)), dtype=np.bool_) & valid
     it = np.asarray(frames.iterations)
     out["iterations_max"] = it.max(axis=1).astype(np.int32)
     out["iterations_mean"] = it.mean(axis=1).astype(np.float64)
@@ -492,6 +498,7 @@ def _store_attrs(spec: SweepSpec, device: str, batch_size: int) -> dict:
             "warp_version": wp.config.version, "device": device,
             "precision": ",".join(sorted({m.precision for m in spec.all_numerics})),
             "preparation": prep_protocol(spec.config.numerics),
+            "error_estimate": error_estimate.protocol(spec.config.numerics),
             "status_codes": {str(k): v for k, v in STATUS_NAMES.items()},
             "swept": [k for k in point_coords(spec) if k not in ("point", "name")],
             "sessions": []}
