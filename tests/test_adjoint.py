@@ -97,3 +97,10 @@ def test_float32_is_refused():
     with pytest.raises(ConfigError) as e:
         gradients(CELLS[:1], dataclasses.replace(NUM, precision="f32"))
     assert e.value.field == "numerics.precision"
+
+
+def test_gradients_is_public():
+    import warp_metaboly
+    from warp_metaboly import adjoint
+    assert "gradients" in warp_metaboly.__all__
+    assert warp_metaboly.gradients is adjoint.gradients

@@ -28,6 +28,7 @@ _API = {
     "load_sweep": "sweep",
     "open_store": "store",
     "Status": "status",
+    "gradients": "adjoint",
 }
 
 __all__ = ["__version__", *_API]

@@ -11,7 +11,9 @@ P∇ₓR(X^{n+1}; Xⁿ, θ) = 0 and its sensitivity s = dX^{n+1}/dθ solves
     P H P s^{n+1} = −P [∂(∇ₓR)/∂Xⁿ · sⁿ + ∂(∇ₓR)/∂θ],
 
 H the step's Hessian at X^{n+1} (``StepSolver.solve_with_hessian``: the factorization the
-Newton step builds, band + rank-one terms, solved against the unshifted H). The bracket is one
+Newton step builds, band + rank-one terms, solved against the unshifted H; then once more on
+the residual of the linearized optimality, evaluated as below, since the Newton model's band is
+itself a difference of point gradients). The bracket is one
 directional derivative of the step's projected gradient, taken as a central difference of the
 solver's own gradient kernels in the direction (sⁿ, e_θ): a batch of 2·len(wrt) copies of the
 cells evaluates ∇ₓR at X^{n+1} with Xⁿ ± h·sⁿ and θ ± h (relative step ``rel_step``), each copy
@@ -25,8 +27,11 @@ its node. The gauge coefficients are piecewise constant in Xⁿ (zero derivative
 
 This is forward (tangent) propagation: its cost grows with ``len(wrt)`` and not with the
 number of objectives, and it needs no stored states (memory: len(wrt) sensitivity vectors per
-cell). Measured accuracy: tests/test_adjoint.py, each parameter against central differences
-of the forward run at d = 0.875, 1.0, 1.375 and unconfined.
+cell). Measured (docs/model.md, "Gradients"): against central differences of the forward run
+at d = 0.875, 1.0, 1.375 and unconfined (tests/test_adjoint.py) ≤ 7.9e-6 relative for every
+parameter but ζ at d = 1.375 (1.2e-5) and K (up to 3e-3 of a derivative that moves the speed
+by 1e-5 of itself); all 11 gradients of 64 cells cost 3.87× the forward run on the CPU
+(``warp-metaboly bench adjoint``).
 
 Objectives (per cell):
 
@@ -39,7 +44,6 @@ clock, the squeeze and ramp durations, Δt_rest = T/100 of the rest shape and th
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Sequence
 
@@ -200,8 +204,7 @@ class _Tangents:
             self.ps.evaluate()
             g = pb["g"].numpy().astype(np.float64).reshape(2, P, C, n)
             F = (g[0] - g[1]) / (2.0 * h)
-            for k in range(P):
-                s_new[:, k] -= self.sim.solver.solve_with_hessian(F[k], factor=(it == 0 and k == 0))
+            s_new -= self.sim.solver.solve_with_hessian(F, factor=(it == 0)).transpose(1, 0, 2)
         self.s = s_new
 
     def rest_outputs(self, rmax_node: np.ndarray, finite_r: np.ndarray, start_from_rmax: np.ndarray):

@@ -902,24 +902,29 @@ class StepSolver:
 
     # -- sensitivities (warp_metaboly.adjoint) -----------------------------------------------
     def solve_with_hessian(self, rhs: np.ndarray, factor: bool = True) -> np.ndarray:
-        """(cells, n_dof) float64 y with P H P y = P rhs, every cell: H the Newton model of
-        R_Δt (band + rank-one terms) at the current ``x`` of the step prepared last, with the
+        """float64 y with P H P y = P rhs for every cell and right-hand side: ``rhs`` is
+        (cells, n_dof) or (m, cells, n_dof), y the same shape. H is the Newton model of R_Δt
+        (band + rank-one terms) at the current ``x`` of the step prepared last, with the
         multipliers of its last :meth:`evaluate`. ``factor``: assemble and factorize H first
         (False: reuse the last factorization, for more right-hand sides at the same x). The
-        direction solve's refinement sweeps run against the unshifted H, so the factorization's
-        diagonal shift does not enter y. ``g`` and ``d`` serve as scratch and ``g`` is put back;
-        the step's state and observables are untouched."""
+        direction solve's refinement sweeps run against the unshifted H, so the
+        factorization's diagonal shift does not enter y. ``g`` and ``d`` serve as scratch and
+        ``g`` is put back; the step's state and observables are untouched."""
         b = self.b
         if factor:
             self.hessian(self.all)
             self.factor(self.all)
+        rhs = np.asarray(rhs, dtype=np.float64)
+        many = rhs.reshape((-1,) + rhs.shape[-2:])
+        y = np.empty_like(many)
         g_keep = wp.clone(b["g"])
-        b.set_state(rhs, "g")
         common = [b["band"], b["fact"], b["U"], b["S"], self.Z, self.Ainv, self.pre, self.work]
         tail = [b["g"], b["x"], b["xold"], b["d"], self.info, self.conv, self.rigid_scale,
                 self.xtol, self.rtol, self.eps]
-        self._newton_dir([self.all, b.n_dof, b.n_ctrl] + common + tail)
-        y = -b["d"].numpy().astype(np.float64)
+        for k in range(many.shape[0]):
+            b.set_state(many[k], "g")
+            self._newton_dir([self.all, b.n_dof, b.n_ctrl] + common + tail)
+            y[k] = -b["d"].numpy()
         wp.copy(b["g"], g_keep)
         self.conv.zero_()
-        return y
+        return y.reshape(rhs.shape)
