@@ -93,6 +93,12 @@ def test_bad_input_is_refused(kw, field):
     assert e.value.field == field
 
 
+def test_auto_cycles_are_refused():
+    with pytest.raises(ConfigError) as e:
+        gradients(CELLS[:1], dataclasses.replace(NUM, cycles="auto"))
+    assert e.value.field == "numerics.cycles"
+
+
 def test_float32_is_refused():
     with pytest.raises(ConfigError) as e:
         gradients(CELLS[:1], dataclasses.replace(NUM, precision="f32"))

@@ -233,6 +233,9 @@ def _check(cells, numerics: Numerics, objective: str, wrt, cycles: float) -> Non
     if numerics.precision != "f64":
         raise ConfigError("numerics.precision", numerics.precision,
                           "gradients are computed in float64 only: use \"f64\"")
+    if numerics.cycles == "auto":
+        raise ConfigError("numerics.cycles", "auto", "gradients need a fixed number of "
+                          "cycles, not \"auto\"")
     steps = cycles * numerics.steps_per_cycle
     if not (0.0 < cycles <= numerics.cycles) or abs(steps - round(steps)) > 1e-9 * max(1.0, steps):
         raise ConfigError("cycles", cycles, f"must be > 0, <= numerics.cycles = "
