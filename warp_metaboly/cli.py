@@ -145,7 +145,7 @@ def _run_estimate(args, numerics, n_cells: int, device: str, warn: bool = False)
     numbers (exit code RESOURCES) when it does not fit, unless ``--force``; the warnings
     printed with ``warn``; the ``--dry-run`` lines returned."""
     from . import resources
-    est = resources.estimate([(numerics, n_cells)], device, kind="run")
+    est = resources.estimate([(numerics.resolved(), n_cells)], device, kind="run")
     warnings = resources.check(est, args.out, force=args.force, dry_run=args.dry_run)
     if warn:
         for w in warnings:

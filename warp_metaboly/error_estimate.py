@@ -22,11 +22,12 @@ whatever its mix of h and Δt (for an error C·h^q + D·Δt with q ≥ 1, ε ≥
 Measured (``warp-metaboly bench error-estimate``, benchmarks/results/error_estimate_cpu.json:
 36 cells, d = 0.6 … 2.5 × µ̄ = 1e-6, 1e-5, 1e-4, n_el 20, T/100, 3 cycles; the true error
 |v_h − v_ref| against n_el 40, T/200): this twin with p = 1 is within a factor 3 of the true
-error or above it at 36 of 36 points (median ratio 2.1; 29 conservative), at about half the
-run's cost (6.5 s against 13.7 s on the CPU). The cheaper n_el/2 twin (about a quarter of
-the cost) falls below a third of the true error at d = 1.8 (its n_el 10 cell and the run's
-both lose the contact the reference has; 33 of 36) and overestimates 35–42× at d = 1.375 –
-1.5; a Δt-only twin sees 2 of 36 (the error is h's); p = 2 or 3 with the 3/4 twin undershoot
+error or above it at 36 of 36 points (median ratio 2.1; 29 conservative; 10–70× above it at
+d = 1.2–1.5, where n_el 15 is still far from its limit), for 0.6 of the run's time (7.3 s
+against 12.1 s for the 36 cells on the CPU). The cheaper n_el/2 twin (about a quarter of
+the cost) falls below a third of the true error at d = 1.8 (its n_el 10 cell does not reach
+the wall, which the run touches only marginally; 33 of 36) and overestimates 35–42× at
+d = 1.375–1.5; a Δt-only twin sees 2 of 36 (the error is h's); p = 2 or 3 with the 3/4 twin undershoot
 at the contact edge d = 1.65 (33 and 27 of 36).
 
 **Settled.** The displacement per cycle D_k = v_k·T of the last two whole cycles agree:

@@ -551,7 +551,7 @@ def run_sweep(spec: SweepSpec, store: str, *, resume: bool = False, overwrite: b
             bs = batch_size_for(spec, device, workers, batch_size)
             # with [grid.numerics] the time and cycle axes hold the longest block (NaN after
             # a shorter block's end)
-            times = [run_steps(m) // m.output_every + 1 for m in spec.all_numerics]
+            times = [run_steps(m.resolved()) // m.output_every + 1 for m in spec.all_numerics]
             cycles = [(t - 1) // max(m.steps_per_cycle // m.output_every, 1)
                       for t, m in zip(times, spec.all_numerics)]
             num = spec.all_numerics[0]

@@ -247,14 +247,19 @@ def grid_axes(spec) -> list[tuple[str, int]]:
 def sweep_estimate(spec, device: str, batch_size: int, workers: int | None = None):
     """:func:`resources.estimate` of a sweep (a spec or an :class:`Outline`): batches of
     ``batch_size`` points, ``workers`` at once (one on a device of its own otherwise)."""
-    return resources.estimate([(m, spec.n_cells) for m in spec.all_numerics], device,
+    return resources.estimate([(m.resolved(), spec.n_cells) for m in spec.all_numerics], device,
                               batch_size=batch_size, parallel=workers or 1, kind="sweep",
                               trajectories=spec.trajectories)
 
 
+def _cycles_label(num) -> str:
+    return (f"auto: at most {num.max_cycles} cycles" if num.auto else f"{num.cycles:g} cycles")
+
+
 def steps_per_point(numerics) -> tuple[int, int, int]:
-    """(rest-relaxation steps, preparation steps, run steps) of one point."""
-    return REST_STEPS, prep_steps(numerics), run_steps(numerics)
+    """(rest-relaxation steps, preparation steps, run steps) of one point (``cycles =
+    "auto"``: at most)."""
+    return REST_STEPS, prep_steps(numerics), run_steps(numerics.resolved())
 
 
 def store_progress(spec, store: str) -> StoreProgress | None:
@@ -431,7 +436,7 @@ def describe(spec, store: str, device: str, workers: int | None = None,
         lines.append(
             f"{tag}n_el {num.n_el}, Δt = T/{num.steps_per_cycle}, {num.precision}, "
             f"{num.solver}{other}: {rest} rest-relaxation steps (T/{REST_STEPS_PER_CYCLE}) + "
-            f"{prep} preparation + {run} run ({num.cycles:g} cycles) = {per} steps per point")
+            f"{prep} preparation + {run} run ({_cycles_label(num)}) = {per} steps per point")
     lines.append(f"work: {cell_steps:.3g} cell-steps, trajectories \"{spec.trajectories}\"")
     bs = None
     try:
