@@ -14,6 +14,7 @@ from warp_metaboly.integrity import StoreIntegrityError, verify_store
 from warp_metaboly.params import Cell, Numerics
 from warp_metaboly.simulate import simulate
 from warp_metaboly.store import (CELL_COORDS, FRAME_VARIABLES, StoreExistsError, read_store)
+from warp_metaboly.store_layout import ERROR_SUMMARIES
 from warp_metaboly.sweep import load_sweep, point_coords, run_sweep
 from warp_metaboly.sweep_store import SUMMARIES
 
@@ -25,7 +26,7 @@ NUM = Numerics(n_el=6, steps_per_cycle=10, cycles=0.4, output_every=2, squeeze_c
                ramp_cycles=0.0)
 RUN_ARRAYS = sorted(CELL_COORDS + ("u",) + FRAME_VARIABLES
                     + ("rest_volume", "squeeze_radius", "final_status", "steps_done",
-                       "wall_time"))
+                       "wall_time") + ERROR_SUMMARIES)
 # a sweep of 2 points in 2 batches, every trajectory kept
 SPEC = """
 description = "tiny sweep for the integrity tests"
