@@ -28,16 +28,20 @@ its node. The gauge coefficients are piecewise constant in Xⁿ (zero derivative
 This is forward (tangent) propagation: its cost grows with ``len(wrt)`` and not with the
 number of objectives, and it needs no stored states (memory: len(wrt) sensitivity vectors per
 cell). Measured (docs/model.md, "Gradients"): against central differences of the forward run
-at d = 0.875, 1.0, 1.375 and unconfined (tests/test_adjoint.py) ≤ 7.9e-6 relative for every
-parameter but ζ at d = 1.375 (1.2e-5) and K (up to 3e-3 of a derivative that moves the speed
-by 1e-5 of itself); all 11 gradients of 64 cells cost 3.87× the forward run on the CPU
-(``warp-metaboly bench adjoint``).
+at d = 0.875, 1.0, 1.375 and unconfined (tests/test_adjoint.py), the speed's gradients ≤ 7.9e-6
+relative for every parameter but ζ at d = 1.375 (1.2e-5) and K (up to 3e-3 of a derivative
+that moves the speed by 1e-5 of itself); the power's ≤ 1.4e-6 of a 1 % change per unit ln θ
+but at d = 1.375 (≤ 1.3e-3: a stiff contact made and lost every cycle); all 11 gradients of
+the speed of 64 cells cost 3.87× the forward run on the CPU (``warp-metaboly bench adjoint``).
 
 Objectives (per cell):
 
 - ``"speed"``: mean axial centroid speed over the last ``cycles`` cycles of the run,
   (z_c(t_end) − z_c(t_end − cycles·T)) / (cycles·T) in µm/s, z_c the volume centroid
   (``centroid_z`` of the store; ``gait``'s ``speed`` of a cycle for ``cycles = 1``).
+- ``"power"``: mean dissipated power over the same window, nN·µm/s: the energy the steps
+  dissipate (wall friction, plug, motors, gauge; :func:`step_dissipation`, the budget's
+  D_friction + D_fluid + D_motor + D_gauge of ``warp_metaboly.budget``) over cycles·T.
 
 Parameters: :data:`PARAMETERS`; ``activation.period`` changes Δt = T/steps_per_cycle, the
 clock, the squeeze and ramp durations, Δt_rest = T/100 of the rest shape and the speed's T.
@@ -48,6 +52,7 @@ from dataclasses import dataclass, field
 from typing import Sequence
 
 import numpy as np
+import warp as wp
 
 from . import geometry
 from .batch import SQUEEZE_CLEARANCE, make_batch
@@ -61,13 +66,15 @@ from .solver import CONVERGED, StepSolver
 PARAMETERS = ("mu_bar", "zeta", "Y", "D", "K", "tau_stall", "v_max", "activation.shear",
               "activation.width", "activation.wavelength", "activation.period")
 #: the objectives ``gradients`` computes
-OBJECTIVES = ("speed",)
+OBJECTIVES = ("speed", "power")
 #: relative step, per parameter, of the central differences of the step gradient: 1e-5
 #: balances rounding (∝ 1/h) against curvature (∝ h²) for most; K's term (K/2)(V − V̄)² is
-#: tiny and R is linear in K, so its step is larger; the wavelength moves the bulge's phase
-#: along the whole cell (x ∝ Λt/T) and needs a smaller one (tests/test_adjoint.py measures
-#: each against the forward run's differences)
-REL_STEP = {**dict.fromkeys(PARAMETERS, 1e-5), "K": 1e-4, "activation.wavelength": 1e-6}
+#: tiny and R is linear in K, so its step is larger; the bulge's width and wavelength reshape
+#: the pattern along the whole cell and need smaller ones (measured: the power's width
+#: derivative moved by 3e-3 relative from a step of 1e-5 to 1e-6, by 3e-6 from 3e-6 to 1e-6;
+#: tests/test_adjoint.py checks each against the forward run's differences)
+REL_STEP = {**dict.fromkeys(PARAMETERS, 1e-5), "K": 1e-4, "activation.width": 1e-6,
+            "activation.wavelength": 1e-6}
 #: correction passes of each step's sensitivity solve (``_Tangents.step``)
 REFINE = 1
 #: the step index the rest shape is relaxed at (long before the ramp: activation off)
@@ -186,6 +193,7 @@ class _Tangents:
         b, pb, h = self.sim.batch, self.pb, self.h
         C, n = b.n_cells, b.n_dof
         x1 = b.state()
+        self._s_old = self.s
         d = self.dcol[rest].copy()
         if not rest:
             d[:, :, A.P_VBAR] += self.dvbar
@@ -206,6 +214,22 @@ class _Tangents:
             F = (g[0] - g[1]) / (2.0 * h)
             s_new -= self.sim.solver.solve_with_hessian(F, factor=(it == 0)).transpose(1, 0, 2)
         self.s = s_new
+        self._step_states = (xn, x1)
+
+    def dissipation(self) -> np.ndarray:
+        """(C, P) d/du of the energy the step just propagated dissipates (:func:`step_dissipation`),
+        with X^{n+1}, Xⁿ and θ moved together along (s^{n+1}, sⁿ, e_θ) on the prepared copies."""
+        P = len(self.wrt)
+        b, pb, h = self.sim.batch, self.pb, self.h
+        C, n = b.n_cells, b.n_dof
+        xn, x1 = self._step_states
+        sign = np.array([1.0, -1.0])[:, None, None, None]
+        s_old = self._s_old
+        px = x1[None, None] + sign * h[None] * self.s.transpose(1, 0, 2)[None]
+        pxold = xn[None, None] + sign * h[None] * s_old.transpose(1, 0, 2)[None]
+        d = step_dissipation(self.ps, px.reshape(2 * P * C, n), pxold.reshape(2 * P * C, n))
+        d = d.reshape(2, P, C)
+        return ((d[0] - d[1]) / (2.0 * h[:, :, 0])).T
 
     def rest_outputs(self, rmax_node: np.ndarray, finite_r: np.ndarray, start_from_rmax: np.ndarray):
         """dV̄/du = ∇V·s at the rest cell (∇V of the last Hessian, assembled there) and the
@@ -220,6 +244,36 @@ class _Tangents:
         drm = np.einsum("cj,ckj->ck", rmax_node, sr)
         self.drstart = np.where((finite_r & start_from_rmax)[:, None],
                                 SQUEEZE_CLEARANCE * drm, 0.0)
+
+
+def step_dissipation(solver: StepSolver, x: np.ndarray | None = None,
+                     xold: np.ndarray | None = None) -> np.ndarray:
+    """(C,) energy dissipated by a step (nN·µm): every dissipative term of R_Δt − E is
+    a·λ² + b·λ along Xⁿ + λΔX (``budget_terms``), so the step dissipates
+    2a = (R − E)(Xⁿ + ΔX) + (R − E)(Xⁿ − ΔX), the motors' active work cancelling. Evaluated with
+    the step prepared last on ``solver``'s batch, at its ``x`` and ``xold`` or the ones given
+    (the prepared data are kept: a given ``xold`` only mirrors the state)."""
+    b = solver.b
+    if x is not None:
+        b.set_state(x)
+        solver.evaluate()
+    else:
+        x = b.state()
+    xold = b.state("xold") if xold is None else xold
+    plus = b["red"].numpy()[:, A.R_VAL] - _energy(solver, "x", "red")
+    b.set_state(2.0 * xold - x, "xtrial")
+    solver.evaluate("xtrial", "gtrial", "redtrial")
+    return plus + b["redtrial"].numpy()[:, A.R_VAL] - _energy(solver, "xtrial", "redtrial")
+
+
+def _energy(solver: StepSolver, x: str, red: str) -> np.ndarray:
+    """(C,) E at the batch's array ``x`` (the observables kernel, as ``Simulation.observe``)."""
+    b = solver.b
+    out = wp.zeros((b.n_cells, 14), dtype=wp.float64, device=b.device)
+    wp.launch(solver.K["k_observe"], dim=b.n_cells, inputs=[
+        b.nq, b[x], b["first"], b["Nb"], b["cellp"], b["stepv"], b[red], b["refq"],
+        b["oldq"], b["kappa"], b["v0q"], b["wall"], out], device=b.device)
+    return out.numpy()[:, 0]
 
 
 def _check(cells, numerics: Numerics, objective: str, wrt, cycles: float) -> None:
@@ -251,7 +305,7 @@ def gradients(cells: Sequence[Cell], numerics: Numerics, objective: str = "speed
               refine: int = REFINE) -> Gradients:
     """Each cell's ``objective`` and its derivatives by the parameters ``wrt`` (module doc).
 
-    ``cycles``: the speed is measured over the last ``cycles`` cycles of the run
+    ``cycles``: the objective is measured over the last ``cycles`` cycles of the run
     (``numerics.cycles`` long, after the preparation). Inputs are checked before any compute
     (``ConfigError`` naming the argument). ``wrt = ()`` runs the objective alone."""
     cells = [c.validate(f"cell[{i}]") for i, c in enumerate(cells)]
@@ -283,19 +337,30 @@ def gradients(cells: Sequence[Cell], numerics: Numerics, objective: str = "speed
     snaps = {}
     if start < 0:
         snaps[start] = (b.state(), tan.s.copy())
+    energy = np.zeros(C)                          # "power": dissipated in the window
+    denergy = np.zeros((C, len(wrt)))
     for j in range(n_prep + n_run):
         advance(j, False)
         if j in (start, last):
             snaps[j] = (b.state(), tan.s.copy())
+        if objective == "power" and j > start:
+            energy += step_dissipation(solver)
+            if wrt:
+                denergy += tan.dissipation()
     period = np.array([c.activation.period for c in cells])
-    (xa, sa), (xb, sb) = snaps[start], snaps[last]
-    za, ga = centroid_and_grad(b.quad, xa)
-    zb, gb = centroid_and_grad(b.quad, xb)
     span = cycles * period
-    value = (zb - za) / span
+    if objective == "speed":
+        (xa, sa), (xb, sb) = snaps[start], snaps[last]
+        za, ga = centroid_and_grad(b.quad, xa)
+        zb, gb = centroid_and_grad(b.quad, xb)
+        value = (zb - za) / span
+        dvalue = (np.einsum("cn,ckn->ck", gb, sb) - np.einsum("cn,ckn->ck", ga, sa)) / span[:, None]
+    else:
+        value = energy / span
+        dvalue = denergy / span[:, None]
     out = Gradients(objective, np.where(ok, value, np.nan), valid=ok.copy())
     for k, name in enumerate(wrt):
-        du = (np.einsum("cn,cn->c", gb, sb[:, k]) - np.einsum("cn,cn->c", ga, sa[:, k])) / span
+        du = dvalue[:, k]
         if name == "activation.period":
             du = du - value                  # ∂/∂u of 1/(cycles·T) at u = T/scale, scale = T
         out.grad[name] = np.where(ok, du / tan.scale[:, k], np.nan)
