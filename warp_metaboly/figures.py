@@ -198,7 +198,9 @@ def speed_vs_confinement(store, path, gait: Mapping | None = None) -> str:
     speed (or at 0, on the axis, if that is not finite). The points are not joined: the
     confinements of a run are a handful of values, and a line between them would invent the
     speed in between. Unconfined cells (no wall) are in the right-hand panel, on the same
-    speed axis. ``gait``: a precomputed :func:`gait.measure` dict."""
+    speed axis. Where the store has ``speed_error_estimate`` (:mod:`warp_metaboly.error_estimate`)
+    each speed carries it as a grey error bar. ``gait``: a precomputed :func:`gait.measure`
+    dict."""
     d = load(store)
     g = measure(d) if gait is None else gait
     conf = np.asarray(d["confinement"], float)
@@ -221,6 +223,13 @@ def speed_vs_confinement(store, path, gait: Mapping | None = None) -> str:
               dict(marker="x", color="red", ms=9, mew=2, ls="none"))]
     order = np.argsort(np.where(free, np.inf, conf))
     cf = [i for i in order if not free[i]]
+    if "speed_error_estimate" in d:
+        err = np.asarray(d["speed_error_estimate"], float)
+        bars = dict(fmt="none", ecolor="0.45", elinewidth=1.0, capsize=3, zorder=1)
+        ax.errorbar(conf[cf], ypl[cf], yerr=err[cf], label="estimated discretization error",
+                    **bars)
+        fidx_ = np.nonzero(free)[0]
+        axf.errorbar(np.arange(len(fidx_)), ypl[fidx_], yerr=err[fidx_], **bars)
     for label, mask, kw in kinds:
         sel = mask & ~free
         ax.plot(conf[sel], ypl[sel], label=label if sel.any() else None, **kw)
