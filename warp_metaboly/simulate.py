@@ -298,6 +298,11 @@ def simulate(cells: Sequence[Cell], numerics: Numerics, *, names: Sequence[str] 
              budget: bool = False) -> Frames:
     """Simulate a batch of cells; returns the frames and, with ``store``, writes a zarr store.
 
+    ``Frames.error`` (and the store's ``speed_coarse``, ``speed_error_estimate``, ``settled``)
+    is each cell's error bar from an embedded coarser solve run after it
+    (:mod:`warp_metaboly.error_estimate`; ``numerics.error_estimate = "none"`` skips it);
+    ``numerics.cycles = "auto"`` stops after the first whole cycle at which every cell has
+    settled (at most ``numerics.max_cycles``), and the frames and store end there.
     With ``budget`` the per-cycle power budget (:mod:`warp_metaboly.budget`, the terms
     evaluated by the reference at every step: slow, an analysis) goes into ``Frames.budget``
     and the store (``budget_<name>``, dims (cell, cycle)).

@@ -15,7 +15,9 @@ Layout (all quantities in kernel units µm, s, nN; each array has ``dimension_na
                                   iterations (int32), status (int8)
     per frame & node  (cell, time, node)  rho, z, psi, gamma
     per cell summary  (cell,)     written by write_cell_summary (final_status, steps_done,
-                                  wall_time, or any name given with units and long_name)
+                                  wall_time, the error bars speed_coarse,
+                                  speed_error_estimate [um/s] and settled (bool), or any
+                                  name given with units and long_name)
 
 Conventions:
 
