@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from warp_metaboly.adjoint import OBJECTIVES, PARAMETERS, gradients, parameter_value
+from warp_metaboly.adjoint import OBJECTIVES, SCALARS, gradients, parameter_value
 from warp_metaboly.budget import power_budget
 from warp_metaboly.errors import ConfigError
 from warp_metaboly.params import Activation, Cell, Numerics
@@ -23,7 +23,7 @@ CELLS = [Cell(confinement=d, activation=ACT) for d in CONFINEMENTS]
 # relative steps of the forward differences: small where the pattern moves the motor's clip
 # point (v⁰ = clip(…, ±v_max) makes the run piecewise smooth in the pattern), larger for K
 # (its effect on the speed is ~1e-5 of it, under the run's rounding at 1e-4)
-FD_STEP = {**dict.fromkeys(PARAMETERS, 1e-4), "K": 1e-3, "activation.shear": 1e-6, "activation.width": 1e-6,
+FD_STEP = {**dict.fromkeys(SCALARS, 1e-4), "K": 1e-3, "activation.shear": 1e-6, "activation.width": 1e-6,
            "activation.wavelength": 1e-6}
 TOL = 1e-5
 # The power at d = 1.375, in and out of a stiff contact (δ = 0.1 µm) every cycle, is resolved
@@ -42,13 +42,13 @@ def _with(cell, name, value):
 def _central(objective: str, shrink: float) -> dict:
     """Central differences of the forward run for every parameter, in one batch."""
     cells = [_with(c, name, parameter_value(c, name) * (1 + s * FD_STEP[name] * shrink))
-             for name in PARAMETERS for s in (1, -1) for c in CELLS]
+             for name in SCALARS for s in (1, -1) for c in CELLS]
     run = gradients(cells, NUM, objective=objective, wrt=(), device="cpu")
     assert run.valid.all()
-    v = run.value.reshape(len(PARAMETERS), 2, len(CELLS))
+    v = run.value.reshape(len(SCALARS), 2, len(CELLS))
     return {name: (v[k, 0] - v[k, 1]) / (2 * FD_STEP[name] * shrink *
                                          np.array([parameter_value(c, name) for c in CELLS]))
-            for k, name in enumerate(PARAMETERS)}
+            for k, name in enumerate(SCALARS)}
 
 
 @pytest.fixture(scope="module", params=OBJECTIVES)
@@ -58,7 +58,7 @@ def objective(request):
 
 @pytest.fixture(scope="module")
 def result(objective):
-    return gradients(CELLS, NUM, objective=objective, wrt=PARAMETERS, device="cpu")
+    return gradients(CELLS, NUM, objective=objective, wrt=SCALARS, device="cpu")
 
 
 @pytest.fixture(scope="module")
@@ -82,7 +82,7 @@ def test_power_is_the_budgets_dissipation():
     np.testing.assert_allclose(res.value, dissipated / ACT.period, rtol=1e-12)
 
 
-@pytest.mark.parametrize("name", PARAMETERS)
+@pytest.mark.parametrize("name", SCALARS)
 def test_gradient_matches_differences(objective, result, differences, name):
     """|g − fd| ≤ 1e-5 of max(|fd|, 1 % of |J|/|θ|) (the floor: a parameter the objective
     hardly depends on, K, is compared on the scale of a 1 % change of J per unit change of
@@ -130,3 +130,63 @@ def test_gradients_is_public():
     from warp_metaboly import adjoint
     assert "gradients" in warp_metaboly.__all__
     assert warp_metaboly.gradients is adjoint.gradients
+
+
+def _bulge_table(sigma, t_frac):
+    """The travelling bulge, sampled onto a coarse table (8 times × 9 points)."""
+    x = (1.0 - sigma - t_frac) % 1.0
+    return np.sin(np.pi * sigma) * (np.exp(-x ** 2 / 0.045) + np.exp(-(x - 1.0) ** 2 / 0.045))
+
+
+TABLE_PICKS = ((0, 4), (3, 2), (5, 7), (7, 1))
+TABLE_FD = 2e-6
+
+
+@pytest.fixture(scope="module")
+def table_cells(tmp_path_factory):
+    from warp_metaboly.pattern import write_pattern
+    path = write_pattern(str(tmp_path_factory.mktemp("adjoint") / "bulge.npz"), _bulge_table,
+                         n_s=9, n_t=8)
+    act = Activation(kind="table", table=path, shear=4.0)
+    return [Cell(confinement=d, activation=act) for d in CONFINEMENTS]
+
+
+def _table_differences(cells, P, shrink, tmp):
+    """Central differences of the speed by the picked table values (absolute step
+    TABLE_FD·max|P|), every perturbed pattern its own file, in one batch."""
+    step = TABLE_FD * shrink * np.max(np.abs(P))
+    batch = []
+    for i, j in TABLE_PICKS:
+        for s in (1, -1):
+            Q = P.copy()
+            Q[i, j] += s * step
+            path = str(tmp / f"p{i}_{j}_{s}_{shrink}.npy")
+            np.save(path, Q)
+            act = dataclasses.replace(cells[0].activation, table=path)
+            batch += [dataclasses.replace(c, activation=act) for c in cells]
+    run = gradients(batch, NUM, wrt=(), device="cpu")
+    assert run.valid.all()
+    v = run.value.reshape(len(TABLE_PICKS), 2, len(cells))
+    return (v[:, 0] - v[:, 1]) / (2 * step)
+
+
+def test_table_gradient_matches_differences(table_cells, tmp_path):
+    """Every value of a ``table`` pattern is a parameter: the gradient (cells, n_t, n_s) at
+    four picked values against central differences, on the test's scale (1 % of |J| per
+    unit change of the pattern's largest value as the floor) and the differences' spread."""
+    from warp_metaboly.pattern import load_pattern
+    P = load_pattern(table_cells[0].activation.table)
+    res = gradients(table_cells, NUM, wrt=("table", "mu_bar"), device="cpu")
+    assert res.valid.all() and res.grad["table"].shape == (len(CONFINEMENTS),) + P.shape
+    fd = _table_differences(table_cells, P, 1.0, tmp_path)
+    fd2 = _table_differences(table_cells, P, 0.5, tmp_path)
+    g = np.array([res.grad["table"][:, i, j] for i, j in TABLE_PICKS])
+    scale = np.maximum(np.abs(fd), 1e-2 * np.abs(res.value) / np.max(np.abs(P)))
+    err, spread = np.abs(g - fd) / scale, np.abs(fd - fd2) / scale
+    assert np.all(err <= TOL + 2 * spread), (err, spread)
+
+
+def test_table_needs_table_cells():
+    with pytest.raises(ConfigError) as e:
+        gradients(CELLS[:1], NUM, wrt=("table",))
+    assert e.value.field == "wrt"

@@ -44,7 +44,10 @@ Objectives (per cell):
   D_friction + D_fluid + D_motor + D_gauge of ``warp_metaboly.budget``) over cycles·T.
 
 Parameters: :data:`PARAMETERS`; ``activation.period`` changes Δt = T/steps_per_cycle, the
-clock, the squeeze and ramp durations, Δt_rest = T/100 of the rest shape and the speed's T.
+clock, the squeeze and ramp durations, Δt_rest = T/100 of the rest shape and the objective's
+T; ``table`` is every value of the cells' ``kind = "table"`` patterns (one shape), its gradient
+(cells, n_t, n_s), each value a parameter of its own (the copies get the σ-sampled table ± h
+times that of the unit pattern: the sampling is linear), so a table costs as many parameters.
 """
 from __future__ import annotations
 
@@ -58,23 +61,28 @@ from . import geometry
 from .batch import SQUEEZE_CLEARANCE, make_batch
 from .errors import ConfigError
 from .kernels import assemble as A
+from .activation import table_in_sigma
 from .params import Cell, Numerics
+from .pattern import load_pattern
 from .simulate import REST_STEPS, REST_STEPS_PER_CYCLE, Simulation
 from .solver import CONVERGED, StepSolver
 
-#: the parameters ``wrt`` may name (a cell's field, or ``activation.<field>``)
-PARAMETERS = ("mu_bar", "zeta", "Y", "D", "K", "tau_stall", "v_max", "activation.shear",
-              "activation.width", "activation.wavelength", "activation.period")
+#: the scalar parameters ``wrt`` may name (a cell's field, or ``activation.<field>``)
+SCALARS = ("mu_bar", "zeta", "Y", "D", "K", "tau_stall", "v_max", "activation.shear",
+           "activation.width", "activation.wavelength", "activation.period")
+#: ... and "table": every value P[i, j] of the cells' ``kind = "table"`` patterns (one shape)
+PARAMETERS = SCALARS + ("table",)
 #: the objectives ``gradients`` computes
 OBJECTIVES = ("speed", "power")
 #: relative step, per parameter, of the central differences of the step gradient: 1e-5
 #: balances rounding (∝ 1/h) against curvature (∝ h²) for most; K's term (K/2)(V − V̄)² is
 #: tiny and R is linear in K, so its step is larger; the bulge's width and wavelength reshape
-#: the pattern along the whole cell and need smaller ones (measured: the power's width
-#: derivative moved by 3e-3 relative from a step of 1e-5 to 1e-6, by 3e-6 from 3e-6 to 1e-6;
+#: the pattern along the whole cell, as do the table's values, and need smaller ones (measured:
+#: the power's width derivative moved by 3e-3 relative from a step of 1e-5 to 1e-6, by 3e-6
+#: from 3e-6 to 1e-6; a table value's speed derivative by 2e-5 from 1e-5 to 1e-6;
 #: tests/test_adjoint.py checks each against the forward run's differences)
 REL_STEP = {**dict.fromkeys(PARAMETERS, 1e-5), "K": 1e-4, "activation.width": 1e-6,
-            "activation.wavelength": 1e-6}
+            "activation.wavelength": 1e-6, "table": 1e-6}
 #: correction passes of each step's sensitivity solve (``_Tangents.step``)
 REFINE = 1
 #: the step index the rest shape is relaxed at (long before the ramp: activation off)
@@ -96,7 +104,7 @@ class Gradients:
 
 
 def parameter_value(cell: Cell, name: str) -> float:
-    """The value of parameter ``name`` (:data:`PARAMETERS`) of ``cell``."""
+    """The value of the scalar parameter ``name`` (:data:`SCALARS`) of ``cell``."""
     if name.startswith("activation."):
         return float(getattr(cell.activation, name.split(".", 1)[1]))
     return float(getattr(cell, name))
@@ -154,25 +162,52 @@ def centroid_and_grad(quad: geometry.Quadrature, x: np.ndarray) -> tuple[np.ndar
     return zc, g.reshape(C, -1)
 
 
+def _pattern(cell: Cell) -> np.ndarray | None:
+    return load_pattern(cell.activation.table) if cell.activation.kind == "table" else None
+
+
+def table_shape(cells: Sequence[Cell]) -> tuple[int, int]:
+    """(n_t, n_s) of the cells' ``table`` patterns, which ``wrt = ("table", …)`` needs to be
+    one shape (ConfigError otherwise, or when no cell has one)."""
+    shapes = {_pattern(c).shape for c in cells if c.activation.kind == "table"}
+    if len(shapes) != 1:
+        raise ConfigError("wrt", "table", "needs cells of activation kind 'table' whose "
+                          f"patterns have one shape (found {sorted(shapes) or 'none'})")
+    return shapes.pop()
+
+
 class _Tangents:
     """The sensitivities dX/du (u = θ/scale per parameter) of one batch, step by step."""
 
     def __init__(self, sim: Simulation, wrt: Sequence[str], rel_step: dict[str, float],
                  refine: int):
         b = sim.batch
-        self.sim, self.wrt, self.refine = sim, list(wrt), int(refine)
-        C, P, n = b.n_cells, len(wrt), b.n_dof
-        self.h = np.array([rel_step[k] for k in wrt])[:, None, None]     # (P, 1, 1)
-        vals = np.array([[parameter_value(c, k) for k in wrt] for c in b.cells]).reshape(C, P)
+        self.sim, self.refine = sim, int(refine)
+        # one slot per scalar parameter, n_t·n_s for "table" (row-major over its grid)
+        shape = table_shape(b.cells) if "table" in wrt else (0, 0)
+        self.wrt = [(k, None) if k != "table" else (k, (i, j))
+                    for k in wrt for i in range(shape[0] if k == "table" else 1)
+                    for j in range(shape[1] if k == "table" else 1)]
+        C, P, n = b.n_cells, len(self.wrt), b.n_dof
+        self.h = np.array([rel_step[k] for k, _ in self.wrt])[:, None, None]     # (P, 1, 1)
+        vals = np.zeros((C, P))
+        for i, cell in enumerate(b.cells):
+            table = _pattern(cell) if shape[0] else None
+            for k, (name, ij) in enumerate(self.wrt):
+                if ij is None:
+                    vals[i, k] = parameter_value(cell, name)
+                elif table is not None:       # a table value: on the scale of its pattern
+                    vals[i, k] = np.max(np.abs(table))
         # derivatives by u = θ/scale: sensitivities of the state's own size, steps ± h
         self.scale = np.where(vals != 0.0, np.abs(vals), 1.0)
         self.dcol = {}
         for rest in (True, False):
             d = np.zeros((C, P, A.NP))
             for i, cell in enumerate(b.cells):
-                for k, name in enumerate(wrt):
-                    for col, v in _columns(cell, sim.numerics, name, rest).items():
-                        d[i, k, col] = v * self.scale[i, k]
+                for k, (name, ij) in enumerate(self.wrt):
+                    if ij is None:
+                        for col, v in _columns(cell, sim.numerics, name, rest).items():
+                            d[i, k, col] = v * self.scale[i, k]
             self.dcol[rest] = d
         self.s = np.zeros((C, P, n))
         self.dvbar = np.zeros((C, P))
@@ -181,6 +216,28 @@ class _Tangents:
             copies = [c for _ in range(2 * P) for c in b.cells]
             self.pb = make_batch(copies, sim.numerics, b.device, features=b.features)
             self.ps = StepSolver(self.pb)
+            if shape[0]:
+                self._perturb_tables(shape)
+
+    def _perturb_tables(self, shape) -> None:
+        """The copies of a "table" slot (i, j) get the batch's table (σ-sampled at each cell's
+        quadrature points, ``batch.pattern_table``) ± h·scale times that of the unit pattern
+        e_ij: the sampling is linear in the pattern, and fixed over the run."""
+        b, pb = self.sim.batch, self.pb
+        C, P = b.n_cells, len(self.wrt)
+        tab = b["tab"].numpy()
+        dtab = np.zeros((P,) + tab.shape)
+        for c, cell in enumerate(b.cells):
+            if cell.activation.kind != "table":
+                continue
+            sig = b.refs[c].sigma if cell.activation.direction > 0 else 1.0 - b.refs[c].sigma
+            w = table_in_sigma(np.eye(shape[1]), sig)          # (n_s, nq): e_j sampled
+            for k, (name, ij) in enumerate(self.wrt):
+                if ij is not None:
+                    dtab[k, c, :, ij[0]] = self.scale[c, k] * w[ij[1]]
+        sign = np.array([1.0, -1.0])[:, None, None, None, None]
+        ptab = tab[None, None] + sign * self.h[None, :, :, :, None] * dtab[None]
+        pb["tab"].assign(ptab.reshape((2 * P * C,) + tab.shape[1:]))
 
     def step(self, step: int, xn: np.ndarray, rest: bool) -> None:
         """Propagate the sensitivities over the step just taken from ``xn`` (C, n_dof): the
@@ -284,6 +341,8 @@ def _check(cells, numerics: Numerics, objective: str, wrt, cycles: float) -> Non
             raise ConfigError("wrt", name, f"must be one of {PARAMETERS}")
     if len(set(wrt)) != len(wrt):
         raise ConfigError("wrt", list(wrt), "names a parameter twice")
+    if "table" in wrt:
+        table_shape(cells)
     if numerics.precision != "f64":
         raise ConfigError("numerics.precision", numerics.precision,
                           "gradients are computed in float64 only: use \"f64\"")
@@ -359,11 +418,16 @@ def gradients(cells: Sequence[Cell], numerics: Numerics, objective: str = "speed
         value = energy / span
         dvalue = denergy / span[:, None]
     out = Gradients(objective, np.where(ok, value, np.nan), valid=ok.copy())
-    for k, name in enumerate(wrt):
-        du = dvalue[:, k]
-        if name == "activation.period":
-            du = du - value                  # ∂/∂u of 1/(cycles·T) at u = T/scale, scale = T
-        out.grad[name] = np.where(ok, du / tan.scale[:, k], np.nan)
+    dtheta = np.where(ok[:, None], dvalue / tan.scale, np.nan) if wrt else dvalue
+    for name in wrt:
+        k = [i for i, (n, _) in enumerate(tan.wrt) if n == name]
+        if name == "table":
+            out.grad[name] = dtheta[:, k].reshape((C,) + table_shape(cells))
+            continue
+        g = dtheta[:, k[0]]
+        if name == "activation.period":        # ∂/∂T of the 1/(cycles·T) of the objective
+            g = g - np.where(ok, value, np.nan) / period
+        out.grad[name] = g
     return out
 
 
