@@ -14,6 +14,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from . import contact as contact_rule
 from .errors import ConfigError, check_int, check_number
 from .pattern import load_pattern
 from .rest_shape import enveloped_axes, rest_volume_estimate
@@ -60,6 +61,9 @@ MAX_WIDTH_PER_WAVELENGTH = 1.0 / 3.0
 #: Longest plug, in resting cell lengths 2a, into which a capillary may squeeze the cell's
 #: resting volume (``Cell.min_confinement``).
 MAX_PLUG_LENGTH = 2.0
+
+#: Cell.contact: "auto" (k_contact chosen, warp_metaboly.contact) or "fixed" (as given)
+CONTACT_MODES = ("auto", "fixed")
 
 
 @dataclass(frozen=True)
@@ -161,12 +165,20 @@ class Cell:
       δ < r(0)/2), and r(z) > 2δ over ±4a around z = 0 (the tube stays open, as for a
       taper).
     - ``delta`` < r/2; ``motor_v_eps`` ≤ ``v_max``; ``b`` ≤ ``a``; every float finite.
+    - *The contact* [D8]: ``contact = "auto"`` (the default, when ``k_contact`` is not given)
+      sets ``k_contact`` to :func:`warp_metaboly.contact.auto_stiffness` — the stiffness
+      that keeps the penetration within 2 % at the cell's narrowest confinement, for its
+      ``delta`` — when the cell is made (``dataclasses.replace`` of an auto cell chooses
+      again: give ``contact = "fixed"`` with a new ``k_contact``); ``contact = "fixed"`` (or a
+      ``k_contact`` given without ``contact``) uses ``k_contact`` as given (without one:
+      ``contact.K0`` = 1 nN/µm). ``contact`` is ``"auto"`` or ``"fixed"``.
     """
     Y: float = 400.0            # nN/µm, stretching modulus
     D: float = 5.0              # nN·µm, bending modulus [D1: H = κ1 + κ2]
     K: float = 10.0             # nN/µm⁵, volume penalty (volume within 0.1–1 % at d_cap/d_cell = 0.875)
-    k_contact: float = 1.0      # nN/µm, contact stiffness k
+    k_contact: float | None = None  # nN/µm, contact stiffness k; none: chosen (contact "auto")
     delta: float = 0.1          # µm, contact thickness δ
+    contact: str | None = None  # "auto": k_contact by contact.auto_stiffness; "fixed": as given; none: "fixed" if k_contact is given
     mu_bar: float = 1e-5        # s/µm, friction per contact pressure
     zeta: float = 5e-5          # nN·s/µm⁵, hydraulic resistance (5e16 N·s/m⁵)
     tau_stall: float = 1.0      # nN/µm
@@ -184,6 +196,23 @@ class Cell:
     taper: float = 0.0          # dr/dz of the wall: r(z) = confinement·b + taper·z [D8]
     activation: Activation = field(default_factory=Activation)
     wall_profile: WallProfile | None = None   # r(z) from samples, instead of confinement/taper [D8]
+
+    def __post_init__(self):
+        # the contact is resolved here, so that every reader of k_contact (the kernels'
+        # parameters, the NumPy reference, the store's record) sees the number used
+        mode = self.contact
+        if mode is None:
+            mode = "auto" if self.k_contact is None else "fixed"
+            object.__setattr__(self, "contact", mode)
+        if mode == "auto":
+            try:
+                k = contact_rule.auto_stiffness(self)
+            except Exception:   # noqa: BLE001 — any bad geometry or δ: validate() names the field
+                k = None
+            object.__setattr__(self, "k_contact",
+                               k if k is not None and math.isfinite(k) else None)
+        elif mode == "fixed" and self.k_contact is None:
+            object.__setattr__(self, "k_contact", contact_rule.K0)
 
     @property
     def has_wall(self) -> bool:
@@ -255,7 +284,12 @@ class Cell:
         check_number(f"{prefix}.Y", self.Y, 0.0, None, lo_open=True)
         check_number(f"{prefix}.D", self.D, 0.0, None, lo_open=True)
         check_number(f"{prefix}.K", self.K, 0.0, None, lo_open=True)
-        check_number(f"{prefix}.k_contact", self.k_contact, 0.0, None, lo_open=True)
+        if self.contact not in CONTACT_MODES:
+            raise ConfigError(f"{prefix}.contact", self.contact,
+                              f"must be one of {CONTACT_MODES} (\"auto\": k_contact chosen for "
+                              f"a penetration within 2 %; \"fixed\": k_contact as given)")
+        if self.contact == "fixed" or self.k_contact is not None:
+            check_number(f"{prefix}.k_contact", self.k_contact, 0.0, None, lo_open=True)
         check_number(f"{prefix}.delta", self.delta, 0.0, None, lo_open=True)
         check_number(f"{prefix}.mu_bar", self.mu_bar, 0.0, None)
         check_number(f"{prefix}.zeta", self.zeta, 0.0, None)
@@ -303,6 +337,10 @@ class Cell:
                                   f"closes the capillary within ±{reach:g} µm of z = 0: "
                                   f"must be > {-lim:.3g} and < {lim:.3g}")
         self.activation.validate(f"{prefix}.activation")
+        if self.k_contact is None:      # auto, and the checks above found nothing wrong
+            raise ConfigError(f"{prefix}.k_contact", self.k_contact,
+                              "could not be chosen (contact = \"auto\"): give a number > 0 "
+                              "with contact = \"fixed\"")
         return self
 
     def _validate_profile(self, prefix: str) -> None:
@@ -507,7 +545,24 @@ def cell_from_dict(data: Mapping[str, Any], base: Cell | None = None, prefix: st
         else:
             merged[key] = value
     merged["activation"] = act
-    return _from_mapping(Cell, merged, prefix).validate(prefix)
+    k_given = data.get("k_contact") if isinstance(data, Mapping) else None
+    if "contact" not in data:
+        # a k_contact of the table fixes the contact; else the base's mode, chosen anew
+        # for this cell's wall when it is "auto"
+        merged["contact"] = "fixed" if k_given is not None else base.contact
+    if merged["contact"] == "auto":
+        merged["k_contact"] = None
+    cell = _from_mapping(Cell, merged, prefix)
+    if cell.contact == "auto" and k_given is not None and cell.k_contact is not None \
+            and isinstance(k_given, (int, float)) \
+            and not math.isclose(float(k_given), cell.k_contact, rel_tol=1e-9):
+        # a store's record (contact "auto" with the k it chose) reads back; another k is
+        # a contradiction, not silently dropped
+        raise ConfigError(f"{prefix}.k_contact", k_given,
+                          f"is chosen with contact = \"auto\" (here {cell.k_contact:.6g} "
+                          f"nN/µm): leave k_contact out, or give contact = \"fixed\" to use "
+                          f"this value")
+    return cell.validate(prefix)
 
 
 def numerics_from_dict(data: Mapping[str, Any], prefix: str = "numerics") -> Numerics:
