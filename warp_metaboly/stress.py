@@ -7,8 +7,10 @@ cells
     SI's, 1000×) × ζ ∈ {0, 5e-5, 5e-2} (0, the SI's, 1000×), plus the free cell; and at
     0.875 and 1.375: D/10, 10·D, K×100, shear 5.0 (the default is 3.5), the period / 3
     (v⁰ three times the default's) and v_max / 3 (the pattern asks 3× the motor bound).
-    0.6 is near the narrowest tube the validation admits (``Cell.min_confinement``, 0.577);
-    below it a cell is refused as bad input, not simulated.
+    0.6 is near the narrowest tube the validation admits (``Cell.min_confinement``, 0.5883
+    for the default cell); below it a cell is refused as bad input, not simulated. Every
+    cell takes the contact stiffness of ``contact = "auto"`` (:mod:`warp_metaboly.contact`:
+    198 nN/µm at 0.6, 1 from 0.85 on), recorded per scene as ``k_contact``.
 numerics (n_el = 12, preparation 0.25 + 0.25 cycles, then 0.5 cycles)
     Δt = T/20, T/100, T/2000; T/100 with elements graded toward the poles (pole_grading
     0.6); T/100 in float32.
@@ -167,7 +169,7 @@ def _run_group(cells: list[Cell], numerics: Numerics, device: str) -> list[dict]
             "area_variation": float(np.ptp(S[good]) / np.mean(S[good])) if good.any()
             else math.nan,
             "penetration": pen, "force_residual": resid, "silent_nan": silent,
-            "group_wall_time": wall})
+            "k_contact": cell.k_contact, "group_wall_time": wall})
     return out
 
 
@@ -217,7 +219,8 @@ def run_stress(subset: str = "full", out_dir: str | None = None, device: str = "
                 res_group[i] = {"outcome": "refused", "reason": str(e), "fail_step": -1,
                                 "volume_error": math.nan, "area_variation": math.nan,
                                 "penetration": math.nan, "force_residual": math.nan,
-                                "silent_nan": False, "group_wall_time": 0.0}
+                                "silent_nan": False, "k_contact": math.nan,
+                                "group_wall_time": 0.0}
         if cells:
             for i, r in zip(idx, _run_group(cells, num, device)):
                 res_group[i] = r
@@ -229,11 +232,13 @@ def run_stress(subset: str = "full", out_dir: str | None = None, device: str = "
             f"{sum(r['outcome'] in ('finished', 'recovered') for r in done)} finished or "
             f"recovered, {time.perf_counter() - t0:.1f} s")
     summary = summarize_counts(results)
+    pens = [r["penetration"] for r in results if r["outcome"] in ("finished", "recovered")]
+    worst_pen = max(pens) if pens else math.nan
     report = {"device": str(wp.get_device(device)), "subset": subset,
               "package_version": __version__, "warp_version": wp.config.version,
               "wall_time": time.perf_counter() - t0,
               "numerics": {k: dataclasses.asdict(v) for k, v in nums.items()},
-              "summary": summary, "scenes": results}
+              "summary": summary, "worst_penetration": worst_pen, "scenes": results}
     if out_dir is not None:
         save_report(out_dir, "stress", report)
         lines = [f"# Stress matrix ({subset}, {report['device']}, "
@@ -245,12 +250,14 @@ def run_stress(subset: str = "full", out_dir: str | None = None, device: str = "
                                                             "failed", "refused",
                                                             "silent_nan")) + " |", "",
                  f"failure reasons: {summary['failure_reasons'] or 'none'}", "",
+                 f"worst penetration (finished or recovered scenes): {_fmt(worst_pen)}", "",
                  "| scene | outcome | reason | vol err | area var | penetration | "
-                 "force resid |", "|---|---|---|---|---|---|---|"]
+                 "force resid | k_contact |", "|---|---|---|---|---|---|---|---|"]
         for r in results:
             lines.append(f"| {r['scene']} | {r['outcome']} | {r['reason'][:60]} | "
                          f"{_fmt(r['volume_error'])} | {_fmt(r['area_variation'])} | "
-                         f"{_fmt(r['penetration'])} | {_fmt(r['force_residual'])} |")
+                         f"{_fmt(r['penetration'])} | {_fmt(r['force_residual'])} | "
+                         f"{r['k_contact']:.4g} |")
         with open(os.path.join(out_dir, "stress.md"), "w", encoding="utf-8") as f:
             f.write("\n".join(lines) + "\n")
     return report
