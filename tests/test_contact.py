@@ -94,3 +94,13 @@ def test_store_records_the_values_used(tmp_path):
     assert rec[0][1] > 100.0
     # the record reads back as the cells that ran
     assert [cell_config(attrs, i)[0] for i in range(2)] == cfg.cells
+
+
+def test_sweep_records_the_chosen_k_per_point():
+    from warp_metaboly.config import parse_toml
+    from warp_metaboly.sweep import point_coords, sweep_from_dict
+    spec = sweep_from_dict(parse_toml('[grid]\nconfinement = [0.6, 0.8, 1.0]\n', "spec"))
+    k, units, _ = point_coords(spec)["k_contact"]
+    assert units == "nN/um"
+    assert list(k) == [contact.stiffness_for(d) for d in (0.6, 0.8, 1.0)]
+    assert k[0] > k[1] > k[2] == contact.K0
