@@ -262,16 +262,38 @@ class _Tangents:
         pb["cellp"].assign(pcp.reshape(2 * P * C, A.NP))
         pb.set_state(pxold.reshape(2 * P * C, n), "xold")
         self.ps.prepare(step)
+        side = self._same_switches()                       # (2, P, C) bool
+        g0 = b["g"].numpy().astype(np.float64)[None]       # the step's own, at X^{n+1}
         s_new = np.zeros((C, P, n))
         for it in range(1 + self.refine):
             px = x1[None, None] + sign * h[None] * s_new.transpose(1, 0, 2)[None]
             pb.set_state(px.reshape(2 * P * C, n))
             self.ps.evaluate()
             g = pb["g"].numpy().astype(np.float64).reshape(2, P, C, n)
-            F = (g[0] - g[1]) / (2.0 * h)
+            F = np.where((side[0] & side[1])[..., None], (g[0] - g[1]) / (2.0 * h),
+                         np.where(side[0][..., None], (g[0] - g0) / h, (g0 - g[1]) / h))
             s_new -= self.sim.solver.solve_with_hessian(F, factor=(it == 0)).transpose(1, 0, 2)
         self.s = s_new
         self._step_states = (xn, x1)
+        self._sides = side
+
+    def _same_switches(self) -> np.ndarray:
+        """(2, P, C): whether the + and − copies of each slot prepared the step's switches as
+        the batch did — the gauge coefficients [D6] and whether a plug exists (κ ≢ 0, D5),
+        both piecewise constant in Xⁿ and jumping where contact is made or lost. A copy
+        across such a jump would difference the jump: the derivative is then one-sided, from
+        the copy on the batch's side (O(h) instead of O(h²); where neither is, central)."""
+        b, pb = self.sim.batch, self.pb
+        C, P = b.n_cells, len(self.wrt)
+
+        def switches(batch):
+            sv = batch["stepv"].numpy()
+            plug = np.any(batch["kappa"].numpy() != 0.0, axis=1)
+            return np.stack([sv[:, A.S_CG], sv[:, A.S_CGPSI], plug], axis=1)
+
+        same = np.all(switches(pb).reshape(2, P, C, 3) == switches(b)[None, None], axis=3)
+        neither = ~(same[0] | same[1])
+        return same | neither[None]
 
     def dissipation(self) -> np.ndarray:
         """(C, P) d/du of the energy the step just propagated dissipates (:func:`step_dissipation`),
@@ -286,7 +308,10 @@ class _Tangents:
         pxold = xn[None, None] + sign * h[None] * s_old.transpose(1, 0, 2)[None]
         d = step_dissipation(self.ps, px.reshape(2 * P * C, n), pxold.reshape(2 * P * C, n))
         d = d.reshape(2, P, C)
-        return ((d[0] - d[1]) / (2.0 * h[:, :, 0])).T
+        d0 = step_dissipation(self.sim.solver)[None]
+        side, hh = self._sides, h[:, :, 0]
+        return np.where(side[0] & side[1], (d[0] - d[1]) / (2.0 * hh),
+                        np.where(side[0], (d[0] - d0) / hh, (d0 - d[1]) / hh)).T
 
     def rest_outputs(self, rmax_node: np.ndarray, finite_r: np.ndarray, start_from_rmax: np.ndarray):
         """dV̄/du = ∇V·s at the rest cell (∇V of the last Hessian, assembled there) and the
