@@ -42,9 +42,11 @@ Newton converges with it at the SI's friction: most iterations in a step 5–9 a
 table (k to 1000), no step needed sub-steps. At 1000× the SI's friction (µ̄ = 1e-2 s/µm) in
 the narrowest tube (d = 0.6, k = 198) the friction-locked squeezed cell is harder: in
 ``bench stress`` it recovers by sub-steps at T/20, T/100 and in float32 but fails
-(max_iter, early in the ramp) at T/2000 and with pole grading 0.6, where k = 1 finished;
-at T/2000 every k from 60 to 200 fails there and k = 30 recovers at 2.9 % (measured with
-µ̄ = 1e-2 and 3e-3, n_el 12). The table holds for the default cell; other moduli or rest shapes press
+(max_iter, early in the ramp) at T/2000 and with pole grading 0.6, where k = 1 finished.
+Graded, one step needs 55 Newton iterations (it finishes with ``max_iter`` 100; sub-steps
+do not help); at T/2000 it fails with ``max_iter`` 400 too, for every k from 60 to 200, and
+k = 30 recovers at 2.9 %: the squeezed cell cannot slide on the wall and its locked motors
+creep to shears γ of −0.48…3.28 (1.0…2.4 at the SI's friction). The table holds for the default cell; other moduli or rest shapes press
 differently (10·D penetrates 1.78 % at d = 0.875 where the default does 1.60 %): the stored
 ``max_radius`` against the wall, or :func:`warp_metaboly.params.check_contact_calibration`,
 tells a run's penetration.

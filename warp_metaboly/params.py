@@ -178,7 +178,7 @@ class Cell:
     K: float = 10.0             # nN/µm⁵, volume penalty (volume within 0.1–1 % at d_cap/d_cell = 0.875)
     k_contact: float | None = None  # nN/µm, contact stiffness k; none: chosen (contact "auto")
     delta: float = 0.1          # µm, contact thickness δ
-    contact: str | None = None  # "auto": k_contact by contact.auto_stiffness; "fixed": as given; none: "fixed" if k_contact is given
+    contact: str | None = None  # "auto" (contact.auto_stiffness) | "fixed"; none: "fixed" iff k_contact given
     mu_bar: float = 1e-5        # s/µm, friction per contact pressure
     zeta: float = 5e-5          # nN·s/µm⁵, hydraulic resistance (5e16 N·s/m⁵)
     tau_stall: float = 1.0      # nN/µm
