@@ -10,7 +10,7 @@ from warp_metaboly.errors import ConfigError
 from warp_metaboly.fit import fit, with_value
 from warp_metaboly.params import Activation, Cell, Numerics
 
-NUM = Numerics(n_el=16, steps_per_cycle=40, cycles=1.0, output_every=40, squeeze_cycles=0.25,
+NUM = Numerics(n_el=16, steps_per_cycle=20, cycles=1.0, output_every=20, squeeze_cycles=0.25,
                ramp_cycles=0.25, xtol=1e-10, translation_rtol=1e-10)
 ACT = Activation(wavelength=1.1)
 FREE = ("mu_bar", "zeta", "activation.shear")
