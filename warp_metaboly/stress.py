@@ -22,7 +22,8 @@ and ``fail_step``; ``refused``: rejected by validation, with the message), the w
 error |V − V̄|/V̄, the area variation (max − min)/mean, the worst wall penetration
 (max ρ − r)/r (0 without a wall), the worst axial force-balance residual
 |F_fric + F_hyd| / max(|F_fric|, |F_hyd|) over frames in contact (NaN without friction and
-plug), and ``silent_nan``: a non-finite observable in a frame whose status is not failed —
+plug), the most Newton iterations of one step (``max_iterations``, the preparation's
+included), and ``silent_nan``: a non-finite observable in a frame whose status is not failed —
 which must never happen. Results: JSON (``stress.json``) and a Markdown table
 (``stress.md``) in the output directory.
 """
@@ -110,7 +111,8 @@ def _make_cell(kw: dict) -> Cell:
 def _run_group(cells: list[Cell], numerics: Numerics, device: str) -> list[dict]:
     sim = Simulation(cells, numerics, device)
     rec = {k: [] for k in ("volume", "area", "max_radius", "friction_force",
-                           "hydraulic_force", "contact_length", "status", "finite")}
+                           "hydraulic_force", "contact_length", "status", "iters",
+                           "finite")}
 
     def on_frame(j, obs, fields, status, iters):
         # copies: on the CPU the observables are views of one buffer that the next frame
@@ -119,6 +121,7 @@ def _run_group(cells: list[Cell], numerics: Numerics, device: str) -> list[dict]
                   "contact_length"):
             rec[k].append(np.array(obs[k], dtype=float, copy=True))
         rec["status"].append(np.array(status, copy=True))
+        rec["iters"].append(np.array(iters, copy=True))
         fin = np.all([np.isfinite(np.asarray(obs[k], dtype=float)) for k in
                       ("volume", "area", "centroid_z", "energy")], axis=0)
         for f in fields.values():
@@ -169,7 +172,8 @@ def _run_group(cells: list[Cell], numerics: Numerics, device: str) -> list[dict]
             "area_variation": float(np.ptp(S[good]) / np.mean(S[good])) if good.any()
             else math.nan,
             "penetration": pen, "force_residual": resid, "silent_nan": silent,
-            "k_contact": cell.k_contact, "group_wall_time": wall})
+            "k_contact": cell.k_contact, "max_iterations": int(np.max(A["iters"][:, c])),
+            "group_wall_time": wall})
     return out
 
 
@@ -220,6 +224,7 @@ def run_stress(subset: str = "full", out_dir: str | None = None, device: str = "
                                 "volume_error": math.nan, "area_variation": math.nan,
                                 "penetration": math.nan, "force_residual": math.nan,
                                 "silent_nan": False, "k_contact": math.nan,
+                                "max_iterations": -1,
                                 "group_wall_time": 0.0}
         if cells:
             for i, r in zip(idx, _run_group(cells, num, device)):
@@ -252,12 +257,12 @@ def run_stress(subset: str = "full", out_dir: str | None = None, device: str = "
                  f"failure reasons: {summary['failure_reasons'] or 'none'}", "",
                  f"worst penetration (finished or recovered scenes): {_fmt(worst_pen)}", "",
                  "| scene | outcome | reason | vol err | area var | penetration | "
-                 "force resid | k_contact |", "|---|---|---|---|---|---|---|---|"]
+                 "force resid | k_contact | max it |", "|---|---|---|---|---|---|---|---|---|"]
         for r in results:
             lines.append(f"| {r['scene']} | {r['outcome']} | {r['reason'][:60]} | "
                          f"{_fmt(r['volume_error'])} | {_fmt(r['area_variation'])} | "
                          f"{_fmt(r['penetration'])} | {_fmt(r['force_residual'])} | "
-                         f"{r['k_contact']:.4g} |")
+                         f"{r['k_contact']:.4g} | {r['max_iterations']} |")
         with open(os.path.join(out_dir, "stress.md"), "w", encoding="utf-8") as f:
             f.write("\n".join(lines) + "\n")
     return report
