@@ -10,7 +10,8 @@ given or default): k = C·δ³. A cell's ``contact = "auto"`` (the default) take
 The pressure a squeezed cell needs is not fixed: it rises as the wall is made stiffer (the
 cell gives way less), so the rule is read off a measured table of the worst penetration
 (max ρ − r)/r against d_cap/d_cell and k (δ = 0.1 µm), :data:`TABLE_PENETRATION`, measured
-by ``python benchmarks/contact_calibration.py penetration`` (the default cell, CPU, float64;
+by ``python benchmarks/contact_calibration.py penetration``
+(``benchmarks/results/contact_penetration_cpu.json``; the default cell, CPU, float64;
 the worse of two numerics: the stress matrix's n_el 12, T/100, preparation 0.25 + 0.25
 cycles, 0.5 cycles; and the default n_el 20, T/100, preparation 0.5 + 1, one cycle; n_el 40
 penetrates less: 1.05 % against 1.26 % at d = 0.6, k = 300). At k = 1 nN/µm it is 11.2 % at
@@ -52,7 +53,8 @@ differently (10·D penetrates 1.78 % at d = 0.875 where the default does 1.60 %)
 tells a run's penetration.
 
 The speed depends on the choice where the cell is squeezed (the last of 3 cycles, default
-numerics, ``python benchmarks/contact_calibration.py speed``; displacement per cycle, µm):
+numerics, ``python benchmarks/contact_calibration.py speed``,
+``benchmarks/results/contact_speed_cpu.json``; displacement per cycle, µm):
     d_cap/d_cell   k (nN/µm)   k × 0.5    k         k × 2
     0.6            198         0.00016    0.00016   0.00015   (no crawling)
     0.875          1           2.880      2.523     2.262     (+14.1 %, −10.3 %)
