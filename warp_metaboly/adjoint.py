@@ -264,6 +264,9 @@ class _Tangents:
         self.ps.prepare(step)
         side = self._same_switches()                       # (2, P, C) bool
         g0 = b["g"].numpy().astype(np.float64)[None]       # the step's own, at X^{n+1}
+        # from s = 0, not from the previous step's s: across a jump of the run (contact made
+        # or lost) that prediction is far off, and one pass from it left the fit of
+        # tests/test_fit.py stalled at 7 % (two passes from 0 recover the values to 1e-9)
         s_new = np.zeros((C, P, n))
         for it in range(1 + self.refine):
             px = x1[None, None] + sign * h[None] * s_new.transpose(1, 0, 2)[None]
