@@ -32,7 +32,8 @@ at d = 0.875, 1.0, 1.375 and unconfined (tests/test_adjoint.py), the speed's gra
 relative for every parameter but ζ at d = 1.375 (1.2e-5) and K (up to 3e-3 of a derivative
 that moves the speed by 1e-5 of itself); the power's ≤ 1.4e-6 of a 1 % change per unit ln θ
 but at d = 1.375 (≤ 1.3e-3: a stiff contact made and lost every cycle); all 11 gradients of
-the speed of 64 cells cost 3.87× the forward run on the CPU (``warp-metaboly bench adjoint``).
+the speed of 64 cells cost 3.7–4.1× the forward run on the shared 2-core CPU
+(``warp-metaboly bench adjoint``).
 
 Objectives (per cell):
 
@@ -58,10 +59,10 @@ import numpy as np
 import warp as wp
 
 from . import geometry
+from .activation import table_in_sigma
 from .batch import SQUEEZE_CLEARANCE, make_batch
 from .errors import ConfigError
 from .kernels import assemble as A
-from .activation import table_in_sigma
 from .params import Cell, Numerics
 from .pattern import load_pattern
 from .simulate import REST_STEPS, REST_STEPS_PER_CYCLE, Simulation

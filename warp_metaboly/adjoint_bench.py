@@ -1,5 +1,5 @@
-"""``warp-metaboly bench adjoint``: the cost of every parameter's gradient of the speed
-(:func:`warp_metaboly.adjoint.gradients`, all of :data:`~warp_metaboly.adjoint.SCALARS`)
+"""``warp-metaboly bench adjoint``: the cost of the speed's gradients by all 11 scalar
+parameters (:func:`warp_metaboly.adjoint.gradients`, :data:`~warp_metaboly.adjoint.SCALARS`)
 against the forward run of the same batch, the four confinements d = 0.875, 1.0, 1.375 and
 unconfined repeated over the cells. Both are timed warm (kernels compiled by a small run
 first); the forward run is the same driver with no parameter (the simulation's steps, no
