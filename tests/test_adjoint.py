@@ -1,13 +1,14 @@
-"""warp_metaboly.adjoint: each parameter's gradient of each objective (speed, power) against
-central differences of the forward run (f64, n_el 16, one cycle after a short preparation) at
-d = 0.875, 1.0, 1.375 and unconfined, the four confinements in one batch; the objectives
-against the simulation's centroid and the power budget; bad input refused before compute."""
+"""warp_metaboly.adjoint: each parameter's gradient of each objective (speed, power, shape
+misfit) against central differences of the forward run (f64, n_el 16, one cycle after a short
+preparation) at d = 0.875, 1.0, 1.375 and unconfined, the four confinements in one batch; the
+objectives against the simulation's centroid, stored shapes and the power budget; table values;
+bad input refused before compute."""
 import dataclasses
 
 import numpy as np
 import pytest
 
-from warp_metaboly.adjoint import OBJECTIVES, SCALARS, gradients, parameter_value
+from warp_metaboly.adjoint import SCALARS, gradients, parameter_value
 from warp_metaboly.budget import power_budget
 from warp_metaboly.errors import ConfigError
 from warp_metaboly.params import Activation, Cell, Numerics
@@ -51,7 +52,7 @@ def _central(objective: str, shrink: float) -> dict:
             for k, name in enumerate(SCALARS)}
 
 
-@pytest.fixture(scope="module", params=OBJECTIVES)
+@pytest.fixture(scope="module", params=("speed", "power"))     # "shape": its own test below
 def objective(request):
     return request.param
 
@@ -101,7 +102,7 @@ def test_gradient_matches_differences(objective, result, differences, name):
 
 
 @pytest.mark.parametrize("kw, field", [
-    (dict(objective="shape"), "objective"),
+    (dict(objective="area"), "objective"),
     (dict(wrt=("mu_bar", "gamma")), "wrt"),
     (dict(wrt=("Y", "Y")), "wrt"),
     (dict(cycles=2.0), "cycles"),
@@ -190,3 +191,57 @@ def test_table_needs_table_cells():
     with pytest.raises(ConfigError) as e:
         gradients(CELLS[:1], NUM, wrt=("table",))
     assert e.value.field == "wrt"
+
+
+SHAPE_NAMES = ("mu_bar", "activation.shear", "Y", "activation.period")
+SHAPE_NUM = dataclasses.replace(NUM, output_every=20)
+
+
+@pytest.fixture(scope="module")
+def shape_frames():
+    return simulate(CELLS, SHAPE_NUM, device="cpu")
+
+
+def _shape_target(frames, frame, copies=1):
+    from warp_metaboly.adjoint import ShapeTarget
+    z = frames.fields["z"][:, 1:]
+    if frame == "cell":
+        z = z - frames.obs["centroid_z"][:, 1:, None]
+    rho = frames.fields["rho"][:, 1:]
+    return ShapeTarget(times=(0.5, 1.0), rho=np.concatenate([rho] * copies),
+                       z=np.concatenate([z] * copies), frame=frame)
+
+
+@pytest.mark.parametrize("frame", ("lab", "cell"))
+def test_shape_misfit_and_its_gradient(shape_frames, frame):
+    """The misfit to the run's own stored shapes (t = T/2, T) vanishes; from µ̄ = 1.3e-5 and
+    shear 3.6 its gradients match central differences as the other objectives'."""
+    tg = _shape_target(shape_frames, frame)
+    truth = gradients(CELLS, SHAPE_NUM, objective="shape", target=tg, wrt=(), device="cpu")
+    assert np.all(truth.value < 1e-20)                    # µm²: the stored fields themselves
+    cells = [_with(_with(c, "mu_bar", 1.3e-5), "activation.shear", 3.6) for c in CELLS]
+    res = gradients(cells, SHAPE_NUM, objective="shape", target=tg, wrt=SHAPE_NAMES,
+                    device="cpu")
+    assert np.all(res.value > 1e-4)
+    tg2 = _shape_target(shape_frames, frame, copies=2 * len(SHAPE_NAMES))
+    fds = []
+    for shrink in (1.0, 0.5):
+        batch = [_with(c, n, parameter_value(c, n) * (1 + s * FD_STEP[n] * shrink))
+                 for n in SHAPE_NAMES for s in (1, -1) for c in cells]
+        v = gradients(batch, SHAPE_NUM, objective="shape", target=tg2, wrt=(),
+                      device="cpu").value.reshape(len(SHAPE_NAMES), 2, len(cells))
+        fds.append({n: (v[k, 0] - v[k, 1]) / (2 * FD_STEP[n] * shrink *
+                                              np.array([parameter_value(c, n) for c in cells]))
+                    for k, n in enumerate(SHAPE_NAMES)})
+    for n in SHAPE_NAMES:
+        theta = np.array([parameter_value(c, n) for c in cells])
+        scale = np.maximum(np.abs(fds[0][n]), 1e-2 * np.abs(res.value) / np.abs(theta))
+        err = np.abs(res.grad[n] - fds[0][n]) / scale
+        spread = np.abs(fds[0][n] - fds[1][n]) / scale
+        assert np.all(err <= TOL + 2 * spread), (n, err, spread)
+
+
+def test_shape_needs_a_target():
+    with pytest.raises(ConfigError) as e:
+        gradients(CELLS[:1], NUM, objective="shape")
+    assert e.value.field == "target"

@@ -40,6 +40,9 @@ Objectives (per cell):
 - ``"speed"``: mean axial centroid speed over the last ``cycles`` cycles of the run,
   (z_c(t_end) − z_c(t_end − cycles·T)) / (cycles·T) in µm/s, z_c the volume centroid
   (``centroid_z`` of the store; ``gait``'s ``speed`` of a cycle for ``cycles = 1``).
+- ``"shape"``: misfit to target generating curves (:class:`ShapeTarget`: ρ, z on the node
+  grid at given times, in the lab frame or the cell's), the mean over times and nodes of
+  (ρ − ρ*)² + (z − z*)², µm² (``cycles`` is not used).
 - ``"power"``: mean dissipated power over the same window, nN·µm/s: the energy the steps
   dissipate (wall friction, plug, motors, gauge; :func:`step_dissipation`, the budget's
   D_friction + D_fluid + D_motor + D_gauge of ``warp_metaboly.budget``) over cycles·T.
@@ -74,7 +77,7 @@ SCALARS = ("mu_bar", "zeta", "Y", "D", "K", "tau_stall", "v_max", "activation.sh
 #: ... and "table": every value P[i, j] of the cells' ``kind = "table"`` patterns (one shape)
 PARAMETERS = SCALARS + ("table",)
 #: the objectives ``gradients`` computes
-OBJECTIVES = ("speed", "power")
+OBJECTIVES = ("speed", "power", "shape")
 #: relative step, per parameter, of the central differences of the step gradient: 1e-5
 #: balances rounding (∝ 1/h) against curvature (∝ h²) for most; K's term (K/2)(V − V̄)² is
 #: tiny and R is linear in K, so its step is larger; the bulge's width and wavelength reshape
@@ -102,6 +105,19 @@ class Gradients:
 
     def __getitem__(self, name: str) -> np.ndarray:
         return self.grad[name]
+
+
+@dataclass(frozen=True)
+class ShapeTarget:
+    """Target generating curves for ``objective = "shape"``: ``times`` (n_t,) in cycles after
+    t = 0 (each a whole number of steps within the run: fixed steps whatever the period),
+    ``rho`` and ``z`` (cells, n_t, n_nodes) µm on the node grid u = j/(n_nodes − 1) of the
+    stored fields, ``frame`` "lab" (z as it stands) or "cell" (z from the cell's volume
+    centroid, for shapes filmed in the cell's frame)."""
+    times: Sequence[float]
+    rho: np.ndarray
+    z: np.ndarray
+    frame: str = "lab"
 
 
 def parameter_value(cell: Cell, name: str) -> float:
@@ -362,7 +378,8 @@ def _energy(solver: StepSolver, x: str, red: str) -> np.ndarray:
     return out.numpy()[:, 0]
 
 
-def _check(cells, numerics: Numerics, objective: str, wrt, cycles: float) -> None:
+def _check(cells, numerics: Numerics, objective: str, wrt, cycles: float,
+           target=None) -> None:
     if objective not in OBJECTIVES:
         raise ConfigError("objective", objective, f"must be one of {OBJECTIVES}")
     for name in wrt:
@@ -385,12 +402,39 @@ def _check(cells, numerics: Numerics, objective: str, wrt, cycles: float) -> Non
                                             f"(a multiple of 1/steps_per_cycle)")
     if not cells:
         raise ConfigError("cells", [], "at least one cell is needed")
+    if (objective == "shape") != (target is not None):
+        raise ConfigError("target", target, "a ShapeTarget is needed by objective \"shape\" "
+                                            "and by no other")
+    if target is not None:
+        _check_target(target, len(cells), numerics)
+
+
+def _check_target(target: "ShapeTarget", n_cells: int, numerics: Numerics) -> None:
+    if not isinstance(target, ShapeTarget):
+        raise ConfigError("target", target, "must be a ShapeTarget")
+    if target.frame not in ("lab", "cell"):
+        raise ConfigError("target.frame", target.frame, "must be \"lab\" or \"cell\"")
+    times = np.asarray(target.times, dtype=float)
+    spc = numerics.steps_per_cycle
+    if times.ndim != 1 or times.size < 1 or not np.all(np.isfinite(times)) or \
+            np.any(times < 0.0) or np.any(times > numerics.cycles + 1e-12) or \
+            np.any(np.abs(times * spc - np.round(times * spc)) > 1e-9 * spc):
+        raise ConfigError("target.times", target.times, f"must be cycles in [0, "
+                          f"{numerics.cycles:g}], each a multiple of 1/steps_per_cycle")
+    for name in ("rho", "z"):
+        a = np.asarray(getattr(target, name), dtype=float)
+        if a.ndim != 3 or a.shape[:2] != (n_cells, times.size) or a.shape[2] < 2 or \
+                not np.all(np.isfinite(a)):
+            raise ConfigError(f"target.{name}", f"shape {a.shape}", f"must be finite, (cells "
+                              f"= {n_cells}, times = {times.size}, nodes >= 2)")
+    if np.shape(target.rho) != np.shape(target.z):
+        raise ConfigError("target.z", f"shape {np.shape(target.z)}", "must be rho's shape")
 
 
 def gradients(cells: Sequence[Cell], numerics: Numerics, objective: str = "speed",
               wrt: Sequence[str] = ("mu_bar", "zeta"), device: str | None = None,
               cycles: float = 1.0, rel_step: float | dict[str, float] | None = None,
-              refine: int = REFINE) -> Gradients:
+              refine: int = REFINE, target: ShapeTarget | None = None) -> Gradients:
     """Each cell's ``objective`` and its derivatives by the parameters ``wrt`` (module doc).
 
     ``cycles``: the objective is measured over the last ``cycles`` cycles of the run
@@ -399,7 +443,7 @@ def gradients(cells: Sequence[Cell], numerics: Numerics, objective: str = "speed
     cells = [c.validate(f"cell[{i}]") for i, c in enumerate(cells)]
     numerics = numerics.validate()
     wrt = tuple(wrt)
-    _check(cells, numerics, objective, wrt, cycles)
+    _check(cells, numerics, objective, wrt, cycles, target)
     sim = Simulation(cells, numerics, device)
     b, solver = sim.batch, sim.solver
     steps = dict(REL_STEP)
@@ -423,13 +467,17 @@ def gradients(cells: Sequence[Cell], numerics: Numerics, objective: str = "speed
     last = n_prep + n_run - 1
     start = last - int(round(cycles * spc))       # the state after this step opens the window
     snaps = {}
-    if start < 0:
-        snaps[start] = (b.state(), tan.s.copy())
+    marks = {start, last}
+    if target is not None:                # the state after step j is at (j + 1 − n_prep)·Δt
+        shape_steps = [n_prep + int(round(t * spc)) - 1 for t in target.times]
+        marks |= set(shape_steps)
+    for j in sorted(m for m in marks if m < 0):
+        snaps[j] = (b.state(), tan.s.copy())
     energy = np.zeros(C)                          # "power": dissipated in the window
     denergy = np.zeros((C, len(wrt)))
     for j in range(n_prep + n_run):
         advance(j, False)
-        if j in (start, last):
+        if j in marks:
             snaps[j] = (b.state(), tan.s.copy())
         if objective == "power" and j > start:
             energy += step_dissipation(solver)
@@ -443,9 +491,11 @@ def gradients(cells: Sequence[Cell], numerics: Numerics, objective: str = "speed
         zb, gb = centroid_and_grad(b.quad, xb)
         value = (zb - za) / span
         dvalue = (np.einsum("cn,ckn->ck", gb, sb) - np.einsum("cn,ckn->ck", ga, sa)) / span[:, None]
-    else:
+    elif objective == "power":
         value = energy / span
         dvalue = denergy / span[:, None]
+    else:
+        value, dvalue = _shape_misfit(b, target, [snaps[j] for j in shape_steps])
     out = Gradients(objective, np.where(ok, value, np.nan), valid=ok.copy())
     dtheta = np.where(ok[:, None], dvalue / tan.scale, np.nan) if wrt else dvalue
     for name in wrt:
@@ -454,10 +504,35 @@ def gradients(cells: Sequence[Cell], numerics: Numerics, objective: str = "speed
             out.grad[name] = dtheta[:, k].reshape((C,) + table_shape(cells))
             continue
         g = dtheta[:, k[0]]
-        if name == "activation.period":        # ∂/∂T of the 1/(cycles·T) of the objective
+        if name == "activation.period" and objective != "shape":   # its 1/(cycles·T)
             g = g - np.where(ok, value, np.nan) / period
         out.grad[name] = g
     return out
+
+
+def _shape_misfit(b, target: ShapeTarget, snaps) -> tuple[np.ndarray, np.ndarray]:
+    """(C,) mean over times and nodes of (ρ − ρ*)² + (z − z*)² (µm²) and (C, P) its
+    derivatives by u, from the states and sensitivities at the target's times."""
+    rho_t, z_t = np.asarray(target.rho, float), np.asarray(target.z, float)
+    C, nt, nn = rho_t.shape
+    Bn = geometry.basis_matrices(b.quad.knots, geometry.node_grid(nn))[0]     # (nodes, ctrl)
+    value = np.zeros(C)
+    dvalue = np.zeros((C, snaps[0][1].shape[1]))
+    for k, (x, s) in enumerate(snaps):
+        xc = x.reshape(C, b.n_ctrl, geometry.N_FIELDS)
+        sc = s.reshape(C, -1, b.n_ctrl, geometry.N_FIELDS)
+        r_rho = xc[:, :, geometry.RHO] @ Bn.T - rho_t[:, k]
+        z = xc[:, :, geometry.Z] @ Bn.T
+        dz = np.einsum("nj,ckj->ckn", Bn, sc[..., geometry.Z])
+        if target.frame == "cell":
+            zc, gzc = centroid_and_grad(b.quad, x)
+            z = z - zc[:, None]
+            dz = dz - np.einsum("cn,ckn->ck", gzc, s)[:, :, None]
+        r_z = z - z_t[:, k]
+        value += np.sum(r_rho ** 2 + r_z ** 2, axis=1)
+        drho = np.einsum("nj,ckj->ckn", Bn, sc[..., geometry.RHO])
+        dvalue += 2.0 * (np.einsum("cn,ckn->ck", r_rho, drho) + np.einsum("cn,ckn->ck", r_z, dz))
+    return value / (nt * nn), dvalue / (nt * nn)
 
 
 def _relax_rest_shape(sim: Simulation, tan: _Tangents, advance) -> None:
