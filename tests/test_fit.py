@@ -2,6 +2,8 @@
 (d = 0.875, 1.0, 1.375, 1.8) generated with known µ̄, ζ and activation shear are refit from
 2×-perturbed starts (one shared parameter set); per-cell problems; bad input refused before
 compute."""
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -74,3 +76,20 @@ def test_shared_needs_one_start():
     with pytest.raises(ConfigError) as e:
         fit(cells, NUM, [0.1, 0.2], free=("mu_bar",))
     assert e.value.field == "free"
+
+
+def test_shapes_recover_friction_and_shear():
+    """objective "shape": µ̄ and shear of a d = 1.0 cell from its shapes at T/2 and T (lab
+    frame), from (2µ̄, shear/2)."""
+    from warp_metaboly.adjoint import ShapeTarget
+    from warp_metaboly.simulate import simulate
+    num = dataclasses.replace(NUM, output_every=10)
+    truth = _cells(TRUE, (1.0,))
+    frames = simulate(truth, num, device="cpu")
+    target = ShapeTarget(times=(0.5, 1.0), rho=frames.fields["rho"][:, 1:],
+                         z=frames.fields["z"][:, 1:])
+    start = [with_value(with_value(truth[0], "mu_bar", 2e-5), "activation.shear", 2.0)]
+    res = fit(start, num, target, free=("mu_bar", "activation.shear"), objective="shape",
+              device="cpu", bounds={"activation.shear": (1.0, 6.0)})
+    rel = res.values[0] / np.array([TRUE[0], TRUE[2]]) - 1.0
+    assert np.all(np.abs(rel) <= 1e-2), (rel, res.message)

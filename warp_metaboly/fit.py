@@ -3,7 +3,9 @@ quasi-Newton on exact gradients (:func:`warp_metaboly.adjoint.gradients`).
 
 ``fit(cells, numerics, target, free=("mu_bar", "zeta"))`` minimizes the misfit
 M = Σ_c ((J_c(θ) − target_c) / s)², s = max_c |target_c| (one scale for the batch, so cells
-weigh by their absolute misfit), with SciPy's L-BFGS-B on ln(θ/θ_start) within ``bounds``
+weigh by their absolute misfit) — for ``objective = "shape"`` (``target`` a
+:class:`~warp_metaboly.adjoint.ShapeTarget`) M = Σ_c J_c, the cells' shape misfits in µm² —
+with SciPy's L-BFGS-B on ln(θ/θ_start) within ``bounds``
 (default: a factor ``span`` either way of the start). ``shared=True``: one parameter set for
 all cells (the cells differ in what is not free, e.g. their confinement); ``shared=False``:
 each cell its own set, the problems solved together as one block-separable sum (every
@@ -23,7 +25,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from .adjoint import SCALARS, gradients, parameter_value
+from .adjoint import SCALARS, ShapeTarget, gradients, parameter_value
 from .errors import ConfigError
 from .params import Cell, Numerics
 
@@ -58,7 +60,7 @@ def with_value(cell: Cell, name: str, value: float) -> Cell:
     return dataclasses.replace(cell, **{name: float(value)})
 
 
-def fit(cells: Sequence[Cell], numerics: Numerics, target: Sequence[float],
+def fit(cells: Sequence[Cell], numerics: Numerics, target: Sequence[float] | ShapeTarget,
         free: Sequence[str] = ("mu_bar", "zeta"), objective: str = "speed",
         shared: bool = True, bounds: dict[str, tuple[float, float]] | None = None,
         span: float = SPAN, device: str | None = None, cycles: float = 1.0,
@@ -71,7 +73,11 @@ def fit(cells: Sequence[Cell], numerics: Numerics, target: Sequence[float],
 
     cells = [c.validate(f"cell[{i}]") for i, c in enumerate(cells)]
     free = tuple(free)
-    target = np.asarray(target, dtype=float)
+    shapes = target if objective == "shape" else None
+    if shapes is not None and not isinstance(shapes, ShapeTarget):
+        raise ConfigError("target", type(target).__name__, "objective \"shape\" fits a "
+                                                           "ShapeTarget")
+    target = np.zeros(len(cells)) if shapes is not None else np.asarray(target, dtype=float)
     _check(cells, free, target, bounds, span, max_iter)
     C, k = len(cells), len(free)
     P = 1 if shared else C
@@ -82,7 +88,8 @@ def fit(cells: Sequence[Cell], numerics: Numerics, target: Sequence[float],
         raise ConfigError("free", list(free), "shared=True needs the cells to start from one "
                           "value of each free parameter")
     lo, hi = _bounds(free, start, bounds or {}, span)
-    scale = max(float(np.max(np.abs(target))), 1e-300)
+    # the shape misfit J_c (µm²) is itself the residual's square: M = Σ_c J_c
+    scale = max(float(np.max(np.abs(target))), 1e-300) if shapes is None else 1.0
     history: list[dict] = []
     state = {"n": 0, "last": None, "refused": 0, "worst": 0.0}
 
@@ -94,7 +101,7 @@ def fit(cells: Sequence[Cell], numerics: Numerics, target: Sequence[float],
         trial, vals = cells_at(z)
         try:
             res = gradients(trial, numerics, objective=objective, wrt=free, device=device,
-                            cycles=cycles)
+                            cycles=cycles, target=shapes)
         except ConfigError as e:     # e.g. a shear no volume offset compensates [D7]
             raise ConfigError("bounds", {n: (float(a), float(b)) for n, a, b in
                                          zip(free, lo.min(axis=0), hi.max(axis=0))},
@@ -106,13 +113,13 @@ def fit(cells: Sequence[Cell], numerics: Numerics, target: Sequence[float],
             state["refused"] += 1
             worst = max([h["misfit"] for h in history] + [state["worst"]])
             return 2.0 * worst + 1.0, np.zeros(P * k)
-        r = (res.value - target) / scale
-        state["worst"] = max(state["worst"], float(np.sum(r * r)))
         dJ = np.stack([res.grad[n] for n in free], axis=1)            # (C, k) by θ
-        dz = 2.0 * r[:, None] / scale * dJ * np.repeat(vals, C // P, axis=0)   # by ln θ
+        m, dm = _misfit(res.value, dJ, target, scale, shapes is not None)
+        state["worst"] = max(state["worst"], m)
+        dz = dm * np.repeat(vals, C // P, axis=0)                       # by ln θ
         g = dz.sum(axis=0) if shared else dz.ravel()
-        state["last"] = (float(np.sum(r * r)), res.value.copy(), vals.copy())
-        return float(np.sum(r * r)), g
+        state["last"] = (m, res.value.copy(), vals.copy())
+        return m, g
 
     def callback(zk):
         m, _, vals = state["last"]
@@ -137,10 +144,18 @@ def fit(cells: Sequence[Cell], numerics: Numerics, target: Sequence[float],
             break
     fitted, vals = cells_at(z)
     final = gradients(fitted, numerics, objective=objective, wrt=(), device=device,
-                      cycles=cycles)
-    r = (final.value - target) / scale
-    return FitResult(free, fitted, vals, float(np.sum(r * r)), final.value, bool(out.success),
+                      cycles=cycles, target=shapes)
+    m, _ = _misfit(final.value, np.zeros((C, k)), target, scale, shapes is not None)
+    return FitResult(free, fitted, vals, m, final.value, bool(out.success),
                      str(out.message), state["n"] + 1, state["refused"], history)
+
+
+def _misfit(value, dJ, target, scale, is_shape: bool):
+    """M and (C, k) ∂M/∂θ per cell: Σ ((J − target)/s)², or Σ J for a shape misfit."""
+    if is_shape:
+        return float(np.sum(value)), dJ
+    r = (value - target) / scale
+    return float(np.sum(r * r)), 2.0 * r[:, None] / scale * dJ
 
 
 def _set(cell: Cell, free, values) -> Cell:
