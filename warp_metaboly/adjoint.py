@@ -1,4 +1,4 @@
-"""Exact gradients of per-cell objectives with respect to cell parameters, through every step.
+"""Gradients of per-cell objectives by cell parameters, through every step of the run.
 
 ``gradients(cells, numerics, objective="speed", wrt=("mu_bar", "zeta"))`` runs the batch once
 — the rest shape [D10], the preparation [D9] and the run, step for step the protocol of
@@ -23,7 +23,10 @@ pattern and its volume compensation β̇ [D7] from the perturbed θ). So every p
 step depends on θ and on its previous state is differentiated with the kernels that define it,
 and none has to be written twice. The rest shape's outputs enter the later steps as
 parameters: dV̄/dθ = ∇V·s at the rest cell, and the squeeze's start radius 1.02·max ρ follows
-its node. The gauge coefficients are piecewise constant in Xⁿ (zero derivative).
+its node. The gauge coefficients and the plug's presence are piecewise constant in Xⁿ (zero
+derivative) and jump where contact is made or lost: a step whose perturbed copies land across
+such a jump takes the one-sided difference from the copy on the batch's side
+(``_Tangents._same_switches``), so the gradient is that of the smooth piece.
 
 This is forward (tangent) propagation: its cost grows with ``len(wrt)`` and not with the
 number of objectives, and it needs no stored states (memory: len(wrt) sensitivity vectors per
