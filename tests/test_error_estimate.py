@@ -159,8 +159,12 @@ def test_sweep_store_holds_the_bars_and_the_figure_marks_them(sweep_store):
     d = load_points(sweep_store)
     assert np.all(d["speed_error_estimate"] > 0) and d["settled"].dtype == bool
     assert d["attrs"]["error_estimate"]["coarse"]["n_el"] == 4
-    # n_el 6: far from a 1 % error at either confinement
-    assert over_target(d).all()
+    # n_el 6: far from a 1 % error at either confinement; d = 0.875 barely crawls, so its
+    # estimate is under the floor of what the figure marks (0.005 body lengths per cycle)
+    assert over_target(d, floor=0.0).all()
+    est_bl = d["speed_error_estimate"] * d["activation_period"] / d["body_length"]
+    assert np.array_equal(over_target(d), est_bl > 0.005)
+    assert over_target(d)[d["confinement"] == 1.0].all()
     labels = [t.get_text() for ax in _figure(sweep_store).axes if ax.get_legend()
               for t in ax.get_legend().get_texts()]
     assert any("speed error estimate > 1%" in t for t in labels), labels

@@ -18,8 +18,9 @@ transient's speed) are outlined by orange diamonds, and a confinement or grid ce
 one is marked the same way on the right. Points whose speed-error estimate
 (``speed_error_estimate``, :mod:`warp_metaboly.error_estimate`) exceeds the target
 :data:`~warp_metaboly.error_estimate.SPEED_RTOL` of their speed are framed by purple
-squares (:func:`over_target`), and so are the confinements or tiles on the right that hold
-one; a store written without the estimate marks none.
+crosses (:func:`over_target`; estimates below :data:`ERROR_FLOOR` body lengths per cycle are
+not marked), and the confinements or tiles on the right that hold one by purple squares; a
+store written without the estimate marks none.
 """
 from __future__ import annotations
 
@@ -54,20 +55,33 @@ SETTLE_FLOOR = 0.05
 _CHANGING = dict(marker="D", mfc="none", mec="darkorange", ms=8, mew=1.4, ls="none",
                  label=f"speed still changing (> {SETTLE_RTOL:.0%} between the last 2 cycles)")
 
+#: Estimates below ERROR_FLOOR body lengths per cycle are not marked whatever the speed: a cell
+#: that does not crawl (below d ≈ 0.85, beyond the wall's reach) has a relative error of no
+#: meaning, and its absolute one is below what the figure can show (0.005 body lengths is
+#: 0.3 µm per cycle for the 60 µm cell).
+ERROR_FLOOR = 0.005
 _OVER = dict(marker="s", mfc="none", mec="purple", ms=12, mew=1.2, ls="none",
              label=f"speed error estimate > {SPEED_RTOL:.0%} of the speed")
+# on the ξ map most points of a coarse sweep can be over the target: a small cross keeps
+# each point's colour visible
+_OVER_POINT = dict(marker="x", color="purple", ms=3.5, mew=0.7, ls="none",
+                   label=_OVER["label"])
 
 
-def over_target(d: dict, rtol: float = SPEED_RTOL) -> np.ndarray:
-    """(point,) bool of a loaded sweep store: ``speed_error_estimate > rtol·|speed|`` (False
-    where either is NaN, and everywhere in a store without the estimate)."""
+def over_target(d: dict, rtol: float = SPEED_RTOL, floor: float = ERROR_FLOOR) -> np.ndarray:
+    """(point,) bool of a loaded sweep store: ``speed_error_estimate > rtol·|speed|`` and above
+    ``floor`` body lengths per cycle (False where any is NaN, and everywhere in a store without
+    the estimate)."""
     n = len(d["status"])
     if "speed_error_estimate" not in d:
         return np.zeros(n, dtype=bool)
     est = np.asarray(d["speed_error_estimate"], dtype=float)
     v = np.abs(np.asarray(d["speed"], dtype=float))
+    scale = np.asarray(d["activation_period"], dtype=float) / np.asarray(d["body_length"],
+                                                                         dtype=float)
     with np.errstate(invalid="ignore"):
-        return np.isfinite(est) & np.isfinite(v) & (est > rtol * v)
+        return (np.isfinite(est) & np.isfinite(v) & (est > rtol * v)
+                & (est * scale > floor))
 
 
 def still_changing(speed_cycle, period, body_length, rtol: float = SETTLE_RTOL,
@@ -277,7 +291,7 @@ def _figure(store) -> Figure:
         ax1.plot(conf[mark], xi[mark], **_CHANGING)
     over = over_target(d) & valid & walled
     if (over & ok).any():
-        ax1.plot(conf[over & ok], xi[over & ok], **_OVER)
+        ax1.plot(conf[over & ok], xi[over & ok], **_OVER_POINT)
     _ring_s13(ax1, conf, xi, ok)
     nox = valid & walled & ~(np.isfinite(xi) & (xi > 0))
     no_xi = int(np.sum(nox))
@@ -290,7 +304,7 @@ def _figure(store) -> Figure:
         if (over & nox).any():
             ax1.plot(conf[over & nox], np.zeros(int((over & nox).sum())), clip_on=False,
                      transform=ax1.get_xaxis_transform(),
-                     **(dict(_OVER, label=None) if (over & ok).any() else _OVER))
+                     **(dict(_OVER_POINT, label=None) if (over & ok).any() else _OVER_POINT))
     if walled.any():
         lo, hi = float(conf[walled].min()), float(conf[walled].max())
         pad = 0.06 * (hi - lo or 1.0)
