@@ -18,6 +18,7 @@ DEFERRED = {
     "cli_common": ("*", _CLI),
     "cli_bench": ("*", _CLI),
     "cli_check": ("*", _CLI),
+    "cli_fit": ("*", _CLI),
     "cli_plot": ("*", _CLI),
     "cli_sweep": ("*", _CLI),
     "batch": (("activation",), _KERNEL),

@@ -23,6 +23,8 @@ BLOCKS = {
     ("### From Python", "python"): "test_python_example_runs_twice",
     ("A config file runs the same way", "python"): "test_config_python_example_runs_twice",
     ("### A capillary of any profile r(z)", "python"): "test_wall_profile_example_runs",
+    ("## Fitting parameters to measurements", "bash"): "test_fit_command_runs",
+    ("From Python, the gradients and the same fit:", "python"): "test_fit_python_example_runs",
     ("## Sweeps and phase diagrams", "bash"): "test_sweep_commands",
     ("From Python, the same in three lines:", "python"): "test_sweep_python_example_runs",
     ("Five lines to a slice of the grid:", "python"):
@@ -296,3 +298,29 @@ def test_sweep_python_example_runs(tmp_path, monkeypatch, capsys):
     assert (store / "zarr.json").exists()
     _check_store_table(store, "A sweep store (")
     _check_attrs(store, "Its root attributes hold")
+
+
+def test_fit_command_runs(tmp_path):
+    """The README's fit command, as written, on the cells and speeds of tests/test_fit_cli.py
+    (the true µ̄ = 1e-5 from a start of 2e-5)."""
+    import subprocess
+    import sys
+    from test_fit_cli import CONFIG, write_speeds
+    (tmp_path / "cells.toml").write_text(CONFIG)
+    write_speeds(tmp_path)
+    (argv,) = commands(block("## Fitting parameters to measurements", "bash"))
+    assert argv[:2] == ["warp-metaboly", "fit"]
+    r = subprocess.run([sys.executable, "-m", "warp_metaboly", *argv[1:], "--device", "cpu"],
+                       cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert "store: fit.zarr" in r.stdout and (tmp_path / "fit.zarr").is_dir()
+
+
+def test_fit_python_example_runs(tmp_path, monkeypatch, capsys):
+    """The README's Python fit, as written: µ̄ comes back to 1e-5 (to 1e-4 relative)."""
+    monkeypatch.chdir(tmp_path)
+    code = block("From Python, the gradients and the same fit:", "python")
+    ns = {}
+    exec(compile(code, "README.md", "exec"), ns)
+    assert abs(ns["res"].values[0, 0] / 1e-5 - 1.0) < 1e-4, ns["res"].values
+    assert ns["g"].grad["mu_bar"].shape == (2,)

@@ -1,4 +1,4 @@
-"""Command line: ``warp-metaboly run | demo | sweep | plot | theory``.
+"""Command line: ``warp-metaboly run | demo | sweep | plot | theory | bench | check | fit``.
 
 The ``cli*`` modules import the package's compute modules inside the commands, so that
 ``warp-metaboly --help`` and a mistyped option load neither Warp nor zarr nor matplotlib
@@ -244,8 +244,9 @@ def build_parser() -> argparse.ArgumentParser:
     cli_bench.add_parser(sub)
     cli_plot.add_parser(sub)
     cli_theory.add_parser(sub)
-    from . import cli_check
+    from . import cli_check, cli_fit
     cli_check.add_parser(sub)
+    cli_fit.add_parser(sub)
     return p
 
 
