@@ -79,6 +79,9 @@ SCALARS = ("mu_bar", "zeta", "Y", "D", "K", "tau_stall", "v_max", "activation.sh
            "activation.width", "activation.wavelength", "activation.period")
 #: ... and "table": every value P[i, j] of the cells' ``kind = "table"`` patterns (one shape)
 PARAMETERS = SCALARS + ("table",)
+#: the parameters that change the activation pattern, hence its volume offset β [D7]
+PATTERN_PARAMETERS = ("activation.shear", "activation.width", "activation.wavelength",
+                      "activation.period", "table")
 #: the objectives ``gradients`` computes
 OBJECTIVES = ("speed", "power", "shape")
 #: relative step, per parameter, of the central differences of the step gradient: 1e-5
@@ -281,7 +284,7 @@ class _Tangents:
         pxold = xn[None, None] + sign * h[None] * self.s.transpose(1, 0, 2)[None]
         pb["cellp"].assign(pcp.reshape(2 * P * C, A.NP))
         pb.set_state(pxold.reshape(2 * P * C, n), "xold")
-        self.ps.prepare(step)
+        self._prepare_copies(step)
         side = self._same_switches()                       # (2, P, C) bool
         g0 = b["g"].numpy().astype(np.float64)[None]       # the step's own, at X^{n+1}
         # from s = 0, not from the previous step's s: across a jump of the run (contact made
@@ -299,6 +302,34 @@ class _Tangents:
         self.s = s_new
         self._step_states = (xn, x1)
         self._sides = side
+
+    def _prepare_copies(self, step: int) -> None:
+        """The perturbed copies' step data. Only the copies of a parameter of the pattern
+        (:data:`PATTERN_PARAMETERS`: β̇ and v⁰ change) compute the volume offset, and only
+        they and those of v_max (v⁰'s cap) compute v⁰; the others take the batch's β̇ and v⁰,
+        which their perturbation leaves as they are. Measured: the copies' activation
+        kernels took 7.5 of the 33.5 s of all 11 gradients of 32 cells (CPU)."""
+        b, pb, ps = self.sim.batch, self.pb, self.ps
+        ps.prepare(step, activity=False)
+        if not b.features.activity:
+            return
+        C, nq, P = b.n_cells, b.nq, len(self.wrt)
+        K = ps.K
+        blocks = [((sgn * P + k) * C, (sgn * P + k + 1) * C, name)
+                  for sgn in range(2) for k, (name, _) in enumerate(self.wrt)]
+        sv, base = pb["stepv"].numpy().copy(), b["stepv"].numpy()
+        for lo, hi, name in blocks:
+            if name not in PATTERN_PARAMETERS:
+                sv[lo:hi, A.S_BDOT] = base[:, A.S_BDOT]
+        pb["stepv"].assign(sv)
+        for lo, hi, name in blocks:
+            view = [pb["cellp"][lo:hi], pb["stepv"][lo:hi], pb["refq"][lo:hi]]
+            if name in PATTERN_PARAMETERS:
+                ps._launch(K["k_beta"], C, [nq] + view + [pb["tab"][lo:hi]])
+            if name in PATTERN_PARAMETERS or name == "v_max":
+                ps._launch(K["k_v0"], (C, nq), view + [pb["v0q"][lo:hi], pb["tab"][lo:hi]])
+            else:
+                wp.copy(pb["v0q"][lo:hi], b["v0q"])
 
     def _same_switches(self) -> np.ndarray:
         """(2, P, C): whether the + and − copies of each slot prepared the step's switches as

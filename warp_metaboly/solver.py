@@ -417,9 +417,10 @@ class StepSolver:
         wp.launch(kernel, dim=dim, inputs=inputs, device=self.b.device)
 
     # -- per step ------------------------------------------------------------------------
-    def prepare(self, step) -> None:
+    def prepare(self, step, activity: bool = True) -> None:
         """Clock, wall and activation at t^{n+1}; previous state at the points; κ [D5].
-        ``step``: an int, or a 1-element device array (what a captured graph replays)."""
+        ``step``: an int, or a 1-element device array (what a captured graph replays).
+        ``activity=False`` leaves the activation (β̇, v⁰ at the points) to the caller."""
         b, K = self.b, self.K
         C, nq = b.n_cells, b.nq
         if isinstance(step, wp.array):
@@ -432,7 +433,7 @@ class StepSolver:
         if b.features.plug:
             self._launch(K["k_kappa"], C, [nq, b["oldq"], b["refq"], b["cellp"], b["stepv"],
                                            b["wall"], b["kappa"]])
-        if b.features.activity:
+        if b.features.activity and activity:
             self._launch(K["k_beta"], C, [nq, b["cellp"], b["stepv"], b["refq"], b["tab"]])
             self._launch(K["k_v0"], (C, nq), [b["cellp"], b["stepv"], b["refq"], b["v0q"],
                                               b["tab"]])
