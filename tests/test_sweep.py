@@ -493,7 +493,9 @@ def test_dry_run_lists_each_numerics_block_and_the_resolution_note(tmp_path, cap
     assert "points: 4 = numerics.n_el 2 × confinement 2" in text
     # 20 rest steps + 1.5 preparation cycles + 2 cycles at T/100
     assert "block 0: n_el 20" in text and "block 1: n_el 32" in text
-    assert text.count("= 370 steps per point") == 2 and "work: 1.48e+03 cell-steps" in text
+    # the work counts the error-bar twin's steps too (¾ n_el, T/50: 20 + 75 + 100)
+    assert text.count("= 370 steps per point, and 195 of its error-bar twin") == 2, text
+    assert "work: 2.26e+03 cell-steps" in text, text
     assert "note: 1 point(s) at d_cap/d_cell 1.6 run at n_el 20" in text
     q = tmp_path / "quad.toml"
     q.write_text("[numerics]\ncycles = 2.0\n[grid]\nconfinement = [1.6]\n"

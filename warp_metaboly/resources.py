@@ -32,6 +32,7 @@ import warp as wp
 
 from . import geometry
 from .batch import prep_steps, run_steps
+from .error_estimate import coarse_numerics
 from .exitcodes import ExitCode, UserFacingError
 from .kernels import assemble as A
 from .kernels import linalg as L
@@ -247,12 +248,24 @@ def estimate(numerics_points: Sequence[tuple[Numerics, int]], device: str, *,
         store = sum(n * sweep_store_bytes_per_point(m, trajectories) for m, n in numerics_points)
     else:
         store = sum(n * run_store_bytes_per_cell(m) for m, n in numerics_points)
-    steps = sum(n * (REST_STEPS + prep_steps(m) + run_steps(m)) for m, n in numerics_points)
+    steps = sum(n * (REST_STEPS + prep_steps(m) + run_steps(m) + twin_steps(m))
+                for m, n in numerics_points)
     kind_ = "cuda" if device.startswith("cuda") else "cpu"
     r = rate(device, big.precision, per_batch, big.n_el) * WHOLE_RUN[kind_]
     seconds = steps / (r * par)
     return Estimate(total, at_once, int(dev), int(host), int(store), int(steps), seconds, r,
                     device, par)
+
+
+def twin_steps(numerics: Numerics) -> int:
+    """The error-bar twin's steps (:func:`warp_metaboly.error_estimate.coarse_numerics`),
+    counted at the run's cost per step: at ¾ of the elements a step costs about as much
+    (measured, CPU: the twin of 36 cells at n_el 20, T/100, 3 cycles took 7.3 s beside the
+    run's 12.1 s, 0.60; its steps are 0.52 of the run's)."""
+    coarse = coarse_numerics(numerics) if numerics.error_estimate == "embedded" else None
+    if coarse is None:
+        return 0
+    return REST_STEPS + prep_steps(coarse) + run_steps(coarse)
 
 
 def gib(b: float) -> str:

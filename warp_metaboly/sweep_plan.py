@@ -427,8 +427,9 @@ def describe(spec, store: str, device: str, workers: int | None = None,
     for b, num in enumerate(spec.all_numerics):
         rest, prep, run = steps_per_point(num)
         per = rest + prep + run
+        twin = resources.twin_steps(num)
         n_pts = spec.n_cells
-        cell_steps += per * n_pts
+        cell_steps += (per + twin) * n_pts
         tag = f"block {b}: " if spec.blocks else ""
         # the other swept numerics (n_gauss, tolerances …), else two blocks read the same
         other = "".join(f", {k} {numerics_label(getattr(num, k))}" for k, _ in spec.numerics_axes
@@ -436,7 +437,8 @@ def describe(spec, store: str, device: str, workers: int | None = None,
         lines.append(
             f"{tag}n_el {num.n_el}, Δt = T/{num.steps_per_cycle}, {num.precision}, "
             f"{num.solver}{other}: {rest} rest-relaxation steps (T/{REST_STEPS_PER_CYCLE}) + "
-            f"{prep} preparation + {run} run ({_cycles_label(num)}) = {per} steps per point")
+            f"{prep} preparation + {run} run ({_cycles_label(num)}) = {per} steps per point"
+            + (f", and {twin} of its error-bar twin" if twin else ""))
     lines.append(f"work: {cell_steps:.3g} cell-steps, trajectories \"{spec.trajectories}\"")
     bs = None
     try:
