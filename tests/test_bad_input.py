@@ -214,7 +214,7 @@ DATACLASS_CASES = [
     (Activation(direction=True), "activation.direction", True, "+1 or -1"),
     (Numerics(output_every=7), "numerics.output_every", 7, "allowed: 1, 2, 4, 5"),
     (Numerics(cycles=1.005), "numerics.cycles", 1.005, "multiple of 1/steps_per_cycle"),
-    (Numerics(n_gauss=1), "numerics.n_gauss", 1, "integer in [2, 8]"),
+    (Numerics(n_gauss=1), "numerics.n_gauss", 1, "integer in [2, 32]"),
 ]
 
 

@@ -81,3 +81,55 @@ def test_string_numerics_axes_label_their_blocks(tmp_path):
     run_sweep(load_sweep(SPEC.replace("n_el = [6, 8]", 'precision = ["f32", "f64"]')
                          .replace("mu_bar = [1e-5, 1e-4]", "mu_bar = [1e-5]")), out, device="cpu")
     assert convergence_table(out)["labels"] == ["precision f32", "precision f64"]
+
+
+LEVELS = SPEC.split("[grid.numerics]")[0].replace("mu_bar = [1e-5, 1e-4]", "mu_bar = [1e-5]") + """
+[[grid.numerics]]
+n_el = 6
+steps_per_cycle = 20
+[[grid.numerics]]
+n_el = 8
+steps_per_cycle = 40
+n_gauss = 6
+"""
+
+
+def test_levels_refine_several_numerics_keys_together(tmp_path):
+    """``[[grid.numerics]]`` lists the blocks one by one (a refinement that halves h and Δt at
+    once), not their product: 2 levels, not 2 × 2 × 2 blocks; a key one level leaves out
+    takes the spec's [numerics] value; each block runs exactly its own numerics."""
+    spec = load_sweep(LEVELS)
+    assert [(b.n_el, b.steps_per_cycle, b.n_gauss) for b in spec.blocks] == [(6, 20, 4), (8, 40, 6)]
+    assert [k for k, _ in spec.numerics_axes] == ["n_el", "steps_per_cycle", "n_gauss"]
+    out = str(tmp_path / "levels.zarr")
+    run_sweep(spec, out, device="cpu")
+    p = _points(out)
+    assert p["gait_valid"].all() and p["n_el"].tolist() == [6, 6, 8, 8]
+    tab = convergence_table(out)
+    assert tab["labels"] == ["n_el 6, steps_per_cycle 20, n_gauss 4",
+                             "n_el 8, steps_per_cycle 40, n_gauss 6"]
+    # the coarse level is the same cell run alone at those numerics (nothing else mixed in)
+    alone = str(tmp_path / "alone.zarr")
+    run_sweep(load_sweep(LEVELS.split("[[grid.numerics]]")[0]), alone, device="cpu")
+    import zarr
+    bl = np.asarray(zarr.open_group(alone, mode="r", zarr_format=3)["body_lengths_per_cycle"][...])
+    np.testing.assert_array_equal(bl, p["body_lengths_per_cycle"][:2])
+    assert numerics_keys({"spec": {"grid": {"numerics": [{"n_el": 6}, {"n_el": 8, "n_gauss": 6}]}}}) \
+        == ["n_el", "n_gauss"]
+
+
+@pytest.mark.parametrize("levels,field,msg", [
+    ([], "grid.numerics", "at least one level"),
+    ([{"n_el": 6}, {"n_el": 6}], "grid.numerics", "distinct"),
+    ([{"n_el": 6}, {"nel": 8}], "grid.numerics[1].nel", "unknown key"),
+    ([{"n_el": 6}, {"n_el": 2}], "numerics.n_el", "integer in [4, 512]"),
+])
+def test_bad_levels_name_the_field(levels, field, msg):
+    from warp_metaboly.params import ConfigError
+    from warp_metaboly.sweep import sweep_from_dict
+    import tomllib
+    doc = tomllib.loads(LEVELS.split("[[grid.numerics]]")[0])
+    doc["grid"]["numerics"] = levels
+    with pytest.raises(ConfigError) as e:
+        sweep_from_dict(doc)
+    assert e.value.field == field and msg in str(e.value)

@@ -21,7 +21,7 @@ from matplotlib.figure import Figure
 from .benchio import store_device_label
 from .phase import SETTLE_FLOOR, confinement_profile, grid_runs, point_masks
 # numerics_keys is re-exported: convergence.numerics_keys is a public path
-from .sweep_store import load_points, numerics_keys
+from .sweep_store import load_points, numerics_block_count, numerics_keys
 
 __all__ = ["convergence_table", "convergence_figure", "format_table", "numerics_keys"]
 
@@ -43,8 +43,7 @@ def convergence_table(store) -> dict:
     conf = d["confinement"].astype(float)
     bl = d["body_lengths_per_cycle"].astype(float)
     # the points run block by block, the numerics the slowest axis (sweep.SweepSpec.blocks)
-    num = d["attrs"]["spec"]["grid"]["numerics"]
-    n_blocks = int(np.prod([len(v) for v in num.values()]))
+    n_blocks = numerics_block_count(d["attrs"])
     block = np.arange(conf.size) // (conf.size // n_blocks)
     firsts = [int(np.argmax(block == b)) for b in range(n_blocks)]
     xs = np.unique(conf[walled])
@@ -100,7 +99,8 @@ def convergence_figure(store, path) -> str:
     reference block (bottom, log) as a PNG at ``path``; returns the path."""
     tab = convergence_table(store)
     fig = Figure(figsize=(7, 6.4))
-    ax1, ax2 = fig.add_subplot(2, 1, 1), fig.add_subplot(2, 1, 2, sharex=None)
+    ax1 = fig.add_subplot(2, 1, 1)
+    ax2 = fig.add_subplot(2, 1, 2, sharex=ax1)
     n = len(tab["labels"])
     colors = [f"C{b % 10}" for b in range(n)]
     runs = grid_runs(tab["x"])      # lines only between neighbours on the confinement grid
@@ -119,12 +119,13 @@ def convergence_figure(store, path) -> str:
                              label=label)
                 label = None
     ax1.set_ylabel("body lengths / cycle (median)")
-    ax1.set_title(f"{os.path.basename(os.path.normpath(store))}: speed per numerics block, "
+    ax1.set_title(f"{os.path.basename(os.path.normpath(store))}: speed per numerics block\n"
                   f"computed on {tab['device']}", fontsize=9)
     ax2.set_xlabel("confinement d_cap / d_cell")
     ax2.set_ylabel("|Δ| / max(|ref|, floor)")
     ax2.axhline(0.01, color="0.5", ls=":", lw=1)
-    ax2.text(tab["x"][0] if tab["x"].size else 0, 0.011, "1 %", fontsize=7, color="0.4")
+    # x in axes units: a reference missing at the first confinement leaves it off ax2's range
+    ax2.text(0.01, 0.011, "1 %", fontsize=7, color="0.4", transform=ax2.get_yaxis_transform())
     for ax in (ax1, ax2):
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:

@@ -435,7 +435,7 @@ class Numerics:
 
     def validate(self, prefix: str = "numerics") -> "Numerics":
         check_int(f"{prefix}.n_el", self.n_el, 4, 512)
-        check_int(f"{prefix}.n_gauss", self.n_gauss, 2, 8)
+        check_int(f"{prefix}.n_gauss", self.n_gauss, 2, 32)
         check_number(f"{prefix}.pole_grading", self.pole_grading, 0.0, 1.0)
         check_int(f"{prefix}.steps_per_cycle", self.steps_per_cycle, 4, 1_000_000)
         check_int(f"{prefix}.max_cycles", self.max_cycles, 2, 10_000)

@@ -6,7 +6,10 @@ A **sweep spec** is a run config (:mod:`warp_metaboly.config`: ``[numerics]``,
 (resolution, Δt, cycles, precision, solver, tolerances): the config's cells are then run once
 per numerics combination, that axis slowest (points b·n_cells … (b+1)·n_cells − 1 are block
 b), each key a point coordinate, and a batch never straddles two blocks (the batch size is
-cut to a divisor of the block size)::
+cut to a divisor of the block size). ``[[grid.numerics]]`` (an array of tables) lists the
+blocks one by one instead of their product: the levels of a refinement that moves several
+keys at once (``n_el = 64, steps_per_cycle = 200``, then ``128, 400``; a key a level leaves
+out takes the spec's [numerics] value)::
 
     [sweep]
     batch_size = "auto"          # points per batch (= per store chunk); "auto": see below
@@ -63,7 +66,7 @@ from .config import (FIELD_QUANTITIES, MAX_REPORTED, NUMERICS_KEYS, ConfigErrors
 from .errors import SweepSpecError
 from .integrity import SWEEP_BATCH_ARRAYS, StoreIntegrityError, damage_message, verify_store
 from .note4 import contact_xi
-from .params import ConfigError, numerics_from_dict, to_dict
+from .params import ConfigError, Numerics, numerics_from_dict, to_dict
 from .simulate import prep_protocol, simulate
 from .solver import STATUS_NAMES
 from .store import (check_replaceable, json_safe, refuse_resume_overwrite, remove_store,
@@ -199,34 +202,73 @@ def sweep_from_dict(doc: Mapping[str, Any]) -> SweepSpec:
 
 
 def _numerics_grid(tbl, base_tbl) -> tuple[tuple, tuple]:
-    """[grid.numerics] → (axes ((key, values), …), blocks (Numerics, …)) in product order
-    (first key slowest), each block the spec's [numerics] with that combination."""
+    """[grid.numerics] → (axes ((key, values), …), blocks (Numerics, …)), each block the
+    spec's [numerics] with its values. A table of arrays is a product (first key slowest);
+    an array of tables (``[[grid.numerics]]``) lists the blocks one by one, the *levels* of a
+    refinement that changes several keys together (n_el and steps_per_cycle halving h and Δt
+    at once); its axes are the keys the levels set, with their distinct values."""
+    base = {k: convert_field("Numerics", k, v, f"numerics.{k}") for k, v in dict(base_tbl).items()} \
+        if isinstance(base_tbl, Mapping) else {}
+    if isinstance(tbl, list):
+        return _numerics_levels(tbl, base)
     if not isinstance(tbl, Mapping) or not tbl:
-        raise ConfigError("grid.numerics", tbl, "must be a table of arrays of values")
+        raise ConfigError("grid.numerics", tbl, "must be a table of arrays of values or an "
+                          "array of tables ([[grid.numerics]], one per level)")
     axes = []
     for key, values in tbl.items():
         path = f"grid.numerics.{key}"
-        if key not in NUMERICS_KEYS:
-            raise ConfigError(path, values, f"unknown key; allowed keys: {', '.join(NUMERICS_KEYS)}")
+        _check_numerics_key(path, key, values)
         if not isinstance(values, list) or not values:
             raise ConfigError(path, values, "must be a non-empty array of values")
         conv = [convert_field("Numerics", key, v, f"{path}[{j}]") for j, v in enumerate(values)]
         if len(set(map(repr, conv))) != len(conv):
             raise ConfigError(path, values, "grid values must be distinct")
         axes.append((key, tuple(conv)))
-    base = {k: convert_field("Numerics", k, v, f"numerics.{k}") for k, v in dict(base_tbl).items()} \
-        if isinstance(base_tbl, Mapping) else {}
+    combos = [dict(zip([k for k, _ in axes], combo))
+              for combo in itertools.product(*[v for _, v in axes])]
+    return tuple(axes), _numerics_blocks(combos, base, "grid.numerics")
+
+
+def _check_numerics_key(path: str, key, values) -> None:
+    if key not in NUMERICS_KEYS:
+        raise ConfigError(path, values, f"unknown key; allowed keys: {', '.join(NUMERICS_KEYS)}")
+
+
+def _numerics_levels(levels: list, base: dict) -> tuple[tuple, tuple]:
+    """``[[grid.numerics]]``: one block per table, in the order written."""
+    if not levels or not all(isinstance(t, Mapping) and t for t in levels):
+        raise ConfigError("grid.numerics", levels, "an array of tables ([[grid.numerics]]) "
+                          "needs at least one level, each a non-empty table of numerics keys")
+    combos = []
+    for j, lvl in enumerate(levels):
+        combo = {}
+        for key, v in lvl.items():
+            path = f"grid.numerics[{j}].{key}"
+            _check_numerics_key(path, key, v)
+            combo[key] = convert_field("Numerics", key, v, path)
+        combos.append(combo)
+    keys = list(dict.fromkeys(k for c in combos for k in c))
+    for k in keys:   # a key some level leaves out takes the spec's [numerics] value there
+        for c in combos:
+            c.setdefault(k, base.get(k, getattr(Numerics(), k)))
+    if len({tuple(map(repr, (c[k] for k in keys))) for c in combos}) != len(combos):
+        raise ConfigError("grid.numerics", levels, "levels must be distinct")
+    axes = tuple((k, tuple(dict.fromkeys(c[k] for c in combos))) for k in keys)
+    return axes, _numerics_blocks(combos, base, "grid.numerics")
+
+
+def _numerics_blocks(combos: list[dict], base: dict, path: str) -> tuple:
     blocks = []
-    for combo in itertools.product(*[v for _, v in axes]):
+    for combo in combos:
         merged = dict(base)
-        merged.update({k: v for (k, _), v in zip(axes, combo)})
-        label = ", ".join(f"{k}={v}" for (k, _), v in zip(axes, combo))
+        merged.update(combo)
+        label = ", ".join(f"{k}={v}" for k, v in combo.items())
         try:
             blocks.append(numerics_from_dict(merged, "numerics"))
         except ConfigError as e:
-            raise ConfigError(e.field, e.value, f"{e.allowed} (in the grid.numerics block "
+            raise ConfigError(e.field, e.value, f"{e.allowed} (in the {path} block "
                               f"{label})") from None
-    return tuple(axes), tuple(blocks)
+    return tuple(blocks)
 
 
 def load_sweep(source) -> SweepSpec:

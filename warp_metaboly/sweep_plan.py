@@ -237,7 +237,10 @@ def grid_axes(spec) -> list[tuple[str, int]]:
     """(axis, length) of the spec's [grid] product in expansion order (first slowest),
     [grid.numerics] first (its blocks are the slowest axis of all); the axes as the config
     parser reads them (``config.convert_grid``)."""
-    out = [(f"numerics.{k}", len(v)) for k, v in spec.numerics_axes]
+    if isinstance((spec.document.get("grid") or {}).get("numerics"), list):
+        out = [("numerics levels", len(spec.blocks))]      # [[grid.numerics]]: no product
+    else:
+        out = [(f"numerics.{k}", len(v)) for k, v in spec.numerics_axes]
     grid = {k: v for k, v in (spec.document.get("grid") or {}).items() if k != "numerics"}
     if grid:
         out += [(key, len(values)) for key, values, _ in convert_grid(grid)]

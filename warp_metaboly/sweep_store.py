@@ -46,7 +46,8 @@ from .store import (COMPRESSORS, NOT_COMPUTED, STORE_FORMAT, WRITE_CONFIG, json_
 from .store_layout import SUMMARIES, SWEEP_LAYOUT as LAYOUT
 
 __all__ = ["LAYOUT", "SUMMARIES", "create_sweep_store", "open_sweep", "write_batch",
-           "point_status", "finalize", "is_sweep_store", "load_points", "numerics_keys"]
+           "point_status", "finalize", "is_sweep_store", "load_points", "numerics_keys",
+           "numerics_block_count"]
 
 _TRAJ = {"t": ("s", "time of the frame; t = 0 at the end of the preparation"),
          "centroid_z": ("um", "axial centroid of the enclosed volume"),
@@ -209,4 +210,15 @@ def numerics_keys(attrs: dict) -> list[str]:
     """The numerics keys a sweep store's spec varies ([grid.numerics]), in spec order."""
     grid = (attrs.get("spec") or {}).get("grid") or {}
     num = grid.get("numerics") if isinstance(grid, dict) else None
+    if isinstance(num, list):      # [[grid.numerics]]: the keys its levels set
+        return list(dict.fromkeys(k for lvl in num if isinstance(lvl, dict) for k in lvl))
     return list(num) if isinstance(num, dict) else []
+
+
+def numerics_block_count(attrs: dict) -> int:
+    """How many numerics blocks a sweep store's spec runs (1 without [grid.numerics])."""
+    grid = (attrs.get("spec") or {}).get("grid") or {}
+    num = grid.get("numerics") if isinstance(grid, dict) else None
+    if isinstance(num, list):
+        return len(num)
+    return int(np.prod([len(v) for v in num.values()])) if isinstance(num, dict) else 1
