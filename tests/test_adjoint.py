@@ -245,3 +245,42 @@ def test_shape_needs_a_target():
     with pytest.raises(ConfigError) as e:
         gradients(CELLS[:1], NUM, objective="shape")
     assert e.value.field == "target"
+
+
+def test_shape_residuals_give_the_gauss_newton_model_and_the_tables_null_space(tmp_path):
+    """``objective = "shape"`` returns the residuals and their Jacobian by every parameter:
+    the misfit is mean r², its gradient 2/n·Jᵀr. For a ``table`` pattern (compensate off) the
+    Jacobian has the null space the model implies: v⁰ = w·A·∂P/∂t, so adding a constant to a
+    σ-column of P (its time mean) changes no shape — exactly n_s zero singular values."""
+    from warp_metaboly.adjoint import ShapeTarget
+    from warp_metaboly.pattern import write_pattern
+    path = write_pattern(str(tmp_path / "bulge.npz"), _bulge_table, n_s=9, n_t=8)
+    P = np.load(path)["pattern"]
+    act = Activation(kind="table", table=path, shear=4.0, compensate=False)
+    num = dataclasses.replace(NUM, output_every=10)
+    fr = simulate([Cell(activation=act)], num, device="cpu")
+    z = fr.fields["z"][:, 1:] - fr.obs["centroid_z"][:, 1:, None]
+    tg = ShapeTarget(times=(0.25, 0.5, 0.75, 1.0), rho=fr.fields["rho"][:, 1:], z=z, frame="cell")
+    Q = P * (1.0 + 0.1 * np.cos(np.arange(P.size)).reshape(P.shape))
+    qpath = str(tmp_path / "q.npy")
+    np.save(qpath, Q)
+    cell = Cell(activation=dataclasses.replace(act, table=qpath))
+    res = gradients([cell], num, objective="shape", target=tg, wrt=("table", "mu_bar", "Y"),
+                    device="cpu")
+    r = res.residual[0]
+    n = r.size // 2
+    assert r.shape == (2 * 4 * tg.rho.shape[2],) and np.isclose(res.value[0], np.sum(r * r) / n)
+    for name in ("table", "Y"):
+        J = res.jacobian[name][0].reshape(r.size, -1)
+        np.testing.assert_allclose(2.0 / n * J.T @ r, np.ravel(res.grad[name][0]), rtol=1e-10,
+                                   atol=1e-14 * np.max(np.abs(res.grad[name][0])))
+    J = res.jacobian["table"][0].reshape(r.size, -1)
+    sv = np.linalg.svd(J, compute_uv=False)
+    # the table's copies are central differences (REL_STEP 1e-6): their rounding is ~1e-8 of J
+    # (measured: the n_s smallest ≤ 9.4e-10 of the largest, the next 5.9e-6)
+    assert np.all(sv[-P.shape[1]:] <= 1e-7 * sv[0]) and sv[-P.shape[1] - 1] > 1e-6 * sv[0], sv / sv[0]
+    for j in range(P.shape[1]):
+        column = np.zeros(P.shape)
+        column[:, j] = 1.0
+        # (measured ≤ 1.1e-7: the rounding of the copies' gradients over their 2h)
+        assert np.linalg.norm(J @ column.ravel()) <= 1e-6 * sv[0] * np.linalg.norm(column)

@@ -108,6 +108,12 @@ class Gradients:
     value: np.ndarray
     grad: dict[str, np.ndarray] = field(default_factory=dict)
     valid: np.ndarray | None = None
+    #: ``objective = "shape"`` only: the residuals r[c] (per target time the ρ − ρ* then the
+    #: z − z* nodes; value = mean r²) and ``jacobian[name][c]`` ∂r/∂θ (residuals × the
+    #: parameter's shape): the Gauss–Newton model of a least-squares fit, and its conditioning
+    #: (a ``table`` pattern's σ-column means are its null space: v⁰ sees only ∂P/∂t)
+    residual: np.ndarray | None = None
+    jacobian: dict[str, np.ndarray] = field(default_factory=dict)
 
     def __getitem__(self, name: str) -> np.ndarray:
         return self.grad[name]
@@ -529,11 +535,17 @@ def gradients(cells: Sequence[Cell], numerics: Numerics, objective: str = "speed
         value = energy / span
         dvalue = denergy / span[:, None]
     else:
-        value, dvalue = _shape_misfit(b, target, [snaps[j] for j in shape_steps])
+        value, dvalue, resid, rjac = _shape_misfit(b, target, [snaps[j] for j in shape_steps])
     out = Gradients(objective, np.where(ok, value, np.nan), valid=ok.copy())
     dtheta = np.where(ok[:, None], dvalue / tan.scale, np.nan) if wrt else dvalue
+    if objective == "shape":
+        out.residual = resid
+        rtheta = np.where(ok[:, None, None], rjac / tan.scale[:, None, :], np.nan) if wrt else rjac
     for name in wrt:
         k = [i for i, (n, _) in enumerate(tan.wrt) if n == name]
+        if objective == "shape":
+            out.jacobian[name] = (rtheta[:, :, k].reshape((C, -1) + table_shape(cells))
+                                  if name == "table" else rtheta[:, :, k[0]])
         if name == "table":
             out.grad[name] = dtheta[:, k].reshape((C,) + table_shape(cells))
             continue
@@ -544,14 +556,13 @@ def gradients(cells: Sequence[Cell], numerics: Numerics, objective: str = "speed
     return out
 
 
-def _shape_misfit(b, target: ShapeTarget, snaps) -> tuple[np.ndarray, np.ndarray]:
-    """(C,) mean over times and nodes of (ρ − ρ*)² + (z − z*)² (µm²) and (C, P) its
-    derivatives by u, from the states and sensitivities at the target's times."""
+def _shape_residuals(b, target: ShapeTarget, snaps) -> tuple[np.ndarray, np.ndarray]:
+    """(C, R) residuals ρ − ρ*, z − z* at the target's times and nodes (per time: the ρ then
+    the z nodes) and (C, R, P) their derivatives by u; mean r² is the shape misfit."""
     rho_t, z_t = np.asarray(target.rho, float), np.asarray(target.z, float)
     C, nt, nn = rho_t.shape
     Bn = geometry.basis_matrices(b.quad.knots, geometry.node_grid(nn))[0]     # (nodes, ctrl)
-    value = np.zeros(C)
-    dvalue = np.zeros((C, snaps[0][1].shape[1]))
+    res, jac = [], []
     for k, (x, s) in enumerate(snaps):
         xc = x.reshape(C, b.n_ctrl, geometry.N_FIELDS)
         sc = s.reshape(C, -1, b.n_ctrl, geometry.N_FIELDS)
@@ -563,10 +574,18 @@ def _shape_misfit(b, target: ShapeTarget, snaps) -> tuple[np.ndarray, np.ndarray
             z = z - zc[:, None]
             dz = dz - np.einsum("cn,ckn->ck", gzc, s)[:, :, None]
         r_z = z - z_t[:, k]
-        value += np.sum(r_rho ** 2 + r_z ** 2, axis=1)
-        drho = np.einsum("nj,ckj->ckn", Bn, sc[..., geometry.RHO])
-        dvalue += 2.0 * (np.einsum("cn,ckn->ck", r_rho, drho) + np.einsum("cn,ckn->ck", r_z, dz))
-    return value / (nt * nn), dvalue / (nt * nn)
+        drho = np.einsum("nj,ckj->cnk", Bn, sc[..., geometry.RHO])
+        res += [r_rho, r_z]
+        jac += [drho, np.moveaxis(dz, 1, 2)]
+    return np.concatenate(res, axis=1), np.concatenate(jac, axis=1)
+
+
+def _shape_misfit(b, target: ShapeTarget, snaps):
+    """(C,) mean over times and nodes of (ρ − ρ*)² + (z − z*)² (µm²), (C, P) its derivatives
+    by u, and the residuals and their derivatives it is made of (:func:`_shape_residuals`)."""
+    r, J = _shape_residuals(b, target, snaps)
+    n = r.shape[1] // 2
+    return np.sum(r * r, axis=1) / n, 2.0 * np.einsum("cr,crk->ck", r, J) / n, r, J
 
 
 def _relax_rest_shape(sim: Simulation, tan: _Tangents, advance) -> None:
