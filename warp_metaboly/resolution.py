@@ -18,8 +18,9 @@ d      20     32     48     64
 
 and ``bench work-precision --confinement 1.6``: speed error 50 % at n_el 20, 2 % from 24.
 So a wall with d in :data:`EDGE_CONFINEMENT` at n_el < :data:`EDGE_MIN_N_EL` gets a note;
-beyond d ≈ 1.65 even 64 is not converged, which the note says too. It is advice, not a
-refusal: a coarse survey is a legitimate thing to run.
+beyond d ≈ 1.65 the speed converges to 2 % only at n_el 256 with Δt = T/800 and 16 Gauss
+points per span (``sweeps/edge_convergence.toml``), which the note says too. It is advice, not
+a refusal: a coarse survey is a legitimate thing to run.
 """
 from __future__ import annotations
 
@@ -51,7 +52,8 @@ def edge_note(confinements: Sequence[float | None], n_el: Sequence[int]) -> str 
             f"{'/'.join(map(str, ns))}; near contact onset (d {EDGE_CONFINEMENT[0]:g}–"
             f"{EDGE_CONFINEMENT[1]:g}) the speed is resolution-limited below n_el "
             f"{EDGE_MIN_N_EL} (default activation at d = 1.6: 0.26 body lengths/cycle at "
-            f"n_el 20 against 0.52 converged; beyond d ≈ 1.65 not converged even at 128). "
+            f"n_el 20 against 0.52 converged; beyond d ≈ 1.65 within 2 % only from n_el 256 "
+            f"at T/800 with n_gauss 16, sweeps/edge_convergence.toml). "
             f"Set [numerics] n_el = {EDGE_MIN_N_EL} or more for these points "
             f"(warp_metaboly.resolution).")
 
