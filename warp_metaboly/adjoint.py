@@ -541,13 +541,14 @@ def gradients(cells: Sequence[Cell], numerics: Numerics, objective: str = "speed
     if objective == "shape":
         out.residual = resid
         rtheta = np.where(ok[:, None, None], rjac / tan.scale[:, None, :], np.nan) if wrt else rjac
+    tshape = table_shape(cells) if "table" in wrt else ()
     for name in wrt:
         k = [i for i, (n, _) in enumerate(tan.wrt) if n == name]
         if objective == "shape":
-            out.jacobian[name] = (rtheta[:, :, k].reshape((C, -1) + table_shape(cells))
+            out.jacobian[name] = (rtheta[:, :, k].reshape((C, -1) + tshape)
                                   if name == "table" else rtheta[:, :, k[0]])
         if name == "table":
-            out.grad[name] = dtheta[:, k].reshape((C,) + table_shape(cells))
+            out.grad[name] = dtheta[:, k].reshape((C,) + tshape)
             continue
         g = dtheta[:, k[0]]
         if name == "activation.period" and objective != "shape":   # its 1/(cycles·T)

@@ -101,11 +101,10 @@ def run(args) -> int:
     from .adjoint import SCALARS, parameter_value
     from .cli_common import quiet_warp
     from .cli_errors import check_out
-    from .config import FIELD_QUANTITIES, load_config
+    from .config import field_units, load_config
     from .fit import fit
     from .fit_store import write_fit_store
     from .simulate import run_attrs
-    from .units import QUANTITIES
 
     check_out(args.out)
     if os.path.exists(args.out) and not args.overwrite:
@@ -140,10 +139,8 @@ def run(args) -> int:
     res = fit(cells, cfg.numerics, targets, free=args.free, objective=args.objective,
               shared=not args.per_cell, span=args.span, device=device, cycles=args.cycles,
               max_iter=args.max_iter, on_iteration=report)
-    units = {}
-    for n in args.free:
-        table, name = ("Activation", n.split(".", 1)[1]) if "." in n else ("Cell", n)
-        units[n] = QUANTITIES.get(FIELD_QUANTITIES.get((table, name), ""), "")
+    units = {n: field_units("Activation", n.split(".", 1)[1]) if "." in n
+             else field_units("Cell", n) for n in args.free}
     attrs = run_attrs(cfg.raw, cells, cfg.numerics, device)
     attrs.update({"cycles": args.cycles, "span": args.span, "data": os.path.abspath(args.data)})
     write_fit_store(args.out, res, list(cfg.names), targets, attrs, start, units,

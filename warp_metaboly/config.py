@@ -77,11 +77,11 @@ from . import geometry
 from .activation import check_compensable
 from .params import (Activation, Cell, ConfigError, Numerics, cell_from_dict,
                      numerics_from_dict, to_dict)
-from .units import parse_quantity
+from .units import QUANTITIES, parse_quantity
 
 __all__ = ["RunConfig", "load_config", "load_document", "config_from_dict", "demo_config",
            "dump_toml", "read_config_file", "ConfigErrors", "ConfigFileError",
-           "FIELD_QUANTITIES", "TOP_LEVEL_KEYS", "cell_config"]
+           "FIELD_QUANTITIES", "TOP_LEVEL_KEYS", "cell_config", "field_units"]
 
 TOP_LEVEL_KEYS = ("description", "device", "numerics", "defaults", "cell", "grid")
 #: most problems one :class:`ConfigErrors` lists
@@ -123,6 +123,13 @@ FIELD_QUANTITIES: dict[tuple[str, str], str] = {
     ("Numerics", "xtol"): "length",
     ("Numerics", "translation_rtol"): "dimensionless",
 }
+
+
+def field_units(table: str, key: str) -> str:
+    """The unit a store writes for field ``key`` of ``table`` ("Cell", "Activation",
+    "Numerics"): its quantity's kernel unit, "" for a field without one (ints, strings)."""
+    q = FIELD_QUANTITIES.get((table, key))
+    return QUANTITIES.get(q, "") if q else ""
 
 
 def _field_kinds(cls) -> dict[str, tuple[str, bool]]:

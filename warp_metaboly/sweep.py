@@ -61,8 +61,8 @@ import warp as wp
 from . import __version__, error_estimate, gait, geometry, sweep_store
 from .activation import pattern_digests
 from .batch import make_batch, run_steps
-from .config import (FIELD_QUANTITIES, MAX_REPORTED, NUMERICS_KEYS, ConfigErrors, RunConfig,
-                     config_from_dict, convert_field, dump_toml, load_document)
+from .config import (MAX_REPORTED, NUMERICS_KEYS, ConfigErrors, RunConfig, config_from_dict,
+                     convert_field, dump_toml, field_units, load_document)
 from .errors import SweepSpecError
 from .integrity import SWEEP_BATCH_ARRAYS, StoreIntegrityError, damage_message, verify_store
 from .note4 import contact_xi
@@ -72,7 +72,6 @@ from .solver import STATUS_NAMES
 from .store import (check_replaceable, json_safe, refuse_resume_overwrite, remove_store,
                     store_lock, writable)
 from .sweep_store import create_sweep_store, finalize, open_sweep, point_status
-from .units import QUANTITIES
 from .warpinit import init_warp, resolve_device
 
 __all__ = ["SweepSpec", "load_sweep", "sweep_from_dict", "point_coords", "plan_batches",
@@ -248,9 +247,10 @@ def _numerics_levels(levels: list, base: dict) -> tuple[tuple, tuple]:
             combo[key] = convert_field("Numerics", key, v, path)
         combos.append(combo)
     keys = list(dict.fromkeys(k for c in combos for k in c))
+    default = Numerics()
     for k in keys:   # a key some level leaves out takes the spec's [numerics] value there
         for c in combos:
-            c.setdefault(k, base.get(k, getattr(Numerics(), k)))
+            c.setdefault(k, base.get(k, getattr(default, k)))
     if len({tuple(map(repr, (c[k] for k in keys))) for c in combos}) != len(combos):
         raise ConfigError("grid.numerics", levels, "levels must be distinct")
     axes = tuple((k, tuple(dict.fromkeys(c[k] for c in combos))) for k in keys)
@@ -304,10 +304,8 @@ def _flat(cell) -> dict:
 
 def _units_of(key: str) -> str:
     if key.startswith("activation_"):
-        q = FIELD_QUANTITIES.get(("Activation", key[11:]))
-    else:
-        q = FIELD_QUANTITIES.get(("Cell", key))
-    return QUANTITIES.get(q, "") if q else ""
+        return field_units("Activation", key[11:])
+    return field_units("Cell", key)
 
 
 def point_coords(spec: SweepSpec) -> dict[str, tuple[np.ndarray, str, str]]:
@@ -360,8 +358,7 @@ def point_coords(spec: SweepSpec) -> dict[str, tuple[np.ndarray, str, str]]:
     for key, _ in spec.numerics_axes:
         vals = [getattr(b, key) for b in spec.blocks for _ in range(n)]
         arr = np.array(vals, dtype=str) if isinstance(vals[0], str) else np.array(vals)
-        q = FIELD_QUANTITIES.get(("Numerics", key))
-        tiled[key] = (arr, QUANTITIES.get(q, "") if q else "", f"numerics parameter {key}")
+        tiled[key] = (arr, field_units("Numerics", key), f"numerics parameter {key}")
     return tiled
 
 

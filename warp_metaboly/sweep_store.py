@@ -206,10 +206,16 @@ def load_points(store) -> dict:
     return out
 
 
+def _grid_numerics(attrs: dict):
+    """A sweep store's [grid.numerics] as written: a table of arrays, an array of tables
+    (levels) or None."""
+    grid = (attrs.get("spec") or {}).get("grid") or {}
+    return grid.get("numerics") if isinstance(grid, dict) else None
+
+
 def numerics_keys(attrs: dict) -> list[str]:
     """The numerics keys a sweep store's spec varies ([grid.numerics]), in spec order."""
-    grid = (attrs.get("spec") or {}).get("grid") or {}
-    num = grid.get("numerics") if isinstance(grid, dict) else None
+    num = _grid_numerics(attrs)
     if isinstance(num, list):      # [[grid.numerics]]: the keys its levels set
         return list(dict.fromkeys(k for lvl in num if isinstance(lvl, dict) for k in lvl))
     return list(num) if isinstance(num, dict) else []
@@ -217,8 +223,7 @@ def numerics_keys(attrs: dict) -> list[str]:
 
 def numerics_block_count(attrs: dict) -> int:
     """How many numerics blocks a sweep store's spec runs (1 without [grid.numerics])."""
-    grid = (attrs.get("spec") or {}).get("grid") or {}
-    num = grid.get("numerics") if isinstance(grid, dict) else None
+    num = _grid_numerics(attrs)
     if isinstance(num, list):
         return len(num)
     return int(np.prod([len(v) for v in num.values()])) if isinstance(num, dict) else 1
