@@ -284,3 +284,38 @@ def test_shape_residuals_give_the_gauss_newton_model_and_the_tables_null_space(t
         column[:, j] = 1.0
         # (measured ≤ 1.1e-7: the rounding of the copies' gradients over their 2h)
         assert np.linalg.norm(J @ column.ravel()) <= 1e-6 * sv[0] * np.linalg.norm(column)
+
+
+# "area" and "radius": the per-step series of the window, what the gaits design constrains
+SERIES_CELLS = [Cell(confinement=d, activation=ACT) for d in (1.0, None)]
+SERIES_WRT = ("activation.shear", "activation.width", "activation.wavelength", "D")
+SERIES_NUM = dataclasses.replace(NUM, output_every=1)
+
+
+@pytest.mark.parametrize("obj", ("area", "radius"))
+def test_series_objectives_are_the_stores_and_their_gradients_match_differences(obj):
+    frames = simulate(SERIES_CELLS, SERIES_NUM, device="cpu")
+    res = gradients(SERIES_CELLS, SERIES_NUM, objective=obj, wrt=SERIES_WRT, device="cpu")
+    assert res.valid.all()
+    if obj == "area":
+        a = frames.obs["area"][:, 1:]
+        series = a / a.mean(axis=1, keepdims=True) - 1.0
+        value = np.abs(series).max(axis=1)
+    else:
+        series = frames.obs["max_radius"][:, 1:]
+        value = series.max(axis=1)
+    np.testing.assert_allclose(res.residual, series, rtol=1e-12, atol=1e-13)
+    np.testing.assert_allclose(res.value, value, rtol=1e-12)
+    h = 1e-6
+    cells = [_with(c, name, parameter_value(c, name) * (1 + s * h))
+             for name in SERIES_WRT for s in (1, -1) for c in SERIES_CELLS]
+    fd = gradients(cells, SERIES_NUM, objective=obj, wrt=(), device="cpu")
+    assert fd.valid.all()
+    n = len(SERIES_CELLS)
+    for k, name in enumerate(SERIES_WRT):
+        p = np.array([parameter_value(c, name) for c in SERIES_CELLS])
+        lo, hi = slice(2 * k * n, (2 * k + 1) * n), slice((2 * k + 1) * n, (2 * k + 2) * n)
+        dv = (fd.value[lo] - fd.value[hi]) / (2 * h * p)
+        dr = (fd.residual[lo] - fd.residual[hi]) / (2 * h * p[:, None])
+        np.testing.assert_allclose(res.grad[name], dv, rtol=TOL, err_msg=name)
+        assert np.abs(res.jacobian[name] - dr).max() <= TOL * np.abs(dr).max(), name

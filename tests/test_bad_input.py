@@ -153,7 +153,7 @@ TOML_CASES = [
      "integer in [1, 1000000]"),
     ("[numerics]\nsteps_per_cycle = 2\n[[cell]]\n", "numerics.steps_per_cycle", 2,
      "integer in [4, 1000000]"),
-    ("[numerics]\nn_el = 0\n[[cell]]\n", "numerics.n_el", 0, "integer in [4, 512]"),
+    ("[numerics]\nn_el = 0\n[[cell]]\n", "numerics.n_el", 0, "integer in [4, 2048]"),
     ("[numerics]\nxtol = 0.0\n[[cell]]\n", "numerics.xtol", 0.0, "> 0 and <= 1"),
     ("[numerics]\ntranslation_rtol = 2.0\n[[cell]]\n", "numerics.translation_rtol", 2.0,
      "> 0 and <= 1"),

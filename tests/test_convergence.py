@@ -122,7 +122,7 @@ def test_levels_refine_several_numerics_keys_together(tmp_path):
     ([], "grid.numerics", "at least one level"),
     ([{"n_el": 6}, {"n_el": 6}], "grid.numerics", "distinct"),
     ([{"n_el": 6}, {"nel": 8}], "grid.numerics[1].nel", "unknown key"),
-    ([{"n_el": 6}, {"n_el": 2}], "numerics.n_el", "integer in [4, 512]"),
+    ([{"n_el": 6}, {"n_el": 2}], "numerics.n_el", "integer in [4, 2048]"),
 ])
 def test_bad_levels_name_the_field(levels, field, msg):
     from warp_metaboly.params import ConfigError

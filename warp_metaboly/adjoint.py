@@ -49,6 +49,16 @@ Objectives (per cell):
 - ``"power"``: mean dissipated power over the same window, nN·µm/s: the energy the steps
   dissipate (wall friction, plug, motors, gauge; :func:`step_dissipation`, the budget's
   D_friction + D_fluid + D_motor + D_gauge of ``warp_metaboly.budget``) over cycles·T.
+- ``"area"``: the largest change of the surface area from its mean over the window,
+  max_k |A_k/Ā − 1| (dimensionless; A_k = Σ 2πρ|X′|ω after each of the window's
+  cycles·steps_per_cycle steps, the store's ``area``; Ā their mean): the SI's "area changes
+  below 2 %" of an unconfined limit cycle. ``residual`` holds the series A_k/Ā − 1 and
+  ``jacobian`` its derivatives, so a minimax design (min t subject to −t ≤ A_k/Ā − 1 ≤ t)
+  has smooth constraints; ``grad`` is that of the largest |A_k/Ā − 1|.
+- ``"radius"``: the largest radius over the window, max_k max_nodes ρ (µm, the store's
+  ``max_radius`` on the node grid of ``numerics.n_nodes``): the bulge of a free cell, which
+  must pass a wall's radius for that confinement to be touched. ``residual``: the series of
+  per-step maxima, ``jacobian`` their derivatives (each at its own node).
 
 Parameters: :data:`PARAMETERS`; ``activation.period`` changes Δt = T/steps_per_cycle, the
 clock, the squeeze and ramp durations, Δt_rest = T/100 of the rest shape and the objective's
@@ -83,7 +93,9 @@ PARAMETERS = SCALARS + ("table",)
 PATTERN_PARAMETERS = ("activation.shear", "activation.width", "activation.wavelength",
                       "activation.period", "table")
 #: the objectives ``gradients`` computes
-OBJECTIVES = ("speed", "power", "shape")
+OBJECTIVES = ("speed", "power", "shape", "area", "radius")
+#: ... of them those measured at every step of the window, a series in ``Gradients.residual``
+SERIES = ("area", "radius")
 #: relative step, per parameter, of the central differences of the step gradient: 1e-5
 #: balances rounding (∝ 1/h) against curvature (∝ h²) for most; K's term (K/2)(V − V̄)² is
 #: tiny and R is linear in K, so its step is larger; the bulge's width and wavelength reshape
@@ -108,10 +120,12 @@ class Gradients:
     value: np.ndarray
     grad: dict[str, np.ndarray] = field(default_factory=dict)
     valid: np.ndarray | None = None
-    #: ``objective = "shape"`` only: the residuals r[c] (per target time the ρ − ρ* then the
+    #: ``objective = "shape"``: the residuals r[c] (per target time the ρ − ρ* then the
     #: z − z* nodes; value = mean r²) and ``jacobian[name][c]`` ∂r/∂θ (residuals × the
     #: parameter's shape): the Gauss–Newton model of a least-squares fit, and its conditioning
-    #: (a ``table`` pattern's σ-column means are its null space: v⁰ sees only ∂P/∂t)
+    #: (a ``table`` pattern's σ-column means are its null space: v⁰ sees only ∂P/∂t);
+    #: ``"area"``, ``"radius"``: the per-step series the value is the largest of, and its
+    #: derivatives (module doc)
     residual: np.ndarray | None = None
     jacobian: dict[str, np.ndarray] = field(default_factory=dict)
 
@@ -515,6 +529,7 @@ def gradients(cells: Sequence[Cell], numerics: Numerics, objective: str = "speed
         snaps[j] = (b.state(), tan.s.copy())
     energy = np.zeros(C)                          # "power": dissipated in the window
     denergy = np.zeros((C, len(wrt)))
+    series = []                                   # "area", "radius": per step of the window
     for j in range(n_prep + n_run):
         advance(j, False)
         if j in marks:
@@ -523,6 +538,8 @@ def gradients(cells: Sequence[Cell], numerics: Numerics, objective: str = "speed
             energy += step_dissipation(solver)
             if wrt:
                 denergy += tan.dissipation()
+        if objective in SERIES and j > start:
+            series.append(_series_point(objective, sim, b.state(), tan.s))
     period = np.array([c.activation.period for c in cells])
     span = cycles * period
     if objective == "speed":
@@ -534,27 +551,75 @@ def gradients(cells: Sequence[Cell], numerics: Numerics, objective: str = "speed
     elif objective == "power":
         value = energy / span
         dvalue = denergy / span[:, None]
+    elif objective in SERIES:
+        value, dvalue, resid, rjac = _series_objective(objective, series)
     else:
         value, dvalue, resid, rjac = _shape_misfit(b, target, [snaps[j] for j in shape_steps])
     out = Gradients(objective, np.where(ok, value, np.nan), valid=ok.copy())
     dtheta = np.where(ok[:, None], dvalue / tan.scale, np.nan) if wrt else dvalue
-    if objective == "shape":
+    if objective == "shape" or objective in SERIES:
         out.residual = resid
         rtheta = np.where(ok[:, None, None], rjac / tan.scale[:, None, :], np.nan) if wrt else rjac
     tshape = table_shape(cells) if "table" in wrt else ()
     for name in wrt:
         k = [i for i, (n, _) in enumerate(tan.wrt) if n == name]
-        if objective == "shape":
+        if objective == "shape" or objective in SERIES:
             out.jacobian[name] = (rtheta[:, :, k].reshape((C, -1) + tshape)
                                   if name == "table" else rtheta[:, :, k[0]])
         if name == "table":
             out.grad[name] = dtheta[:, k].reshape((C,) + tshape)
             continue
         g = dtheta[:, k[0]]
-        if name == "activation.period" and objective != "shape":   # its 1/(cycles·T)
+        if name == "activation.period" and objective in ("speed", "power"):   # their 1/(cycles·T)
             g = g - np.where(ok, value, np.nan) / period
         out.grad[name] = g
     return out
+
+
+def area_and_grad(quad: geometry.Quadrature, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(C,) surface areas A = Σ 2πρ √(ρ′² + z′²) ω of the states ``x`` (C, n_dof), the
+    observable ``area`` of ``k_observe``, and (C, n_dof) their gradients by the controls."""
+    N, N1, _ = quad.dense()
+    C = x.shape[0]
+    xc = x.reshape(C, -1, geometry.N_FIELDS)
+    rho = xc[:, :, geometry.RHO] @ N.T
+    drho = xc[:, :, geometry.RHO] @ N1.T
+    dz = xc[:, :, geometry.Z] @ N1.T
+    w = 2.0 * np.pi * quad.weight
+    L = np.sqrt(drho * drho + dz * dz)
+    g = np.zeros_like(xc)
+    g[:, :, geometry.RHO] = (w * L) @ N + (w * rho * drho / L) @ N1
+    g[:, :, geometry.Z] = (w * rho * dz / L) @ N1
+    return np.sum(w * rho * L, axis=1), g.reshape(C, -1)
+
+
+def _series_point(objective: str, sim: Simulation, x: np.ndarray, s: np.ndarray):
+    """One step's (C,) value of a series objective and (C, P) its derivatives by u."""
+    if objective == "area":
+        a, g = area_and_grad(sim.batch.quad, x)
+        return a, np.einsum("cn,ckn->ck", g, s)
+    C = x.shape[0]
+    rho = x.reshape(C, -1, geometry.N_FIELDS)[:, :, geometry.RHO] @ sim._Bn.T   # (C, nodes)
+    arg = np.argmax(rho, axis=1)
+    sr = s.reshape(C, s.shape[1], sim.batch.n_ctrl, geometry.N_FIELDS)[..., geometry.RHO]
+    return rho[np.arange(C), arg], np.einsum("cj,ckj->ck", sim._Bn[arg], sr)
+
+
+def _series_objective(objective: str, series):
+    """The window's series (module doc, "area" and "radius"): (C,) value, (C, P) its
+    derivatives, (C, n_k) the series and (C, n_k, P) its derivatives."""
+    v = np.stack([a for a, _ in series], axis=1)
+    dv = np.stack([d for _, d in series], axis=1)
+    if objective == "area":
+        mean, dmean = v.mean(axis=1), dv.mean(axis=1)
+        r = v / mean[:, None] - 1.0
+        dr = (dv - (v / mean[:, None])[:, :, None] * dmean[:, None, :]) / mean[:, None, None]
+        k = np.argmax(np.abs(r), axis=1)
+        C = np.arange(v.shape[0])
+        return np.abs(r[C, k]), np.sign(r[C, k])[:, None] * dr[C, k], r, dr
+    k = np.argmax(v, axis=1)
+    C = np.arange(v.shape[0])
+    return v[C, k], dv[C, k], v, dv
 
 
 def _shape_residuals(b, target: ShapeTarget, snaps) -> tuple[np.ndarray, np.ndarray]:

@@ -434,7 +434,7 @@ class Numerics:
     error_estimate: str = "embedded"  # "embedded": a coarser twin solve gives each speed an error bar (error_estimate.py); "none"
 
     def validate(self, prefix: str = "numerics") -> "Numerics":
-        check_int(f"{prefix}.n_el", self.n_el, 4, 512)
+        check_int(f"{prefix}.n_el", self.n_el, 4, 2048)
         check_int(f"{prefix}.n_gauss", self.n_gauss, 2, 32)
         check_number(f"{prefix}.pole_grading", self.pole_grading, 0.0, 1.0)
         check_int(f"{prefix}.steps_per_cycle", self.steps_per_cycle, 4, 1_000_000)
