@@ -102,7 +102,7 @@ def test_gradient_matches_differences(objective, result, differences, name):
 
 
 @pytest.mark.parametrize("kw, field", [
-    (dict(objective="area"), "objective"),
+    (dict(objective="volume"), "objective"),
     (dict(wrt=("mu_bar", "gamma")), "wrt"),
     (dict(wrt=("Y", "Y")), "wrt"),
     (dict(cycles=2.0), "cycles"),
@@ -319,3 +319,16 @@ def test_series_objectives_are_the_stores_and_their_gradients_match_differences(
         dr = (fd.residual[lo] - fd.residual[hi]) / (2 * h * p[:, None])
         np.testing.assert_allclose(res.grad[name], dv, rtol=TOL, err_msg=name)
         assert np.abs(res.jacobian[name] - dr).max() <= TOL * np.abs(dr).max(), name
+
+
+def test_several_objectives_from_one_run_equal_each_alone():
+    both = gradients(SERIES_CELLS, SERIES_NUM, objective=("speed", "area", "radius"),
+                     wrt=("activation.shear",), device="cpu")
+    assert [g.objective for g in both] == ["speed", "area", "radius"]
+    for g in both:
+        alone = gradients(SERIES_CELLS, SERIES_NUM, objective=g.objective,
+                          wrt=("activation.shear",), device="cpu")
+        np.testing.assert_array_equal(g.value, alone.value)
+        np.testing.assert_array_equal(g.grad["activation.shear"], alone.grad["activation.shear"])
+    with pytest.raises(ConfigError, match="objective"):
+        gradients(SERIES_CELLS, SERIES_NUM, objective=("area", "area"), device="cpu")

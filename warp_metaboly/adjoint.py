@@ -432,10 +432,14 @@ def _energy(solver: StepSolver, x: str, red: str) -> np.ndarray:
     return out.numpy()[:, 0]
 
 
-def _check(cells, numerics: Numerics, objective: str, wrt, cycles: float,
+def _check(cells, numerics: Numerics, objectives: tuple, wrt, cycles: float,
            target=None) -> None:
-    if objective not in OBJECTIVES:
-        raise ConfigError("objective", objective, f"must be one of {OBJECTIVES}")
+    if not objectives or len(set(objectives)) != len(objectives):
+        raise ConfigError("objective", list(objectives), "must name one or more objectives, "
+                                                         "each once")
+    for objective in objectives:
+        if objective not in OBJECTIVES:
+            raise ConfigError("objective", objective, f"must be one of {OBJECTIVES}")
     for name in wrt:
         if name not in PARAMETERS:
             raise ConfigError("wrt", name, f"must be one of {PARAMETERS}")
@@ -456,7 +460,7 @@ def _check(cells, numerics: Numerics, objective: str, wrt, cycles: float,
                                             f"(a multiple of 1/steps_per_cycle)")
     if not cells:
         raise ConfigError("cells", [], "at least one cell is needed")
-    if (objective == "shape") != (target is not None):
+    if ("shape" in objectives) != (target is not None):
         raise ConfigError("target", target, "a ShapeTarget is needed by objective \"shape\" "
                                             "and by no other")
     if target is not None:
@@ -485,19 +489,25 @@ def _check_target(target: "ShapeTarget", n_cells: int, numerics: Numerics) -> No
         raise ConfigError("target.z", f"shape {np.shape(target.z)}", "must be rho's shape")
 
 
-def gradients(cells: Sequence[Cell], numerics: Numerics, objective: str = "speed",
+def gradients(cells: Sequence[Cell], numerics: Numerics,
+              objective: str | Sequence[str] = "speed",
               wrt: Sequence[str] = ("mu_bar", "zeta"), device: str | None = None,
               cycles: float = 1.0, rel_step: float | dict[str, float] | None = None,
-              refine: int = REFINE, target: ShapeTarget | None = None) -> Gradients:
+              refine: int = REFINE, target: ShapeTarget | None = None
+              ) -> Gradients | tuple[Gradients, ...]:
     """Each cell's ``objective`` and its derivatives by the parameters ``wrt`` (module doc).
 
-    ``cycles``: the objective is measured over the last ``cycles`` cycles of the run
-    (``numerics.cycles`` long, after the preparation). Inputs are checked before any compute
-    (``ConfigError`` naming the argument). ``wrt = ()`` runs the objective alone."""
+    ``objective``: a name of :data:`OBJECTIVES`, or a sequence of them, computed from the
+    same run (the cost is that of the parameters, not of the objectives) and returned as a
+    tuple of :class:`Gradients` in that order. ``cycles``: the objectives are measured over
+    the last ``cycles`` cycles of the run (``numerics.cycles`` long, after the preparation).
+    Inputs are checked before any compute (``ConfigError`` naming the argument). ``wrt = ()``
+    runs the objectives alone."""
     cells = [c.validate(f"cell[{i}]") for i, c in enumerate(cells)]
     numerics = numerics.validate()
     wrt = tuple(wrt)
-    _check(cells, numerics, objective, wrt, cycles, target)
+    objectives = (objective,) if isinstance(objective, str) else tuple(objective)
+    _check(cells, numerics, objectives, wrt, cycles, target)
     sim = Simulation(cells, numerics, device)
     b, solver = sim.batch, sim.solver
     steps = dict(REL_STEP)
@@ -529,41 +539,53 @@ def gradients(cells: Sequence[Cell], numerics: Numerics, objective: str = "speed
         snaps[j] = (b.state(), tan.s.copy())
     energy = np.zeros(C)                          # "power": dissipated in the window
     denergy = np.zeros((C, len(wrt)))
-    series = []                                   # "area", "radius": per step of the window
+    series = {name: [] for name in objectives if name in SERIES}   # per step of the window
     for j in range(n_prep + n_run):
         advance(j, False)
         if j in marks:
             snaps[j] = (b.state(), tan.s.copy())
-        if objective == "power" and j > start:
-            energy += step_dissipation(solver)
-            if wrt:
-                denergy += tan.dissipation()
-        if objective in SERIES and j > start:
-            series.append(_series_point(objective, sim, b.state(), tan.s))
+        if j > start:
+            if "power" in objectives:
+                energy += step_dissipation(solver)
+                if wrt:
+                    denergy += tan.dissipation()
+            for name, points in series.items():
+                points.append(_series_point(name, sim, b.state(), tan.s))
     period = np.array([c.activation.period for c in cells])
     span = cycles * period
-    if objective == "speed":
-        (xa, sa), (xb, sb) = snaps[start], snaps[last]
-        za, ga = centroid_and_grad(b.quad, xa)
-        zb, gb = centroid_and_grad(b.quad, xb)
-        value = (zb - za) / span
-        dvalue = (np.einsum("cn,ckn->ck", gb, sb) - np.einsum("cn,ckn->ck", ga, sa)) / span[:, None]
-    elif objective == "power":
-        value = energy / span
-        dvalue = denergy / span[:, None]
-    elif objective in SERIES:
-        value, dvalue, resid, rjac = _series_objective(objective, series)
-    else:
-        value, dvalue, resid, rjac = _shape_misfit(b, target, [snaps[j] for j in shape_steps])
+    tshape = table_shape(cells) if "table" in wrt else ()
+    out = []
+    for name in objectives:
+        resid = rjac = None
+        if name == "speed":
+            (xa, sa), (xb, sb) = snaps[start], snaps[last]
+            za, ga = centroid_and_grad(b.quad, xa)
+            zb, gb = centroid_and_grad(b.quad, xb)
+            value = (zb - za) / span
+            dvalue = (np.einsum("cn,ckn->ck", gb, sb) - np.einsum("cn,ckn->ck", ga, sa)) / span[:, None]
+        elif name == "power":
+            value = energy / span
+            dvalue = denergy / span[:, None]
+        elif name in SERIES:
+            value, dvalue, resid, rjac = _series_objective(name, series[name])
+        else:
+            value, dvalue, resid, rjac = _shape_misfit(b, target, [snaps[j] for j in shape_steps])
+        out.append(_assemble(name, value, dvalue, resid, rjac, ok, tan, wrt, tshape, period))
+    return out[0] if isinstance(objective, str) else tuple(out)
+
+
+def _assemble(objective, value, dvalue, resid, rjac, ok, tan, wrt, tshape, period) -> Gradients:
+    """One objective's :class:`Gradients` from its value and derivatives by u (and, for
+    "shape" and the series objectives, its residuals and their derivatives)."""
+    C = value.shape[0]
     out = Gradients(objective, np.where(ok, value, np.nan), valid=ok.copy())
     dtheta = np.where(ok[:, None], dvalue / tan.scale, np.nan) if wrt else dvalue
-    if objective == "shape" or objective in SERIES:
+    if resid is not None:
         out.residual = resid
         rtheta = np.where(ok[:, None, None], rjac / tan.scale[:, None, :], np.nan) if wrt else rjac
-    tshape = table_shape(cells) if "table" in wrt else ()
     for name in wrt:
         k = [i for i, (n, _) in enumerate(tan.wrt) if n == name]
-        if objective == "shape" or objective in SERIES:
+        if resid is not None:
             out.jacobian[name] = (rtheta[:, :, k].reshape((C, -1) + tshape)
                                   if name == "table" else rtheta[:, :, k[0]])
         if name == "table":
