@@ -173,20 +173,17 @@ def reference(n_el: int, n_gauss: int, pole_grading: float, a: float, b: float,
     dz0 = N1 @ ctrl[:, Z]
     a0 = np.sqrt(drho0**2 + dz0**2)
     dS0 = 2.0 * np.pi * rho0 * a0 * quad.weight
-    # arc length at the qps: exact quadrature of a0 over [0, u_q] on a fine Gauss rule
+    # arc length at the qps: an 8-point Gauss rule over [0, u_q], normalized by the total
+    # (each span on its own rule); the curve's own splines, so the cost is O(nq), not O(nq·n_ctrl²)
     xg, wg = np.polynomial.legendre.leggauss(8)
-    s = np.empty(quad.nq)
-    for q, uq in enumerate(quad.u):
-        uu = 0.5 * uq * (xg + 1.0)
-        _, d1, _ = basis_matrices(quad.knots, uu)
-        s[q] = 0.5 * uq * np.sum(wg * np.hypot(d1 @ ctrl[:, RHO], d1 @ ctrl[:, Z]))
-    uu = 0.5 * (xg + 1.0)
-    total = 0.0
-    for e in range(quad.n_el):
-        lo, hi = quad.knots[DEGREE + e], quad.knots[DEGREE + e + 1]
-        uu = 0.5 * (hi - lo) * (xg + 1.0) + lo
-        _, d1, _ = basis_matrices(quad.knots, uu)
-        total += 0.5 * (hi - lo) * np.sum(wg * np.hypot(d1 @ ctrl[:, RHO], d1 @ ctrl[:, Z]))
+    d_rho = BSpline(quad.knots, ctrl[:, RHO], DEGREE).derivative()
+    d_z = BSpline(quad.knots, ctrl[:, Z], DEGREE).derivative()
+
+    def speed(uu):
+        return np.hypot(d_rho(uu), d_z(uu))
+    s = 0.5 * quad.u * (speed(0.5 * quad.u[:, None] * (xg + 1.0)) @ wg)
+    lo, hi = quad.knots[DEGREE:DEGREE + quad.n_el], quad.knots[DEGREE + 1:DEGREE + quad.n_el + 1]
+    total = float(np.sum(0.5 * (hi - lo) * (speed(0.5 * (hi - lo)[:, None] * (xg + 1.0) + lo[:, None]) @ wg)))
     W = np.pi * rho0**2 * dz0 * quad.weight
     out = Reference(ctrl, rho0, a0, dS0, s / total, float(np.sum(W)), W)
     for arr in (ctrl, rho0, a0, dS0, out.sigma, W):
