@@ -12,7 +12,12 @@ demo's other confinements: µm per cycle in each of three cycles).
 
     python benchmarks/gait_design.py design OUT.json [--targets 8.1 8.2 ...]
     python benchmarks/gait_design.py verify OUT.json
+    python benchmarks/gait_design.py design MORE.json --free activation.shear ... Y --targets 8.2
+    python benchmarks/gait_design.py combine OUT.json MORE.json ...   (MORE's as "variants")
     python benchmarks/gait_design.py figure OUT.json OUT.png
+
+benchmarks/results/gait_design_cpu.{json,png}: the pattern's three (R 8.4 … 8.15), with Y free
+and with Y, D, τ_stall, v_max free as variants (docs/model.md, "Gaits design").
 """
 import argparse
 import dataclasses
@@ -192,19 +197,26 @@ def run_verify(out, default=True):
         json.dump(doc, open(out, "w"), indent=1)
 
 
-def run_figure(out, png, also=()):
+def run_combine(out, more):
+    doc = json.load(open(out))
+    doc["variants"] = [json.load(open(m)) for m in more]
+    json.dump(doc, open(out, "w"), indent=1)
+
+
+def run_figure(out, png):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     doc = json.load(open(out))
-    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4.2))
     d = doc["designs"]
-    for other in also:
-        o = json.load(open(other))
-        ax[0].plot([x["radius"] for x in o["designs"]], [100 * x["area"] for x in o["designs"]],
-                   "^--", label="free: " + ", ".join(n.replace("activation.", "") for n in o["free"]))
+    for o, mark in zip(doc.get("variants", []), "^v<>"):
+        line, = ax[0].plot([x["radius"] for x in o["designs"]], [100 * x["area"] for x in o["designs"]],
+                           mark, label="free: " + ", ".join(n.replace("activation.", "") for n in o["free"]))
+        for v in o.get("verify", {}).get("sets", []):
+            ax[0].plot(v["radius"], 100 * v["area"], "x", color=line.get_color())
     ax[0].plot([x["radius"] for x in d], [100 * x["area"] for x in d], "o-",
-               label=f"SLSQP optimum (n_el {doc['numerics']['n_el']}, T/{doc['numerics']['steps_per_cycle']})")
+               label="free: shear, width, wavelength (the pattern alone)")
     ax[0].plot(doc["default"]["radius"], 100 * doc["default"]["area"], "s", label="default (same)")
     for v in doc.get("verify", {}).get("sets", []):
         ax[0].plot(v["radius"], 100 * v["area"], "x", color="k")
@@ -213,7 +225,8 @@ def run_figure(out, png, also=()):
     ax[0].set_xlabel("free bulge radius, max ρ over the cycle (µm)")
     ax[0].set_ylabel("largest area change from the cycle mean (%)")
     ax[0].legend(fontsize=7)
-    ax[0].set_title("trade-off (x: n_el 320, T/800, 8 points)", fontsize=9)
+    ax[0].set_title("SLSQP optima (n_el 80, T/200); x: verified at n_el 320, T/800, 8 points",
+                    fontsize=9)
     sig = np.linspace(0.0, 1.0, 201)
     for name, theta in [("default", doc["default"]["theta"])] + \
             [(f"radius ≥ {x['target_radius']} µm", x["theta"]) for x in d]:
@@ -229,13 +242,14 @@ def run_figure(out, png, also=()):
 
 if __name__ == "__main__":
     p = argparse.ArgumentParser()
-    p.add_argument("stage", choices=("design", "verify", "figure"))
+    p.add_argument("stage", choices=("design", "verify", "combine", "figure"))
     p.add_argument("out")
     p.add_argument("png", nargs="?")
     p.add_argument("--no-default", action="store_true", help="verify: only the designs")
-    p.add_argument("--also", nargs="*", default=[], help="figure: more design files' curves")
+    p.add_argument("more", nargs="*", help="combine: the variants' design files")
     p.add_argument("--targets", type=float, nargs="+", default=[8.4, 8.3, 8.2, 8.15])
     p.add_argument("--free", nargs="+", default=list(FREE), choices=list(RANGES))
     a = p.parse_args()
     {"design": lambda: run_design(a.out, a.targets, a.free), "verify": lambda: run_verify(a.out, not a.no_default),
-     "figure": lambda: run_figure(a.out, a.png, a.also)}[a.stage]()
+     "combine": lambda: run_combine(a.out, [a.png] + a.more),
+     "figure": lambda: run_figure(a.out, a.png)}[a.stage]()
