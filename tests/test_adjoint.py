@@ -1,5 +1,5 @@
-"""warp_metaboly.adjoint: each parameter's gradient of each objective (speed, power, shape
-misfit) against central differences of the forward run (f64, n_el 16, one cycle after a short
+"""warp_metaboly.adjoint: each parameter's gradient of each objective (speed, power, area
+change, bulge radius, shape misfit) against central differences of the forward run (f64, n_el 16, one cycle after a short
 preparation) at d = 0.875, 1.0, 1.375 and unconfined, the four confinements in one batch; the
 objectives against the simulation's centroid, stored shapes and the power budget; table values;
 bad input refused before compute."""
@@ -52,7 +52,7 @@ def _central(objective: str, shrink: float) -> dict:
             for k, name in enumerate(SCALARS)}
 
 
-@pytest.fixture(scope="module", params=("speed", "power"))     # "shape": its own test below
+@pytest.fixture(scope="module", params=("speed", "power", "area", "radius"))   # "shape": below
 def objective(request):
     return request.param
 
