@@ -98,11 +98,11 @@ def read_targets(path: str, names, objective: str) -> list[float]:
 def run(args) -> int:
     import numpy as np
 
-    from .adjoint import SCALARS, parameter_value
+    from .adjoint import parameter_value
     from .cli_common import quiet_warp
     from .cli_errors import check_out
     from .config import field_units, load_config
-    from .fit import fit
+    from .fit import check_options, fit
     from .fit_store import write_fit_store
     from .simulate import run_attrs
 
@@ -110,13 +110,8 @@ def run(args) -> int:
     if os.path.exists(args.out) and not args.overwrite:
         raise UserFacingError(f"{args.out} exists (use --overwrite to replace it once the "
                               f"fit has ended)")
-    bad = [n for n in args.free if n not in SCALARS]
-    if bad:
-        raise ConfigError("--free", bad[0], "one of " + ", ".join(SCALARS))
-    if not args.span > 1.0:
-        raise ConfigError("--span", args.span, "a factor > 1")
-    if args.max_iter < 1:
-        raise ConfigError("--max-iter", args.max_iter, "an integer ≥ 1")
+    check_options(args.free, args.span, args.max_iter,
+                  names={"free": "--free", "span": "--span", "max_iter": "--max-iter"})
     cfg = load_config(args.config)
     targets = read_targets(args.data, list(cfg.names), args.objective)
     quiet_warp()

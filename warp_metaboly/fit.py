@@ -175,14 +175,25 @@ def _bounds(free, start, bounds, span):
     return lo, hi
 
 
-def _check(cells, free, target, bounds, span, max_iter) -> None:
+def check_options(free, span, max_iter, names=None) -> None:
+    """The fit's options alone, before any config is read: ``names`` maps "free", "span",
+    "max_iter" to the names the caller's user knows them by (the command's flags)."""
+    name = {"free": "free", "span": "span", "max_iter": "max_iter", **(names or {})}
     if not free:
-        raise ConfigError("free", [], "name at least one parameter")
+        raise ConfigError(name["free"], [], "name at least one parameter")
     for n in free:
         if n not in SCALARS:
-            raise ConfigError("free", n, f"must be one of {SCALARS}")
+            raise ConfigError(name["free"], n, f"must be one of {SCALARS}")
     if len(set(free)) != len(free):
-        raise ConfigError("free", list(free), "names a parameter twice")
+        raise ConfigError(name["free"], list(free), "names a parameter twice")
+    if not span > 1.0:
+        raise ConfigError(name["span"], span, "must be > 1")
+    if not (isinstance(max_iter, int) and max_iter >= 1):
+        raise ConfigError(name["max_iter"], max_iter, "must be an integer >= 1")
+
+
+def _check(cells, free, target, bounds, span, max_iter) -> None:
+    check_options(free, span, max_iter)
     if target.shape != (len(cells),) or not np.all(np.isfinite(target)):
         raise ConfigError("target", target.tolist(), f"must be {len(cells)} finite numbers, one "
                                                      f"per cell")
@@ -196,7 +207,3 @@ def _check(cells, free, target, bounds, span, max_iter) -> None:
             raise ConfigError("bounds", n, "bounds a parameter that is not free")
         if len(b) != 2 or not (0.0 < b[0] < b[1] and math.isfinite(b[1])):
             raise ConfigError(f"bounds.{n}", b, "must be (lo, hi) with 0 < lo < hi < inf")
-    if not span > 1.0:
-        raise ConfigError("span", span, "must be > 1")
-    if not (isinstance(max_iter, int) and max_iter >= 1):
-        raise ConfigError("max_iter", max_iter, "must be an integer >= 1")
