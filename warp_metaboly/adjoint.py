@@ -81,7 +81,7 @@ from .errors import ConfigError
 from .kernels import assemble as A
 from .params import Cell, Numerics
 from .pattern import load_pattern
-from .simulate import REST_STEPS, REST_STEPS_PER_CYCLE, Simulation
+from .simulate import REST_MAX_ITER, REST_STEP, REST_STEPS_PER_CYCLE, Simulation
 from .solver import CONVERGED, StepSolver
 
 #: the scalar parameters ``wrt`` may name (a cell's field, or ``activation.<field>``)
@@ -107,8 +107,6 @@ REL_STEP = {**dict.fromkeys(PARAMETERS, 1e-5), "K": 1e-4, "activation.width": 1e
             "activation.wavelength": 1e-6, "table": 1e-6}
 #: correction passes of each step's sensitivity solve (``_Tangents.step``)
 REFINE = 1
-#: the step index the rest shape is relaxed at (long before the ramp: activation off)
-REST_STEP = -10**6
 
 
 @dataclass
@@ -525,7 +523,7 @@ def gradients(cells: Sequence[Cell], numerics: Numerics,
         ok[:] &= solver.status.numpy() == CONVERGED
         tan.step(step, xn, rest)
 
-    _relax_rest_shape(sim, tan, lambda: advance(REST_STEP, True, 400))
+    _relax_rest_shape(sim, tan, lambda: advance(REST_STEP, True, REST_MAX_ITER))
     n_prep, n_run = sim.n_prep, sim.n_run
     spc = numerics.steps_per_cycle
     last = n_prep + n_run - 1
@@ -677,42 +675,9 @@ def _shape_misfit(b, target: ShapeTarget, snaps):
 
 
 def _relax_rest_shape(sim: Simulation, tan: _Tangents, advance) -> None:
-    """[D10] :meth:`Simulation.relax_rest_shape`'s protocol, one step at a time so that the
-    sensitivities follow it: ``REST_STEPS`` steps of Δt_rest = T/100 with K = 0 (energy and
-    Newton model), no wall, no activation, Newton without recovery; then V̄ and the squeeze's
-    start radius from the rest cell, with their derivatives."""
-    b, s = sim.batch, sim.solver
-    cp0 = b["cellp"].numpy().copy()
-    cp = cp0.copy()
-    cp[:, A.P_K] = 0.0
-    cp[:, A.P_R] = np.inf
-    dt_rest = np.array([c.activation.period / REST_STEPS_PER_CYCLE for c in sim.cells])
-    scale = dt_rest / cp0[:, A.P_DT]
-    cp[:, A.P_DT] = dt_rest
-    S0 = b["S"].numpy().copy()
-    S = S0.copy()
-    S[:, 0] = 0.0
-    S[:, 1] *= scale
-    b["S"].assign(S)
-    b["cellp"].assign(cp)
-    (lbfgs, recover), s.lbfgs, s.recover = (s.lbfgs, s.recover), False, False
-    try:
-        for _ in range(REST_STEPS):
-            advance()
-    finally:
-        s.lbfgs, s.recover = lbfgs, recover
-        b["S"].assign(S0)
-    cp0[:, A.P_VBAR] = b["red"].numpy()[:, A.R_VOL]
-    x = b.state().reshape(b.n_cells, b.n_ctrl, geometry.N_FIELDS)
-    Bn = sim._Bn
-    rho_nodes = np.einsum("nk,ck->cn", Bn, x[:, :, geometry.RHO])
-    arg = np.argmax(rho_nodes, axis=1)
-    rmax = rho_nodes[np.arange(b.n_cells), arg]
-    r = cp0[:, A.P_R]
+    """[D10] :meth:`Simulation.relax_rest_shape`, each step by ``advance`` so that the
+    sensitivities follow it; then the derivatives of V̄ and of the squeeze's start radius."""
+    sim.relax_rest_shape(step=advance)
+    r = sim.batch["cellp"].numpy()[:, A.P_R]
     finite = np.isfinite(r)
-    from_rmax = SQUEEZE_CLEARANCE * rmax > r
-    cp0[:, A.P_RSTART] = np.where(finite, np.maximum(r, SQUEEZE_CLEARANCE * rmax), r)
-    b["cellp"].assign(cp0)
-    tan.rest_outputs(Bn[arg], finite, from_rmax)
-    sim.rest_volume = cp0[:, A.P_VBAR].copy()
-    sim.rest_radius = rmax
+    tan.rest_outputs(sim._Bn[sim.rest_node], finite, SQUEEZE_CLEARANCE * sim.rest_radius > r)

@@ -37,6 +37,9 @@ from .warpinit import device_lock
 REST_STEPS_PER_CYCLE = 100
 #: [D10] … and that many of them
 REST_STEPS = 20
+#: [D10] the step index they are taken at (long before the ramp: activation off) and their cap
+REST_STEP = -10**6
+REST_MAX_ITER = 400
 
 OBS_NAMES = ("energy", "volume", "area", "centroid_z", "contact_length", "flow_rate",
              "friction_force", "hydraulic_force")
@@ -94,7 +97,8 @@ class Simulation:
         b = self.batch
         self._obs = wp.zeros((b.n_cells, 14), dtype=wp.float64, device=b.device)
 
-    def relax_rest_shape(self, n_steps: int = REST_STEPS) -> int:
+    def relax_rest_shape(self, n_steps: int = REST_STEPS,
+                         step: Callable[[], None] | None = None) -> int:
         """[D10] Preparation stage 0: the resting cell.
 
         From X⁰ (Γ with the resting shear γ₀·e(σ), ``batch.rest_state_controls``): ``n_steps`` steps of
@@ -107,10 +111,14 @@ class Simulation:
         deterministic protocol recorded in the store. K = 0 goes into the Newton model's
         rank-one volume term too (``S[:, 0]``): with the cell's K there, the model did not match
         the functional, no step converged and V̄ depended on K.
-        Returns ``n_steps``.
+        ``step`` (float64 only) takes each step instead of ``solver.step(REST_STEP, 400)``,
+        for a caller that follows the steps (``adjoint``: their sensitivities); afterwards
+        ``rest_node`` is the node of each cell's max radius. Returns ``n_steps``.
         """
         b, s = self.batch, self.solver
         if self.numerics.precision == "f32":
+            if step is not None:
+                raise ValueError("relax_rest_shape: a step callback needs a float64 batch")
             return self._relax_in_f64(n_steps)
         cp0 = b["cellp"].numpy().copy()
         cp = cp0.copy()
@@ -132,13 +140,18 @@ class Simulation:
         (lbfgs, recover), s.lbfgs, s.recover = (s.lbfgs, s.recover), False, False
         try:
             for _ in range(n_steps):
-                s.step(-10**6, max_iter=400)    # a time long before the ramp: activation off
+                if step is None:
+                    s.step(REST_STEP, max_iter=REST_MAX_ITER)
+                else:
+                    step()
         finally:
             s.lbfgs, s.recover = lbfgs, recover
             b["S"].assign(S0)
         cp0[:, A.P_VBAR] = b["red"].numpy()[:, A.R_VOL]
         x = b.state().reshape(b.n_cells, b.n_ctrl, geometry.N_FIELDS)
-        rmax = np.max(self._Bn @ x[:, :, geometry.RHO].T, axis=0)
+        rho_nodes = self._Bn @ x[:, :, geometry.RHO].T              # (nodes, cells)
+        self.rest_node = np.argmax(rho_nodes, axis=0)
+        rmax = rho_nodes[self.rest_node, np.arange(b.n_cells)]
         r = cp0[:, A.P_R]
         cp0[:, A.P_RSTART] = np.where(np.isfinite(r), np.maximum(r, SQUEEZE_CLEARANCE * rmax), r)
         b["cellp"].assign(cp0)
