@@ -75,11 +75,13 @@ class Problem:
 
     def __init__(self, numerics, free):
         self.numerics, self.free, self.cache, self.calls = numerics, tuple(free), {}, 0
+        self.order = []                  # the keys in the order they were first run
         self.scale = np.array([RANGES[n][0] for n in free])
 
     def at(self, y):
         key = tuple(np.round(y, 14))
         if key not in self.cache:
+            self.order.append(key)
             t0 = time.time()
             area, radius = gradients([cell_of(y * self.scale, free=self.free)], self.numerics,
                                      objective=("area", "radius"), wrt=self.free, device="cpu")
@@ -99,6 +101,7 @@ class Problem:
 def design(R, start, prob: Problem) -> dict:
     """min t s.t. |A_k/Ā − 1| ≤ t, radius ≥ R, width ≤ wavelength/3, over y = θ/default."""
     r0 = prob.at(start)
+    first = prob.order.index(tuple(np.round(start, 14)))
     z0 = np.append(start, r0["area"])
     n, free, scale = len(prob.free), prob.free, prob.scale
     cons = [
@@ -131,22 +134,25 @@ def design(R, start, prob: Problem) -> dict:
     prob.at(res.x[:n])
     # the best feasible point the optimizer evaluated (a run whose step fails has no value:
     # NaN stops SLSQP, and the last point before it is kept)
-    feasible = [(r["area"], k) for k, r in prob.cache.items()
-                if r["ok"] and np.isfinite(r["area"]) and r["radius"] >= R - 1e-4]
+    tried = set(prob.order[first:]) | {tuple(np.round(start, 14))}
+    feasible = [(prob.cache[k]["area"], k) for k in tried
+                if prob.cache[k]["ok"] and np.isfinite(prob.cache[k]["area"])
+                and prob.cache[k]["radius"] >= R - 1e-4]
     if not feasible:
         raise RuntimeError(f"no feasible point evaluated for radius >= {R}")
     _, key = min(feasible)
     best = prob.cache[key]
-    return dict(target_radius=R, theta=(np.array(key) * scale).tolist(), area=best["area"],
+    return dict(target_radius=R, start=(np.asarray(start) * scale).tolist(),
+                theta=(np.array(key) * scale).tolist(), area=best["area"],
                 radius=best["radius"], success=bool(res.success), message=str(res.message),
                 iterations=int(res.nit), runs=prob.calls - calls0, wall_s=time.time() - t0,
                 failed_runs=sum(not r["ok"] for r in prob.cache.values()))
 
 
-def run_design(out, targets, free):
+def run_design(out, targets, free, start=None):
     prob = Problem(DESIGN, free)
-    start = np.ones(len(free))
-    d0 = prob.at(start)
+    d0 = prob.at(np.ones(len(free)))
+    start = np.ones(len(free)) if start is None else np.asarray(start, float) / prob.scale
     doc = dict(numerics=dataclasses.asdict(DESIGN), free=list(free),
                default=dict(theta=prob.scale.tolist(), area=d0["area"], radius=d0["radius"]),
                designs=[])
@@ -210,7 +216,13 @@ def run_figure(out, png):
     doc = json.load(open(out))
     fig, ax = plt.subplots(1, 2, figsize=(11, 4.2))
     d = doc["designs"]
-    for o, mark in zip(doc.get("variants", []), "^v<>"):
+    starts = [o for o in doc.get("variants", []) if o["free"] == doc["free"]]
+    if starts:     # the pattern's three from other starts: local optima
+        ax[0].plot([x["radius"] for o in starts for x in o["designs"]],
+                   [100 * x["area"] for o in starts for x in o["designs"]], "P", color="grey",
+                   label="the pattern's three from other starts")
+    mechanics = [o for o in doc.get("variants", []) if o["free"] != doc["free"]]
+    for o, mark in zip(mechanics, "^v<>"):
         line, = ax[0].plot([x["radius"] for x in o["designs"]], [100 * x["area"] for x in o["designs"]],
                            mark, label="free: " + ", ".join(n.replace("activation.", "") for n in o["free"]))
         for v in o.get("verify", {}).get("sets", []):
@@ -249,7 +261,9 @@ if __name__ == "__main__":
     p.add_argument("more", nargs="*", help="combine: the variants' design files")
     p.add_argument("--targets", type=float, nargs="+", default=[8.4, 8.3, 8.2, 8.15])
     p.add_argument("--free", nargs="+", default=list(FREE), choices=list(RANGES))
+    p.add_argument("--start", type=float, nargs="+", help="design: θ to start from (default: "
+                   "the default cell's), one value per --free name")
     a = p.parse_args()
-    {"design": lambda: run_design(a.out, a.targets, a.free), "verify": lambda: run_verify(a.out, not a.no_default),
+    {"design": lambda: run_design(a.out, a.targets, a.free, a.start), "verify": lambda: run_verify(a.out, not a.no_default),
      "combine": lambda: run_combine(a.out, [a.png] + a.more),
      "figure": lambda: run_figure(a.out, a.png)}[a.stage]()
