@@ -180,15 +180,20 @@ def _columns(cell: Cell, numerics: Numerics, name: str, rest: bool) -> dict[int,
     raise ConfigError("wrt", name, f"must be one of {PARAMETERS}")
 
 
+def _at_points(quad: geometry.Quadrature, x: np.ndarray):
+    """The quadrature's dense N and N′, the states ``x`` (C, n_dof) as (C, n_ctrl, fields),
+    and ρ and z′ at its points (what the centroid and the area both need)."""
+    N, N1, _ = quad.dense()
+    xc = x.reshape(x.shape[0], -1, geometry.N_FIELDS)
+    return N, N1, xc, xc[:, :, geometry.RHO] @ N.T, xc[:, :, geometry.Z] @ N1.T
+
+
 def centroid_and_grad(quad: geometry.Quadrature, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(C,) volume centroids z_c = Σ πρ²z z′ω / Σ πρ²z′ω of the states ``x`` (C, n_dof) and
     (C, n_dof) their gradients by the controls."""
-    N, N1, _ = quad.dense()
+    N, N1, xc, rho, dz = _at_points(quad, x)
     C = x.shape[0]
-    xc = x.reshape(C, -1, geometry.N_FIELDS)
-    rho = xc[:, :, geometry.RHO] @ N.T
     z = xc[:, :, geometry.Z] @ N.T
-    dz = xc[:, :, geometry.Z] @ N1.T
     w = np.pi * quad.weight
     V = np.sum(w * rho * rho * dz, axis=1)
     M = np.sum(w * rho * rho * z * dz, axis=1)
@@ -547,8 +552,10 @@ def gradients(cells: Sequence[Cell], numerics: Numerics,
                 energy += step_dissipation(solver)
                 if wrt:
                     denergy += tan.dissipation()
-            for name, points in series.items():
-                points.append(_series_point(name, sim, b.state(), tan.s))
+            if series:
+                x = b.state()
+                for name, points in series.items():
+                    points.append(_series_point(name, sim, x, tan.s))
     period = np.array([c.activation.period for c in cells])
     span = cycles * period
     tshape = table_shape(cells) if "table" in wrt else ()
@@ -599,12 +606,9 @@ def _assemble(objective, value, dvalue, resid, rjac, ok, tan, wrt, tshape, perio
 def area_and_grad(quad: geometry.Quadrature, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(C,) surface areas A = Σ 2πρ √(ρ′² + z′²) ω of the states ``x`` (C, n_dof), the
     observable ``area`` of ``k_observe``, and (C, n_dof) their gradients by the controls."""
-    N, N1, _ = quad.dense()
+    N, N1, xc, rho, dz = _at_points(quad, x)
     C = x.shape[0]
-    xc = x.reshape(C, -1, geometry.N_FIELDS)
-    rho = xc[:, :, geometry.RHO] @ N.T
     drho = xc[:, :, geometry.RHO] @ N1.T
-    dz = xc[:, :, geometry.Z] @ N1.T
     w = 2.0 * np.pi * quad.weight
     L = np.sqrt(drho * drho + dz * dz)
     g = np.zeros_like(xc)
@@ -618,11 +622,9 @@ def _series_point(objective: str, sim: Simulation, x: np.ndarray, s: np.ndarray)
     if objective == "area":
         a, g = area_and_grad(sim.batch.quad, x)
         return a, np.einsum("cn,ckn->ck", g, s)
-    C = x.shape[0]
-    rho = x.reshape(C, -1, geometry.N_FIELDS)[:, :, geometry.RHO] @ sim._Bn.T   # (C, nodes)
-    arg = np.argmax(rho, axis=1)
-    sr = s.reshape(C, s.shape[1], sim.batch.n_ctrl, geometry.N_FIELDS)[..., geometry.RHO]
-    return rho[np.arange(C), arg], np.einsum("cj,ckj->ck", sim._Bn[arg], sr)
+    node, rmax = geometry.max_radius(sim._Bn, x)
+    sr = s.reshape(x.shape[0], s.shape[1], sim.batch.n_ctrl, geometry.N_FIELDS)[..., geometry.RHO]
+    return rmax, np.einsum("cj,ckj->ck", sim._Bn[node], sr)
 
 
 def _series_objective(objective: str, series):

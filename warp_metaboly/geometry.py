@@ -175,8 +175,8 @@ def reference(n_el: int, n_gauss: int, pole_grading: float, a: float, b: float,
     dS0 = 2.0 * np.pi * rho0 * a0 * quad.weight
     # arc length at the qps: an 8-point Gauss rule over [0, u_q], normalized by the total
     # (each span on its own rule). The derivative basis is built once and evaluated in
-    # chunks (a basis per point made n_el 1024 take a quarter of an hour); the arithmetic is
-    # the per-point one's, bit for bit.
+    # chunks: a basis per point costs O(nq·n_ctrl²) (minutes from n_el 512 on), and the
+    # arithmetic per point stays the same, bit for bit.
     xg, wg = np.polynomial.legendre.leggauss(8)
     d1_basis = BSpline(quad.knots, np.eye(len(quad.knots) - DEGREE - 1), DEGREE,
                        extrapolate=False).derivative(1)
@@ -200,6 +200,16 @@ def reference(n_el: int, n_gauss: int, pole_grading: float, a: float, b: float,
     for arr in (ctrl, rho0, a0, dS0, out.sigma, W):
         arr.setflags(write=False)
     return out
+
+
+def max_radius(Bn: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(C,) index of the node where ρ is largest, and that ρ, for the states ``x`` ((C, n_dof)
+    or (C, n_ctrl, N_FIELDS)) on the node basis ``Bn`` (nodes, n_ctrl): the stores'
+    ``max_radius``."""
+    C = x.shape[0]
+    rho = np.einsum("nk,ck->cn", Bn, x.reshape(C, -1, N_FIELDS)[:, :, RHO])
+    node = np.argmax(rho, axis=1)
+    return node, rho[np.arange(C), node]
 
 
 def node_grid(n_nodes: int) -> np.ndarray:

@@ -148,10 +148,7 @@ class Simulation:
             s.lbfgs, s.recover = lbfgs, recover
             b["S"].assign(S0)
         cp0[:, A.P_VBAR] = b["red"].numpy()[:, A.R_VOL]
-        x = b.state().reshape(b.n_cells, b.n_ctrl, geometry.N_FIELDS)
-        rho_nodes = np.einsum("nk,ck->cn", self._Bn, x[:, :, geometry.RHO])   # (cells, nodes)
-        self.rest_node = np.argmax(rho_nodes, axis=1)
-        rmax = rho_nodes[np.arange(b.n_cells), self.rest_node]
+        self.rest_node, rmax = geometry.max_radius(self._Bn, b.state())
         r = cp0[:, A.P_R]
         cp0[:, A.P_RSTART] = np.where(np.isfinite(r), np.maximum(r, SQUEEZE_CLEARANCE * rmax), r)
         b["cellp"].assign(cp0)
