@@ -203,19 +203,27 @@ def shape_frames():
 
 
 def _shape_target(frames, frame, copies=1):
+    """The run's own shapes at T/2 and T; frame "twist": the cell's frame with the pellicle's
+    rotation ψ (less its node mean) in the target too."""
     from warp_metaboly.adjoint import ShapeTarget
     z = frames.fields["z"][:, 1:]
-    if frame == "cell":
+    psi = None
+    if frame in ("cell", "twist"):
         z = z - frames.obs["centroid_z"][:, 1:, None]
+    if frame == "twist":
+        psi = frames.fields["psi"][:, 1:]
+        psi = np.concatenate([psi - psi.mean(axis=2, keepdims=True)] * copies)
     rho = frames.fields["rho"][:, 1:]
     return ShapeTarget(times=(0.5, 1.0), rho=np.concatenate([rho] * copies),
-                       z=np.concatenate([z] * copies), frame=frame)
+                       z=np.concatenate([z] * copies), frame="lab" if frame == "lab" else "cell",
+                       psi=psi)
 
 
-@pytest.mark.parametrize("frame", ("lab", "cell"))
+@pytest.mark.parametrize("frame", ("lab", "cell", "twist"))
 def test_shape_misfit_and_its_gradient(shape_frames, frame):
-    """The misfit to the run's own stored shapes (t = T/2, T) vanishes; from µ̄ = 1.3e-5 and
-    shear 3.6 its gradients match central differences as the other objectives'."""
+    """The misfit to the run's own stored shapes (t = T/2, T; with the twist ψ too) vanishes;
+    from µ̄ = 1.3e-5 and shear 3.6 its gradients match central differences as the other
+    objectives'."""
     tg = _shape_target(shape_frames, frame)
     truth = gradients(CELLS, SHAPE_NUM, objective="shape", target=tg, wrt=(), device="cpu")
     assert np.all(truth.value < 1e-20)                    # µm²: the stored fields themselves
@@ -239,6 +247,18 @@ def test_shape_misfit_and_its_gradient(shape_frames, frame):
         err = np.abs(res.grad[n] - fds[0][n]) / scale
         spread = np.abs(fds[0][n] - fds[1][n]) / scale
         assert np.all(err <= TOL + 2 * spread), (n, err, spread)
+
+
+@pytest.mark.parametrize("field, bad", [("rho", np.full((1, 2, 5), np.nan)),
+                                        ("z", np.zeros((1, 2, 4))), ("psi", np.zeros((1, 3, 5))),
+                                        ("times", (0.5, 0.51))])
+def test_bad_shape_targets_name_their_field(field, bad):
+    from warp_metaboly.adjoint import ShapeTarget
+    ok = dict(times=(0.5, 1.0), rho=np.ones((1, 2, 5)), z=np.zeros((1, 2, 5)),
+              psi=np.zeros((1, 2, 5)))
+    with pytest.raises(ConfigError) as e:
+        gradients(CELLS[:1], NUM, objective="shape", target=ShapeTarget(**{**ok, field: bad}))
+    assert e.value.field == f"target.{field}", e.value
 
 
 def test_shape_needs_a_target():

@@ -45,7 +45,8 @@ Objectives (per cell):
   (``centroid_z`` of the store; ``gait``'s ``speed`` of a cycle for ``cycles = 1``).
 - ``"shape"``: misfit to target generating curves (:class:`ShapeTarget`: ρ, z on the node
   grid at given times, in the lab frame or the cell's), the mean over times and nodes of
-  (ρ − ρ*)² + (z − z*)², µm² (``cycles`` is not used).
+  (ρ − ρ*)² + (z − z*)², µm², plus (ρ*(ψ − ψ*))² where the target holds the pellicle's
+  twist ψ* (``cycles`` is not used).
 - ``"power"``: mean dissipated power over the same window, nN·µm/s: the energy the steps
   dissipate (wall friction, plug, motors, gauge; :func:`step_dissipation`, the budget's
   D_friction + D_fluid + D_motor + D_gauge of ``warp_metaboly.budget``) over cycles·T.
@@ -118,8 +119,8 @@ class Gradients:
     value: np.ndarray
     grad: dict[str, np.ndarray] = field(default_factory=dict)
     valid: np.ndarray | None = None
-    #: ``objective = "shape"``: the residuals r[c] (per target time the ρ − ρ* then the
-    #: z − z* nodes; value = mean r²) and ``jacobian[name][c]`` ∂r/∂θ (residuals × the
+    #: ``objective = "shape"``: the residuals r[c] (per target time the ρ − ρ*, the z − z*
+    #: and, with a twist target, the ρ*(ψ − ψ*) nodes; value = Σ r² / (times × nodes)) and ``jacobian[name][c]`` ∂r/∂θ (residuals × the
     #: parameter's shape): the Gauss–Newton model of a least-squares fit, and its conditioning
     #: (a ``table`` pattern's σ-column means are its null space: v⁰ sees only ∂P/∂t);
     #: ``"area"``, ``"radius"``: the per-step series the value is the largest of, and its
@@ -137,11 +138,15 @@ class ShapeTarget:
     t = 0 (each a whole number of steps within the run: fixed steps whatever the period),
     ``rho`` and ``z`` (cells, n_t, n_nodes) µm on the node grid u = j/(n_nodes − 1) of the
     stored fields, ``frame`` "lab" (z as it stands) or "cell" (z from the cell's volume
-    centroid, for shapes filmed in the cell's frame)."""
+    centroid, for shapes filmed in the cell's frame). ``psi`` (optional, same shape, rad):
+    the pellicle's azimuthal rotation ψ* at the nodes — what the strips' tilt shows
+    (ρψ′ is the strips' shear) — weighed as the azimuthal displacement ρ*(ψ − ψ*) µm; in the
+    "cell" frame ψ is taken from its mean over the nodes (a rigid rotation is a gauge)."""
     times: Sequence[float]
     rho: np.ndarray
     z: np.ndarray
     frame: str = "lab"
+    psi: np.ndarray | None = None
 
 
 def parameter_value(cell: Cell, name: str) -> float:
@@ -482,14 +487,16 @@ def _check_target(target: "ShapeTarget", n_cells: int, numerics: Numerics) -> No
             np.any(np.abs(times * spc - np.round(times * spc)) > 1e-9 * spc):
         raise ConfigError("target.times", target.times, f"must be cycles in [0, "
                           f"{numerics.cycles:g}], each a multiple of 1/steps_per_cycle")
-    for name in ("rho", "z"):
+    for name in ("rho", "z") + (("psi",) if target.psi is not None else ()):
         a = np.asarray(getattr(target, name), dtype=float)
         if a.ndim != 3 or a.shape[:2] != (n_cells, times.size) or a.shape[2] < 2 or \
                 not np.all(np.isfinite(a)):
             raise ConfigError(f"target.{name}", f"shape {a.shape}", f"must be finite, (cells "
                               f"= {n_cells}, times = {times.size}, nodes >= 2)")
-    if np.shape(target.rho) != np.shape(target.z):
-        raise ConfigError("target.z", f"shape {np.shape(target.z)}", "must be rho's shape")
+    for name in ("z", "psi"):
+        a = getattr(target, name)
+        if a is not None and np.shape(a) != np.shape(target.rho):
+            raise ConfigError(f"target.{name}", f"shape {np.shape(a)}", "must be rho's shape")
 
 
 def gradients(cells: Sequence[Cell], numerics: Numerics,
@@ -645,9 +652,11 @@ def _series_objective(objective: str, series):
 
 
 def _shape_residuals(b, target: ShapeTarget, snaps) -> tuple[np.ndarray, np.ndarray]:
-    """(C, R) residuals ρ − ρ*, z − z* at the target's times and nodes (per time: the ρ then
-    the z nodes) and (C, R, P) their derivatives by u; mean r² is the shape misfit."""
+    """(C, R) residuals ρ − ρ*, z − z* (and ρ*(ψ − ψ*)) at the target's times and nodes (per
+    time: the ρ, the z, the ψ nodes) and (C, R, P) their derivatives by u; Σ r² over
+    times × nodes is the shape misfit."""
     rho_t, z_t = np.asarray(target.rho, float), np.asarray(target.z, float)
+    psi_t = None if target.psi is None else np.asarray(target.psi, float)
     C, nt, nn = rho_t.shape
     Bn = geometry.basis_matrices(b.quad.knots, geometry.node_grid(nn))[0]     # (nodes, ctrl)
     res, jac = [], []
@@ -665,14 +674,23 @@ def _shape_residuals(b, target: ShapeTarget, snaps) -> tuple[np.ndarray, np.ndar
         drho = np.einsum("nj,ckj->cnk", Bn, sc[..., geometry.RHO])
         res += [r_rho, r_z]
         jac += [drho, np.moveaxis(dz, 1, 2)]
+        if psi_t is not None:
+            psi = xc[:, :, geometry.PSI] @ Bn.T
+            dpsi = np.einsum("nj,ckj->ckn", Bn, sc[..., geometry.PSI])
+            if target.frame == "cell":
+                psi = psi - psi.mean(axis=1, keepdims=True)
+                dpsi = dpsi - dpsi.mean(axis=2, keepdims=True)
+            res.append(rho_t[:, k] * (psi - psi_t[:, k]))
+            jac.append(rho_t[:, k][:, :, None] * np.moveaxis(dpsi, 1, 2))
     return np.concatenate(res, axis=1), np.concatenate(jac, axis=1)
 
 
 def _shape_misfit(b, target: ShapeTarget, snaps):
-    """(C,) mean over times and nodes of (ρ − ρ*)² + (z − z*)² (µm²), (C, P) its derivatives
-    by u, and the residuals and their derivatives it is made of (:func:`_shape_residuals`)."""
+    """(C,) mean over times and nodes of (ρ − ρ*)² + (z − z*)² [+ (ρ*(ψ − ψ*))²] (µm²), (C, P)
+    its derivatives by u, and the residuals and their derivatives it is made of
+    (:func:`_shape_residuals`)."""
     r, J = _shape_residuals(b, target, snaps)
-    n = r.shape[1] // 2
+    n = np.asarray(target.rho).shape[1] * np.asarray(target.rho).shape[2]
     return np.sum(r * r, axis=1) / n, 2.0 * np.einsum("cr,crk->ck", r, J) / n, r, J
 
 
