@@ -33,6 +33,8 @@
 #   precision   the phase spec's d-slice in float32 and float64 (one sweep; the convergence table)
 #   limits      the SI's limits at the default resolution (benchmarks/gpu_limits.py)
 #   share2      sweeps/quick.toml with 2 Dask workers sharing the GPU and with none (Multi-GPU)
+#   adjoint     bench gradient-check (4 objectives x 11 parameters against central differences)
+#               and bench adjoint --cells 64 (the gradients' cost against the forward run)
 # STAGE_LIMIT (seconds, default 240) caps each stage; NAME=SECONDS overrides one, e.g.
 # `bash benchmarks/gpu_session.sh smoke=60 scale=200`.
 set -uo pipefail
@@ -134,6 +136,9 @@ PY
       { time $WM sweep /tmp/slice.toml --out /tmp/slice.zarr --overwrite --device ${DEV%%:*}; } 2>&1 | tail -6
       $WM plot /tmp/slice.zarr --out "$OUT" --kind convergence ;;
     limits) python benchmarks/gpu_limits.py "$OUT/limits.json" --device $DEV ;;
+    adjoint)   # every scalar gradient against central differences on the device, then its cost
+        $WM bench gradient-check --objective speed power area radius --device $DEV --out "$OUT"
+        $WM bench adjoint --cells 64 --device $DEV --out "$OUT" ;;
     share2)
       { time $WM sweep sweeps/quick.toml --out /tmp/q1.zarr --overwrite --device ${DEV%%:*}; } 2>&1 | tail -4
       { time $WM sweep sweeps/quick.toml --out /tmp/q2.zarr --overwrite --device ${DEV%%:*} --workers 2; } 2>&1 | tail -4

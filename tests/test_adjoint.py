@@ -8,48 +8,26 @@ import dataclasses
 import numpy as np
 import pytest
 
+from warp_metaboly import gradient_check
 from warp_metaboly.adjoint import SCALARS, gradients, parameter_value
 from warp_metaboly.budget import power_budget
 from warp_metaboly.errors import ConfigError
-from warp_metaboly.params import Activation, Cell, Numerics
+from warp_metaboly.fit import with_value
+from warp_metaboly.params import Activation, Cell
 from warp_metaboly.simulate import simulate
 
-# tight Newton tolerances, so that the forward run's differences resolve 1e-5 of a gradient
-NUM = Numerics(n_el=16, steps_per_cycle=40, cycles=1.0, output_every=40, squeeze_cycles=0.25,
-               ramp_cycles=0.25, xtol=1e-10, translation_rtol=1e-10)
-# wavelength 1.1: the default 1.0 is the lower bound, where a central difference cannot go
-ACT = Activation(wavelength=1.1)
-CONFINEMENTS = (0.875, 1.0, 1.375, None)
-CELLS = [Cell(confinement=d, activation=ACT) for d in CONFINEMENTS]
-# relative steps of the forward differences: small where the pattern moves the motor's clip
-# point (v⁰ = clip(…, ±v_max) makes the run piecewise smooth in the pattern), larger for K
-# (its effect on the speed is ~1e-5 of it, under the run's rounding at 1e-4)
-FD_STEP = {**dict.fromkeys(SCALARS, 1e-4), "K": 1e-3, "activation.shear": 1e-6, "activation.width": 1e-6,
-           "activation.wavelength": 1e-6}
-TOL = 1e-5
-# The power at d = 1.375, in and out of a stiff contact (δ = 0.1 µm) every cycle, is resolved
-# to ~1e-3 only: its tangent moves by 3e-4 between relative steps 3e-6 and 3e-5, its forward
-# differences by up to 4e-3 between h and h/2 (docs/model.md, "Gradients")
-ROUGH = {("power", 1.375): 2e-3}
-
-
-def _with(cell, name, value):
-    if name.startswith("activation."):
-        act = dataclasses.replace(cell.activation, **{name.split(".", 1)[1]: value})
-        return dataclasses.replace(cell, activation=act)
-    return dataclasses.replace(cell, **{name: value})
+# the check's scene (tight Newton tolerances, so that the forward run's differences resolve
+# 1e-5 of a gradient), steps and tolerances: warp_metaboly.gradient_check
+NUM = gradient_check.NUMERICS
+ACT = gradient_check.ACTIVATION
+CONFINEMENTS = gradient_check.CONFINEMENTS
+CELLS = gradient_check.cells()
+FD_STEP, TOL = gradient_check.FD_STEP, gradient_check.TOL
+_with = with_value
 
 
 def _central(objective: str, shrink: float) -> dict:
-    """Central differences of the forward run for every parameter, in one batch."""
-    cells = [_with(c, name, parameter_value(c, name) * (1 + s * FD_STEP[name] * shrink))
-             for name in SCALARS for s in (1, -1) for c in CELLS]
-    run = gradients(cells, NUM, objective=objective, wrt=(), device="cpu")
-    assert run.valid.all()
-    v = run.value.reshape(len(SCALARS), 2, len(CELLS))
-    return {name: (v[k, 0] - v[k, 1]) / (2 * FD_STEP[name] * shrink *
-                                         np.array([parameter_value(c, name) for c in CELLS]))
-            for k, name in enumerate(SCALARS)}
+    return gradient_check.central(objective, shrink, "cpu")
 
 
 @pytest.fixture(scope="module", params=("speed", "power", "area", "radius"))   # "shape": below
@@ -91,12 +69,8 @@ def test_gradient_matches_differences(objective, result, differences, name):
     :data:`ROUGH` where that is not reached."""
     fd, fd2 = differences[0][name], differences[1][name]
     g = result.grad[name]
-    theta = np.array([parameter_value(c, name) for c in CELLS])
-    scale = np.maximum(np.abs(fd), 1e-2 * np.abs(result.value) / np.abs(theta))
-    err = np.abs(g - fd) / scale
-    spread = np.abs(fd - fd2) / scale
-    tol = np.array([ROUGH.get((objective, d), TOL) for d in CONFINEMENTS])
-    assert np.all(err <= tol + 2 * spread), (name, err, spread)
+    c = gradient_check.compare(objective, g, result.value, fd, fd2, name)
+    assert np.all(c["ok"]), (name, c["error"], c["spread"])
     if name in ("mu_bar", "zeta"):
         assert g[-1] == 0.0             # no wall, no friction, no plug: exactly no effect
 

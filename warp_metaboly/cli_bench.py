@@ -1,4 +1,4 @@
-"""``warp-metaboly bench stress | work-precision | throughput | scale | adjoint [options] [--out DIR] [--device D]``.
+"""``warp-metaboly bench stress | work-precision | throughput | scale | adjoint | gradient-check [options] [--out DIR] [--device D]``.
 
 Benchmarks are commands, not timed tests: each prints its table and writes JSON (and a
 Markdown table or PNG) into ``--out``.
@@ -36,6 +36,16 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     a.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda:0 "
                                                   "when present)")
     a.set_defaults(func=run_adjoint_cmd)
+    gc = sub.add_parser("gradient-check", help="every scalar parameter's gradient of each "
+                                               "objective against central differences, on a "
+                                               "device (warp_metaboly.gradient_check)")
+    gc.add_argument("--objective", nargs="+", default=["speed", "power"],
+                    choices=("speed", "power", "area", "radius"),
+                    help="objectives to check (default: speed power)")
+    gc.add_argument("--out", default="bench_gradient_check", help="output directory")
+    gc.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda:0 "
+                                                   "when present)")
+    gc.set_defaults(func=run_gradient_check_cmd)
     w = sub.add_parser("work-precision", help="error of the gait (speed per cycle, final "
                                               "shape) against wall time per knob")
     w.add_argument("--subset", choices=("full", "ci"), default="full",
@@ -115,6 +125,18 @@ def run_adjoint_cmd(args) -> int:
           f"{rep['valid_cells']} cells valid")
     print(f"written: {rep['file']} ({rep['device']})")
     return 0
+
+
+def run_gradient_check_cmd(args) -> int:
+    quiet_warp()
+    from .gradient_check import SCALARS, run_check
+    rep = run_check(args.objective, device_arg(args.device), args.out)
+    for obj, o in rep["objectives"].items():
+        worst = max(SCALARS, key=lambda n: max(o["parameters"][n]["error"]))
+        print(f"{obj}: {len(SCALARS)} parameters, {len(rep['confinements'])} confinements, largest "
+              f"error {o['max_error']:.2e} ({worst}), {'passed' if o['passed'] else 'FAILED'}")
+    print(f"{rep['wall_s']:.1f} s; written: {rep['file']} ({rep['device']})")
+    return 0 if rep["passed"] else 1
 
 
 def run_scale_cmd(args) -> int:
