@@ -42,8 +42,8 @@ S_T, S_RWALL, S_RAMP, S_CG, S_BDOT, S_CGPSI = range(6)
 NS = 6
 # per-cell reductions (float64)
 (R_VAL, R_VOL, R_Q, R_LAMV, R_LAMQ, R_MZ, R_MPSI, R_ELOC, R_AEFF, R_FFRIC, R_E,
- R_AREA, R_ZC, R_CONTACT) = range(14)
-NR = 14
+ R_AREA, R_ZC, R_CONTACT, R_ABS) = range(15)
+NR = 15
 # local quantities ξ at a point: (ρ, ρ', ρ'', z, z', z'', ψ, ψ', γ); field and derivative order
 XI_FIELD = (0, 0, 0, 1, 1, 1, 2, 2, 3)
 XI_DERIV = (0, 1, 2, 0, 1, 2, 0, 1, 0)
@@ -655,10 +655,12 @@ def eval_kernels(dtype, features: Features):
         if mask[c] == 0:
             return
         el = f64(0.0)
+        ab = f64(0.0)
         vol = f64(0.0)
         Q = f64(0.0)
         for q in range(nq):
             el += f64(e_loc[c, q])
+            ab += wp.abs(f64(e_loc[c, q]))
             vol += f64(e_vol[c, q])
             if wp.static(PLUG):
                 Q += f64(e_flow[c, q])
@@ -688,6 +690,9 @@ def eval_kernels(dtype, features: Features):
         red[c, R_MZ] = mz
         red[c, R_MPSI] = mp
         red[c, R_ELOC] = el
+        # the scale of R's rounding: the magnitudes it is summed from (the motors' work is
+        # negative, so |R| alone can be far below it)
+        red[c, R_ABS] = ab + (val - el)
 
     @wp.func
     def field_of(a: int):

@@ -21,6 +21,7 @@ discretization and moved a contact run 0.6 µm off the float64 one (tests/test_s
 """
 
 import collections
+import math
 import functools
 
 import numpy as np
@@ -147,7 +148,7 @@ def _step_kernels(dtype):
                   redt: wp.array2d(dtype=f64), gt: wp.array2d(dtype=dtype),
                   d: wp.array2d(dtype=dtype), info: wp.array2d(dtype=f64),
                   alpha: wp.array(dtype=f64), accepted: wp.array(dtype=wp.int32),
-                  status: wp.array(dtype=wp.int32), eps_f: f64, xtol: f64):
+                  status: wp.array(dtype=wp.int32), eps_f: f64, eps_floor: f64, xtol: f64):
         """Armijo on R, or — where the decrease is below the rounding of R — a decrease of
         the directional derivative (docs/solver.md: function differences near machine
         precision are invisible)."""
@@ -174,9 +175,18 @@ def _step_kernels(dtype):
             alpha[c] = a * f64(0.5)
             if a < f64(1e-10):
                 pending[c] = 0
-                # no decrease visible in R or in its slope: at the rounding floor this is
-                # convergence (the deformation correction is already below xtol), else failure
-                if info[c, L.I_DMAX] <= xtol and wp.abs(dphi0) <= eps_f * wp.abs(phi0):
+                # no decrease visible in R or in its slope: where the Newton model's decrease
+                # |g·d| = dᵀHd is below the rounding of R (eps_floor times the magnitudes R
+                # is summed from), the correction is invisible in the
+                # energy norm and the state is a minimizer to R's precision — in float64
+                # convergence whatever the correction's size (at n_el 1024 it stalls at
+                # ~1e-7 µm on the pole's controls); float32's R is too coarse for that (its
+                # plateaus sit ~1 µm off float64's state), so there the correction must be
+                # below xtol too (else the float64 rescue takes the step); else failure
+                floor = wp.abs(dphi0) <= eps_floor * wp.max(wp.abs(phi0), red[c, A.R_ABS])
+                if wp.static(dtype != wp.float64):
+                    floor = floor and info[c, L.I_DMAX] <= xtol
+                if floor:
                     status[c] = ST_CONVERGED
                 else:
                     status[c] = ST_LINESEARCH_FAILED
@@ -388,6 +398,9 @@ class StepSolver:
         eps = float(np.finfo(batch.np_dtype).eps)
         self.eps = eps
         self.eps_f = 50.0 * eps
+        # R's rounding at the convergence floor: the points' own (eps_f) plus the sum's over
+        # nq points, which grows like √nq (at n_el 1024 × 16 points it is ~30 ε|R|)
+        self.eps_floor = (50.0 + math.sqrt(batch.nq)) * eps
         num = batch.numerics
         scale = max(c.a for c in batch.cells)
         self.xtol = max(num.xtol, 10.0 * eps * scale)
@@ -794,7 +807,7 @@ class StepSolver:
         self.evaluate("xtrial", "gtrial", "redtrial", mask=self.pending)
         self._launch(SK["k_ls_test"], C, [self.pending, n, b["red"], b["redtrial"],
                      b["gtrial"], b["d"], self.info, self.alpha, self.accepted,
-                     self.status, self.eps_f, self.xtol])
+                     self.status, self.eps_f, self.eps_floor, self.xtol])
         self._launch(SK["k_take"], (C, n), [self.accepted, b["xtrial"], b["gtrial"], b["x"], b["g"]])
         self._launch(SK["k_take_red"], C, [self.accepted, b["redtrial"], b["red"], self.iters])
 
