@@ -47,7 +47,10 @@ the narrowest tube (d = 0.6, k = 198) the friction-locked squeezed cell is harde
 Graded, one step needs 55 Newton iterations (it finishes with ``max_iter`` 100; sub-steps
 do not help); at T/2000 it fails with ``max_iter`` 400 too, for every k from 60 to 200, and
 k = 30 recovers at 2.9 %: the squeezed cell cannot slide on the wall and its locked motors
-creep to shears γ of −0.48…3.28 (1.0…2.4 at the SI's friction). The table holds for the default cell; other moduli or rest shapes press
+creep to shears γ of −0.48…3.28 (1.0…2.4 at the SI's friction). At the failing step its poles
+fold through the axis: the ρ controls next to both poles are negative (−0.021, −0.014 µm,
+graded), where z′/(ρs) diverges and Newton stalls; refusing such trials fails every d = 0.6
+scene of those numerics, so the step's minimizer lies past the axis (docs/status.md). The table holds for the default cell; other moduli or rest shapes press
 differently (10·D penetrates 1.78 % at d = 0.875 where the default does 1.60 %): the stored
 ``max_radius`` against the wall, or :func:`warp_metaboly.params.check_contact_calibration`,
 tells a run's penetration.
