@@ -106,8 +106,12 @@ def test_racing_processes_never_overlap(tmp_path, n_procs):
 
 def test_the_race_finds_the_overlaps_of_a_create_then_write_lock(tmp_path):
     """Control: the same race against the lock this one replaced has processes inside
-    together (measured: in most rounds)."""
-    entered, overlaps, refused = _race(tmp_path, 4, 100, kind="create-then-write")
+    together (measured: in most races of 100 rounds; on a 2-core machine busy with another
+    run, one race found none, so up to 5 races are run)."""
+    for _ in range(5):
+        entered, overlaps, refused = _race(tmp_path, 4, 100, kind="create-then-write")
+        if overlaps > 0:
+            break
     assert overlaps > 0
 
 
