@@ -88,3 +88,16 @@ def test_a_small_batch_on_a_default_gpu_gets_a_note_and_an_explicit_device_does_
     assert cli.main(["sweep", str(spec), "--out", str(tmp_path / "s2.zarr"),
                      "--device", "cpu"]) == 0
     assert seen[1:] == [(2, "cpu")]
+
+
+def test_a_narrow_tube_at_coarse_spans_gets_the_squeeze_note():
+    from warp_metaboly.resolution import SQUEEZE_MIN_N_EL, notes, squeeze_points
+    ds = [0.6, 0.6, 0.64, 0.65, 1.0, None]
+    n = [12, SQUEEZE_MIN_N_EL, 16, 12, 12, 12]
+    assert squeeze_points(ds, n) == [0, 2]
+    note = notes(ds, n)
+    assert "2 point(s) at d_cap/d_cell 0.6, 0.64" in note and "fold through the axis" in note
+    assert f"n_el = {SQUEEZE_MIN_N_EL}" in note and "\n" not in note
+    both = notes([1.6, 0.6], [12, 12]).split("\n")
+    assert len(both) == 2 and "contact onset" in both[0] and "fold" in both[1]
+    assert notes([1.0, 0.9], [12, 12]) is None

@@ -21,6 +21,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="full: 245 scenes (default); ci: 8 small scenes")
     s.add_argument("--numerics", nargs="+", default=None,
                    help="only these numerics groups (dt=T/20 dt=T/100 dt=T/2000 graded f32)")
+    s.add_argument("--n-el", type=int, default=None,
+                   help="knot spans of every group (default: 20 full, 6 ci)")
     s.add_argument("--out", default="bench_stress", help="output directory")
     s.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda:0 "
                                                   "when present)")
@@ -213,7 +215,7 @@ def run_stress_cmd(args) -> int:
     from .stress import run_stress
     device = device_arg(args.device)
     try:
-        rep = run_stress(args.subset, args.out, device, groups=args.numerics)
+        rep = run_stress(args.subset, args.out, device, groups=args.numerics, n_el=args.n_el)
     except ValueError as e:
         print(f"warp-metaboly bench stress: {e}", file=sys.stderr)
         return 2

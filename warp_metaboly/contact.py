@@ -12,7 +12,7 @@ cell gives way less), so the rule is read off a measured table of the worst pene
 (max ρ − r)/r against d_cap/d_cell and k (δ = 0.1 µm), :data:`TABLE_PENETRATION`, measured
 by ``python benchmarks/contact_calibration.py penetration``
 (``benchmarks/results/contact_penetration_cpu.json``; the default cell, CPU, float64;
-the worse of two numerics: the stress matrix's n_el 12, T/100, preparation 0.25 + 0.25
+the worse of two numerics: n_el 12, T/100, preparation 0.25 + 0.25
 cycles, 0.5 cycles; and the default n_el 20, T/100, preparation 0.5 + 1, one cycle; n_el 40
 penetrates less: 1.05 % against 1.26 % at d = 0.6, k = 300). At k = 1 nN/µm it is 11.2 % at
 d = 0.6, 2.29 % at 0.8, 1.60 % at 0.875 and 1.42 % at 1.0; below d ≈ 0.8 it is set by the
@@ -50,7 +50,9 @@ k = 30 recovers at 2.9 %: the squeezed cell cannot slide on the wall and its loc
 creep to shears γ of −0.48…3.28 (1.0…2.4 at the SI's friction). At the failing step its poles
 fold through the axis: the ρ controls next to both poles are negative (−0.021, −0.014 µm,
 graded), where z′/(ρs) diverges and Newton stalls; refusing such trials fails every d = 0.6
-scene of those numerics, so the step's minimizer lies past the axis (docs/status.md). The table holds for the default cell; other moduli or rest shapes press
+scene of those numerics, so the step's minimizer lies past the axis. That is the stress
+matrix's former n_el 12 (and 16): from n_el 20, the default, these scenes finish
+(:mod:`warp_metaboly.resolution`). The table holds for the default cell; other moduli or rest shapes press
 differently (10·D penetrates 1.78 % at d = 0.875 where the default does 1.60 %): the stored
 ``max_radius`` against the wall, or :func:`warp_metaboly.params.check_contact_calibration`,
 tells a run's penetration.

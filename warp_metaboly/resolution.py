@@ -1,4 +1,4 @@
-"""Where the default resolution is known to be too coarse, said before a run starts.
+"""Where a resolution is known to be too coarse, said before a run starts.
 
 The default ``n_el`` (20) was chosen by ``bench work-precision`` at d_cap/d_cell = 1.0, where
 it gives ≤ 1 % speed error. It is not enough where the bulge only just reaches the wall: the
@@ -21,6 +21,14 @@ So a wall with d in :data:`EDGE_CONFINEMENT` at n_el < :data:`EDGE_MIN_N_EL` get
 beyond d ≈ 1.65 the speed converges to 2 % only at n_el 256 with Δt = T/800 and 16 Gauss
 points per span (``sweeps/edge_convergence.toml``), which the note says too. It is advice, not
 a refusal: a coarse survey is a legitimate thing to run.
+
+The narrowest tubes need resolution too. Below d_cap/d_cell = :data:`SQUEEZE_CONFINEMENT` the
+contact stiffness chosen per cell (``contact = "auto"``, ≥ 53 nN/µm) squeezes the cell hard
+enough that coarse spans fold its poles through the axis: the ρ controls next to the poles turn
+negative, where z′/(ρs) diverges and Newton stalls. Measured at d = 0.6, µ̄ = 1e-2, T/2000 (the
+stress matrix's scene): n_el 12 and 16 fail (controls down to −0.11 µm), n_el 20 and 24
+finish; at d = 0.65, n_el 12 the controls reach −3e-4 µm and the run just finishes. A wall
+narrower than that at n_el < :data:`SQUEEZE_MIN_N_EL` gets a note as well.
 """
 from __future__ import annotations
 
@@ -58,14 +66,48 @@ def edge_note(confinements: Sequence[float | None], n_el: Sequence[int]) -> str 
             f"(warp_metaboly.resolution).")
 
 
+#: below this d_cap/d_cell coarse spans fold the squeezed cell's poles (module doc)
+SQUEEZE_CONFINEMENT = 0.65
+#: the n_el from which d = 0.6 finishes (module doc)
+SQUEEZE_MIN_N_EL = 20
+
+
+def squeeze_points(confinements: Sequence[float | None], n_el: Sequence[int]) -> list[int]:
+    """Indices of the points whose wall squeezes the cell and whose n_el is too coarse."""
+    return [i for i, (d, n) in enumerate(zip(confinements, n_el))
+            if d is not None and d < SQUEEZE_CONFINEMENT and n < SQUEEZE_MIN_N_EL]
+
+
+def squeeze_note(confinements: Sequence[float | None], n_el: Sequence[int]) -> str | None:
+    """A note for the points :func:`squeeze_points` finds, or None."""
+    idx = squeeze_points(confinements, n_el)
+    if not idx:
+        return None
+    ds = sorted({round(float(confinements[i]), 4) for i in idx})
+    ns = sorted({int(n_el[i]) for i in idx})
+    shown = ", ".join(f"{d:g}" for d in ds[:6]) + (", …" if len(ds) > 6 else "")
+    return (f"note: {len(idx)} point(s) at d_cap/d_cell {shown} run at n_el "
+            f"{'/'.join(map(str, ns))}; below d {SQUEEZE_CONFINEMENT:g} the squeezed cell's "
+            f"poles can fold through the axis on coarse spans, and steps fail (d = 0.6 at "
+            f"1000x the SI's friction: n_el 12 and 16 fail, 20 and 24 finish). Set "
+            f"[numerics] n_el = {SQUEEZE_MIN_N_EL} or more for these points "
+            f"(warp_metaboly.resolution).")
+
+
+def notes(confinements: Sequence[float | None], n_el: Sequence[int]) -> str | None:
+    """:func:`edge_note` and :func:`squeeze_note`, one per line, or None."""
+    found = [n for n in (edge_note(confinements, n_el), squeeze_note(confinements, n_el)) if n]
+    return "\n".join(found) or None
+
+
 def cells_note(cells, numerics) -> str | None:
-    """:func:`edge_note` for a batch of cells sharing one ``numerics``."""
-    return edge_note([c.wall_confinement for c in cells], [numerics.n_el] * len(cells))
+    """:func:`notes` for a batch of cells sharing one ``numerics``."""
+    return notes([c.wall_confinement for c in cells], [numerics.n_el] * len(cells))
 
 
 def spec_note(spec) -> str | None:
-    """:func:`edge_note` for every point of a sweep spec (per-block numerics included)."""
+    """:func:`notes` for every point of a sweep spec (per-block numerics included)."""
     cells = spec.config.cells
     n = spec.n_cells
     ds = [cells[p % n].wall_confinement for p in range(spec.n_points)]
-    return edge_note(ds, [spec.numerics_of(p).n_el for p in range(spec.n_points)])
+    return notes(ds, [spec.numerics_of(p).n_el for p in range(spec.n_points)])

@@ -11,9 +11,13 @@ cells
     for the default cell); below it a cell is refused as bad input, not simulated. Every
     cell takes the contact stiffness of ``contact = "auto"`` (:mod:`warp_metaboly.contact`:
     198 nN/µm at 0.6, 1 from 0.85 on), recorded per scene as ``k_contact``.
-numerics (n_el = 12, preparation 0.25 + 0.25 cycles, then 0.5 cycles)
+numerics (n_el = 20, the default; preparation 0.25 + 0.25 cycles, then 0.5 cycles)
     Δt = T/20, T/100, T/2000; T/100 with elements graded toward the poles (pole_grading
-    0.6); T/100 in float32.
+    0.6); T/100 in float32. ``n_el`` sets another resolution: at 12 the six d = 0.6 scenes
+    at 1000× the SI's friction with T/2000 or pole grading fail, because the squeezed cell
+    folds its poles through the axis on coarse spans (16 fails at T/2000 too; 20 and 24
+    finish; :mod:`warp_metaboly.resolution`), at no saving in wall time (107.1 against 107.5
+    s, CPU).
 
 ``"ci"`` is a subset of 8 scenes at n_el = 6 that runs in CI. Per scene: ``outcome``
 (``finished``: every step converged; ``recovered``: some needed sub-steps; ``failed``: frozen
@@ -59,8 +63,8 @@ class Scene:
     numerics_name: str
 
 
-def _numerics(subset: str) -> dict[str, Numerics]:
-    n_el = 12 if subset == "full" else 6
+def _numerics(subset: str, n_el: int | None = None) -> dict[str, Numerics]:
+    n_el = n_el or (20 if subset == "full" else 6)
     cyc = 0.5 if subset == "full" else 0.25
     base = dict(n_el=n_el, squeeze_cycles=0.25, ramp_cycles=0.25, cycles=cyc, n_nodes=33)
     out = {"dt=T/20": Numerics(steps_per_cycle=20, output_every=1, **base),
@@ -199,10 +203,13 @@ def _fmt(x) -> str:
 
 
 def run_stress(subset: str = "full", out_dir: str | None = None, device: str = "cpu",
-               log=print, groups=None) -> dict:
-    """Run the matrix; returns ``{"device", "subset", "summary", "scenes": [...]}`` and, with
-    ``out_dir``, writes ``stress.json`` and ``stress.md`` there."""
-    nums = _numerics(subset)
+               log=print, groups=None, n_el: int | None = None) -> dict:
+    """Run the matrix (every group at ``n_el`` when given); returns ``{"device", "subset",
+    "summary", "scenes": [...]}`` and, with ``out_dir``, writes ``stress.json`` and
+    ``stress.md`` there."""
+    if n_el is not None and not (isinstance(n_el, int) and 4 <= n_el <= 2048):
+        raise ValueError(f"n_el = {n_el!r}: must be an integer in [4, 2048]")
+    nums = _numerics(subset, n_el)
     if groups:
         unknown = [g for g in groups if g not in nums]
         if unknown:
