@@ -49,3 +49,14 @@ def projected(x, n_ctrl):
 def step_args(cell, num, step=STEP):
     dt = cell.activation.period / num.steps_per_cycle
     return (step + 1) * dt, dt
+
+
+def load_benchmark(name: str):
+    """The module of the script ``benchmarks/<name>.py`` (scripts, not a package)."""
+    import importlib.util
+    from pathlib import Path
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod

@@ -2,21 +2,17 @@
 constraints — the design lowers the unconfined area change below the default's while the
 bulge stays at or above its target (a coarse problem: n_el 8, T/20, one cycle)."""
 import dataclasses
-import importlib.util
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "gait_design.py"
+from helpers import load_benchmark
 
 
 @pytest.fixture(scope="module")
 def gd():
-    spec = importlib.util.spec_from_file_location("gait_design", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load_benchmark("gait_design")
     mod.DESIGN = dataclasses.replace(mod.DESIGN, n_el=8, steps_per_cycle=20, cycles=1.0,
                                      output_every=20, squeeze_cycles=0.25, ramp_cycles=0.25)
     return mod

@@ -12,7 +12,7 @@ import pytest
 from warp_metaboly.params import ConfigError
 from warp_metaboly.sweep import load_sweep, plan_batches, point_coords, run_sweep
 
-from helpers import TINY_SWEEP_NUMERICS
+from helpers import TINY_SWEEP_NUMERICS, load_benchmark
 
 TINY = """
 description = "tiny sweep for the tests"
@@ -557,12 +557,7 @@ def test_every_shipped_spec_loads_and_plans_as_its_table_row_says():
 
 def _compare_stores():
     """benchmarks/compare_stores.py as a module (a script, not part of the package)."""
-    import importlib.util
-    path = os.path.join(os.path.dirname(__file__), "..", "benchmarks", "compare_stores.py")
-    spec = importlib.util.spec_from_file_location("compare_stores", path)
-    cs = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(cs)
-    return cs
+    return load_benchmark("compare_stores")
 
 
 HERE = os.path.join(os.path.dirname(__file__), "..")

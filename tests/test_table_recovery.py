@@ -1,21 +1,16 @@
 """benchmarks/table_recovery.py: a ``table`` activation pattern is recovered from the shapes of
 an unconfined cell (outlines and the pellicle's twist) by least squares on the Gauss–Newton
 model of ``objective = "shape"`` — a coarse problem (n_el 10, T/20, a 4 × 5 table)."""
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "table_recovery.py"
+from helpers import load_benchmark
 
 
 @pytest.fixture(scope="module")
 def tr():
-    spec = importlib.util.spec_from_file_location("table_recovery", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("table_recovery")
 
 
 def test_outlines_and_twist_recover_the_table_to_5_percent(tr, tmp_path):

@@ -48,16 +48,20 @@ def edge_points(confinements: Sequence[float | None], n_el: Sequence[int]) -> li
             if d is not None and lo <= d <= hi and n < EDGE_MIN_N_EL]
 
 
+def _which(confinements, n_el, idx: list[int]) -> str:
+    """The note's opening: how many points, their confinements and n_el."""
+    ds = sorted({round(float(confinements[i]), 4) for i in idx})
+    ns = sorted({int(n_el[i]) for i in idx})
+    shown = ", ".join(f"{d:g}" for d in ds[:6]) + (", …" if len(ds) > 6 else "")
+    return f"note: {len(idx)} point(s) at d_cap/d_cell {shown} run at n_el {'/'.join(map(str, ns))}"
+
+
 def edge_note(confinements: Sequence[float | None], n_el: Sequence[int]) -> str | None:
     """A one-paragraph note for the points :func:`edge_points` finds, or None."""
     idx = edge_points(confinements, n_el)
     if not idx:
         return None
-    ds = sorted({round(float(confinements[i]), 4) for i in idx})
-    ns = sorted({int(n_el[i]) for i in idx})
-    shown = ", ".join(f"{d:g}" for d in ds[:6]) + (", …" if len(ds) > 6 else "")
-    return (f"note: {len(idx)} point(s) at d_cap/d_cell {shown} run at n_el "
-            f"{'/'.join(map(str, ns))}; near contact onset (d {EDGE_CONFINEMENT[0]:g}–"
+    return (f"{_which(confinements, n_el, idx)}; near contact onset (d {EDGE_CONFINEMENT[0]:g}–"
             f"{EDGE_CONFINEMENT[1]:g}) the speed is resolution-limited below n_el "
             f"{EDGE_MIN_N_EL} (default activation at d = 1.6: 0.26 body lengths/cycle at "
             f"n_el 20 against 0.52 converged; beyond d ≈ 1.65 within 2 % only from n_el 256 "
@@ -83,11 +87,7 @@ def squeeze_note(confinements: Sequence[float | None], n_el: Sequence[int]) -> s
     idx = squeeze_points(confinements, n_el)
     if not idx:
         return None
-    ds = sorted({round(float(confinements[i]), 4) for i in idx})
-    ns = sorted({int(n_el[i]) for i in idx})
-    shown = ", ".join(f"{d:g}" for d in ds[:6]) + (", …" if len(ds) > 6 else "")
-    return (f"note: {len(idx)} point(s) at d_cap/d_cell {shown} run at n_el "
-            f"{'/'.join(map(str, ns))}; below d {SQUEEZE_CONFINEMENT:g} the squeezed cell's "
+    return (f"{_which(confinements, n_el, idx)}; below d {SQUEEZE_CONFINEMENT:g} the squeezed cell's "
             f"poles can fold through the axis on coarse spans, and steps fail (d = 0.6 at "
             f"1000x the SI's friction: n_el 12 and 16 fail, 20 and 24 finish). Set "
             f"[numerics] n_el = {SQUEEZE_MIN_N_EL} or more for these points "
