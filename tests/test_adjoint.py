@@ -23,7 +23,6 @@ ACT = gradient_check.ACTIVATION
 CONFINEMENTS = gradient_check.CONFINEMENTS
 CELLS = gradient_check.cells()
 FD_STEP, TOL = gradient_check.FD_STEP, gradient_check.TOL
-_with = with_value
 
 
 def _central(objective: str, shrink: float) -> dict:
@@ -201,14 +200,14 @@ def test_shape_misfit_and_its_gradient(shape_frames, frame):
     tg = _shape_target(shape_frames, frame)
     truth = gradients(CELLS, SHAPE_NUM, objective="shape", target=tg, wrt=(), device="cpu")
     assert np.all(truth.value < 1e-20)                    # µm²: the stored fields themselves
-    cells = [_with(_with(c, "mu_bar", 1.3e-5), "activation.shear", 3.6) for c in CELLS]
+    cells = [with_value(with_value(c, "mu_bar", 1.3e-5), "activation.shear", 3.6) for c in CELLS]
     res = gradients(cells, SHAPE_NUM, objective="shape", target=tg, wrt=SHAPE_NAMES,
                     device="cpu")
     assert np.all(res.value > 1e-4)
     tg2 = _shape_target(shape_frames, frame, copies=2 * len(SHAPE_NAMES))
     fds = []
     for shrink in (1.0, 0.5):
-        batch = [_with(c, n, parameter_value(c, n) * (1 + s * FD_STEP[n] * shrink))
+        batch = [with_value(c, n, parameter_value(c, n) * (1 + s * FD_STEP[n] * shrink))
                  for n in SHAPE_NAMES for s in (1, -1) for c in cells]
         v = gradients(batch, SHAPE_NUM, objective="shape", target=tg2, wrt=(),
                       device="cpu").value.reshape(len(SHAPE_NAMES), 2, len(cells))
@@ -301,7 +300,7 @@ def test_series_objectives_are_the_stores_and_their_gradients_match_differences(
     np.testing.assert_allclose(res.residual, series, rtol=1e-12, atol=1e-13)
     np.testing.assert_allclose(res.value, value, rtol=1e-12)
     h = 1e-6
-    cells = [_with(c, name, parameter_value(c, name) * (1 + s * h))
+    cells = [with_value(c, name, parameter_value(c, name) * (1 + s * h))
              for name in SERIES_WRT for s in (1, -1) for c in SERIES_CELLS]
     fd = gradients(cells, SERIES_NUM, objective=obj, wrt=(), device="cpu")
     assert fd.valid.all()

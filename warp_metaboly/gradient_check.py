@@ -39,18 +39,16 @@ TOL = 1e-5
 #: to ~1e-3 only: its tangent moves by 3e-4 between relative steps 3e-6 and 3e-5, its forward
 #: differences by up to 4e-3 between h and h/2 (docs/model.md, "Gradients")
 ROUGH = {("power", 1.375): 2e-3}
-OBJECTIVES = ("speed", "power", "area", "radius")
 
 
 def cells() -> list[Cell]:
     return [Cell(confinement=d, activation=ACTIVATION) for d in CONFINEMENTS]
 
 
-def central(objective: str, shrink: float, device: str, names: Sequence[str] = SCALARS,
-            base: Sequence[Cell] | None = None) -> dict[str, np.ndarray]:
-    """Central differences of the forward run's ``objective`` by every parameter of ``names``
-    at relative steps FD_STEP·``shrink``, all copies of the cells in one batch."""
-    base = cells() if base is None else list(base)
+def central(objective: str, shrink: float, device: str) -> dict[str, np.ndarray]:
+    """Central differences of the forward run's ``objective`` by every parameter of
+    :data:`SCALARS` at relative steps FD_STEP·``shrink``, all copies of the cells in one batch."""
+    base, names = cells(), SCALARS
     batch = [with_value(c, n, parameter_value(c, n) * (1 + s * FD_STEP[n] * shrink))
              for n in names for s in (1, -1) for c in base]
     run = gradients(batch, NUMERICS, objective=objective, wrt=(), device=device)

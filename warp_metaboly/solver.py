@@ -21,8 +21,8 @@ discretization and moved a contact run 0.6 µm off the float64 one (tests/test_s
 """
 
 import collections
-import math
 import functools
+import math
 
 import numpy as np
 import warp as wp

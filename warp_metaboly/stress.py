@@ -207,9 +207,7 @@ def run_stress(subset: str = "full", out_dir: str | None = None, device: str = "
     """Run the matrix (every group at ``n_el`` when given); returns ``{"device", "subset",
     "summary", "scenes": [...]}`` and, with ``out_dir``, writes ``stress.json`` and
     ``stress.md`` there."""
-    if n_el is not None and not (isinstance(n_el, int) and 4 <= n_el <= 2048):
-        raise ValueError(f"n_el = {n_el!r}: must be an integer in [4, 2048]")
-    nums = _numerics(subset, n_el)
+    nums = {k: v.validate(f"numerics[{k}]") for k, v in _numerics(subset, n_el).items()}
     if groups:
         unknown = [g for g in groups if g not in nums]
         if unknown:
