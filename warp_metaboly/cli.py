@@ -78,7 +78,7 @@ def cmd_run(args) -> int:
         _quiet_warp()
         device = _device(args.device or cfg.device)
     if args.dry_run:
-        for line in _run_estimate(args, numerics, cfg.n_cells, device):
+        for line in _run_estimate(args, numerics, cfg.cells, device):
             print(line)
         print(f"store: {args.out}: " + ("exists" if os.path.exists(args.out) else "new"))
         print("nothing was computed or written (--dry-run)")
@@ -140,17 +140,23 @@ def _numerics(args, numerics):
     return numerics
 
 
-def _run_estimate(args, numerics, n_cells: int, device: str, warn: bool = False) -> list[str]:
-    """The memory and time of a run (:mod:`warp_metaboly.resources`): refused with the
-    numbers (exit code RESOURCES) when it does not fit, unless ``--force``; the warnings
+def _run_estimate(args, numerics, cells, device: str, warn: bool = False) -> list[str]:
+    """The memory and time of a run (:mod:`warp_metaboly.resources`) of ``cells`` (a list,
+    or a count: then all at ``numerics``, as before ``speed_rtol`` chooses): refused with
+    the numbers (exit code RESOURCES) when it does not fit, unless ``--force``; the warnings
     printed with ``warn``; the ``--dry-run`` lines returned."""
-    from . import resources
-    est = resources.estimate([(numerics.resolved(), n_cells)], device, kind="run")
+    from . import accuracy, resources
+    groups = ([(numerics, cells)] if isinstance(cells, int) else
+              accuracy.counts(cells, numerics))
+    n_cells = sum(n for _, n in groups)
+    est = resources.estimate([(m.resolved(), n) for m, n in groups], device, kind="run")
+    levels = None if isinstance(cells, int) else accuracy.describe(cells, numerics)
     warnings = resources.check(est, args.out, force=args.force, dry_run=args.dry_run)
     if warn:
         for w in warnings:
             print(w, file=sys.stderr, flush=True)
-    return [f"cells: {n_cells} on {device}"] + resources.describe(est) + warnings
+    return ([f"cells: {n_cells} on {device}"] + ([levels] if levels else [])
+            + resources.describe(est) + warnings)
 
 
 def _edge_note(cells, numerics) -> None:
@@ -180,6 +186,10 @@ def _summary(fr, names) -> None:
               f"{(V.max() - V.min()) / V[0]:8.1e} "
               f"{np.nanmax(fr['max_radius'][c]):7.3f} {STATUS_NAMES.get(worst, worst):>10} "
               f"{int(fr.iterations[c].max()):6d}")
+    if fr.numerics and len(set(fr.numerics)) > 1:     # numerics.speed_rtol chose per cell
+        print("resolution: " + "; ".join(
+            f"{name} n_el {m.n_el}, T/{m.steps_per_cycle}, {m.n_gauss} Gauss points"
+            for name, m in zip(names, fr.numerics)))
 
 
 def cmd_demo(args) -> int:

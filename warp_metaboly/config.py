@@ -122,6 +122,7 @@ FIELD_QUANTITIES: dict[tuple[str, str], str] = {
     ("Numerics", "ramp_cycles"): "dimensionless",
     ("Numerics", "xtol"): "length",
     ("Numerics", "translation_rtol"): "dimensionless",
+    ("Numerics", "speed_rtol"): "dimensionless",
 }
 
 

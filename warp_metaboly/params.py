@@ -432,6 +432,7 @@ class Numerics:
     substeps: int = 3           # levels of sub-stepping (2, 4, 8 sub-steps) for a failed step
     max_cycles: int = 12        # the cap of cycles = "auto"
     error_estimate: str = "embedded"  # "embedded": a coarser twin solve gives each speed an error bar (error_estimate.py); "none"
+    speed_rtol: float = 0.0     # > 0: each cell's n_el, Δt and n_gauss from the measured table for this speed error (accuracy.py); 0: as given
 
     def validate(self, prefix: str = "numerics") -> "Numerics":
         check_int(f"{prefix}.n_el", self.n_el, 4, 2048)
@@ -459,6 +460,11 @@ class Numerics:
         check_number(f"{prefix}.translation_rtol", self.translation_rtol, 0.0, 1.0, lo_open=True)
         check_int(f"{prefix}.lbfgs_history", self.lbfgs_history, 1, 64)
         check_int(f"{prefix}.substeps", self.substeps, 0, 8)
+        rtol = check_number(f"{prefix}.speed_rtol", self.speed_rtol, 0.0, 0.5)
+        if 0.0 < rtol < 1e-4:
+            raise ConfigError(f"{prefix}.speed_rtol", self.speed_rtol,
+                              "must be 0 (n_el, steps_per_cycle and n_gauss as given) or a "
+                              "relative speed error >= 0.0001 and <= 0.5")
         if self.error_estimate not in ERROR_ESTIMATES:
             raise ConfigError(f"{prefix}.error_estimate", self.error_estimate,
                               f"must be one of {ERROR_ESTIMATES}")

@@ -20,7 +20,9 @@ and ``bench work-precision --confinement 1.6``: speed error 50 % at n_el 20, 2 %
 So a wall with d in :data:`EDGE_CONFINEMENT` at n_el < :data:`EDGE_MIN_N_EL` gets a note;
 beyond d ≈ 1.65 the speed converges to 2 % only at n_el 256 with Δt = T/800 and 16 Gauss
 points per span (``sweeps/edge_convergence.toml``), which the note says too. It is advice, not
-a refusal: a coarse survey is a legitimate thing to run.
+a refusal: a coarse survey is a legitimate thing to run. ``numerics.speed_rtol`` chooses a
+resolution per cell instead (:mod:`warp_metaboly.accuracy`); the notes then speak of the n_el
+it chose, and say where even the finest level of its table misses the target.
 
 The narrowest tubes need resolution too. Below d_cap/d_cell = :data:`SQUEEZE_CONFINEMENT` the
 contact stiffness chosen per cell (``contact = "auto"``, ≥ 53 nN/µm) squeezes the cell hard
@@ -33,6 +35,8 @@ narrower than that at n_el < :data:`SQUEEZE_MIN_N_EL` gets a note as well.
 from __future__ import annotations
 
 from typing import Sequence
+
+from . import accuracy
 
 #: d_cap/d_cell where the default activation's bulge is near the wall (the edge is at 1.55–1.6
 #: at n_el 20, at 1.65–1.7 from n_el 32)
@@ -101,13 +105,21 @@ def notes(confinements: Sequence[float | None], n_el: Sequence[int]) -> str | No
 
 
 def cells_note(cells, numerics) -> str | None:
-    """:func:`notes` for a batch of cells sharing one ``numerics``."""
-    return notes([c.wall_confinement for c in cells], [numerics.n_el] * len(cells))
+    """:func:`notes` for a batch of cells sharing one ``numerics`` (each at the n_el
+    ``numerics.speed_rtol`` gives it), and :func:`accuracy.notes`."""
+    found = [notes([c.wall_confinement for c in cells],
+                   [accuracy.choose(c, numerics).n_el for c in cells]),
+             accuracy.notes(cells, numerics)]
+    return "\n".join(n for n in found if n) or None
 
 
 def spec_note(spec) -> str | None:
-    """:func:`notes` for every point of a sweep spec (per-block numerics included)."""
+    """:func:`cells_note` for every point of a sweep spec (per-block numerics included)."""
     cells = spec.config.cells
     n = spec.n_cells
-    ds = [cells[p % n].wall_confinement for p in range(spec.n_points)]
-    return notes(ds, [spec.numerics_of(p).n_el for p in range(spec.n_points)])
+    pts = [(cells[p % n], spec.numerics_of(p)) for p in range(spec.n_points)]
+    found = [notes([c.wall_confinement for c, _ in pts],
+                   [accuracy.choose(c, m).n_el for c, m in pts])]
+    for m in spec.all_numerics:
+        found.append(accuracy.notes(cells, m))
+    return "\n".join(dict.fromkeys(n for n in found if n)) or None

@@ -18,7 +18,7 @@ from typing import Callable, Sequence
 import numpy as np
 import warp as wp
 
-from . import __version__, error_estimate, geometry
+from . import __version__, accuracy, error_estimate, geometry
 from .activation import pattern_digests
 from .batch import SQUEEZE_CLEARANCE, Batch, make_batch, prep_steps, run_steps
 from .budget_terms import BudgetAccumulator, write_budget
@@ -58,6 +58,7 @@ class Frames:
     attrs: dict = field(default_factory=dict)
     budget: dict | None = None      # simulate(budget=True): budget.BUDGET_META per (cell, cycle)
     error: dict | None = None       # error_estimate.summarize: speed, speed_coarse, speed_error_estimate, settled
+    numerics: list | None = None    # each cell's Numerics (accuracy.choose under speed_rtol)
 
     def __getitem__(self, name):
         if name in self.obs:
@@ -178,6 +179,22 @@ class Simulation:
         self.relax_steps = n_steps
         return n_steps
 
+    @property
+    def n_dof(self) -> int:
+        return self.batch.n_dof
+
+    def state(self) -> np.ndarray:
+        """(cells, n_dof) solver state (what a store keeps per frame to resume from)."""
+        return self.batch.state()
+
+    def prep_outputs(self) -> tuple[np.ndarray, np.ndarray]:
+        """The preparation's outputs per cell: the target volume V̄ and the squeeze's start
+        radius (NaN: no wall)."""
+        cp = self.batch["cellp"].numpy()
+        r = cp[:, A.P_R]
+        return (cp[:, A.P_VBAR].astype(np.float64),
+                np.where(np.isfinite(r), cp[:, A.P_RSTART], np.nan).astype(np.float64))
+
     def observe(self) -> dict:
         """Observables of the current state (and of the step that produced it)."""
         b = self.batch
@@ -227,7 +244,26 @@ class Simulation:
         (after :meth:`restore`, from the frame after the restored one). ``stop(j)``, asked
         after frame j (and, after a restore, of the restored frame), ends the run there.
         Returns the last frame's index."""
-        total = self.n_prep + self.n_run
+        start = getattr(self, "start_frame", None)
+        if start is not None and stop is not None and stop(start):
+            return start
+        for j, obs, fields, status, iters in self.frames(on_progress, on_prepared, on_step):
+            on_frame(j, obs, fields, status, iters)
+            if stop is not None and stop(j):
+                return j
+        return self.n_times - 1
+
+    @property
+    def total_steps(self) -> int:
+        return self.n_prep + self.n_run
+
+    def frames(self, on_progress: Callable[[int, int], None] | None = None,
+               on_prepared: Callable[["Simulation"], None] | None = None,
+               on_step: Callable[[int, np.ndarray], None] | None = None):
+        """The frames of :meth:`run` as a generator of (j, obs, fields, worst status,
+        iterations): each ``next`` advances the batch to its next output time, so several
+        batches can be stepped frame by frame side by side (:class:`Simulations`)."""
+        total = self.total_steps
         C = self.batch.n_cells
         start = getattr(self, "start_frame", None)
         if start is None:
@@ -237,13 +273,11 @@ class Simulation:
             first = 0
         else:
             first = self.n_prep + start * self.numerics.output_every
-            if stop is not None and stop(start):
-                return start
         worst = np.zeros(C, dtype=np.int32)
         iters = np.zeros(C, dtype=np.int32)
         if self.n_prep == 0 and start is None:
             obs, fields = self.initial_observation()
-            on_frame(0, obs, fields, np.full(C, CONVERGED, dtype=np.int32), iters.copy())
+            yield 0, obs, fields, np.full(C, CONVERGED, dtype=np.int32), iters.copy()
         oe = self.numerics.output_every
         k = first
         while k < total:
@@ -279,15 +313,113 @@ class Simulation:
                 j = (done - self.n_prep) // oe
                 if j < self.n_times:
                     obs, fields = self.observe()
-                    on_frame(j, obs, fields, worst.copy(), iters.copy())
-                    if stop is not None and stop(j):
-                        return j
+                    yield j, obs, fields, worst.copy(), iters.copy()
                 worst[:] = 0
                 iters[:] = 0
             if on_progress is not None:
                 on_progress(done, total)
             k = end
+
+
+class Simulations:
+    """Cells of different numerics (:func:`accuracy.groups`) as one run: a
+    :class:`Simulation` per group, stepped side by side frame by frame (every group has the
+    same frame times), their frames, states and preparation outputs put back in the cells'
+    order. States are padded with NaN to the largest group's n_dof."""
+
+    def __init__(self, cells: Sequence[Cell], groups: Sequence[tuple[Numerics, list[int]]],
+                 device: str | None = None):
+        self.cells = list(cells)
+        self.groups = [(np.asarray(idx), Simulation([self.cells[i] for i in idx], num.resolved(),
+                                                    device)) for num, idx in groups]
+        times = {sim.n_times for _, sim in self.groups}
+        if len(times) != 1:
+            raise ValueError(f"groups with different frame counts {sorted(times)}")
+        self.n_times = times.pop()
+        self.u = self.groups[0][1].u
+        self.n_dof = max(sim.n_dof for _, sim in self.groups)
+
+    @property
+    def n_cells(self) -> int:
+        return len(self.cells)
+
+    def state(self) -> np.ndarray:
+        out = np.full((self.n_cells, self.n_dof), np.nan)
+        for idx, sim in self.groups:
+            out[idx, :sim.n_dof] = sim.state()
+        return out
+
+    def prep_outputs(self) -> tuple[np.ndarray, np.ndarray]:
+        vol, rad = np.full(self.n_cells, np.nan), np.full(self.n_cells, np.nan)
+        for idx, sim in self.groups:
+            vol[idx], rad[idx] = sim.prep_outputs()
+        return vol, rad
+
+    def restore(self, frame: int, state: np.ndarray, rest_volume: np.ndarray,
+                squeeze_radius: np.ndarray) -> None:
+        for idx, sim in self.groups:
+            sim.restore(frame, np.asarray(state)[idx, :sim.n_dof], np.asarray(rest_volume)[idx],
+                        np.asarray(squeeze_radius)[idx])
+        self.start_frame = frame
+
+    def run(self, on_frame, on_progress=None, on_prepared=None, on_step=None,
+            stop=None) -> int:
+        """:meth:`Simulation.run` over every group (``on_step`` is not supported)."""
+        if on_step is not None:
+            raise ValueError("Simulations.run: on_step follows one batch's steps; run the "
+                             "groups one by one for it")
+        start = getattr(self, "start_frame", None)
+        if start is not None and stop is not None and stop(start):
+            return start
+        done = [0] * len(self.groups)
+        total = sum(sim.total_steps for _, sim in self.groups)
+
+        def progress(g):
+            def report(k, _total):
+                done[g] = k
+                on_progress(sum(done), total)
+            return report
+
+        gens = [sim.frames(progress(g) if on_progress is not None else None)
+                for g, (_, sim) in enumerate(self.groups)]
+        C = self.n_cells
+        prepared = start is not None
+        for items in zip(*gens):
+            if not prepared:
+                prepared = True
+                if on_prepared is not None:
+                    on_prepared(self)
+            j = items[0][0]
+            obs = {k: np.empty(C, dtype=np.asarray(v).dtype) for k, v in items[0][1].items()}
+            fields = {k: np.empty((C,) + np.shape(v)[1:]) for k, v in items[0][2].items()}
+            status, iters = np.empty(C, dtype=np.int32), np.empty(C, dtype=np.int32)
+            for (idx, _), (jj, o, f, st, it) in zip(self.groups, items):
+                if jj != j:
+                    raise RuntimeError(f"groups out of step: frame {jj} against {j}")
+                for k in obs:
+                    obs[k][idx] = o[k]
+                for k in fields:
+                    fields[k][idx] = f[k]
+                status[idx], iters[idx] = st, it
+            on_frame(j, obs, fields, status, iters)
+            if stop is not None and stop(j):
+                return j
         return self.n_times - 1
+
+
+def make_simulation(cells: Sequence[Cell], numerics: Numerics, device: str | None = None):
+    """A :class:`Simulation` of the batch, or :class:`Simulations` where
+    ``numerics.speed_rtol`` gives its cells different numerics (:mod:`accuracy`)."""
+    grouped = accuracy.groups(cells, numerics)
+    if len(grouped) == 1:
+        return Simulation(cells, grouped[0][0].resolved(), device)
+    return Simulations(cells, grouped, device)
+
+
+def cell_numerics(cells: Sequence[Cell], numerics: Numerics) -> list[Numerics]:
+    """Each cell's numerics (:func:`accuracy.choose`; ``numerics`` for every cell when
+    ``speed_rtol`` is 0)."""
+    return [accuracy.choose(c, numerics) for c in cells]
 
 
 def run_attrs(config_raw: dict | None, cells, numerics: Numerics, device: str) -> dict:
@@ -299,6 +431,7 @@ def run_attrs(config_raw: dict | None, cells, numerics: Numerics, device: str) -
             "device": device, "precision": numerics.precision,
             "preparation": prep_protocol(numerics),
             "error_estimate": error_estimate.protocol(numerics),
+            **({"accuracy": accuracy.protocol(numerics)} if numerics.speed_rtol else {}),
             "status_codes": {str(k): v for k, v in STATUS_NAMES.items()}}
 
 
@@ -343,6 +476,9 @@ def simulate(cells: Sequence[Cell], numerics: Numerics, *, names: Sequence[str] 
     if budget and numerics.auto:
         raise ValueError('budget: the power budget needs a fixed number of cycles; it cannot '
                          'be combined with numerics.cycles = "auto"')
+    if budget and numerics.speed_rtol:
+        raise ValueError("budget: the power budget follows one batch's steps; it cannot be "
+                         "combined with numerics.speed_rtol (set n_el and steps_per_cycle)")
     refuse_resume_overwrite(resume, overwrite)
     for i, c in enumerate(cells):
         if budget and (c.taper != 0.0 or c.wall_profile is not None):
@@ -362,6 +498,7 @@ def simulate(cells: Sequence[Cell], numerics: Numerics, *, names: Sequence[str] 
 def _simulate(cells, numerics, names, store, device, config_raw, overwrite, resume,
               on_progress, budget=False) -> Frames:
     attrs = run_attrs(config_raw, cells, numerics, str(wp.get_device(device)))
+    per_cell = cell_numerics(cells, numerics)
     existing = report = None
     if resume and store is not None and os.path.exists(os.path.join(store, "zarr.json")):
         g = open_store(store)
@@ -371,13 +508,14 @@ def _simulate(cells, numerics, names, store, device, config_raw, overwrite, resu
                                   f"refusing to resume it (nothing was changed)")
         report = _resumable(store)
         existing = g
-    sim = Simulation(cells, numerics.resolved(), device)
+    sim = make_simulation(cells, numerics, device)
     C, T, Nn = len(cells), sim.n_times, numerics.n_nodes
     frames = Frames(t=np.full((C, T), np.nan),
                     obs={k: np.full((C, T), np.nan) for k in OBS_NAMES + ("max_radius",)},
                     fields={k: np.full((C, T, Nn), np.nan) for k in ("rho", "z", "psi", "gamma")},
                     status=np.full((C, T), -1, dtype=np.int32),
-                    iterations=np.full((C, T), -1, dtype=np.int32), u=sim.u, attrs=attrs)
+                    iterations=np.full((C, T), -1, dtype=np.int32), u=sim.u, attrs=attrs,
+                    numerics=per_cell)
     writer = None
     if existing is not None:
         j = report.resume_frame
@@ -388,15 +526,15 @@ def _simulate(cells, numerics, names, store, device, config_raw, overwrite, resu
             frames.error = _error_bars_from_store(frames, cells, existing)
             return frames
         writer = StoreWriter.reopen(store)
-        _rewrite_coords(writer, report, cell_coords(cells, names), sim.u)
+        _rewrite_coords(writer, report, cell_coords(cells, names, per_cell), sim.u)
         if j >= 0 and np.all(np.isfinite(existing["rest_volume"][...])):
             _fill_from_store(frames, existing, j)
             sim.restore(j, existing["state"][:, j, :], existing["rest_volume"][...],
                         existing["squeeze_radius"][...])
     elif store is not None:
         writer = StoreWriter(store, n_cells=C, n_times=T, n_nodes=Nn, u_nodes=sim.u,
-                             cell_coords=cell_coords(cells, names), attrs=attrs,
-                             overwrite=overwrite, n_dof=sim.batch.n_dof)
+                             cell_coords=cell_coords(cells, names, per_cell), attrs=attrs,
+                             overwrite=overwrite, n_dof=sim.n_dof)
 
     accumulator = []
 
@@ -404,11 +542,9 @@ def _simulate(cells, numerics, names, store, device, config_raw, overwrite, resu
         if budget:
             accumulator.append(BudgetAccumulator(s))
         if writer is not None:
-            cp = s.batch["cellp"].numpy()
-            r = cp[:, A.P_R]
-            writer.write_cell_summary("rest_volume", cp[:, A.P_VBAR].astype(np.float64))
-            writer.write_cell_summary("squeeze_radius",
-                                      np.where(np.isfinite(r), cp[:, A.P_RSTART], np.nan))
+            volume, radius = s.prep_outputs()
+            writer.write_cell_summary("rest_volume", volume)
+            writer.write_cell_summary("squeeze_radius", radius)
 
     def on_frame(j, obs, fields, status, iters):
         frames.t[:, j] = obs["t"]
@@ -423,7 +559,7 @@ def _simulate(cells, numerics, names, store, device, config_raw, overwrite, resu
             frame.update(fields)
             frame["t"] = obs["t"]
             frame["iterations"] = iters
-            frame["state"] = sim.batch.state()
+            frame["state"] = sim.state()
             frame["status"] = status
             writer.write_frame(j, frame)
 
@@ -443,6 +579,7 @@ def _simulate(cells, numerics, names, store, device, config_raw, overwrite, resu
     n_run = last * numerics.output_every
     frames.error = _error_bars(frames, cells, numerics, device,
                                cycles=n_run / numerics.steps_per_cycle)
+    steps_done = np.array([last * num.output_every for num in per_cell], dtype=np.int64)
     frames.wall_time = time.perf_counter() - t0
     if accumulator:
         frames.budget = accumulator[0].result()
@@ -452,7 +589,7 @@ def _simulate(cells, numerics, names, store, device, config_raw, overwrite, resu
         for name in ERROR_SUMMARIES:
             writer.write_cell_summary(name, frames.error[name])
         writer.write_cell_summary("final_status", frames.status[:, -1].astype(np.int8))
-        writer.write_cell_summary("steps_done", np.full(C, n_run, dtype=np.int64))
+        writer.write_cell_summary("steps_done", steps_done)
         writer.write_cell_summary("wall_time", np.full(C, frames.wall_time))
         try:
             require_intact(store, expect_complete=True)
@@ -509,13 +646,22 @@ def _error_bars(frames: Frames, cells, numerics: Numerics, device, cycles: float
     """[error_estimate] speed, the coarse twin's, the error estimate and the settled flag
     per cell, for a run of ``cycles``; NaN estimates with ``error_estimate = "none"`` or no
     whole cycle."""
-    periods = [c.activation.period for c in cells]
-    ratio = error_estimate.coarse_ratio(numerics)
-    coarse = (coarse_run(cells, numerics, device, cycles)
-              if numerics.error_estimate == "embedded" and np.isfinite(ratio) else None)
-    if coarse is None:
-        coarse = (np.full_like(frames.t, np.nan), np.full_like(frames.t, np.nan))
-    return error_estimate.summarize(frames.t, frames.obs["centroid_z"], *coarse, periods, ratio)
+    out = None
+    for num, idx in accuracy.groups(cells, numerics):
+        sub = [cells[i] for i in idx]
+        t, zc = frames.t[idx], frames.obs["centroid_z"][idx]
+        periods = [c.activation.period for c in sub]
+        ratio = error_estimate.coarse_ratio(num)
+        coarse = (coarse_run(sub, num, device, cycles)
+                  if num.error_estimate == "embedded" and np.isfinite(ratio) else None)
+        if coarse is None:
+            coarse = (np.full_like(t, np.nan), np.full_like(t, np.nan))
+        part = error_estimate.summarize(t, zc, *coarse, periods, ratio)
+        if out is None:
+            out = {k: np.empty(len(cells), dtype=np.asarray(v).dtype) for k, v in part.items()}
+        for k, v in part.items():
+            out[k][idx] = v
+    return out
 
 
 def _error_bars_from_store(frames: Frames, cells, g) -> dict:

@@ -65,8 +65,8 @@ from zarr.codecs import Crc32cCodec, ZstdCodec
 from .exitcodes import ExitCode, UserFacingError
 from .integrity import StoreIntegrityError, damaged_chunks
 # the layout's names are re-exported: store.VARIABLES, store.CELL_COORDS, ... are public paths
-from .store_layout import (CELL_COORDS, FRAME_VARIABLES, NOT_COMPUTED,  # noqa: F401
-                           REQUIRED_CELL_COORDS, STORE_FORMAT, SUMMARY_VARIABLES, VARIABLES)
+from .store_layout import (CELL_COORDS, FRAME_VARIABLES, INT_CELL_COORDS,  # noqa: F401
+                           NOT_COMPUTED, REQUIRED_CELL_COORDS, STORE_FORMAT, SUMMARY_VARIABLES, VARIABLES)
 
 __all__ = ["VARIABLES", "CELL_COORDS", "REQUIRED_CELL_COORDS", "FRAME_VARIABLES",
            "SUMMARY_VARIABLES", "NOT_COMPUTED", "STORE_FORMAT", "StoreExistsError",
@@ -197,11 +197,15 @@ def json_safe(obj: Any) -> Any:
     raise TypeError(f"cannot store {type(obj).__name__} {obj!r} in the store attrs")
 
 
-def cell_coords(cells: Sequence, names: Sequence[str]) -> dict[str, np.ndarray]:
-    """The cell coordinates of :class:`StoreWriter` for a list of ``params.Cell``."""
+def cell_coords(cells: Sequence, names: Sequence[str],
+                numerics: Sequence | None = None) -> dict[str, np.ndarray]:
+    """The cell coordinates of :class:`StoreWriter` for a list of ``params.Cell`` (with
+    ``numerics``, one ``params.Numerics`` per cell: its resolution too)."""
     if len(cells) != len(names):
         raise ValueError(f"{len(cells)} cells but {len(names)} names")
     nan = float("nan")
+    res = {} if numerics is None else {
+        k: np.array([getattr(m, k) for m in numerics], dtype=np.int64) for k in INT_CELL_COORDS}
     return {
         "confinement": np.array([nan if not c.has_wall else c.wall_confinement
                                  for c in cells], dtype=np.float64),
@@ -212,6 +216,7 @@ def cell_coords(cells: Sequence, names: Sequence[str]) -> dict[str, np.ndarray]:
         "activation": np.array([c.activation.kind for c in cells], dtype=str),
         "name": np.array(list(names), dtype=str),
         "period": np.array([c.activation.period for c in cells], dtype=np.float64),
+        **res,
     }
 
 
@@ -349,6 +354,10 @@ class StoreWriter:
                     arr[np.isinf(arr)] = np.nan
                 if k != "confinement" and k != "capillary_radius" and not np.all(np.isfinite(arr)):
                     raise ValueError(f"cell coordinate {k!r} must be finite")
+                if k in INT_CELL_COORDS:
+                    if np.any(arr != np.round(arr)):
+                        raise ValueError(f"cell coordinate {k!r} must hold whole numbers")
+                    arr = arr.astype(np.int64)
                 out[k] = arr
         if not np.array_equal(np.isnan(out["confinement"]), np.isnan(out["capillary_radius"])):
             raise ValueError("confinement and capillary_radius disagree on which cells have "
@@ -379,6 +388,8 @@ class StoreWriter:
                 dtype = str
             elif name in _INT_DTYPES:
                 dtype = _INT_DTYPES[name]
+            elif name in INT_CELL_COORDS:
+                dtype = np.int64
             elif name in _COORDS:
                 dtype = np.float64
             else:

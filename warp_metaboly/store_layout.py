@@ -26,6 +26,11 @@ VARIABLES: dict[str, tuple[tuple[str, ...], str, str]] = {
     "activation": (_C, "", "activation pattern kind (params.Activation.kind)"),
     "name": (_C, "", "cell label from the run config"),
     "period": (_C, "s", "activation period T"),
+    "n_el": (_C, "1", "knot spans per field the cell ran with (numerics.n_el, or the level "
+                      "numerics.speed_rtol chose, warp_metaboly.accuracy)"),
+    "steps_per_cycle": (_C, "1", "time steps per activation period the cell ran with "
+                                 "(dt = T / steps_per_cycle)"),
+    "n_gauss": (_C, "1", "Gauss points per knot span the cell ran with"),
     # node coordinate
     "u": (("node",), "1", "spline parameter u of the stored node grid (0: posterior pole, "
                           "1: anterior pole)"),
@@ -70,7 +75,9 @@ VARIABLES: dict[str, tuple[tuple[str, ...], str, str]] = {
 }
 
 CELL_COORDS = ("confinement", "capillary_radius", "mu_bar", "zeta", "activation", "name",
-               "period")
+               "period", "n_el", "steps_per_cycle", "n_gauss")
+#: cell coordinates stored as integers
+INT_CELL_COORDS = ("n_el", "steps_per_cycle", "n_gauss")
 REQUIRED_CELL_COORDS = CELL_COORDS[:6]
 FRAME_VARIABLES = tuple(k for k, v in VARIABLES.items() if v[0] in (_CT, _CTN)) + ("state",)
 #: the per-cell error bars of a run store, written with the end-of-run summaries
@@ -112,6 +119,10 @@ SUMMARIES: dict[str, tuple[Any, str, str]] = {
                                                  "(root attr error_estimate)"),
     "settled": (np.bool_, "", "the displacement per cycle of the last two whole cycles "
                               "agrees within root attr error_estimate.settle_rtol"),
+    "n_el_used": (np.int32, "1", "knot spans per field the point ran with (its numerics' "
+                                 "n_el, or the level numerics.speed_rtol chose)"),
+    "steps_per_cycle_used": (np.int32, "1", "time steps per period the point ran with"),
+    "n_gauss_used": (np.int32, "1", "Gauss points per knot span the point ran with"),
     "iterations_max": (np.int32, "1", "max solver iterations of a step"),
     "iterations_mean": (np.float64, "1", "mean over stored frames of the max iterations of "
                                          "a step since the previous frame"),
@@ -122,4 +133,5 @@ SUMMARIES: dict[str, tuple[Any, str, str]] = {
     "device": (str, "", "device that computed the point"),
 }
 #: per-point summaries that stores of earlier versions lack: they open and verify without them
-OPTIONAL_SUMMARIES = ("speed_coarse", "speed_error_estimate", "settled")
+OPTIONAL_SUMMARIES = ("speed_coarse", "speed_error_estimate", "settled", "n_el_used",
+                      "steps_per_cycle_used", "n_gauss_used")

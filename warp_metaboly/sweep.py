@@ -124,15 +124,28 @@ class SweepSpec:
 
     def digest(self) -> str:
         """sha256 over the expanded configuration and the options that change numbers."""
-        payload = {"config": self.config.raw, "trajectories": self.trajectories,
+        raw = dict(self.config.raw)
+        if isinstance(raw.get("numerics"), Mapping):
+            raw["numerics"] = _without_neutral(raw["numerics"])
+        payload = {"config": raw, "trajectories": self.trajectories,
                    "gait_tol": self.gait_tol}
         if self.blocks:
-            payload["numerics_blocks"] = [to_dict(b) for b in self.blocks]
+            payload["numerics_blocks"] = [_without_neutral(to_dict(b)) for b in self.blocks]
         tables = pattern_digests(self.config.cells)
         if tables:
             payload["pattern_sha256"] = tables
         blob = json.dumps(json_safe(payload), sort_keys=True).encode()
         return hashlib.sha256(blob).hexdigest()
+
+
+#: numerics keys left out of the digest at these values: they compute what a spec without the
+#: key computed, so a store written before the key existed is still the spec's
+_NEUTRAL_NUMERICS = {"speed_rtol": 0.0}
+
+
+def _without_neutral(numerics: Mapping) -> dict:
+    return {k: v for k, v in numerics.items()
+            if not (k in _NEUTRAL_NUMERICS and v == _NEUTRAL_NUMERICS[k])}
 
 
 def sweep_from_dict(doc: Mapping[str, Any]) -> SweepSpec:
@@ -454,6 +467,10 @@ def summarize(frames, cells, gait_tol: float) -> dict[str, np.ndarray]:
         v[~valid] = np.nan
         out[k] = v
     out["settled"] = np.asarray(err.get("settled", np.zeros(C, bool)), dtype=np.bool_) & valid
+    per_cell = frames.numerics or [None] * C
+    for key in ("n_el", "steps_per_cycle", "n_gauss"):
+        out[f"{key}_used"] = np.array([-1 if m is None else getattr(m, key) for m in per_cell],
+                                      dtype=np.int32)
     it = np.asarray(frames.iterations)
     out["iterations_max"] = it.max(axis=1).astype(np.int32)
     out["iterations_mean"] = it.mean(axis=1).astype(np.float64)

@@ -21,7 +21,7 @@ from typing import Mapping
 
 import numpy as np
 
-from . import resources
+from . import accuracy, resources
 from .batch import prep_steps, run_steps
 from .cli_errors import skeleton
 from .config import MAX_REPLICATES, ConfigErrors, config_from_dict, convert_grid
@@ -250,9 +250,18 @@ def grid_axes(spec) -> list[tuple[str, int]]:
 def sweep_estimate(spec, device: str, batch_size: int, workers: int | None = None):
     """:func:`resources.estimate` of a sweep (a spec or an :class:`Outline`): batches of
     ``batch_size`` points, ``workers`` at once (one on a device of its own otherwise)."""
-    return resources.estimate([(m.resolved(), spec.n_cells) for m in spec.all_numerics], device,
+    return resources.estimate([(m.resolved(), n) for m, n in _point_groups(spec)], device,
                               batch_size=batch_size, parallel=workers or 1, kind="sweep",
                               trajectories=spec.trajectories)
+
+
+def _point_groups(spec) -> list[tuple]:
+    """(numerics, points) of the spec, each block's points by the level ``speed_rtol``
+    gives them (:func:`accuracy.counts`; an :class:`Outline` is not expanded: its blocks'
+    numerics as written)."""
+    if isinstance(spec, Outline):
+        return [(m, spec.n_cells) for m in spec.all_numerics]
+    return [g for m in spec.all_numerics for g in accuracy.counts(spec.config.cells, m)]
 
 
 def _cycles_label(num) -> str:
@@ -426,13 +435,12 @@ def describe(spec, store: str, device: str, workers: int | None = None,
         if grid != spec.n_points:      # [[cell]] entries or replicates multiply the grid
             line += f" × {spec.n_points // grid} cells ([[cell]] entries, replicates included)"
     lines.append(line)
-    cell_steps = 0
+    cell_steps = sum((sum(steps_per_point(m)) + resources.twin_steps(m)) * n
+                     for m, n in _point_groups(spec))
     for b, num in enumerate(spec.all_numerics):
         rest, prep, run = steps_per_point(num)
         per = rest + prep + run
         twin = resources.twin_steps(num)
-        n_pts = spec.n_cells
-        cell_steps += (per + twin) * n_pts
         tag = f"block {b}: " if spec.blocks else ""
         # the other swept numerics (n_gauss, tolerances …), else two blocks read the same
         other = "".join(f", {k} {numerics_label(getattr(num, k))}" for k, _ in spec.numerics_axes
@@ -442,6 +450,10 @@ def describe(spec, store: str, device: str, workers: int | None = None,
             f"{num.solver}{other}: {rest} rest-relaxation steps (T/{REST_STEPS_PER_CYCLE}) + "
             f"{prep} preparation + {run} run ({_cycles_label(num)}) = {per} steps per point"
             + (f", and {twin} of its error-bar twin" if twin else ""))
+        levels = (None if isinstance(spec, Outline) else
+                  accuracy.describe(spec.config.cells, num))
+        if levels:
+            lines.append(f"{tag}{levels}")
     lines.append(f"work: {cell_steps:.3g} cell-steps, trajectories \"{spec.trajectories}\"")
     bs = None
     try:

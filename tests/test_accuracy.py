@@ -1,0 +1,191 @@
+"""numerics.speed_rtol: each cell's resolution from the measured table, cells of different
+resolution in one run and one store."""
+import dataclasses
+
+import numpy as np
+import pytest
+
+from warp_metaboly import accuracy
+from warp_metaboly.errors import ConfigError
+from warp_metaboly.params import Cell, Numerics
+from warp_metaboly.simulate import simulate
+
+
+class _Killed(Exception):
+    pass
+
+
+def test_the_packaged_table_chooses_finer_levels_for_tighter_targets_and_the_edge():
+    tab = accuracy.table()
+    assert tab.levels[0] == accuracy.Level(20, 100, 4)      # level 0: the package default
+    assert np.all(np.diff(tab.confinement) > 0)
+    base = Numerics()
+    k = {}
+    for rtol in (0.2, 0.05, 0.02, 0.01, 0.005):
+        num = dataclasses.replace(base, speed_rtol=rtol)
+        k[rtol] = [accuracy.choose(Cell(confinement=d), num).n_el for d in (1.0, 1.7)]
+    n_el = np.array([k[r] for r in sorted(k, reverse=True)])
+    assert np.all(np.diff(n_el, axis=0) >= 0)                # tighter: never coarser
+    assert np.all(n_el[:, 1] >= n_el[:, 0])                  # the edge needs more than d = 1
+    # at d = 1.7 the default level is far off (the table's measurement)
+    assert accuracy.level_errors(1.7)[0] > 0.2
+
+
+def test_choice_keeps_the_runs_own_resolution_as_a_floor_and_its_frames():
+    num = Numerics(n_el=48, n_gauss=8, steps_per_cycle=150, output_every=3, speed_rtol=0.01)
+    for cell in (Cell(confinement=1.0), Cell(confinement=1.8), Cell()):
+        m = accuracy.choose(cell, num)
+        lv_err = accuracy.level_errors(cell.wall_confinement if cell.has_wall else None)
+        assert m.n_el >= 48 and m.n_gauss >= 8
+        f = m.steps_per_cycle // num.steps_per_cycle
+        assert m.steps_per_cycle == f * 150 and f & (f - 1) == 0       # a power of 2
+        assert m.output_every == 3 * f                                  # the same frame times
+        assert m.steps_per_cycle // m.output_every == 50
+        assert np.isfinite(lv_err).any()
+    assert accuracy.choose(Cell(), Numerics()) == Numerics()             # speed_rtol 0: as given
+
+
+def test_between_rows_the_larger_error_is_taken():
+    tab = accuracy.table()
+    i = int(np.argmax(tab.confinement > 1.6))
+    lo, hi = tab.confinement[i - 1], tab.confinement[i]
+    e = accuracy.level_errors(0.5 * (lo + hi))
+    np.testing.assert_array_equal(e, np.maximum(tab.row(i - 1), tab.row(i)))
+    assert np.all(np.diff(tab.row(i)) <= 0)                               # non-increasing
+
+
+def test_notes_name_confinements_the_table_cannot_bring_within_the_target():
+    cells = [Cell(confinement=1.0), Cell(confinement=1.85)]
+    note = accuracy.notes(cells, Numerics(speed_rtol=1e-4))
+    assert note is not None and "d 1.85" in note and "finest level measured" in note
+    assert accuracy.notes(cells, Numerics()) is None
+
+
+@pytest.mark.parametrize("value", [-0.01, 5e-5, 0.6, "1%", float("nan")])
+def test_bad_speed_rtol_is_refused_naming_the_field(value):
+    with pytest.raises(ConfigError, match=r"numerics\.speed_rtol"):
+        Numerics(speed_rtol=value).validate()
+
+
+@pytest.fixture
+def cheap_table(monkeypatch):
+    """A two-level table cheap enough for the suite: d ≤ 1.0 needs level 1."""
+    tab = accuracy.Table(levels=(accuracy.Level(6, 20, 2), accuracy.Level(8, 40, 3)),
+                         confinement=np.array([0.9, 1.0, 1.2]),
+                         error=np.array([[0.5, 0.01], [0.5, 0.01], [0.001, 0.0005]]),
+                         protocol={"what": "test"})
+    monkeypatch.setattr(accuracy, "table", lambda: tab)
+    return tab
+
+
+_NUM = Numerics(n_el=6, n_gauss=2, steps_per_cycle=20, cycles=1.0, output_every=2,
+                squeeze_cycles=0.25, ramp_cycles=0.25, speed_rtol=0.05)
+_CELLS = [Cell(confinement=1.0), Cell(confinement=1.3), Cell(confinement=0.95)]
+
+
+def test_cells_of_different_resolution_run_side_by_side_as_if_alone(cheap_table, tmp_path):
+    """Each cell of a speed_rtol run gives the numbers of a run of its group alone, bit for
+    bit; the store holds every cell's resolution and error bar."""
+    from warp_metaboly.store import read_store
+    groups = accuracy.groups(_CELLS, _NUM)
+    assert [idx for _, idx in groups] == [[0, 2], [1]]
+    assert [m.n_el for m, _ in groups] == [8, 6]
+    store = str(tmp_path / "mixed.zarr")
+    fr = simulate(_CELLS, _NUM, store=store, device="cpu")
+    for m, idx in groups:
+        alone = simulate([_CELLS[i] for i in idx], dataclasses.replace(m, speed_rtol=0.0),
+                         device="cpu")
+        for name in ("centroid_z", "area"):
+            np.testing.assert_array_equal(fr[name][idx], alone[name], err_msg=name)
+        np.testing.assert_array_equal(fr.fields["rho"][idx], alone.fields["rho"])
+        np.testing.assert_array_equal(fr.t[idx], alone.t)
+        for name in ("speed", "speed_coarse", "speed_error_estimate"):
+            np.testing.assert_array_equal(fr.error[name][idx], alone.error[name], err_msg=name)
+    s = read_store(store)
+    np.testing.assert_array_equal(s["n_el"], [8, 6, 8])
+    np.testing.assert_array_equal(s["steps_per_cycle"], [40, 20, 40])
+    np.testing.assert_array_equal(s["n_gauss"], [3, 2, 3])
+    np.testing.assert_array_equal(s["steps_done"], [40, 20, 40])
+    assert s["attrs"]["accuracy"]["speed_rtol"] == 0.05
+    assert np.isnan(s["state"][1, -1, -1]) and np.isfinite(s["state"][0, -1, -1])
+
+
+def test_a_killed_speed_rtol_run_resumes_to_the_uninterrupted_store(cheap_table, tmp_path):
+    from warp_metaboly.store import last_complete_frame, read_store
+    full = str(tmp_path / "full.zarr")
+    simulate(_CELLS, _NUM, store=full, device="cpu")
+    cut = str(tmp_path / "cut.zarr")
+
+    def kill(done, total):
+        if done == 70:
+            raise _Killed
+    with pytest.raises(_Killed):
+        simulate(_CELLS, _NUM, store=cut, device="cpu", on_progress=kill)
+    j = last_complete_frame(cut)
+    assert 0 <= j < read_store(full)["t"].shape[1] - 1
+    simulate(_CELLS, _NUM, store=cut, device="cpu", resume=True)
+    a, b = read_store(full), read_store(cut)
+    for name in ("centroid_z", "rho", "status", "iterations", "state", "t", "n_el",
+                 "speed_error_estimate"):
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+    assert b["attrs"]["complete"] is True
+
+
+def test_the_power_budget_is_refused_with_speed_rtol():
+    with pytest.raises(ValueError, match="speed_rtol"):
+        simulate([Cell(confinement=1.0)], _NUM, device="cpu", budget=True)
+
+
+_SPEC = """description = "speed_rtol"
+[numerics]
+n_el = 6
+n_gauss = 2
+steps_per_cycle = 20
+cycles = 1.0
+output_every = 2
+squeeze_cycles = 0.25
+ramp_cycles = 0.25
+speed_rtol = 0.05
+[[cell]]
+name = "tight"
+confinement = 1.0
+[[cell]]
+name = "wide"
+confinement = 1.3
+"""
+
+
+def test_run_plans_and_prints_each_cells_resolution(cheap_table, tmp_path, capsys):
+    from warp_metaboly.cli import main
+    cfg = tmp_path / "rtol.toml"
+    cfg.write_text(_SPEC, encoding="utf-8")
+    out = str(tmp_path / "rtol.zarr")
+    assert main(["run", str(cfg), "--out", out, "--device", "cpu", "--dry-run"]) == 0
+    text = capsys.readouterr().out
+    assert ("speed_rtol 0.05: 1 at n_el 6, T/20, 2 Gauss points; 1 at n_el 8, T/40, "
+            "3 Gauss points") in text
+    assert main(["run", str(cfg), "--out", out, "--device", "cpu"]) == 0
+    text = capsys.readouterr().out
+    assert ("resolution: tight n_el 8, T/40, 3 Gauss points; wide n_el 6, T/20, 2 Gauss "
+            "points") in text
+
+
+def test_a_sweep_stores_the_resolution_of_each_point(cheap_table, tmp_path):
+    import xarray as xr
+    from warp_metaboly.sweep import run_sweep, sweep_from_dict
+    import tomllib
+    doc = tomllib.loads(_SPEC.replace('[[cell]]\nname = "tight"\nconfinement = 1.0\n'
+                                      '[[cell]]\nname = "wide"\nconfinement = 1.3\n',
+                                      "[grid]\nconfinement = [0.95, 1.3, 1.0]\n"))
+    spec = sweep_from_dict(doc)
+    store = str(tmp_path / "sw.zarr")
+    run_sweep(spec, store, device="cpu", batch_size=3)
+    ds = xr.open_zarr(store)
+    np.testing.assert_array_equal(ds["n_el_used"].values, [8, 6, 8])
+    np.testing.assert_array_equal(ds["steps_per_cycle_used"].values, [40, 20, 40])
+    np.testing.assert_array_equal(ds["n_gauss_used"].values, [3, 2, 3])
+    # the same points alone at their resolution give the same speeds
+    alone = simulate([Cell(confinement=0.95), Cell(confinement=1.0)],
+                     dataclasses.replace(accuracy.choose(Cell(confinement=1.0), _NUM),
+                                         speed_rtol=0.0), device="cpu")
+    np.testing.assert_array_equal(ds["speed"].values[[0, 2]], alone.error["speed"])
