@@ -189,3 +189,24 @@ def test_a_sweep_stores_the_resolution_of_each_point(cheap_table, tmp_path):
                      dataclasses.replace(accuracy.choose(Cell(confinement=1.0), _NUM),
                                          speed_rtol=0.0), device="cpu")
     np.testing.assert_array_equal(ds["speed"].values[[0, 2]], alone.error["speed"])
+
+
+def test_the_packaged_table_is_what_the_committed_stores_give():
+    """data/resolution_table.json is benchmarks/resolution_table.py over the committed
+    stores of its sweeps, not numbers typed in."""
+    import os
+    from helpers import load_benchmark
+    from warp_metaboly.phase import ERROR_FLOOR
+    rt = load_benchmark("resolution_table")
+    here = os.path.join(os.path.dirname(__file__), os.pardir, "benchmarks", "results")
+    stores = [os.path.join(here, f) for f in (
+        "resolution_table_cpu.zarr.tar.gz", "resolution_table_tail_cpu.zarr.tar.gz",
+        "edge_convergence_cpu.zarr.tar.gz")]
+    meas, _ = rt.measurements(stores)
+    conf, _, err = rt.errors(meas, ERROR_FLOOR)
+    tab = accuracy.table()
+    np.testing.assert_array_equal(tab.confinement, conf)
+    np.testing.assert_array_equal(np.isnan(tab.error), np.isnan(err))
+    np.testing.assert_allclose(tab.error[np.isfinite(err)], err[np.isfinite(err)], rtol=1e-12)
+    assert [(lv.n_el, lv.steps_per_cycle, lv.n_gauss) for lv in tab.levels] == \
+        [lv[:3] for lv in rt.LADDER]

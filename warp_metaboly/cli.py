@@ -62,7 +62,8 @@ def cmd_run(args) -> int:
                           "a run is one batch with one numerics: run this spec with "
                           "'warp-metaboly sweep'")
     device = None
-    if rough is not None:
+    # with speed_rtol the cost depends on each cell's confinement: estimated once expanded
+    if rough is not None and not rough.config.numerics.speed_rtol:
         _quiet_warp()
         device = _device(args.device or rough.config.device)
         _run_estimate(args, _numerics(args, rough.config.numerics), rough.n_cells, device,
@@ -77,6 +78,8 @@ def cmd_run(args) -> int:
     if device is None:
         _quiet_warp()
         device = _device(args.device or cfg.device)
+    if numerics.speed_rtol and not args.dry_run:
+        _run_estimate(args, numerics, cfg.cells, device, warn=True)
     if args.dry_run:
         for line in _run_estimate(args, numerics, cfg.cells, device):
             print(line)
