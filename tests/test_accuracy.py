@@ -210,3 +210,17 @@ def test_the_packaged_table_is_what_the_committed_stores_give():
     np.testing.assert_allclose(tab.error[np.isfinite(err)], err[np.isfinite(err)], rtol=1e-12)
     assert [(lv.n_el, lv.steps_per_cycle, lv.n_gauss) for lv in tab.levels] == \
         [lv[:3] for lv in rt.LADDER]
+
+
+def test_phase_figures_mark_points_against_the_stores_own_target():
+    from warp_metaboly.error_estimate import SPEED_RTOL
+    from warp_metaboly.phase import over_target, store_target
+    assert store_target({"numerics": {"speed_rtol": 0.0}}) == SPEED_RTOL
+    assert store_target({"numerics": {"speed_rtol": 0.05}}) == 0.05
+    assert store_target({"numerics": {}, "numerics_blocks": [{"speed_rtol": 0.05},
+                                                            {"speed_rtol": 0.02}]}) == 0.02
+    d = {"status": np.zeros(2), "speed": np.array([1.0, 1.0]),
+         "speed_error_estimate": np.array([0.03, 0.06]), "activation_period": np.ones(2),
+         "body_length": np.ones(2)}
+    np.testing.assert_array_equal(over_target(d, store_target({"numerics": {"speed_rtol": 0.05}})),
+                                  [False, True])

@@ -93,6 +93,12 @@ def test_auto_cycles_are_refused():
     assert e.value.field == "numerics.cycles"
 
 
+def test_a_per_cell_resolution_is_refused():
+    with pytest.raises(ConfigError) as e:
+        gradients(CELLS[:1], dataclasses.replace(NUM, speed_rtol=0.01))
+    assert e.value.field == "numerics.speed_rtol"
+
+
 def test_float32_is_refused():
     with pytest.raises(ConfigError) as e:
         gradients(CELLS[:1], dataclasses.replace(NUM, precision="f32"))

@@ -461,6 +461,10 @@ def _check(cells, numerics: Numerics, objectives: tuple, wrt, cycles: float,
     if numerics.cycles == "auto":
         raise ConfigError("numerics.cycles", "auto", "gradients need a fixed number of "
                           "cycles, not \"auto\"")
+    if numerics.speed_rtol:
+        raise ConfigError("numerics.speed_rtol", numerics.speed_rtol,
+                          "gradients run one batch at one resolution: must be 0, with n_el, "
+                          "steps_per_cycle and n_gauss set (accuracy.choose gives a cell's)")
     steps = cycles * numerics.steps_per_cycle
     if not (0.0 < cycles <= numerics.cycles) or abs(steps - round(steps)) > 1e-9 * max(1.0, steps):
         raise ConfigError("cycles", cycles, f"must be > 0, <= numerics.cycles = "

@@ -17,7 +17,8 @@ last two cycles (:func:`still_changing`: not yet on the limit cycle, so the colo
 transient's speed) are outlined by orange diamonds, and a confinement or grid cell that holds
 one is marked the same way on the right. Points whose speed-error estimate
 (``speed_error_estimate``, :mod:`warp_metaboly.error_estimate`) exceeds the target
-:data:`~warp_metaboly.error_estimate.SPEED_RTOL` of their speed are framed by purple
+(:func:`store_target`: the store's ``numerics.speed_rtol``, else
+:data:`~warp_metaboly.error_estimate.SPEED_RTOL`) of their speed are framed by purple
 crosses (:func:`over_target`; estimates below :data:`ERROR_FLOOR` body lengths per cycle are
 not marked), and the confinements or tiles on the right that hold one by purple squares; a
 store written without the estimate marks none.
@@ -60,12 +61,24 @@ _CHANGING = dict(marker="D", mfc="none", mec="darkorange", ms=8, mew=1.4, ls="no
 #: meaning, and its absolute one is below what the figure can show (0.005 body lengths is
 #: 0.3 µm per cycle for the 60 µm cell).
 ERROR_FLOOR = 0.005
-_OVER = dict(marker="s", mfc="none", mec="purple", ms=12, mew=1.2, ls="none",
-             label=f"speed error estimate > {SPEED_RTOL:.0%} of the speed")
+_OVER = dict(marker="s", mfc="none", mec="purple", ms=12, mew=1.2, ls="none")
 # on the ξ map most points of a coarse sweep can be over the target: a small cross keeps
 # each point's colour visible
-_OVER_POINT = dict(marker="x", color="purple", ms=3.5, mew=0.7, ls="none",
-                   label=_OVER["label"])
+_OVER_POINT = dict(marker="x", color="purple", ms=3.5, mew=0.7, ls="none")
+
+
+def store_target(attrs: dict) -> float:
+    """The speed error target of a sweep store's figures: the ``numerics.speed_rtol`` its
+    points were resolved for (the tightest over its numerics blocks), else
+    :data:`SPEED_RTOL`."""
+    blocks = list(attrs.get("numerics_blocks") or []) + [attrs.get("numerics") or {}]
+    given = [float(b.get("speed_rtol") or 0.0) for b in blocks]
+    given = [g for g in given if g > 0]
+    return min(given) if given else SPEED_RTOL
+
+
+def _over_label(rtol: float) -> str:
+    return f"speed error estimate > {rtol:.0%} of the speed"
 
 
 def over_target(d: dict, rtol: float = SPEED_RTOL, floor: float = ERROR_FLOOR) -> np.ndarray:
@@ -176,7 +189,7 @@ def changing_points(store) -> np.ndarray:
     return np.flatnonzero(point_masks(_load(store))[3])
 
 
-def _speed_against_confinement(ax, conf, bl, valid, walled, shear, changing, over):
+def _speed_against_confinement(ax, conf, bl, valid, walled, shear, changing, over, label):
     prof = confinement_profile(np.where(walled, conf, np.nan), bl, valid, changing)
     above = confinement_profile(np.where(walled, conf, np.nan), bl, valid, over)["flagged"]
     xs = prof["x"]
@@ -199,7 +212,7 @@ def _speed_against_confinement(ax, conf, bl, valid, walled, shear, changing, ove
     if ch.any():
         ax.plot(xs[ch], np.nan_to_num(prof["median"][ch]), **_CHANGING)
     if above.any():
-        ax.plot(xs[above], np.nan_to_num(prof["median"][above]), **_OVER)
+        ax.plot(xs[above], np.nan_to_num(prof["median"][above]), **_OVER, label=label)
     _ring_s13(ax, xs, prof["median"], np.isfinite(prof["median"]))
     ax.set_xlabel("confinement d_cap / d_cell")
     ax.set_ylabel("body lengths per cycle")
@@ -208,7 +221,7 @@ def _speed_against_confinement(ax, conf, bl, valid, walled, shear, changing, ove
                  "points per confinement)", fontsize=9)
 
 
-def _amplitude_map(ax2, conf, bl, valid, walled, shear, xs, ys, norm, changing, over):
+def _amplitude_map(ax2, conf, bl, valid, walled, shear, xs, ys, norm, changing, over, label):
     """The (confinement, amplitude) heat map: each cell the median over the other swept
     parameters."""
     grid = np.full((len(ys), len(xs)), np.nan)
@@ -248,7 +261,7 @@ def _amplitude_map(ax2, conf, bl, valid, walled, shear, xs, ys, norm, changing, 
             ax2.plot(xs[mj], ys[mi], **_CHANGING)
         oi, oj = np.nonzero(above)
         if oi.size:
-            ax2.plot(xs[oj], ys[oi], **_OVER)
+            ax2.plot(xs[oj], ys[oi], **_OVER, label=label)
         X, Y = np.meshgrid(xs, ys)
         _ring_s13(ax2, X.ravel(), Y.ravel(), np.isfinite(grid.ravel()))
     agg = int(counts.max()) if counts.size else 0
@@ -289,9 +302,11 @@ def _figure(store) -> Figure:
     mark = changing & ok
     if mark.any():
         ax1.plot(conf[mark], xi[mark], **_CHANGING)
-    over = over_target(d) & valid & walled
+    rtol = store_target(d["attrs"])
+    label = _over_label(rtol)
+    over = over_target(d, rtol) & valid & walled
     if (over & ok).any():
-        ax1.plot(conf[over & ok], xi[over & ok], **_OVER_POINT)
+        ax1.plot(conf[over & ok], xi[over & ok], **_OVER_POINT, label=label)
     _ring_s13(ax1, conf, xi, ok)
     nox = valid & walled & ~(np.isfinite(xi) & (xi > 0))
     no_xi = int(np.sum(nox))
@@ -304,7 +319,7 @@ def _figure(store) -> Figure:
         if (over & nox).any():
             ax1.plot(conf[over & nox], np.zeros(int((over & nox).sum())), clip_on=False,
                      transform=ax1.get_xaxis_transform(),
-                     **(dict(_OVER_POINT, label=None) if (over & ok).any() else _OVER_POINT))
+                     **_OVER_POINT, label=None if (over & ok).any() else label)
     if walled.any():
         lo, hi = float(conf[walled].min()), float(conf[walled].max())
         pad = 0.06 * (hi - lo or 1.0)
@@ -318,9 +333,9 @@ def _figure(store) -> Figure:
     xs, ys = np.unique(conf[walled]), np.unique(shear[walled])
     line_panel = ys.size == 1       # one amplitude: no second axis to map
     if line_panel:
-        _speed_against_confinement(ax2, conf, bl, valid, walled, shear, changing, over)
+        _speed_against_confinement(ax2, conf, bl, valid, walled, shear, changing, over, label)
     else:
-        _amplitude_map(ax2, conf, bl, valid, walled, shear, xs, ys, norm, changing, over)
+        _amplitude_map(ax2, conf, bl, valid, walled, shear, xs, ys, norm, changing, over, label)
     for ax in (ax1, ax2):
         ax.grid(alpha=0.3)
         handles, labels = ax.get_legend_handles_labels()
