@@ -165,21 +165,27 @@ def test_run_plans_and_prints_each_cells_resolution(cheap_table, tmp_path, capsy
     assert ("speed_rtol 0.05: 1 at n_el 6, T/20, 2 Gauss points; 1 at n_el 8, T/40, "
             "3 Gauss points") in text
     assert main(["run", str(cfg), "--out", out, "--device", "cpu"]) == 0
-    text = capsys.readouterr().out
+    printed = capsys.readouterr()
+    assert "speed_rtol 0.05: 1 at n_el 6" in printed.err
     assert ("resolution: tight n_el 8, T/40, 3 Gauss points; wide n_el 6, T/20, 2 Gauss "
-            "points") in text
+            "points") in printed.out
 
 
-def test_a_sweep_stores_the_resolution_of_each_point(cheap_table, tmp_path):
-    import xarray as xr
-    from warp_metaboly.sweep import run_sweep, sweep_from_dict
+def test_a_sweep_stores_the_resolution_of_each_point(cheap_table, tmp_path, capsys):
     import tomllib
+    import xarray as xr
+    from warp_metaboly.cli import main
+    from warp_metaboly.config import dump_toml
     doc = tomllib.loads(_SPEC.replace('[[cell]]\nname = "tight"\nconfinement = 1.0\n'
                                       '[[cell]]\nname = "wide"\nconfinement = 1.3\n',
                                       "[grid]\nconfinement = [0.95, 1.3, 1.0]\n"))
-    spec = sweep_from_dict(doc)
+    spec_file = tmp_path / "sw.toml"
+    spec_file.write_text(dump_toml(doc), encoding="utf-8")
     store = str(tmp_path / "sw.zarr")
-    run_sweep(spec, store, device="cpu", batch_size=3)
+    assert main(["sweep", str(spec_file), "--out", store, "--device", "cpu",
+                 "--batch-size", "3"]) == 0
+    assert "speed_rtol 0.05: 1 at n_el 6, T/20, 2 Gauss points; 2 at n_el 8" in \
+        capsys.readouterr().err
     ds = xr.open_zarr(store)
     np.testing.assert_array_equal(ds["n_el_used"].values, [8, 6, 8])
     np.testing.assert_array_equal(ds["steps_per_cycle_used"].values, [40, 20, 40])

@@ -80,6 +80,8 @@ def cmd_run(args) -> int:
         device = _device(args.device or cfg.device)
     if numerics.speed_rtol and not args.dry_run:
         _run_estimate(args, numerics, cfg.cells, device, warn=True)
+        from .accuracy import describe
+        print(describe(cfg.cells, numerics), file=sys.stderr, flush=True)
     if args.dry_run:
         for line in _run_estimate(args, numerics, cfg.cells, device):
             print(line)

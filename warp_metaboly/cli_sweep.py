@@ -172,12 +172,21 @@ def run(args) -> int:
               + (f", scheduler {args.scheduler}" if args.scheduler else "")
               + ("; expanding and validating them" if n > FULL_PLAN_POINTS else ""),
               flush=True)
-        _estimate(rough, device, args)
+        # with speed_rtol the cost depends on each point's confinement: estimated expanded
+        per_point = any(m.speed_rtol for m in rough.all_numerics)
+        if not per_point:
+            _estimate(rough, device, args)
     spec = loaded if loaded is not None else load_sweep(Path(args.spec))
     if n is None:
         print(f"warp-metaboly sweep: {spec.n_points} points from {args.spec}", flush=True)
+    if n is None or per_point:
         _estimate(spec, device, args)
+    from . import accuracy
     from .resolution import spec_note
+    for m in spec.all_numerics:
+        levels = accuracy.describe(spec.config.cells, m)
+        if levels:
+            print(levels, file=sys.stderr, flush=True)
     note = spec_note(spec)
     if note:
         print(note, file=sys.stderr, flush=True)
