@@ -5,30 +5,32 @@ resolution (n_el 20, Δt = T/100, 4 Gauss points) is within about 1 %, where the
 just reaches the wall (d ≈ 1.65–1.85) it is 50–100 % off and 2 % needs n_el 256, T/800 and
 16 Gauss points. With ``speed_rtol`` > 0 a run does not use one resolution for every cell:
 each cell gets the coarsest level of a measured ladder whose speed error at its confinement
-is at most ``speed_rtol``, and cells of equal resolution are stepped together
-(``simulate.Simulations``), frame by frame, into one store.
+is at most :data:`MARGIN` · ``speed_rtol``, and cells of equal resolution are stepped
+together (``simulate.Simulations``), frame by frame, into one store.
 
 **The table** (``data/resolution_table.json``, written by ``benchmarks/resolution_table.py``
-from the stores of ``sweeps/resolution_table.toml`` and ``sweeps/edge_convergence.toml``):
-for each measured confinement d_i and each level k of :data:`LEVELS`, the relative error of
-the settled speed (the last of 7 cycles), ``|v_k − v_ref| / max(|v_ref|, floor)`` with
-v_ref the finest level measured there and floor = :data:`phase.ERROR_FLOOR` body lengths per
-cycle (a cell that does not crawl has no relative error to speak of); the finest level's
-own entry is its change from the level before (the Richardson estimate for a first-order
-error, r = 2). Measured at µ̄ 1e-5, ζ 5e-5 and the default activation: the table is a priori;
-each cell's embedded error estimate (``speed_error_estimate``, :mod:`error_estimate`) is the
-a-posteriori check of the cell as it ran.
+from the stores of ``sweeps/resolution_table.toml``, ``resolution_table_tail.toml`` and
+``edge_convergence.toml``): for each measured confinement d_i and each level k of the ladder,
+the relative error of the settled speed (the last of 7 cycles),
+``|v_k − v_ref| / max(|v_ref|, floor)`` with v_ref the finest level measured there and floor
+= :data:`phase.ERROR_FLOOR` body lengths per cycle (a cell that does not crawl has no
+relative error to speak of); the finest level's own entry is its change from the level
+before (the Richardson estimate for a first-order error, r = 2). Measured at µ̄ 1e-5, ζ 5e-5
+and the default activation: the table is a priori; each cell's embedded error estimate
+(``speed_error_estimate``, :mod:`error_estimate`) is the a-posteriori check of the cell as
+it ran.
 
 **The choice** for a cell at confinement d (tapered walls: at z = 0; unconfined, and d
 beyond the table: its widest row; d below it: its narrowest): the error of level k at d is
 the larger of the two bracketing rows' (conservative between measurements), each row made
 non-increasing along the ladder (a finer level is taken as at least as good as the best
-coarser one; unmeasured levels inherit it). The first level with error ≤ ``speed_rtol`` is
-chosen; where none is, the finest measured there, and :func:`notes` says so. The level's n_el and
-n_gauss are floors over the run's own; Δt is the run's divided by the smallest power of 2
-that reaches the level's (``output_every`` multiplied by it, so every cell has the same
-frame times), and the level's xtol (the ladder's finest levels meet R's rounding floor
-first, ``sweeps/edge_convergence.toml``) a floor on the run's.
+coarser one; unmeasured levels inherit it). The first level with error ≤ :data:`MARGIN` ·
+``speed_rtol`` is chosen (the cell's friction is not the table's); where none is, the finest
+measured there, and :func:`notes` names the cells where even that one's error is above
+``speed_rtol``. The level's n_el and n_gauss are floors over the run's own; Δt is the run's
+divided by the smallest power of 2 that reaches the level's (``output_every`` multiplied by
+it, so every cell has the same frame times), and the level's xtol (the ladder's finest
+levels meet R's rounding floor first, ``sweeps/edge_convergence.toml``) a floor on the run's.
 """
 from __future__ import annotations
 
@@ -48,6 +50,11 @@ __all__ = ["Level", "Table", "table", "level_errors", "choose", "groups", "notes
            "protocol", "counts", "describe", "TABLE_FILE"]
 
 TABLE_FILE = "resolution_table.json"
+#: a level is chosen where its tabulated error is at most MARGIN·speed_rtol: the error of one
+#: level at one confinement moves with the friction the table was not measured at (measured,
+#: ``benchmarks/accuracy_check.py``: at µ̄ 1e-6 and 1e-4 up to 1.31× the table's 1.00 % at
+#: d = 1.0, n_el 20; with the level chosen at the full target 2 of 8 cells missed 1 %)
+MARGIN = 0.5
 
 
 @dataclass(frozen=True)
@@ -130,7 +137,7 @@ def _confinement(cell: Cell) -> float | None:
 def _level_index(cell: Cell, rtol: float, tab: Table) -> tuple[int, float]:
     d = _confinement(cell)
     e = level_errors(d, tab)
-    ok = np.flatnonzero(e <= rtol)
+    ok = np.flatnonzero(e <= MARGIN * rtol)
     k = int(ok[0]) if ok.size else _finest_measured(d, tab)
     return k, float(e[k])
 
@@ -206,7 +213,9 @@ def protocol(numerics: Numerics) -> dict:
     return {"speed_rtol": numerics.speed_rtol, "table": TABLE_FILE,
             "levels": [dataclasses.asdict(lv) for lv in tab.levels],
             "confinement": tab.confinement.tolist(), "table_protocol": tab.protocol,
+            "margin": MARGIN,
             "rule": "per cell the coarsest level whose tabulated speed error at its "
-                    "confinement (the larger of the two bracketing rows) is <= speed_rtol, "
+                    "confinement (the larger of the two bracketing rows) is <= margin * "
+                    "speed_rtol, "
                     "else the finest; n_el and n_gauss floors over numerics', dt the run's "
                     "over the smallest power of 2 reaching the level's"}
