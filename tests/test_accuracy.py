@@ -230,3 +230,13 @@ def test_phase_figures_mark_points_against_the_stores_own_target():
          "body_length": np.ones(2)}
     np.testing.assert_array_equal(over_target(d, store_target({"numerics": {"speed_rtol": 0.05}})),
                                   [False, True])
+
+
+def test_a_plan_too_large_to_expand_says_its_estimate_is_a_lower_bound(tmp_path):
+    from warp_metaboly.sweep_plan import FULL_PLAN_POINTS, describe, outline
+    n = FULL_PLAN_POINTS + 1
+    doc = {"numerics": {"speed_rtol": 0.01},
+           "grid": {"confinement": [0.6 + 1.4 * i / n for i in range(n)]}}
+    text = describe(outline(doc), str(tmp_path / "big.zarr"), "cpu")
+    assert "speed_rtol 0.01: the resolution is chosen per point" in text
+    assert "(a lower bound)" in text

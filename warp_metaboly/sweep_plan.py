@@ -450,8 +450,13 @@ def describe(spec, store: str, device: str, workers: int | None = None,
             f"{num.solver}{other}: {rest} rest-relaxation steps (T/{REST_STEPS_PER_CYCLE}) + "
             f"{prep} preparation + {run} run ({_cycles_label(num)}) = {per} steps per point"
             + (f", and {twin} of its error-bar twin" if twin else ""))
-        levels = (None if isinstance(spec, Outline) else
-                  accuracy.describe(spec.config.cells, num))
+        if isinstance(spec, Outline):
+            levels = (f"speed_rtol {num.speed_rtol:g}: the resolution is chosen per point; "
+                      f"above {FULL_PLAN_POINTS} points the plan is not expanded, so work, "
+                      f"memory and time below are at the numerics as written (a lower bound)"
+                      if num.speed_rtol else None)
+        else:
+            levels = accuracy.describe(spec.config.cells, num)
         if levels:
             lines.append(f"{tag}{levels}")
     lines.append(f"work: {cell_steps:.3g} cell-steps, trajectories \"{spec.trajectories}\"")
