@@ -60,3 +60,16 @@ def load_benchmark(name: str):
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
+
+
+class Killed(Exception):
+    """What :func:`kill_at` raises: a run interrupted on purpose."""
+
+
+def kill_at(step: int):
+    """An ``on_progress`` callback that interrupts a run (raises :class:`Killed`) once it
+    reports ``step`` steps done, as a kill would."""
+    def on_progress(done, total):
+        if done == step:
+            raise Killed
+    return on_progress

@@ -5,14 +5,11 @@ import dataclasses
 import numpy as np
 import pytest
 
+from helpers import Killed, kill_at
 from warp_metaboly import accuracy
 from warp_metaboly.errors import ConfigError
 from warp_metaboly.params import Cell, Numerics
 from warp_metaboly.simulate import simulate
-
-
-class _Killed(Exception):
-    pass
 
 
 def test_the_packaged_table_chooses_finer_levels_for_tighter_targets_and_the_edge():
@@ -115,12 +112,8 @@ def test_a_killed_speed_rtol_run_resumes_to_the_uninterrupted_store(cheap_table,
     full = str(tmp_path / "full.zarr")
     simulate(_CELLS, _NUM, store=full, device="cpu")
     cut = str(tmp_path / "cut.zarr")
-
-    def kill(done, total):
-        if done == 70:
-            raise _Killed
-    with pytest.raises(_Killed):
-        simulate(_CELLS, _NUM, store=cut, device="cpu", on_progress=kill)
+    with pytest.raises(Killed):
+        simulate(_CELLS, _NUM, store=cut, device="cpu", on_progress=kill_at(70))
     j = last_complete_frame(cut)
     assert 0 <= j < read_store(full)["t"].shape[1] - 1
     simulate(_CELLS, _NUM, store=cut, device="cpu", resume=True)

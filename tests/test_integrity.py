@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import zarr
 
+from helpers import TINY_SWEEP_NUMERICS, Killed, kill_at
 from warp_metaboly.cli import main
 from warp_metaboly.exitcodes import ExitCode
 from warp_metaboly.integrity import StoreIntegrityError, verify_store
@@ -17,8 +18,6 @@ from warp_metaboly.store import (CELL_COORDS, FRAME_VARIABLES, StoreExistsError,
 from warp_metaboly.store_layout import ERROR_SUMMARIES
 from warp_metaboly.sweep import load_sweep, point_coords, run_sweep
 from warp_metaboly.sweep_store import SUMMARIES
-
-from helpers import TINY_SWEEP_NUMERICS
 
 # a run of 3 frames (0, 1, 2), no preparation stages beyond the rest shape
 CELLS = [Cell(confinement=1.0), Cell()]
@@ -175,22 +174,14 @@ def test_sweep_store_damage_is_found_and_resume_recomputes_it(sweep_ref, tmp_pat
     assert rep.ok and rep.complete
 
 
-class _Killed(Exception):
-    pass
-
-
 def test_an_unfinished_run_store_tells_unwritten_chunks_from_lost_ones(run_ref, tmp_path,
                                                                        capsys):
     """Killed after frame 1: frame 2's chunks are 'not written yet' (check passes); a frame
     whose status is recorded but whose chunk is gone is damage; resume restarts from the frame
     before it and ends as the uninterrupted run."""
     out = str(tmp_path / "cut.zarr")
-
-    def kill(done, total):
-        if done == 3:
-            raise _Killed
-    with pytest.raises(_Killed):
-        simulate(CELLS, NUM, store=out, device="cpu", on_progress=kill)
+    with pytest.raises(Killed):
+        simulate(CELLS, NUM, store=out, device="cpu", on_progress=kill_at(3))
     rep = verify_store(out)
     assert rep.ok and not rep.complete and rep.recorded == 2 and rep.units == 3
     assert rep.pending == len(FRAME_VARIABLES)           # frame 2 (end summaries: none yet)
@@ -210,8 +201,8 @@ def test_an_unfinished_sweep_store_tells_unwritten_chunks_from_lost_ones(sweep_r
     out = str(tmp_path / "cut.zarr")
 
     def kill(info):
-        raise _Killed
-    with pytest.raises(_Killed):
+        raise Killed
+    with pytest.raises(Killed):
         run_sweep(load_sweep(SPEC), out, device="cpu", on_batch=kill)
     rep = verify_store(out)
     assert rep.ok and not rep.complete and rep.recorded == 1 and rep.units == 2

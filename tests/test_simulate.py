@@ -5,6 +5,7 @@ import os
 import numpy as np
 import pytest
 
+from helpers import Killed, kill_at
 from warp_metaboly.cli import main
 from warp_metaboly.config import demo_config
 from warp_metaboly.params import Numerics
@@ -136,10 +137,6 @@ def test_simulate_validates_before_compute(tmp_path):
     assert not (tmp_path / "x.zarr").exists()
 
 
-class _Killed(Exception):
-    pass
-
-
 def test_killed_run_resumes_bit_identical(tmp_path):
     """A run interrupted mid-way and resumed gives exactly the uninterrupted numbers, and
     a store of another config is refused untouched."""
@@ -151,12 +148,8 @@ def test_killed_run_resumes_bit_identical(tmp_path):
                    squeeze_cycles=0.25, ramp_cycles=0.25)
     full = simulate(cells, num, store=str(tmp_path / "full.zarr"), device="cpu")
     store = str(tmp_path / "cut.zarr")
-
-    def kill(done, total):
-        if done == 22:
-            raise _Killed
-    with pytest.raises(_Killed):
-        simulate(cells, num, store=store, device="cpu", on_progress=kill)
+    with pytest.raises(Killed):
+        simulate(cells, num, store=store, device="cpu", on_progress=kill_at(22))
     j = last_complete_frame(store)
     assert 0 <= j < full.t.shape[1] - 1
     res = simulate(cells, num, store=store, device="cpu", resume=True)
