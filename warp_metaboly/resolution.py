@@ -104,22 +104,24 @@ def notes(confinements: Sequence[float | None], n_el: Sequence[int]) -> str | No
     return "\n".join(found) or None
 
 
+def _points_note(points, blocks) -> str | None:
+    """:func:`notes` over ``points`` ((cell, numerics) pairs, each at the n_el
+    ``numerics.speed_rtol`` gives it) and :func:`accuracy.notes` of each of ``blocks``
+    ((cells, numerics) pairs), one per line, repeats dropped."""
+    found = [notes([c.wall_confinement for c, _ in points],
+                   [accuracy.choose(c, m).n_el for c, m in points])]
+    found += [accuracy.notes(cells, m) for cells, m in blocks]
+    return "\n".join(dict.fromkeys(n for n in found if n)) or None
+
+
 def cells_note(cells, numerics) -> str | None:
-    """:func:`notes` for a batch of cells sharing one ``numerics`` (each at the n_el
-    ``numerics.speed_rtol`` gives it), and :func:`accuracy.notes`."""
-    found = [notes([c.wall_confinement for c in cells],
-                   [accuracy.choose(c, numerics).n_el for c in cells]),
-             accuracy.notes(cells, numerics)]
-    return "\n".join(n for n in found if n) or None
+    """The notes of a batch of cells sharing one ``numerics``."""
+    return _points_note([(c, numerics) for c in cells], [(cells, numerics)])
 
 
 def spec_note(spec) -> str | None:
-    """:func:`cells_note` for every point of a sweep spec (per-block numerics included)."""
+    """The notes of every point of a sweep spec (per-block numerics included)."""
     cells = spec.config.cells
     n = spec.n_cells
-    pts = [(cells[p % n], spec.numerics_of(p)) for p in range(spec.n_points)]
-    found = [notes([c.wall_confinement for c, _ in pts],
-                   [accuracy.choose(c, m).n_el for c, m in pts])]
-    for m in spec.all_numerics:
-        found.append(accuracy.notes(cells, m))
-    return "\n".join(dict.fromkeys(n for n in found if n)) or None
+    return _points_note([(cells[p % n], spec.numerics_of(p)) for p in range(spec.n_points)],
+                        [(cells, m) for m in spec.all_numerics])

@@ -407,19 +407,22 @@ class Simulations:
         return self.n_times - 1
 
 
-def make_simulation(cells: Sequence[Cell], numerics: Numerics, device: str | None = None):
-    """A :class:`Simulation` of the batch, or :class:`Simulations` where
-    ``numerics.speed_rtol`` gives its cells different numerics (:mod:`accuracy`)."""
-    grouped = accuracy.groups(cells, numerics)
+def make_simulation(cells: Sequence[Cell], grouped: Sequence[tuple[Numerics, list[int]]],
+                    device: str | None = None):
+    """A :class:`Simulation` of the batch, or :class:`Simulations` where ``grouped``
+    (:func:`accuracy.groups`) gives its cells different numerics."""
     if len(grouped) == 1:
         return Simulation(cells, grouped[0][0].resolved(), device)
     return Simulations(cells, grouped, device)
 
 
-def cell_numerics(cells: Sequence[Cell], numerics: Numerics) -> list[Numerics]:
-    """Each cell's numerics (:func:`accuracy.choose`; ``numerics`` for every cell when
-    ``speed_rtol`` is 0)."""
-    return [accuracy.choose(c, numerics) for c in cells]
+def _per_cell(grouped: Sequence[tuple[Numerics, list[int]]], n_cells: int) -> list[Numerics]:
+    """Each cell's numerics from :func:`accuracy.groups`."""
+    out = [None] * n_cells
+    for num, idx in grouped:
+        for i in idx:
+            out[i] = num
+    return out
 
 
 def run_attrs(config_raw: dict | None, cells, numerics: Numerics, device: str) -> dict:
@@ -498,7 +501,8 @@ def simulate(cells: Sequence[Cell], numerics: Numerics, *, names: Sequence[str] 
 def _simulate(cells, numerics, names, store, device, config_raw, overwrite, resume,
               on_progress, budget=False) -> Frames:
     attrs = run_attrs(config_raw, cells, numerics, str(wp.get_device(device)))
-    per_cell = cell_numerics(cells, numerics)
+    grouped = accuracy.groups(cells, numerics)
+    per_cell = _per_cell(grouped, len(cells))
     existing = report = None
     if resume and store is not None and os.path.exists(os.path.join(store, "zarr.json")):
         g = open_store(store)
@@ -508,7 +512,7 @@ def _simulate(cells, numerics, names, store, device, config_raw, overwrite, resu
                                   f"refusing to resume it (nothing was changed)")
         report = _resumable(store)
         existing = g
-    sim = make_simulation(cells, numerics, device)
+    sim = make_simulation(cells, grouped, device)
     C, T, Nn = len(cells), sim.n_times, numerics.n_nodes
     frames = Frames(t=np.full((C, T), np.nan),
                     obs={k: np.full((C, T), np.nan) for k in OBS_NAMES + ("max_radius",)},
@@ -577,7 +581,7 @@ def _simulate(cells, numerics, names, store, device, config_raw, overwrite, resu
             writer.close(complete=False)
         raise
     n_run = last * numerics.output_every
-    frames.error = _error_bars(frames, cells, numerics, device,
+    frames.error = _error_bars(frames, cells, grouped, device,
                                cycles=n_run / numerics.steps_per_cycle)
     steps_done = np.array([last * num.output_every for num in per_cell], dtype=np.int64)
     frames.wall_time = time.perf_counter() - t0
@@ -642,12 +646,13 @@ def coarse_run(cells, numerics: Numerics, device, cycles: float | None = None
     return t, zc
 
 
-def _error_bars(frames: Frames, cells, numerics: Numerics, device, cycles: float) -> dict:
-    """[error_estimate] speed, the coarse twin's, the error estimate and the settled flag
-    per cell, for a run of ``cycles``; NaN estimates with ``error_estimate = "none"`` or no
+def _error_bars(frames: Frames, cells, grouped, device, cycles: float) -> dict:
+    """[error_estimate] speed, the coarse twin's (one per group of ``grouped``,
+    :func:`accuracy.groups`), the error estimate and the settled flag per cell, for a run of
+    ``cycles``; NaN estimates with ``error_estimate = "none"`` or no
     whole cycle."""
     out = None
-    for num, idx in accuracy.groups(cells, numerics):
+    for num, idx in grouped:
         sub = [cells[i] for i in idx]
         t, zc = frames.t[idx], frames.obs["centroid_z"][idx]
         periods = [c.activation.period for c in sub]
