@@ -35,8 +35,8 @@ from .terms import (bulge, wall_radius, bend_density, contact_potential, contact
 # per-cell parameter columns
 (P_Y, P_D, P_K, P_KC, P_DELTA, P_MU, P_ZETA, P_TAU, P_W, P_VEPS, P_CG, P_DT, P_R, P_VBAR,
  P_SHEAR, P_PERIOD, P_WIDTH, P_WAVE, P_DIR, P_PHASE, P_RSTART, P_TSQ, P_TRAMP, P_CGFREE,
- P_VMAX, P_G0, P_COMP, P_ENV, P_TAPER, P_KIND, P_TABNT, P_WN) = range(32)
-NP = 32
+ P_VMAX, P_G0, P_COMP, P_ENV, P_TAPER, P_KIND, P_TABNT, P_WN, P_DTW, P_BDF) = range(34)
+NP = 34
 # per-step columns: clock, wall radius, activation ramp, gauge drag in force this step, β̇ [D7]
 S_T, S_RWALL, S_RAMP, S_CG, S_BDOT, S_CGPSI = range(6)
 NS = 6
@@ -111,7 +111,8 @@ def cell_param_types(dtype):
     class CellParams:
         """A cell's parameters by name (the row ``cellp[c]`` that ``batch.cell_parameter_row``
         writes): moduli Y, D, K, contact k_c and δ, µ̄, ζ, the motor law (τ, w, v_ε), the
-        gauge drags, Δt, the wall radius r and taper, the target volume V̄, the activation
+        gauge drags, Δt (the clock's step) and dt_w (the dissipation's: Δt for backward Euler,
+        Δt/α for BDF2, whose extrapolation coefficient is bdf), the wall radius r and taper, the target volume V̄, the activation
         (shear, period, width, wavelength, direction, phase, kind, table size), the squeeze
         and ramp, v_max, the resting shear and its envelope, the profile's sample count."""
         Y: dtype
@@ -146,6 +147,8 @@ def cell_param_types(dtype):
         kind: dtype
         table_nt: dtype
         wall_n: dtype
+        dt_w: dtype
+        bdf: dtype
 
     @wp.func
     def cell_params(cellp: wp.array2d(dtype=dtype), c: int):
@@ -184,6 +187,8 @@ def cell_param_types(dtype):
         p.kind = cellp[c, P_KIND]
         p.table_nt = cellp[c, P_TABNT]
         p.wall_n = cellp[c, P_WN]
+        p.dt_w = cellp[c, P_DTW]
+        p.bdf = cellp[c, P_BDF]
         return p
 
     return CellParams, cell_params
@@ -404,7 +409,7 @@ def point_funcs(dtype, features: Features):
         pc.tau = cp.tau
         pc.w = cp.w
         pc.v_eps = cp.v_eps
-        pc.dt = cp.dt
+        pc.dt = cp.dt_w
         pc.lam_v = dtype(red[c, R_LAMV])
         pc.lam_q = dtype(red[c, R_LAMQ])
         pc.taper = cp.taper
@@ -600,8 +605,8 @@ def prep_kernels(dtype, features: Features):
                     cgz = cp.c_g
         stepv[c, S_CG] = cgz
         stepv[c, S_CGPSI] = cgp
-        S[c, 2] = f64(cgz) / f64(cp.dt)
-        S[c, 3] = f64(cgp) / f64(cp.dt)
+        S[c, 2] = f64(cgz) / f64(cp.dt_w)
+        S[c, 3] = f64(cgp) / f64(cp.dt_w)
 
     return dict(k_set_time=k_set_time, k_set_time_arr=k_set_time_arr, k_beta=k_beta, k_v0=k_v0, k_old_values=k_old_values, k_kappa=k_kappa, k_gauge=k_gauge)
 
@@ -672,7 +677,7 @@ def eval_kernels(dtype, features: Features):
         mz = mz / f64(nc)
         mp = mp / f64(nc)
         K = f64(cp.K)
-        dt = f64(cp.dt)
+        dt = f64(cp.dt_w)
         cgz = f64(stepv[c, S_CG])
         cgp = f64(stepv[c, S_CGPSI])
         zeta = f64(cp.zeta)
@@ -749,9 +754,9 @@ def eval_kernels(dtype, features: Features):
         cp = cell_params(cellp, c)
         f = i % 4
         if f == 1:
-            acc += f64(stepv[c, S_CG]) / f64(cp.dt) / f64(nc) * red[c, R_MZ]
+            acc += f64(stepv[c, S_CG]) / f64(cp.dt_w) / f64(nc) * red[c, R_MZ]
         if f == 2:
-            acc += f64(stepv[c, S_CGPSI]) / f64(cp.dt) / f64(nc) * red[c, R_MPSI]
+            acc += f64(stepv[c, S_CGPSI]) / f64(cp.dt_w) / f64(nc) * red[c, R_MPSI]
         return acc
 
     @wp.kernel(enable_backward=False, module="unique")
@@ -895,7 +900,7 @@ def observe_kernels(dtype, features: Features):
         co = f64(0.0)
         fr = f64(0.0)
         mo = f64(0.0)
-        dt = f64(cp.dt)
+        dt = f64(cp.dt_w)
         for q in range(nq):
             xi = local_xi(x, c, q, first, Nb)
             pc = pack(c, q, xi[3], cellp, stepv, red, refq, oldq, kappa, v0q, wall)

@@ -23,7 +23,8 @@ from warp_metaboly.sweep_store import SUMMARIES
 CELLS = [Cell(confinement=1.0), Cell()]
 NUM = Numerics(n_el=6, steps_per_cycle=10, cycles=0.4, output_every=2, squeeze_cycles=0.0,
                ramp_cycles=0.0)
-RUN_ARRAYS = sorted(CELL_COORDS + ("u",) + FRAME_VARIABLES
+# a backward-Euler run: no state_prev (a BDF2 run's, tests/test_time_scheme.py)
+RUN_ARRAYS = sorted(CELL_COORDS + ("u",) + tuple(v for v in FRAME_VARIABLES if v != "state_prev")
                     + ("rest_volume", "squeeze_radius", "final_status", "steps_done",
                        "wall_time") + ERROR_SUMMARIES)
 # a sweep of 2 points in 2 batches, every trajectory kept

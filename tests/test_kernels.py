@@ -109,9 +109,11 @@ def test_every_term_gradient_matches_finite_differences(term):
     assert err < 1e-6, err
 
 
-def _reference_compare(cells, num, rng, amp=1.0):
+def _reference_compare(cells, num, rng, amp=1.0, bdf2=False):
     b, s, refs = pair(cells, num)
     x, xold = states(b, rng, amp)
+    if bdf2:
+        s.set_bdf2(True)      # [D11] increments from xold (X̂) over Δt_w, the clock at t^{n+1}
     R, g = s.value_and_grad(x, xold, STEP)
     P = geometry.constraint_projector(b.n_ctrl)
     wp.launch(s.K["k_observe"], dim=b.n_cells, inputs=[b.nq, b["x"], b["first"], b["Nb"],
@@ -120,6 +122,9 @@ def _reference_compare(cells, num, rng, amp=1.0):
     obs = obs.numpy()
     for c, (cell, ref) in enumerate(zip(cells, refs)):
         t_new, dt = step_args(cell, num)
+        if bdf2:
+            from warp_metaboly.solver import BDF2_DTW
+            dt = dt * BDF2_DTW
         xc, xo = x[c].reshape(-1, 4), xold[c].reshape(-1, 4)
         Rr = ref.step_functional(xc, xo, t_new, dt)
         gr = P @ ref.step_gradient(xc, xo, t_new, dt).ravel()
@@ -133,9 +138,10 @@ def _reference_compare(cells, num, rng, amp=1.0):
             assert abs(obs[c, k] - terms[name]) <= 1e-10 * max(abs(terms[name]), 1e-300) + 1e-18, name
 
 
-@pytest.mark.parametrize("seed", [3, 4])
-def test_kernels_match_reference(seed):
-    """Energy, gradient and every term agree with the independent NumPy reference."""
+@pytest.mark.parametrize("seed,bdf2", [(3, False), (4, False), (3, True)])
+def test_kernels_match_reference(seed, bdf2):
+    """Energy, gradient and every term agree with the independent NumPy reference (under
+    BDF2 too: the reference's step from X̂ over Δt_w = 2Δt/3 at the clock's t^{n+1})."""
     act = Activation(period=12.0, width=0.2, compensate=False)
     cells = [Cell(rest_shear=0.0, confinement=R_TOUCH, mu_bar=1e-3, zeta=1e-3, activation=act),
              Cell(rest_shear=0.6, confinement=1.0, activation=act, D=2.0),
@@ -143,7 +149,7 @@ def test_kernels_match_reference(seed):
              Cell(confinement=1.0, activation=Activation(period=12.0)),   # compensated [D7]
              Cell(confinement=1.0, rest_shear_envelope=0.5, activation=Activation(period=12.0))]
     _reference_compare(cells, numerics(n_el=10, pole_grading=0.3 * (seed - 3)),
-                       np.random.default_rng(seed))
+                       np.random.default_rng(seed), bdf2=bdf2)
 
 
 def test_hessian_matches_finite_differences():

@@ -234,8 +234,9 @@ def test_gauge_drag_is_tiny_only_on_a_mode_something_holds():
         assert (ctx.cg, ctx.cg_psi) == expect[c], c
 
 
-@pytest.mark.parametrize("solver", ["newton", "lbfgs"])
-def test_device_loop_equals_the_host_loop(solver):
+@pytest.mark.parametrize("solver,scheme", [("newton", "euler"), ("lbfgs", "euler"),
+                                           ("newton", "bdf2")])
+def test_device_loop_equals_the_host_loop(solver, scheme):
     """The device-resident iteration loop (wp.capture_while over on-device conditions), run
     eagerly and as a captured graph replayed every step (Warp's CPU recorder here, a CUDA
     graph on a GPU), gives bit for bit the host loop's states, statuses and iteration
@@ -255,6 +256,9 @@ def test_device_loop_equals_the_host_loop(solver):
     h = sims["host"]
     codes = set()
     for k in range(h.n_prep + h.n_run):
+        if k == 1 and scheme == "bdf2":
+            for sim in sims.values():
+                sim.solver.set_bdf2(True)
         if k == 4:                                  # cell 3 blows up: retried, then frozen
             for sim in sims.values():
                 cp = sim.batch["cellp"].numpy().copy()
@@ -304,8 +308,9 @@ def test_float32_cells_that_fail_get_the_step_in_float64(rescue):
         assert FAILED in codes, codes
 
 
-@pytest.mark.parametrize("cap", [(12, 3), (8, 1)])
-def test_deferred_status_reads_give_the_per_step_reads_numbers(cap):
+@pytest.mark.parametrize("cap,scheme", [((12, 3), "euler"), ((8, 1), "euler"),
+                                        ((12, 3), "bdf2")])
+def test_deferred_status_reads_give_the_per_step_reads_numbers(cap, scheme):
     """check_mode "segment" (the CUDA default): the steps between output times run with no
     host read and a segment where a cell needed the recovery is re-run from its start with a
     read per step; frames, statuses and iteration counts equal the per-step reads' bit for
@@ -316,7 +321,7 @@ def test_deferred_status_reads_give_the_per_step_reads_numbers(cap):
     from warp_metaboly.simulate import Simulation
     from warp_metaboly.solver import FAILED, RECOVERED
     num = Numerics(n_el=8, steps_per_cycle=20, cycles=1.0, squeeze_cycles=0.1, ramp_cycles=0.1,
-                   max_iter=cap[0], substeps=cap[1], output_every=5)
+                   max_iter=cap[0], substeps=cap[1], output_every=5, time_scheme=scheme)
     cells = [Cell(confinement=0.7), Cell(confinement=1.0), Cell(), Cell(confinement=0.9, D=0.05)]
     out, calls = {}, {}
     for mode in ("step", "segment"):

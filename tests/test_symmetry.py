@@ -13,17 +13,19 @@ holds (rotation), which biases nothing. The free drag on the translation acted a
 friction (1.5 % over ζ ×1…×100).
 """
 import numpy as np
+import pytest
 
 from warp_metaboly.params import Activation, Cell, Numerics
 from warp_metaboly.simulate import simulate
 
 
-def test_reversal_and_the_frictionless_limit_at_the_defaults():
+@pytest.mark.parametrize("scheme", ["euler", "bdf2"])
+def test_reversal_and_the_frictionless_limit_at_the_defaults(scheme):
     cells = [Cell(confinement=d, activation=Activation(direction=s))
              for d in (1.0, 1.375) for s in (+1, -1)]
     zeta = Cell().zeta
     cells += [Cell(confinement=1.0, mu_bar=0.0, zeta=zeta * f) for f in (1.0, 10.0, 100.0)]
-    num = Numerics(cycles=3)
+    num = Numerics(cycles=3, time_scheme=scheme)
     fr = simulate(cells, num, device="cpu")
     assert set(np.unique(fr.status)) <= {1, 5}
     cz = fr["centroid_z"]

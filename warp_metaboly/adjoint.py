@@ -180,7 +180,7 @@ def _columns(cell: Cell, numerics: Numerics, name: str, rest: bool) -> dict[int,
         return {A.P_WAVE: 1.0}
     if name == "activation.period":
         spc = REST_STEPS_PER_CYCLE if rest else numerics.steps_per_cycle
-        return {A.P_PERIOD: 1.0, A.P_DT: 1.0 / spc, A.P_TSQ: numerics.squeeze_cycles,
+        return {A.P_PERIOD: 1.0, A.P_DT: 1.0 / spc, A.P_DTW: 1.0 / spc, A.P_TSQ: numerics.squeeze_cycles,
                 A.P_TRAMP: numerics.ramp_cycles}
     raise ConfigError("wrt", name, f"must be one of {PARAMETERS}")
 
@@ -465,6 +465,9 @@ def _check(cells, numerics: Numerics, objectives: tuple, wrt, cycles: float,
         raise ConfigError("numerics.speed_rtol", numerics.speed_rtol,
                           "gradients run one batch at one resolution: must be 0, with n_el, "
                           "steps_per_cycle and n_gauss set (accuracy.choose gives a cell's)")
+    if numerics.time_scheme != "euler":
+        raise ConfigError("numerics.time_scheme", numerics.time_scheme,
+                          "gradients differentiate backward-Euler steps: must be \"euler\"")
     steps = cycles * numerics.steps_per_cycle
     if not (0.0 < cycles <= numerics.cycles) or abs(steps - round(steps)) > 1e-9 * max(1.0, steps):
         raise ConfigError("cycles", cycles, f"must be > 0, <= numerics.cycles = "

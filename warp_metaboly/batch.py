@@ -145,6 +145,7 @@ def cell_parameter_row(cell: Cell, numerics: Numerics, ref: geometry.Reference) 
     row[A.P_ZETA] = cell.zeta if cell.has_wall else 0.0
     row[A.P_TAU], row[A.P_W], row[A.P_VEPS] = cell.tau_stall, cell.strip_width, cell.v_eps
     row[A.P_CG], row[A.P_DT], row[A.P_R] = cell.gauge_drag, dt, r
+    row[A.P_DTW], row[A.P_BDF] = dt, 0.0      # backward Euler; BDF2 from its second step on
     row[A.P_VBAR] = ref.volume
     active = act.kind != "none"
     row[A.P_SHEAR] = act.shear if active else 0.0
@@ -169,7 +170,9 @@ def cell_parameter_row(cell: Cell, numerics: Numerics, ref: geometry.Reference) 
 
 @dataclass
 class Batch:
-    """Device arrays of one batch; ``x``/``xold`` hold the state as (cells, 4·n_ctrl)."""
+    """Device arrays of one batch; ``x``/``xold`` hold the state as (cells, 4·n_ctrl):
+    ``x`` the iterate, ``xold`` the state the step's increments are taken from (Xⁿ for
+    backward Euler, the BDF2 extrapolation X̂ otherwise), ``xhist`` Xⁿ itself."""
     cells: list[Cell]
     numerics: Numerics
     device: str
@@ -324,7 +327,7 @@ def make_batch(cells: list[Cell], numerics: Numerics, device: str | None = None,
     put("wall", wall_table(cells), wp.float64)
     put("first", quad.first.astype(np.int32), wp.int32)
     put("Nb", quad.N.astype(npdt), dt)
-    for name in ("x", "xold", "xtrial", "g", "gtrial", "d"):
+    for name in ("x", "xold", "xhist", "xtrial", "g", "gtrial", "d"):
         zeros(name, (C, n), dt)
     zeros("stepv", (C, A.NS), dt)
     for name in ("red", "redtrial"):
@@ -342,4 +345,5 @@ def make_batch(cells: list[Cell], numerics: Numerics, device: str | None = None,
     zeros("gradQ", (C, n), wp.float64)
     b.set_state(b.initial_state(), "x")
     b.set_state(b.initial_state(), "xold")
+    b.set_state(b.initial_state(), "xhist")
     return b

@@ -277,7 +277,8 @@ def verify_store(path, *, expect_complete: bool = False) -> IntegrityReport:
     if isinstance(cons, dict) and isinstance(cons.get("metadata"), dict):
         names |= {k for k in cons["metadata"] if "/" not in k}
     if rep.layout == "run":
-        required = set(REQUIRED_CELL_COORDS) | {"u"} | (set(FRAME_VARIABLES) - {"state"})
+        required = (set(REQUIRED_CELL_COORDS) | {"u"}
+                    | (set(FRAME_VARIABLES) - {"state", "state_prev"}))
     else:
         required = ({"point", "name", "status", "speed_cycle", "cycle"}
                     | (set(SUMMARIES) - set(OPTIONAL_SUMMARIES)))

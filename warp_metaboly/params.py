@@ -386,6 +386,7 @@ LBFGS_MAX_ITER = 300
 PRECISIONS = ("f64", "f32")
 #: Numerics.error_estimate: "embedded" (a coarser twin solve, warp_metaboly.error_estimate) or "none"
 ERROR_ESTIMATES = ("embedded", "none")
+TIME_SCHEMES = ("euler", "bdf2")
 
 
 def _divisors(n: int, limit: int = 24) -> str:
@@ -433,6 +434,7 @@ class Numerics:
     max_cycles: int = 12        # the cap of cycles = "auto"
     error_estimate: str = "embedded"  # "embedded": a coarser twin solve gives each speed an error bar (error_estimate.py); "none"
     speed_rtol: float = 0.0     # > 0: each cell's n_el, Δt and n_gauss from the measured table for this speed error (accuracy.py); 0: as given
+    time_scheme: str = "euler"  # "euler": backward Euler (first order in Δt); "bdf2": second order [D11]
 
     def validate(self, prefix: str = "numerics") -> "Numerics":
         check_int(f"{prefix}.n_el", self.n_el, 4, 2048)
@@ -465,6 +467,9 @@ class Numerics:
             raise ConfigError(f"{prefix}.speed_rtol", self.speed_rtol,
                               "must be 0 (n_el, steps_per_cycle and n_gauss as given) or a "
                               "relative speed error >= 0.0001 and <= 0.5")
+        if self.time_scheme not in TIME_SCHEMES:
+            raise ConfigError(f"{prefix}.time_scheme", self.time_scheme,
+                              f"must be one of {TIME_SCHEMES}")
         if self.error_estimate not in ERROR_ESTIMATES:
             raise ConfigError(f"{prefix}.error_estimate", self.error_estimate,
                               f"must be one of {ERROR_ESTIMATES}")

@@ -93,7 +93,7 @@ def device_bytes_per_cell(numerics: Numerics, pattern_rows: int = 1,
     f8 = 8
     batch = (A.NP * s + 6 * nq * s                   # cellp, refq
              + nq * pattern_rows * f8 + profile_samples * 3 * f8     # tab, wall
-             + 6 * n * s + A.NS * s + 2 * A.NR * f8  # x … d, stepv, red, redtrial
+             + 7 * n * s + A.NS * s + 2 * A.NR * f8  # x … d, stepv, red, redtrial
              + 4 * nq * s + 5 * nq * s + 27 * nq * s  # oldq, kappa … e_flow, d_loc … d_flow
              + nq * A.NH * f8                         # hxi
              + 2 * n * A.NBAND * f8 + 4 * n * f8 + 4 * f8 + 2 * n * f8)  # band, fact, U, S, gradV/Q
@@ -108,10 +108,10 @@ def device_bytes_per_cell(numerics: Numerics, pattern_rows: int = 1,
 
 def snapshot_bytes_per_cell(numerics: Numerics) -> int:
     """Bytes of one cell's copy of the step arrays that a deferred segment keeps to replay
-    a failed one (``solver._STEP_ARRAYS``: x, xold, g, stepv, red, oldq, kappa, v0q)."""
+    a failed one (``solver._STEP_ARRAYS``: x, xold, xhist, g, stepv, red, oldq, kappa, v0q)."""
     nq, n_ctrl = _quadrature_sizes(numerics)
     n, s = 4 * n_ctrl, (8 if numerics.precision == "f64" else 4)
-    return int(3 * n * s + A.NS * s + A.NR * 8 + 4 * nq * s + 2 * nq * s)
+    return int(4 * n * s + A.NS * s + A.NR * 8 + 4 * nq * s + 2 * nq * s)
 
 
 def frames_per_run(numerics: Numerics) -> int:

@@ -97,6 +97,7 @@ class Simulation:
         self._Bn = geometry.basis_matrices(self.batch.quad.knots, self.u)[0]
         b = self.batch
         self._obs = wp.zeros((b.n_cells, 14), dtype=wp.float64, device=b.device)
+        self._bdf2_on = False
 
     def relax_rest_shape(self, n_steps: int = REST_STEPS,
                          step: Callable[[], None] | None = None) -> int:
@@ -131,6 +132,8 @@ class Simulation:
         dt_rest = np.array([c.activation.period / REST_STEPS_PER_CYCLE for c in self.cells])
         scale = dt_rest / cp0[:, A.P_DT]
         cp[:, A.P_DT] = dt_rest
+        cp[:, A.P_DTW] = dt_rest                 # the rest protocol is backward Euler
+        cp[:, A.P_BDF] = 0.0
         S0 = b["S"].numpy().copy()
         S = S0.copy()
         S[:, 0] = 0.0                            # the volume's rank-one K∇V∇Vᵀ: K = 0 here too
@@ -183,9 +186,10 @@ class Simulation:
     def n_dof(self) -> int:
         return self.batch.n_dof
 
-    def state(self) -> np.ndarray:
-        """(cells, n_dof) solver state (what a store keeps per frame to resume from)."""
-        return self.batch.state()
+    def state(self, name: str = "x") -> np.ndarray:
+        """(cells, n_dof) solver state (what a store keeps per frame to resume from);
+        ``name="xhist"``: the state one step before it (BDF2's Xⁿ⁻¹ at the next step)."""
+        return self.batch.state(name)
 
     def prep_outputs(self) -> tuple[np.ndarray, np.ndarray]:
         """The preparation's outputs per cell: the target volume V̄ and the squeeze's start
@@ -222,10 +226,16 @@ class Simulation:
         return self.observe()
 
     def restore(self, frame: int, state: np.ndarray, rest_volume: np.ndarray,
-                squeeze_radius: np.ndarray) -> None:
+                squeeze_radius: np.ndarray, history: np.ndarray | None = None) -> None:
         """Continue from stored frame ``frame``: its solver state and the preparation's
-        outputs (V̄ and the squeeze's start radius) — the run then repeats nothing."""
+        outputs (V̄ and the squeeze's start radius) — the run then repeats nothing.
+        ``history``: the state one step before the frame (BDF2 needs it)."""
         b = self.batch
+        if self.numerics.time_scheme == "bdf2":
+            if history is None:
+                raise ValueError("restore: a BDF2 run resumes from a frame's state and the "
+                                 "state one step before it (history)")
+            b.set_state(history, "xhist")
         cp = b["cellp"].numpy().copy()
         cp[:, A.P_VBAR] = rest_volume
         r = cp[:, A.P_R]
@@ -279,13 +289,21 @@ class Simulation:
             obs, fields = self.initial_observation()
             yield 0, obs, fields, np.full(C, CONVERGED, dtype=np.int32), iters.copy()
         oe = self.numerics.output_every
+        bdf2 = self.numerics.time_scheme == "bdf2"
         k = first
         while k < total:
+            # [D11] BDF2 needs Xⁿ⁻¹ a full step back: the run's first step is backward Euler,
+            # taken alone, and BDF2 is on from the second (or from a restored frame) to the end
+            if bdf2 and k >= 1 and not self._bdf2_on:
+                self.solver.set_bdf2(True)
+                self._bdf2_on = True
             # a segment ends at the next output time (or, in the preparation, after oe steps
             # or at its end): its steps run without a host read where the solver allows it,
             # and again with one per step if any cell needs the recovery (solver.check_mode)
             end = (min(self.n_prep, k + oe) if k < self.n_prep
                    else min(total, self.n_prep + ((k - self.n_prep) // oe + 1) * oe))
+            if bdf2 and k == 0:
+                end = 1
             tally = None
             if on_step is None and end - k > 1 and self.solver.can_defer():
                 self.solver.begin_segment()
@@ -343,10 +361,10 @@ class Simulations:
     def n_cells(self) -> int:
         return len(self.cells)
 
-    def state(self) -> np.ndarray:
+    def state(self, name: str = "x") -> np.ndarray:
         out = np.full((self.n_cells, self.n_dof), np.nan)
         for idx, sim in self.groups:
-            out[idx, :sim.n_dof] = sim.state()
+            out[idx, :sim.n_dof] = sim.state(name)
         return out
 
     def prep_outputs(self) -> tuple[np.ndarray, np.ndarray]:
@@ -356,10 +374,11 @@ class Simulations:
         return vol, rad
 
     def restore(self, frame: int, state: np.ndarray, rest_volume: np.ndarray,
-                squeeze_radius: np.ndarray) -> None:
+                squeeze_radius: np.ndarray, history: np.ndarray | None = None) -> None:
         for idx, sim in self.groups:
             sim.restore(frame, np.asarray(state)[idx, :sim.n_dof], np.asarray(rest_volume)[idx],
-                        np.asarray(squeeze_radius)[idx])
+                        np.asarray(squeeze_radius)[idx],
+                        None if history is None else np.asarray(history)[idx, :sim.n_dof])
         self.start_frame = frame
 
     def run(self, on_frame, on_progress=None, on_prepared=None, on_step=None,
@@ -482,6 +501,10 @@ def simulate(cells: Sequence[Cell], numerics: Numerics, *, names: Sequence[str] 
     if budget and numerics.speed_rtol:
         raise ValueError("budget: the power budget follows one batch's steps; it cannot be "
                          "combined with numerics.speed_rtol (set n_el and steps_per_cycle)")
+    if budget and numerics.time_scheme != "euler":
+        raise ValueError(f"budget: the power budget balances backward-Euler steps; it cannot "
+                         f"be combined with numerics.time_scheme = {numerics.time_scheme!r} "
+                         f"(use \"euler\")")
     refuse_resume_overwrite(resume, overwrite)
     for i, c in enumerate(cells):
         if budget and (c.taper != 0.0 or c.wall_profile is not None):
@@ -504,6 +527,7 @@ def _simulate(cells, numerics, names, store, device, config_raw, overwrite, resu
     grouped = accuracy.groups(cells, numerics)
     per_cell = _per_cell(grouped, len(cells))
     existing = report = None
+    history = numerics.time_scheme == "bdf2"     # a BDF2 run resumes from two states
     if resume and store is not None and os.path.exists(os.path.join(store, "zarr.json")):
         g = open_store(store)
         for key in ("config", "package_version", "precision"):
@@ -534,11 +558,12 @@ def _simulate(cells, numerics, names, store, device, config_raw, overwrite, resu
         if j >= 0 and np.all(np.isfinite(existing["rest_volume"][...])):
             _fill_from_store(frames, existing, j)
             sim.restore(j, existing["state"][:, j, :], existing["rest_volume"][...],
-                        existing["squeeze_radius"][...])
+                        existing["squeeze_radius"][...],
+                        existing["state_prev"][:, j, :] if history else None)
     elif store is not None:
         writer = StoreWriter(store, n_cells=C, n_times=T, n_nodes=Nn, u_nodes=sim.u,
                              cell_coords=cell_coords(cells, names, per_cell), attrs=attrs,
-                             overwrite=overwrite, n_dof=sim.n_dof)
+                             overwrite=overwrite, n_dof=sim.n_dof, history=history)
 
     accumulator = []
 
@@ -564,6 +589,8 @@ def _simulate(cells, numerics, names, store, device, config_raw, overwrite, resu
             frame["t"] = obs["t"]
             frame["iterations"] = iters
             frame["state"] = sim.state()
+            if history:
+                frame["state_prev"] = sim.state("xhist")
             frame["status"] = status
             writer.write_frame(j, frame)
 

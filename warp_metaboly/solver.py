@@ -84,7 +84,10 @@ PENETRATION_REL = 0.1
 # Recovery of a cell whose step fails: the step is redone from Xⁿ as 2, 4, … sub-steps
 # (``Numerics.substeps`` levels); a cell that fails them all is frozen at its last good
 # state with status FAILED and costs no more work. The other cells are untouched.
-_STEP_ARRAYS = ("x", "xold", "stepv", "red", "oldq", "kappa", "v0q", "g")
+#: BDF2 with a constant step [D11]: (3Xⁿ⁺¹ − 4Xⁿ + Xⁿ⁻¹)/(2Δt) = (Xⁿ⁺¹ − X̂)/Δt_w with
+#: X̂ = Xⁿ + BDF2_C·(Xⁿ − Xⁿ⁻¹) and Δt_w = BDF2_DTW·Δt
+BDF2_C, BDF2_DTW = 1.0 / 3.0, 2.0 / 3.0
+_STEP_ARRAYS = ("x", "xold", "xhist", "stepv", "red", "oldq", "kappa", "v0q", "g")
 MAX_LINESEARCH = 40
 ARMIJO_C1 = 1e-4
 f64 = wp.float64
@@ -133,6 +136,21 @@ def _track_kernel():
 @functools.cache
 def _step_kernels(dtype):
     cell_params = A.cell_param_types(dtype)[1]
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_history(x: wp.array2d(dtype=dtype), xhist: wp.array2d(dtype=dtype),
+                  xold: wp.array2d(dtype=dtype), cellp: wp.array2d(dtype=dtype)):
+        """The start of a step: the state the increments are taken from, X̂ = Xⁿ + c(Xⁿ − Xⁿ⁻¹)
+        (c = cellp's bdf: 0 backward Euler, exactly Xⁿ; 1/3 BDF2), and Xⁿ kept as the next
+        step's Xⁿ⁻¹."""
+        c, i = wp.tid()
+        xn = x[c, i]
+        cb = cell_params(cellp, c).bdf
+        if cb != dtype(0.0):
+            xold[c, i] = xn + cb * (xn - xhist[c, i])
+        else:
+            xold[c, i] = xn
+        xhist[c, i] = xn
 
     @wp.kernel(enable_backward=False, module="unique")
     def k_trial(mask: wp.array(dtype=wp.int32), x: wp.array2d(dtype=dtype),
@@ -305,7 +323,7 @@ def _step_kernels(dtype):
         U[c, 0, i] = gv[c, i]
         U[c, 1, i] = gq[c, i]
 
-    return dict(k_trial=k_trial, k_ls_test=k_ls_test, k_take=k_take, k_take_red=k_take_red,
+    return dict(k_history=k_history, k_trial=k_trial, k_ls_test=k_ls_test, k_take=k_take, k_take_red=k_take_red,
                 k_apply_conv=k_apply_conv, k_masks=k_masks, k_fill_U=k_fill_U, k_flag=k_flag,
                 k_loop=k_loop, k_start=k_start, k_finish=k_finish, k_penetration=k_penetration)
 
@@ -424,6 +442,21 @@ class StepSolver:
             if b.features.plug and c.has_wall:
                 S[i, 1] = c.zeta * dt / np.pi
         b["U"].assign(U)
+        b["S"].assign(S)
+        self._S1 = S[:, 1].copy()          # the backward-Euler ζΔt/π (set_bdf2 scales it)
+
+    def set_bdf2(self, on: bool) -> None:
+        """[D11] The steps from the next one on: BDF2 (``on``) or backward Euler. BDF2 takes
+        the increments from X̂ = Xⁿ + (Xⁿ − Xⁿ⁻¹)/3 with the dissipation's Δt_w = 2Δt/3 (the
+        clock keeps Δt); it needs Xⁿ⁻¹ one full step back in ``xhist``, so a run switches it
+        on after its first step."""
+        b = self.b
+        cp = b["cellp"].numpy().copy()
+        cp[:, A.P_BDF] = BDF2_C if on else 0.0
+        cp[:, A.P_DTW] = cp[:, A.P_DT] * (BDF2_DTW if on else 1.0)
+        b["cellp"].assign(cp)
+        S = b["S"].numpy().copy()
+        S[:, 1] = self._S1 * (BDF2_DTW if on else 1.0)
         b["S"].assign(S)
 
     def _launch(self, kernel, dim, inputs):
@@ -608,12 +641,11 @@ class StepSolver:
             self.status.assign(st)
 
     def _recover(self, step: int, bad: np.ndarray, max_iter) -> None:
-        from .kernels.assemble import P_DT
         b = self.b
         snap = {k: b[k].numpy().copy() for k in _STEP_ARRAYS + ("cellp", "S")}
         first_status = self.status.numpy().copy()
         iters = self.iters.numpy().copy()
-        xn = snap["xold"]
+        xn = snap["xhist"]                         # Xⁿ (under BDF2 xold is X̂)
         remaining, recovered = bad.copy(), np.zeros_like(bad)
         # float32 cells go to the float64 rescue first: their failures are mostly stalls at
         # the gradient's rounding noise, which float32 sub-steps do not cure, and the rescue
@@ -624,10 +656,12 @@ class StepSolver:
             x[remaining] = xn[remaining]
             b["x"].assign(x)
             cp = snap["cellp"].copy()
-            cp[remaining, P_DT] /= m
+            cp[remaining, A.P_DT] /= m
+            cp[remaining, A.P_DTW] = cp[remaining, A.P_DT]   # sub-steps are backward Euler
+            cp[remaining, A.P_BDF] = 0.0
             b["cellp"].assign(cp)
             S = snap["S"].copy()
-            S[remaining, 1] /= m                    # ζΔt/π of the plug's rank-one term
+            S[remaining, 1] = self._S1[remaining] / m   # ζΔt/π of the plug's rank-one term
             b["S"].assign(S)
             ok = remaining.copy()
             for j in range(m):
@@ -654,7 +688,8 @@ class StepSolver:
             sel = np.isfinite(rescued_x[:, 0]) & recovered
             x[sel] = rescued_x[sel]
         b["x"].assign(x)
-        b["xold"].assign(xn)
+        b["xold"].assign(snap["xold"])
+        b["xhist"].assign(xn)
         # The sub-steps left every cell's step data (clock, wall, activation, Xⁿ at the
         # points, κ; prepared for all cells, masked or not) at some sub-step: a cell recovered
         # at one level then carried a later level's clock (Δt undivided, τ = (step·m+j+1)·Δt,
@@ -664,7 +699,7 @@ class StepSolver:
         self.prepare(step)
         self.evaluate()
         for k in _STEP_ARRAYS:
-            if k in ("x", "xold"):
+            if k in ("x", "xold", "xhist"):
                 continue
             now = b[k].numpy().copy()
             now[keep] = snap[k][keep]
@@ -687,7 +722,10 @@ class StepSolver:
         b = self.b
         idx = np.flatnonzero(cells_mask)
         rb, rs = self._rescue_solver(tuple(int(i) for i in idx))
-        rb["cellp"].assign(cellp[idx].astype(np.float64))
+        cp = cellp[idx].astype(np.float64)
+        cp[:, A.P_DTW] = cp[:, A.P_DT]          # the rescue is a backward-Euler step from Xⁿ
+        cp[:, A.P_BDF] = 0.0
+        rb["cellp"].assign(cp)
         x0 = xn[idx].astype(np.float64)
         rb.set_state(x0, "x")
         rb.set_state(x0, "xold")
@@ -787,7 +825,8 @@ class StepSolver:
         cell (all by default) RUNNING and the others CONVERGED, R and its gradient at Xⁿ;
         returns k_masks's inputs."""
         b = self.b
-        wp.copy(b["xold"], b["x"])
+        self._launch(self.SK["k_history"], (b.n_cells, b.n_dof),
+                     [b["x"], b["xhist"], b["xold"], b["cellp"]])
         self.prepare(step)
         if active is None:
             self.status.zero_()

@@ -272,12 +272,15 @@ class StoreWriter:
     ``t`` are always float64. All arguments are checked before the file system is touched;
     an existing ``path`` raises :class:`StoreExistsError` unless ``overwrite``, and
     ``overwrite`` only ever deletes a store this package wrote or an empty directory
-    (:func:`check_replaceable`).
+    (:func:`check_replaceable`). ``n_dof`` > 0 keeps the solver state per frame (``state``)
+    and ``history`` the state a step before it as well (``state_prev``: a BDF2 run resumes
+    from both).
     """
 
     def __init__(self, path, *, n_cells: int, n_times: int, n_nodes: int,
                  u_nodes: np.ndarray, cell_coords: dict[str, np.ndarray], attrs: dict,
-                 overwrite: bool = False, dtype=np.float64, n_dof: int = 0):
+                 overwrite: bool = False, dtype=np.float64, n_dof: int = 0,
+                 history: bool = False):
         path = os.fspath(path)
         n_cells, n_times, n_nodes = (operator.index(n) for n in (n_cells, n_times, n_nodes))
         if n_cells < 1 or n_times < 1 or n_nodes < 2:
@@ -319,10 +322,13 @@ class StoreWriter:
             self._create(name, coords[name])
         self._create("u", u)
         for name in FRAME_VARIABLES:
-            if name != "state":
+            if name not in ("state", "state_prev"):
                 self._create(name, None)
         if self.n_dof > 0:
             self._create("state", None, dtype=np.float64)
+            if history:
+                self._create("state_prev", None, dtype=np.float64)
+        self.history = bool(history and self.n_dof > 0)
 
     # -- creation helpers ---------------------------------------------------------------
     @staticmethod
@@ -435,6 +441,8 @@ class StoreWriter:
                            "complete)")
         if "state" in frame and self.n_dof == 0:
             raise KeyError("this store keeps no solver state (created with n_dof = 0)")
+        if "state_prev" in frame and not self.history:
+            raise KeyError("this store keeps no previous state (created without history)")
         ready = {}
         sizes = {"cell": self.n_cells, "node": self.n_nodes, "dof": self.n_dof}
         for name, values in frame.items():
@@ -443,7 +451,7 @@ class StoreWriter:
             if name in _INT_DTYPES:
                 ready[name] = _as_int(name, values, _INT_DTYPES[name], shape)
             else:
-                wide = name in ("t", "state")
+                wide = name in ("t", "state", "state_prev")
                 ready[name] = _as_float(name, values, np.float64 if wide else self.dtype, shape)
         for name in sorted(ready, key=lambda n: n == "status"):
             arr = writable(self._group[name])
@@ -566,6 +574,7 @@ class StoreWriter:
                                                     g["rho"].shape[2])
         self.dtype = np.dtype(g["rho"].dtype)
         self.n_dof = g["state"].shape[2] if "state" in g else 0
+        self.history = "state_prev" in g
         self._cell_coord_names = [k for k in CELL_COORDS if k in g]
         self._closed = False
         g.attrs["complete"] = False

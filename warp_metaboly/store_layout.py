@@ -56,6 +56,8 @@ VARIABLES: dict[str, tuple[tuple[str, ...], str, str]] = {
     # per (cell, time, dof): the solver state, so that a killed run resumes exactly
     "state": (("cell", "time", "dof"), "", "control points (rho [um], z [um], psi [rad], gamma) "
               "interleaved as 4*I + field: the solver state at the frame"),
+    "state_prev": (("cell", "time", "dof"), "", "the solver state one step before the frame "
+                   "(time_scheme bdf2 only: its next step needs both)"),
     # per cell summaries
     "rest_volume": (_C, "um^3", "target volume set by the rest-shape preparation [D10]"),
     "squeeze_radius": (_C, "um", "wall radius at the start of the squeeze [D9] (NaN: no wall)"),
@@ -79,7 +81,8 @@ CELL_COORDS = ("confinement", "capillary_radius", "mu_bar", "zeta", "activation"
 #: cell coordinates stored as integers
 INT_CELL_COORDS = ("n_el", "steps_per_cycle", "n_gauss")
 REQUIRED_CELL_COORDS = CELL_COORDS[:6]
-FRAME_VARIABLES = tuple(k for k, v in VARIABLES.items() if v[0] in (_CT, _CTN)) + ("state",)
+FRAME_VARIABLES = tuple(k for k, v in VARIABLES.items() if v[0] in (_CT, _CTN)) + ("state",
+                                                                                  "state_prev")
 #: the per-cell error bars of a run store, written with the end-of-run summaries
 ERROR_SUMMARIES = ("speed_coarse", "speed_error_estimate", "settled")
 SUMMARY_VARIABLES = ("final_status", "steps_done", "wall_time", "rest_volume",
