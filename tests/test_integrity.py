@@ -24,7 +24,8 @@ CELLS = [Cell(confinement=1.0), Cell()]
 NUM = Numerics(n_el=6, steps_per_cycle=10, cycles=0.4, output_every=2, squeeze_cycles=0.0,
                ramp_cycles=0.0)
 # a backward-Euler run: no state_prev (a BDF2 run's, tests/test_time_scheme.py)
-RUN_ARRAYS = sorted(CELL_COORDS + ("u",) + tuple(v for v in FRAME_VARIABLES if v != "state_prev")
+RUN_FRAME_VARIABLES = tuple(v for v in FRAME_VARIABLES if v != "state_prev")
+RUN_ARRAYS = sorted(CELL_COORDS + ("u",) + RUN_FRAME_VARIABLES
                     + ("rest_volume", "squeeze_radius", "final_status", "steps_done",
                        "wall_time") + ERROR_SUMMARIES)
 # a sweep of 2 points in 2 batches, every trajectory kept
@@ -185,7 +186,7 @@ def test_an_unfinished_run_store_tells_unwritten_chunks_from_lost_ones(run_ref, 
         simulate(CELLS, NUM, store=out, device="cpu", on_progress=kill_at(3))
     rep = verify_store(out)
     assert rep.ok and not rep.complete and rep.recorded == 2 and rep.units == 3
-    assert rep.pending == len(FRAME_VARIABLES)           # frame 2 (end summaries: none yet)
+    assert rep.pending == len(RUN_FRAME_VARIABLES)       # frame 2 (end summaries: none yet)
     rc, text = _check(out, capsys)
     assert rc == ExitCode.OK and "incomplete, 2 of 3 frames recorded" in text
     os.remove(dict(_chunk_files(out, "rho"))[(0, 1, 0)])
