@@ -128,9 +128,10 @@ def host_bytes_per_cell(numerics: Numerics) -> int:
 
 def run_store_bytes_per_cell(numerics: Numerics) -> int:
     """Uncompressed bytes of one cell in a run store: its frames and its solver state per
-    frame (float64, for ``--resume``)."""
+    frame (float64, for ``--resume``; BDF2 keeps the state a step before it as well)."""
     nq, n_ctrl = _quadrature_sizes(numerics)
-    return host_bytes_per_cell(numerics) + frames_per_run(numerics) * 4 * n_ctrl * 8
+    states = 2 if numerics.time_scheme == "bdf2" else 1
+    return host_bytes_per_cell(numerics) + frames_per_run(numerics) * states * 4 * n_ctrl * 8
 
 
 def sweep_store_bytes_per_point(numerics: Numerics, trajectories: str) -> int:

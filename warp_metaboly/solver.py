@@ -339,7 +339,8 @@ RESCUE_CACHE = 16
 
 
 class StepSolver:
-    """Advances a :class:`Batch` by one backward-Euler step per call of :meth:`step`."""
+    """Advances a :class:`Batch` by one step per call of :meth:`step`: backward Euler, or
+    BDF2 once :meth:`set_bdf2` turned it on [D11]."""
 
     def __init__(self, batch: Batch):
         self.b = batch
@@ -781,7 +782,7 @@ class StepSolver:
         return rb, rs
 
     def _solve(self, step: int, max_iter: int | None = None, active=None) -> None:
-        """One backward-Euler step for the ``active`` cells (all by default)."""
+        """One step for the ``active`` cells (all by default)."""
         if self.loop == "graph" and active is None:
             self._solve_graph(step, max_iter)
             return
@@ -821,9 +822,9 @@ class StepSolver:
         self.evaluate()
 
     def _begin(self, step, active) -> list:
-        """The start of a step for both loops: Xⁿ kept, the step's data, every ``active``
-        cell (all by default) RUNNING and the others CONVERGED, R and its gradient at Xⁿ;
-        returns k_masks's inputs."""
+        """The start of a step for both loops: Xⁿ kept and X̂ formed (k_history), the step's
+        data, every ``active`` cell (all by default) RUNNING and the others CONVERGED, R and
+        its gradient at Xⁿ; returns k_masks's inputs."""
         b = self.b
         self._launch(self.SK["k_history"], (b.n_cells, b.n_dof),
                      [b["x"], b["xhist"], b["xold"], b["cellp"]])
