@@ -22,7 +22,7 @@ DEFERRED = {
     "cli_plot": ("*", _CLI),
     "cli_sweep": ("*", _CLI),
     "batch": (("activation",), _KERNEL),
-    "solver": (("batch", "kernels.assemble"), _KERNEL),
+    "solver": (("batch",), _KERNEL),
     "reference": (("batch",), _KERNEL),
     "jaxstep": (("reference",), _KERNEL),
 }
