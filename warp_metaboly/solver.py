@@ -84,10 +84,10 @@ PENETRATION_REL = 0.1
 # Recovery of a cell whose step fails: the step is redone from Xⁿ as 2, 4, … sub-steps
 # (``Numerics.substeps`` levels); a cell that fails them all is frozen at its last good
 # state with status FAILED and costs no more work. The other cells are untouched.
+_STEP_ARRAYS = ("x", "xold", "xhist", "stepv", "red", "oldq", "kappa", "v0q", "g")
 #: BDF2 with a constant step [D11]: (3Xⁿ⁺¹ − 4Xⁿ + Xⁿ⁻¹)/(2Δt) = (Xⁿ⁺¹ − X̂)/Δt_w with
 #: X̂ = Xⁿ + BDF2_C·(Xⁿ − Xⁿ⁻¹) and Δt_w = BDF2_DTW·Δt
 BDF2_C, BDF2_DTW = 1.0 / 3.0, 2.0 / 3.0
-_STEP_ARRAYS = ("x", "xold", "xhist", "stepv", "red", "oldq", "kappa", "v0q", "g")
 MAX_LINESEARCH = 40
 ARMIJO_C1 = 1e-4
 f64 = wp.float64
