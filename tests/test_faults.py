@@ -874,8 +874,12 @@ def test_sigint_ends_a_run_with_one_line_and_130(guard, tmp_path):
     out = tmp_path / "sig.zarr"
     # from a scratch cwd, as every child here: from a source checkout python -m would import
     # the unbuilt tree (kernels/ is mapped into the package only when installed)
+    # SIGINT at its default in the child, as in a terminal's foreground job: a suite started
+    # in the background without job control (`nohup pytest &`) ignores SIGINT, and a child
+    # inherits that, so the run would never see the signal
     p = subprocess.Popen(_cmd("run", cfg, "--out", out, "--device", "cpu"), cwd=tmp_path,
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     line = p.stdout.readline()                # the first progress line: the run is under way
     assert "step" in line, line
     time.sleep(0.5)
