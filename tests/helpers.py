@@ -73,3 +73,24 @@ def kill_at(step: int):
         if done == step:
             raise Killed
     return on_progress
+
+
+def kill_and_resume(tmp_path, cells, num, kill_step: int, compare: tuple[str, ...]):
+    """Run ``cells`` whole into ``full.zarr``; run them again into ``cut.zarr``, killed at
+    ``kill_step`` (:func:`kill_at`), and resume it; assert the two stores equal bit for bit in
+    ``compare`` and that the cut was mid-run. Returns (whole result, resumed result, whole
+    store, resumed store) as :func:`warp_metaboly.store.read_store` gives them."""
+    import numpy as np
+    import pytest
+    from warp_metaboly.simulate import simulate
+    from warp_metaboly.store import last_complete_frame, read_store
+    full = simulate(cells, num, store=str(tmp_path / "full.zarr"), device="cpu")
+    store = str(tmp_path / "cut.zarr")
+    with pytest.raises(Killed):
+        simulate(cells, num, store=store, device="cpu", on_progress=kill_at(kill_step))
+    assert 0 <= last_complete_frame(store) < full.t.shape[1] - 1
+    res = simulate(cells, num, store=store, device="cpu", resume=True)
+    a, b = read_store(str(tmp_path / "full.zarr")), read_store(store)
+    for name in compare:
+        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+    return full, res, a, b

@@ -5,7 +5,7 @@ import os
 import numpy as np
 import pytest
 
-from helpers import Killed, kill_at
+from helpers import kill_and_resume
 from warp_metaboly.cli import main
 from warp_metaboly.config import demo_config
 from warp_metaboly.params import Numerics
@@ -142,20 +142,12 @@ def test_killed_run_resumes_bit_identical(tmp_path):
     a store of another config is refused untouched."""
     from warp_metaboly.params import Cell
     from warp_metaboly.simulate import ResumeError
-    from warp_metaboly.store import last_complete_frame, read_store
     cells = [Cell(confinement=1.0), Cell()]
     num = Numerics(n_el=6, steps_per_cycle=20, cycles=1.0, output_every=2,
                    squeeze_cycles=0.25, ramp_cycles=0.25)
-    full = simulate(cells, num, store=str(tmp_path / "full.zarr"), device="cpu")
     store = str(tmp_path / "cut.zarr")
-    with pytest.raises(Killed):
-        simulate(cells, num, store=store, device="cpu", on_progress=kill_at(22))
-    j = last_complete_frame(store)
-    assert 0 <= j < full.t.shape[1] - 1
-    res = simulate(cells, num, store=store, device="cpu", resume=True)
-    a, b = read_store(str(tmp_path / "full.zarr")), read_store(store)
-    for name in ("centroid_z", "rho", "gamma", "status", "iterations", "state", "t"):
-        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+    full, res, _, b = kill_and_resume(tmp_path, cells, num, 22, (
+        "centroid_z", "rho", "gamma", "status", "iterations", "state", "t"))
     np.testing.assert_array_equal(res["centroid_z"], full["centroid_z"])
     assert b["attrs"]["complete"] is True
     before = sorted(os.listdir(store))

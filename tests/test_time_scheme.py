@@ -9,7 +9,7 @@ backward-Euler one.
 import numpy as np
 import pytest
 
-from helpers import Killed, kill_at
+from helpers import kill_and_resume
 from warp_metaboly.params import Activation, Cell, ConfigError, Numerics
 from warp_metaboly.simulate import simulate
 
@@ -59,20 +59,12 @@ def test_bdf2_run_resumes_bit_identical(tmp_path):
     """A killed BDF2 run resumes from its last frame's state and the state a step before it
     (``state_prev``) to exactly the uninterrupted numbers; a backward-Euler store keeps no
     ``state_prev``."""
-    from warp_metaboly.store import last_complete_frame, read_store
+    from warp_metaboly.store import read_store
     cells = [Cell(confinement=1.0), Cell()]
     num = Numerics(n_el=6, steps_per_cycle=20, cycles=1.0, output_every=2,
                    squeeze_cycles=0.25, ramp_cycles=0.25, time_scheme="bdf2")
-    full = simulate(cells, num, store=str(tmp_path / "full.zarr"), device="cpu")
-    store = str(tmp_path / "cut.zarr")
-    with pytest.raises(Killed):
-        simulate(cells, num, store=store, device="cpu", on_progress=kill_at(27))
-    j = last_complete_frame(store)
-    assert 0 <= j < full.t.shape[1] - 1
-    simulate(cells, num, store=store, device="cpu", resume=True)
-    a, b = read_store(str(tmp_path / "full.zarr")), read_store(store)
-    for name in ("centroid_z", "rho", "gamma", "status", "iterations", "state", "state_prev"):
-        np.testing.assert_array_equal(a[name], b[name], err_msg=name)
+    _, _, a, _ = kill_and_resume(tmp_path, cells, num, 27, (
+        "centroid_z", "rho", "gamma", "status", "iterations", "state", "state_prev"))
     # the previous state is one step back: the last frame's state differs from it
     assert np.abs(a["state"][:, -1] - a["state_prev"][:, -1]).max() > 0
     euler = simulate(cells, Numerics(n_el=6, steps_per_cycle=20, cycles=0.5, output_every=2,
