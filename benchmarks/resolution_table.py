@@ -4,6 +4,9 @@ from sweep stores of the ladder (``sweeps/resolution_table.toml``, ``sweeps/edge
     warp-metaboly sweep sweeps/resolution_table.toml --out restab.zarr --workers 2
     python benchmarks/resolution_table.py restab.zarr benchmarks/results/edge_convergence_cpu.zarr.tar.gz
 
+All stores must share one ``numerics.time_scheme``; the table is written for it (the package
+holds one per scheme, ``warp_metaboly.accuracy.TABLE_FILES``).
+
 Each point's level is its numerics block's (n_el, steps_per_cycle, n_gauss); a level not on
 the ladder (:data:`LADDER`) is refused. Where two stores hold the same confinement and
 level, the first store given wins. Per confinement, the error of each level is
@@ -28,8 +31,7 @@ import numpy as np
 #: n_el 256 on the line search meets R's rounding floor before the default xtol
 LADDER = ((20, 100, 4, None), (32, 100, 16, None), (64, 200, 16, None), (128, 400, 16, None),
           (256, 800, 16, 1e-7), (512, 1600, 16, 1e-7))
-DEFAULT_OUT = os.path.join(os.path.dirname(__file__), "..", "warp_metaboly", "data",
-                           "resolution_table.json")
+DATA = os.path.join(os.path.dirname(__file__), "..", "warp_metaboly", "data")
 
 
 def _open(path: str, tmp: str):
@@ -42,16 +44,20 @@ def _open(path: str, tmp: str):
     return xr.open_zarr(path), path
 
 
-def measurements(paths: list[str]) -> tuple[dict, list[dict]]:
+def measurements(paths: list[str]) -> tuple[dict, list[dict], str]:
     """{(confinement, level): (speed µm/s, body length µm, period s)} over the stores (the
-    first store wins) and each store's provenance."""
-    out, sources = {}, []
+    first store wins), each store's provenance, and their one time scheme."""
+    out, sources, schemes = {}, [], set()
     levels = [lv[:3] for lv in LADDER]
     with tempfile.TemporaryDirectory() as tmp:
         for path in paths:
             ds, _ = _open(path, tmp)
             a = ds.attrs
             blocks = a.get("numerics_blocks") or [a["numerics"]]
+            schemes.update(b.get("time_scheme", "euler") for b in blocks)
+            if len(schemes) > 1:
+                raise SystemExit(f"{path}: time schemes {sorted(schemes)} mixed; one table is "
+                                 f"of one scheme")
             n_cells = int(a["n_points"]) // len(blocks)
             st = ds["status"].values
             for p in range(int(a["n_points"])):
@@ -72,7 +78,7 @@ def measurements(paths: list[str]) -> tuple[dict, list[dict]]:
                             "numerics": {k: a["numerics"][k] for k in
                                          ("cycles", "xtol", "output_every")},
                             "cell": a["spec"].get("cell")})
-    return out, sources
+    return out, sources, schemes.pop()
 
 
 def errors(meas: dict, floor_bl: float) -> tuple[list[float], np.ndarray, np.ndarray]:
@@ -100,10 +106,13 @@ def main(argv=None) -> int:
     from warp_metaboly.phase import ERROR_FLOOR
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("stores", nargs="+", help="sweep stores (directories or .zarr.tar.gz)")
-    ap.add_argument("--out", default=DEFAULT_OUT, help="the table's JSON (default: the package's)")
+    ap.add_argument("--out", help="the table's JSON (default: the package's for the stores' "
+                                  "time scheme)")
     ap.add_argument("--txt", help="also write the table as text here")
     args = ap.parse_args(argv)
-    meas, sources = measurements(args.stores)
+    from warp_metaboly.accuracy import TABLE_FILES
+    meas, sources, scheme = measurements(args.stores)
+    out = args.out or os.path.join(DATA, TABLE_FILES[scheme])
     conf, speed, err = errors(meas, ERROR_FLOOR)
     doc = {"levels": [{"n_el": n, "steps_per_cycle": s, "n_gauss": g, "xtol": x}
                       for n, s, g, x in LADDER],
@@ -114,14 +123,16 @@ def main(argv=None) -> int:
            "protocol": {"what": "relative error of the last cycle's speed against the finest "
                                 "level measured at that confinement (the finest: its change "
                                 "from the level before), over max(|v_ref|, floor)",
-                        "floor_body_lengths_per_cycle": ERROR_FLOOR, "sources": sources,
+                        "floor_body_lengths_per_cycle": ERROR_FLOOR, "time_scheme": scheme,
+                        "sources": sources,
                         "command": "python benchmarks/resolution_table.py " +
                                    " ".join(os.path.basename(s.rstrip("/")) for s in args.stores)}}
-    with open(args.out, "w") as f:
+    with open(out, "w") as f:
         json.dump(doc, f, indent=1)
         f.write("\n")
     head = "d      " + "".join(f"{n:>4}/T{s:<5}g{g:<3}" for n, s, g, _ in LADDER)
-    lines = ["speed error of each level (%), against the finest measured at each d", head]
+    lines = [f"speed error of each level (%, time_scheme {scheme}), against the finest "
+             f"measured at each d", head]
     for i, d in enumerate(conf):
         lines.append(f"{d:<7g}" + "".join(
             f"{'-':>15}" if not np.isfinite(e) else f"{100 * e:>14.2f} " for e in err[i]))
@@ -130,7 +141,7 @@ def main(argv=None) -> int:
     if args.txt:
         with open(args.txt, "w") as f:
             f.write(text + "\n")
-    print(f"wrote {args.out}", file=sys.stderr)
+    print(f"wrote {out}", file=sys.stderr)
     return 0
 
 

@@ -28,6 +28,33 @@ def test_the_packaged_table_chooses_finer_levels_for_tighter_targets_and_the_edg
     assert accuracy.level_errors(1.7)[0] > 0.2
 
 
+def test_each_time_scheme_chooses_from_its_own_table():
+    """BDF2's table reaches 1 % at d = 1.75 at n_el 256 (256 → 512 changes it 0.14 %), where
+    backward Euler's finest level is still 1.58 % from its own change and the run says so."""
+    cell = Cell(confinement=1.75)
+    euler = Numerics(speed_rtol=0.02)
+    bdf2 = Numerics(speed_rtol=0.02, time_scheme="bdf2")
+    assert accuracy.protocol(bdf2)["table"] == accuracy.TABLE_FILES["bdf2"]
+    assert accuracy.protocol(euler)["table"] == accuracy.TABLE_FILES["euler"]
+    assert accuracy.table("bdf2").protocol["time_scheme"] == "bdf2"
+    assert accuracy.choose(cell, bdf2).n_el < accuracy.choose(cell, euler).n_el
+    tight_euler, tight_bdf2 = (dataclasses.replace(m, speed_rtol=0.01) for m in (euler, bdf2))
+    assert "d 1.75" in accuracy.notes([cell], tight_euler)
+    assert accuracy.notes([cell], tight_bdf2) is None
+    assert not np.array_equal(accuracy.table("bdf2").error, accuracy.table("euler").error,
+                              equal_nan=True)
+
+
+def test_a_coarse_level_that_meets_the_reference_by_chance_is_not_chosen():
+    """A row's level error is the largest of its own and every finer level's: a coarse level
+    whose speed happens to match the reference does not stand for a converged one."""
+    tab = accuracy.Table(levels=(accuracy.Level(6, 20, 2), accuracy.Level(8, 40, 3),
+                                 accuracy.Level(10, 80, 3), accuracy.Level(12, 160, 3)),
+                         confinement=np.array([1.0]),
+                         error=np.array([[0.5, 0.001, 0.03, np.nan]]), protocol={})
+    np.testing.assert_array_equal(tab.row(0), [0.5, 0.03, 0.03, 0.03])
+
+
 def test_choice_keeps_the_runs_own_resolution_as_a_floor_and_its_frames():
     num = Numerics(n_el=48, n_gauss=8, steps_per_cycle=150, output_every=3, speed_rtol=0.01)
     for cell in (Cell(confinement=1.0), Cell(confinement=1.8), Cell()):
@@ -71,7 +98,7 @@ def cheap_table(monkeypatch):
                          confinement=np.array([0.9, 1.0, 1.2]),
                          error=np.array([[0.5, 0.01], [0.5, 0.01], [0.001, 0.0005]]),
                          protocol={"what": "test"})
-    monkeypatch.setattr(accuracy, "table", lambda: tab)
+    monkeypatch.setattr(accuracy, "table", lambda time_scheme="euler": tab)
     return tab
 
 
@@ -190,20 +217,21 @@ def test_a_sweep_stores_the_resolution_of_each_point(cheap_table, tmp_path, caps
     np.testing.assert_array_equal(ds["speed"].values[[0, 2]], alone.error["speed"])
 
 
-def test_the_packaged_table_is_what_the_committed_stores_give():
-    """data/resolution_table.json is benchmarks/resolution_table.py over the committed
-    stores of its sweeps, not numbers typed in."""
+@pytest.mark.parametrize("scheme, tag", [("euler", ""), ("bdf2", "_bdf2")])
+def test_the_packaged_table_is_what_the_committed_stores_give(scheme, tag):
+    """data/resolution_table*.json is benchmarks/resolution_table.py over the committed
+    stores of its sweeps, not numbers typed in, one table per time scheme."""
     import os
     from helpers import load_benchmark
     from warp_metaboly.phase import ERROR_FLOOR
     rt = load_benchmark("resolution_table")
     here = os.path.join(os.path.dirname(__file__), os.pardir, "benchmarks", "results")
-    stores = [os.path.join(here, f) for f in (
-        "resolution_table_cpu.zarr.tar.gz", "resolution_table_tail_cpu.zarr.tar.gz",
-        "edge_convergence_cpu.zarr.tar.gz")]
-    meas, _ = rt.measurements(stores)
+    stores = [os.path.join(here, f"{name}{tag}_cpu.zarr.tar.gz") for name in (
+        "resolution_table", "resolution_table_tail", "edge_convergence")]
+    meas, _, measured_scheme = rt.measurements(stores)
+    assert measured_scheme == scheme
     conf, _, err = rt.errors(meas, ERROR_FLOOR)
-    tab = accuracy.table()
+    tab = accuracy.table(scheme)
     np.testing.assert_array_equal(tab.confinement, conf)
     np.testing.assert_array_equal(np.isnan(tab.error), np.isnan(err))
     np.testing.assert_allclose(tab.error[np.isfinite(err)], err[np.isfinite(err)], rtol=1e-12)

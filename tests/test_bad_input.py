@@ -407,3 +407,14 @@ def test_a_device_this_machine_lacks_is_refused_before_anything_is_written(
     err = capsys.readouterr().err
     assert rc == 2 and f"device = {device!r}" in err and "allowed here: cpu" in err
     assert not out.exists()
+
+
+@pytest.mark.parametrize("value", ["0", "-0.01", "0.6", "nan"])
+def test_demo_speed_rtol_out_of_range_is_refused_before_anything_is_written(
+        value, tmp_path, capsys):
+    from warp_metaboly.cli import main
+    out = tmp_path / "demo"
+    rc = main(["demo", "--speed-rtol", value, "--out", str(out), "--device", "cpu"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "demo --speed-rtol" in err and "> 0 and <= 0.5" in err, err
+    assert not out.exists()

@@ -106,6 +106,23 @@ def test_quickstart_commands():
     assert "pytest" in " ".join(project["optional-dependencies"]["test"])
 
 
+def test_accurate_demo_command_parses_and_runs_the_levels_the_readme_names():
+    """The inline `warp-metaboly demo --speed-rtol 0.02 --device cpu` of the demo section
+    (a 3-minute run: parsed and planned here, not run): BDF2, and d = 1.8 at n_el 256, T/800."""
+    from warp_metaboly import accuracy
+    from warp_metaboly.cli import build_parser
+    from warp_metaboly.config import demo_config
+    cmd = "warp-metaboly demo --speed-rtol 0.02 --device cpu"
+    assert f"`{cmd}`" in section("## Quickstart")
+    args = build_parser().parse_args(shlex.split(cmd)[1:])
+    assert args.command == "demo" and args.speed_rtol == 0.02
+    cfg = demo_config(args.speed_rtol)
+    assert cfg.numerics.time_scheme == "bdf2" and cfg.numerics.speed_rtol == 0.02
+    edge = accuracy.choose(cfg.cells[cfg.names.index("d=1.8")], cfg.numerics)
+    assert (edge.n_el, edge.steps_per_cycle) == (256, 800)
+    assert "d = 1.8 at n_el 256, T/800" in section("## Quickstart")
+
+
 def _numbers_agree(expected: str, got: str) -> bool:
     """Two printed lines agree: words exactly, numbers to within 1.5 units of the last digit
     the README prints (so iteration counts within one)."""

@@ -8,14 +8,18 @@ each cell gets the coarsest level of a measured ladder whose speed error at its 
 is at most :data:`MARGIN` · ``speed_rtol``, and cells of equal resolution are stepped
 together (``simulate.Simulations``), frame by frame, into one store.
 
-**The table** (``data/resolution_table.json``, written by ``benchmarks/resolution_table.py``
-from the stores of ``sweeps/resolution_table.toml``, ``resolution_table_tail.toml`` and
-``edge_convergence.toml``): for each measured confinement d_i and each level k of the ladder,
+**The tables**, one per ``numerics.time_scheme`` (:data:`TABLE_FILES`; a run uses its own
+scheme's): ``data/resolution_table.json`` for backward Euler, written by
+``benchmarks/resolution_table.py`` from the stores of ``sweeps/resolution_table.toml``,
+``resolution_table_tail.toml`` and ``edge_convergence.toml``, and
+``data/resolution_table_bdf2.json`` for BDF2 from their ``_bdf2`` twins (the same grid and
+protocol under ``time_scheme = "bdf2"``). For each measured confinement d_i and each level k of the ladder,
 the relative error of the settled speed (the last of 7 cycles),
 ``|v_k − v_ref| / max(|v_ref|, floor)`` with v_ref the finest level measured there and floor
 = :data:`phase.ERROR_FLOOR` body lengths per cycle (a cell that does not crawl has no
 relative error to speak of); the finest level's own entry is its change from the level
-before (the Richardson estimate for a first-order error, r = 2). Measured at µ̄ 1e-5, ζ 5e-5
+before (the Richardson estimate for a first-order error, r = 2; for BDF2's second order it
+overstates the error by up to 3×, a conservative choice). Measured at µ̄ 1e-5, ζ 5e-5
 and the default activation: the table is a priori; each cell's embedded error estimate
 (``speed_error_estimate``, :mod:`error_estimate`) is the a-posteriori check of the cell as
 it ran.
@@ -23,8 +27,10 @@ it ran.
 **The choice** for a cell at confinement d (tapered walls: at z = 0; unconfined, and d
 beyond the table: its widest row; d below it: its narrowest): the error of level k at d is
 the larger of the two bracketing rows' (conservative between measurements), each row made
-non-increasing along the ladder (a finer level is taken as at least as good as the best
-coarser one; unmeasured levels inherit it). The first level with error ≤ :data:`MARGIN` ·
+non-increasing along the ladder from its fine end (a level's error is the largest of its own
+and every finer measured level's, so a coarse level whose speed matches the reference by
+chance, as BDF2's n_el 64 at d = 1.8, is not taken for a converged one; levels finer than the
+finest measured inherit its error, unmeasured coarser ones are not chosen). The first level with error ≤ :data:`MARGIN` ·
 ``speed_rtol`` is chosen (the cell's friction is not the table's); where none is, the finest
 measured there, and :func:`notes` names the cells where even that one's error is above
 ``speed_rtol``. The level's n_el and n_gauss are floors over the run's own; Δt is the run's
@@ -47,9 +53,10 @@ import numpy as np
 from .params import Cell, Numerics
 
 __all__ = ["Level", "Table", "table", "level_errors", "choose", "groups", "notes",
-           "protocol", "counts", "describe", "TABLE_FILE"]
+           "protocol", "counts", "describe", "TABLE_FILES"]
 
-TABLE_FILE = "resolution_table.json"
+#: one measured table per time scheme: BDF2's errors at the edge are not backward Euler's
+TABLE_FILES = {"euler": "resolution_table.json", "bdf2": "resolution_table_bdf2.json"}
 #: a level is chosen where its tabulated error is at most MARGIN·speed_rtol: the error of one
 #: level at one confinement moves with the friction the table was not measured at (measured,
 #: ``benchmarks/accuracy_check.py``: at µ̄ 1e-6 and 1e-4 up to 1.31× the table's 1.00 % at
@@ -80,29 +87,39 @@ class Table:
     protocol: dict
 
     def row(self, i: int) -> np.ndarray:
-        """Row i made non-increasing along the ladder (module doc)."""
+        """Row i made non-increasing along the ladder (module doc): each measured level's
+        error is the largest of its own and every finer measured level's."""
         e = self.error[i].astype(float)
-        out = np.empty_like(e)
-        best = math.inf
-        for k, v in enumerate(e):
-            if np.isfinite(v):
-                best = min(best, v)
-            out[k] = best
+        have = np.flatnonzero(np.isfinite(e))
+        out = np.full_like(e, math.inf)
+        if not have.size:
+            return out
+        m = int(have[-1])
+        out[m:] = e[m]
+        worst = e[m]
+        for k in range(m - 1, -1, -1):
+            if np.isfinite(e[k]):
+                worst = max(worst, e[k])
+                out[k] = worst
         return out
 
 
-@functools.lru_cache(maxsize=1)
-def table() -> Table:
-    """The packaged table (module doc)."""
-    text = importlib_resources.files("warp_metaboly").joinpath("data", TABLE_FILE).read_text()
+@functools.lru_cache(maxsize=None)
+def table(time_scheme: str = "euler") -> Table:
+    """The packaged table of ``time_scheme`` (module doc)."""
+    name = TABLE_FILES[time_scheme]
+    text = importlib_resources.files("warp_metaboly").joinpath("data", name).read_text()
     doc = json.loads(text)
+    if doc.get("protocol", {}).get("time_scheme", "euler") != time_scheme:
+        raise ValueError(f"{name}: measured under time_scheme "
+                         f"{doc['protocol'].get('time_scheme')!r}, not {time_scheme!r}")
     levels = tuple(Level(int(lv["n_el"]), int(lv["steps_per_cycle"]), int(lv["n_gauss"]),
                          None if lv.get("xtol") is None else float(lv["xtol"]))
                    for lv in doc["levels"])
     conf = np.asarray(doc["confinement"], dtype=float)
     err = np.array([[math.nan if v is None else float(v) for v in row] for row in doc["error"]])
     if err.shape != (conf.size, len(levels)) or np.any(np.diff(conf) <= 0):
-        raise ValueError(f"{TABLE_FILE}: error must be (confinements, levels) over increasing "
+        raise ValueError(f"{name}: error must be (confinements, levels) over increasing "
                          f"confinements")
     return Table(levels, conf, err, doc.get("protocol", {}))
 
@@ -147,7 +164,7 @@ def choose(cell: Cell, numerics: Numerics) -> Numerics:
     itself when it is 0."""
     if not numerics.speed_rtol:
         return numerics
-    tab = table()
+    tab = table(numerics.time_scheme)
     level = tab.levels[_level_index(cell, numerics.speed_rtol, tab)[0]]
     m = 0
     while numerics.steps_per_cycle * 2 ** m < level.steps_per_cycle:
@@ -190,7 +207,7 @@ def notes(cells: Sequence[Cell], numerics: Numerics) -> str | None:
     ``speed_rtol`` (they run at the finest), None when every cell's level meets it."""
     if not numerics.speed_rtol:
         return None
-    tab = table()
+    tab = table(numerics.time_scheme)
     short = {}
     for c in cells:
         k, e = _level_index(c, numerics.speed_rtol, tab)
@@ -209,8 +226,8 @@ def notes(cells: Sequence[Cell], numerics: Numerics) -> str | None:
 def protocol(numerics: Numerics) -> dict:
     """What a store records of the choice (its root attr ``accuracy``); the per-cell result
     is in the cell coordinates ``n_el``, ``steps_per_cycle``, ``n_gauss``."""
-    tab = table()
-    return {"speed_rtol": numerics.speed_rtol, "table": TABLE_FILE,
+    tab = table(numerics.time_scheme)
+    return {"speed_rtol": numerics.speed_rtol, "table": TABLE_FILES[numerics.time_scheme],
             "levels": [dataclasses.asdict(lv) for lv in tab.levels],
             "confinement": tab.confinement.tolist(), "table_protocol": tab.protocol,
             "margin": MARGIN,

@@ -201,13 +201,17 @@ def cmd_demo(args) -> int:
     _quiet_warp()
     from .config import demo_config
     from .plot import plot_shapes
-    cfg = demo_config()
+    cfg = demo_config(args.speed_rtol)
     device = _device(args.device)
     os.makedirs(args.out, exist_ok=True)
     store = os.path.join(args.out, "demo.zarr")
+    how = (f"BDF2, each cell's resolution for a speed error of {args.speed_rtol:g}"
+           if args.speed_rtol is not None else f"n_el = {cfg.numerics.n_el}")
     print(f"warp-metaboly demo: {cfg.n_cells} cells ({', '.join(cfg.names)}), "
-          f"{cfg.numerics.cycles:g} cycles after preparation, n_el = {cfg.numerics.n_el}, "
-          f"on {device}")
+          f"{cfg.numerics.cycles:g} cycles after preparation, {how}, on {device}")
+    if args.speed_rtol is not None:
+        from . import accuracy
+        print(accuracy.describe(cfg.cells, cfg.numerics), flush=True)
     _edge_note(cfg.cells, cfg.numerics)
     if args.device in (None, "auto"):
         _gpu_small_note(cfg.n_cells, device)
@@ -252,6 +256,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=cmd_run)
     d = sub.add_parser("demo", help="the SI's four confinements and a free cell, 3 cycles")
     d.add_argument("--out", default="warp_metaboly_demo", help="output directory")
+    d.add_argument("--speed-rtol", type=float, metavar="R",
+                   help="run the cells under BDF2, each at the resolution whose measured speed "
+                        "error is within R (e.g. 0.02; numerics.speed_rtol); slower: the "
+                        "d = 1.8 cell needs a fine mesh")
     d.add_argument("--device", help="cpu, cuda or cuda:N (default: cuda:0 when present)")
     d.set_defaults(func=cmd_demo)
     from . import cli_bench, cli_plot, cli_sweep, cli_theory

@@ -60,6 +60,7 @@ and every Cell key (None as "none"). ``load_config(dump_toml(cfg.raw)) == cfg``.
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import difflib
 import functools
@@ -75,6 +76,7 @@ from typing import Any, Mapping
 
 from . import geometry
 from .activation import check_compensable
+from .errors import check_number
 from .params import (Activation, Cell, ConfigError, Numerics, cell_from_dict,
                      numerics_from_dict, to_dict)
 from .units import QUANTITIES, parse_quantity
@@ -648,13 +650,21 @@ def differences(a: Any, b: Any, path: str = "", limit: int = 8) -> list[str]:
 _MISSING = object()
 
 
-def demo_config() -> RunConfig:
+def demo_config(speed_rtol: float | None = None) -> RunConfig:
     """The packaged demo (``warp_metaboly/data/demo.toml``): the SI's confinements
     d_cap/d_cell = 0.875, 1.0, 1.375, 1.8 and one unconfined cell, default activation,
-    n_el = 20, steps_per_cycle = 100, cycles = 2."""
+    n_el = 20, steps_per_cycle = 100, cycles = 3. With ``speed_rtol`` the same cells under
+    BDF2 [D11], each at the resolution BDF2's measured table gives for that speed error
+    (:mod:`warp_metaboly.accuracy`)."""
     text = (importlib.resources.files("warp_metaboly") / "data" / "demo.toml").read_text(
         encoding="utf-8")
-    return load_config(text)
+    cfg = load_config(text)
+    if speed_rtol is None:
+        return cfg
+    check_number("demo --speed-rtol", speed_rtol, 0.0, 0.5, lo_open=True)
+    raw = copy.deepcopy(cfg.raw)
+    raw["numerics"].update(speed_rtol=speed_rtol, time_scheme="bdf2")
+    return load_config(dump_toml(raw))
 
 
 # ---------------------------------------------------------------------------------------
