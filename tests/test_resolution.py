@@ -19,6 +19,7 @@ def test_note_names_the_points_and_the_remedy():
     note = edge_note([1.6, 1.8, 1.6], [20, 20, 24])
     assert "3 point(s)" in note and "1.6, 1.8" in note and "20/24" in note
     assert f"n_el = {EDGE_MIN_N_EL}" in note
+    assert 'speed_rtol = 0.02 with time_scheme = "bdf2"' in note
 
 
 def test_spec_note_reads_per_block_numerics():

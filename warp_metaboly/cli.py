@@ -213,6 +213,10 @@ def cmd_demo(args) -> int:
         from . import accuracy
         print(accuracy.describe(cfg.cells, cfg.numerics), flush=True)
     _edge_note(cfg.cells, cfg.numerics)
+    if args.speed_rtol is None:
+        print("note: 'warp-metaboly demo --speed-rtol 0.02' runs every cell within 2 % "
+              "(BDF2, each cell at its measured resolution; about 18x the time)",
+              file=sys.stderr, flush=True)
     if args.device in (None, "auto"):
         _gpu_small_note(cfg.n_cells, device)
     fr, wall = _simulate_with_progress("demo", device, cells=cfg.cells,
