@@ -499,6 +499,12 @@ class Numerics:
         return self.cycles == "auto"
 
     @property
+    def two_step(self) -> bool:
+        """The step reads Xⁿ⁻¹ as well as Xⁿ (BDF2 [D11]): a run keeps the state a step
+        before each frame, stores it and resumes from both."""
+        return self.time_scheme == "bdf2"
+
+    @property
     def run_cycles(self) -> float:
         """The cycles to allocate and at most simulate: ``max_cycles`` when ``auto``."""
         return float(self.max_cycles) if self.auto else float(self.cycles)

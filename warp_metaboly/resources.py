@@ -130,7 +130,7 @@ def run_store_bytes_per_cell(numerics: Numerics) -> int:
     """Uncompressed bytes of one cell in a run store: its frames and its solver state per
     frame (float64, for ``--resume``; BDF2 keeps the state a step before it as well)."""
     nq, n_ctrl = _quadrature_sizes(numerics)
-    states = 2 if numerics.time_scheme == "bdf2" else 1
+    states = 2 if numerics.two_step else 1
     return host_bytes_per_cell(numerics) + frames_per_run(numerics) * states * 4 * n_ctrl * 8
 
 

@@ -231,7 +231,7 @@ class Simulation:
         outputs (V̄ and the squeeze's start radius) — the run then repeats nothing.
         ``history``: the state one step before the frame (BDF2 needs it)."""
         b = self.batch
-        if self.numerics.time_scheme == "bdf2":
+        if self.numerics.two_step:
             if history is None:
                 raise ValueError("restore: a BDF2 run resumes from a frame's state and the "
                                  "state one step before it (history)")
@@ -289,7 +289,7 @@ class Simulation:
             obs, fields = self.initial_observation()
             yield 0, obs, fields, np.full(C, CONVERGED, dtype=np.int32), iters.copy()
         oe = self.numerics.output_every
-        bdf2 = self.numerics.time_scheme == "bdf2"
+        bdf2 = self.numerics.two_step
         k = first
         while k < total:
             # [D11] BDF2 needs Xⁿ⁻¹ a full step back: the run's first step is backward Euler,
@@ -527,7 +527,7 @@ def _simulate(cells, numerics, names, store, device, config_raw, overwrite, resu
     grouped = accuracy.groups(cells, numerics)
     per_cell = _per_cell(grouped, len(cells))
     existing = report = None
-    history = numerics.time_scheme == "bdf2"     # a BDF2 run resumes from two states
+    history = numerics.two_step
     if resume and store is not None and os.path.exists(os.path.join(store, "zarr.json")):
         g = open_store(store)
         for key in ("config", "package_version", "precision"):
