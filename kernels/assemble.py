@@ -11,7 +11,9 @@ Layout (one batch = C cells with the same knot vector):
 - state ``x[c, 4·I + f]``, control point I, field f ∈ (ρ, z, ψ, γ) = 0..3;
 - per-cell parameters ``cellp[c]`` (columns P_*, read in kernels by name: ``CellParams``);
   per-step values ``stepv[c, S_*]``;
-- per-quadrature-point tables ``refq[c, q]`` = (ρ₀, a₀, dS₀, ω, σ, W = πρ₀²z₀′ω), ``oldq[c, q]`` = the
+- per-quadrature-point tables ``refq[c, q]`` = (ρ₀, a₀, dS₀, ω, σ, W = πρ₀²z₀′ω, dS₀ᵐ) (the
+  last: the motor term's weight, dS₀ itself unless the motor has its own points,
+  ``Features.motor_split`` [D12]), ``oldq[c, q]`` = the
   previous state (ρⁿ, zⁿ, ψⁿ, γⁿ), ``kappa[c, q]`` [D5], ``v0q[c, q]`` [D7];
 - wall profiles [D8]: ``wall[c, i]`` = (z_i, r_i − r(0), m_i), the samples of cell c's
   r(z), their offsets from r(0) and the PCHIP node slopes (``batch.wall_table``), n_c =
@@ -89,12 +91,15 @@ TWO_PI = wp.constant(wp.float64(6.283185307179586))
 class Features:
     """Which terms a batch needs; each False compiles the term out. ``profile``: some cell
     has a general wall r(z) (``Cell.wall_profile``) — the interval lookup and the Hermite
-    offset [D8]; off, the wall is r₀ + taper·z as before (the same code, bit for bit)."""
+    offset [D8]; off, the wall is r₀ + taper·z as before (the same code, bit for bit).
+    ``motor_split``: the motor term has its own quadrature points (``numerics.motor_gauss``
+    [D12]); a point then carries either the motor or every other term, by its weights."""
     wall: bool = True
     friction: bool = True
     plug: bool = True
     activity: bool = True
     profile: bool = False
+    motor_split: bool = False
 
     def __post_init__(self):
         if not self.wall and (self.friction or self.plug or self.profile):
@@ -201,9 +206,10 @@ def point_funcs(dtype, features: Features):
     term and their sums (what ``wp.grad`` differentiates), the wall at a point."""
     WALL, FRICTION, PLUG, ACTIVE = features.wall, features.friction, features.plug, features.activity
     PROFILE = features.profile
+    SPLIT = features.motor_split
     vec9 = wp.types.vector(length=NXI, dtype=dtype)
     vec9d = wp.types.vector(length=NXI, dtype=wp.float64)
-    vec6 = wp.types.vector(length=6, dtype=dtype)
+    vecR = wp.types.vector(length=7, dtype=dtype)
     vec4 = wp.types.vector(length=4, dtype=dtype)
 
     @wp.struct
@@ -212,10 +218,12 @@ def point_funcs(dtype, features: Features):
         the arc weight dS₀, the axial weight ω), the previous state there (ρⁿ, zⁿ, ψⁿ, γⁿ),
         the contact weight κ [D5], the motor velocity v⁰, the cell's moduli and contact, the
         wall at z = 0 and its taper, µ̄, the motor law (τ, w, v_ε), Δt, the frozen multipliers
-        λ_V, λ_Q, and (profile walls [D8]) the Hermite interval of the point's z."""
+        λ_V, λ_Q, and (profile walls [D8]) the Hermite interval of the point's z; dS0m: the
+        motor term's weight (with the motor on its own points [D12]; dS0 otherwise)."""
         rho0: dtype
         a0: dtype
         dS0: dtype
+        dS0m: dtype
         omega: dtype
         rho_n: dtype
         z_n: dtype
@@ -272,9 +280,10 @@ def point_funcs(dtype, features: Features):
         return rw
 
     @wp.func
-    def point_terms(xi: vec9, pc: PointConsts):
+    def point_terms_one(xi: vec9, pc: PointConsts):
         """Local densities at one point: stretch, bend, contact, friction, motor (× dS₀),
-        volume, flow (× ω) and contact pressure × dS₀ (the contact weight c_q)."""
+        volume, flow (× ω) and contact pressure × dS₀ (the contact weight c_q): every term on
+        one rule."""
         rho = xi[0]
         drho = xi[1]
         dz = xi[4]
@@ -301,6 +310,48 @@ def point_funcs(dtype, features: Features):
         dS0 = pc.dS0
         return vecT(e_st * dS0, e_b * dS0, e_c * dS0, e_f * dS0, e_m * dS0,
                     volume_density(rho, dz) * pc.omega, e_q, cw)
+
+    @wp.func
+    def point_terms_split(xi: vec9, pc: PointConsts):
+        """:func:`point_terms_one` with the motor on its own points [D12]: each point
+        carries the terms of its rule, by its weights (dS₀ and ω zero at the motor's points,
+        dS₀ᵐ at the others)."""
+        rho = xi[0]
+        drho = xi[1]
+        dz = xi[4]
+        e_st = stretch_density(rho, drho, dz, xi[7], xi[8], pc.rho0, pc.a0, pc.Y)
+        H = mean_curvature(rho, drho, xi[2], dz, xi[5])
+        e_b = bend_density(H, pc.D)
+        e_c = ZERO
+        e_f = ZERO
+        e_q = ZERO
+        cw = ZERO
+        if wp.static(WALL):
+            rw = wall_at_point(xi[3], pc)
+            e_c = contact_potential(rho, rw, pc.k_c, pc.delta)
+            p = contact_pressure(rho, rw, pc.k_c, pc.delta)
+            cw = p * pc.dS0
+            if wp.static(FRICTION):
+                e_f = friction_density(p, xi[3] - pc.z_n, rho, xi[6] - pc.psi_n, pc.mu_bar, pc.dt)
+        if wp.static(PLUG):
+            e_q = flow_density(rho, drho, dz, rho - pc.rho_n, xi[3] - pc.z_n, pc.kappa, pc.dt) * pc.omega
+        v0 = ZERO
+        if wp.static(ACTIVE):
+            v0 = pc.v0
+        e_m = motor_density(xi[8] - pc.gamma_n, v0, pc.tau, pc.w, pc.v_eps, pc.dt)
+        dS0 = pc.dS0
+        return vecT(e_st * dS0, e_b * dS0, e_c * dS0, e_f * dS0, e_m * pc.dS0m,
+                    volume_density(rho, dz) * pc.omega, e_q, cw)
+
+    point_terms = point_terms_split if SPLIT else point_terms_one
+
+    @wp.func
+    def point_motor(xi: vec9, pc: PointConsts):
+        """The motor's density alone × dS₀ᵐ: a point of the motor's own rule [D12]."""
+        v0 = ZERO
+        if wp.static(ACTIVE):
+            v0 = pc.v0
+        return motor_density(xi[8] - pc.gamma_n, v0, pc.tau, pc.w, pc.v_eps, pc.dt) * pc.dS0m
 
     @wp.func
     def point_local(xi: vec9, pc: PointConsts):
@@ -381,7 +432,7 @@ def point_funcs(dtype, features: Features):
     @wp.func
     def pack(c: int, q: int, z: dtype, cellp: wp.array2d(dtype=dtype),
              stepv: wp.array2d(dtype=dtype), red: wp.array2d(dtype=f64),
-             refq: wp.array2d(dtype=vec6), oldq: wp.array2d(dtype=vec4),
+             refq: wp.array2d(dtype=vecR), oldq: wp.array2d(dtype=vec4),
              kappa: wp.array2d(dtype=dtype), v0q: wp.array2d(dtype=dtype),
              wall: wp.array3d(dtype=f64)):
         """The constants of point q of cell c (:class:`PointConsts`) for a point at axial
@@ -393,6 +444,7 @@ def point_funcs(dtype, features: Features):
         pc.rho0 = rf[0]
         pc.a0 = rf[1]
         pc.dS0 = rf[2]
+        pc.dS0m = rf[6]
         pc.omega = rf[3]
         pc.rho_n = od[0]
         pc.z_n = od[1]
@@ -417,12 +469,12 @@ def point_funcs(dtype, features: Features):
             pc = wall_local(c, z, int(cp.wall_n), wall, pc)
         return pc
 
-    return dict(WALL=WALL, FRICTION=FRICTION, PLUG=PLUG, ACTIVE=ACTIVE, PROFILE=PROFILE, vec9=vec9, vec9d=vec9d, vec6=vec6, vec4=vec4, vecT=vecT, f64=f64, ZERO=ZERO, PointConsts=PointConsts, CellParams=CellParams, cell_params=cell_params, wall_at_point=wall_at_point, wall_at=wall_at, point_terms=point_terms, point_local=point_local, point_volume=point_volume, point_flow=point_flow, point_total=point_total, local_xi=local_xi, wall_local=wall_local, pack=pack)
+    return dict(WALL=WALL, FRICTION=FRICTION, PLUG=PLUG, ACTIVE=ACTIVE, PROFILE=PROFILE, vec9=vec9, vec9d=vec9d, vecR=vecR, vec4=vec4, vecT=vecT, f64=f64, ZERO=ZERO, PointConsts=PointConsts, CellParams=CellParams, cell_params=cell_params, wall_at_point=wall_at_point, wall_at=wall_at, point_terms=point_terms, point_local=point_local, point_volume=point_volume, point_flow=point_flow, point_total=point_total, local_xi=local_xi, wall_local=wall_local, pack=pack, point_motor=point_motor)
 
 
 #: the names every kernel family binds from :func:`point_funcs` (closure variables of its
 #: kernels), in the order :func:`point_names` returns them
-POINT_NAMES = ("WALL", "FRICTION", "PLUG", "ACTIVE", "PROFILE", "vec9", "vec9d", "vec6", "vec4",
+POINT_NAMES = ("WALL", "FRICTION", "PLUG", "ACTIVE", "PROFILE", "vec9", "vec9d", "vecR", "vec4",
                "vecT", "f64", "ZERO", "PointConsts", "CellParams", "cell_params", "wall_at_point",
                "wall_at", "point_terms", "point_local", "point_volume", "point_flow",
                "point_total", "local_xi", "wall_local", "pack")
@@ -437,7 +489,7 @@ def point_names(dtype, features: Features) -> tuple:
 @functools.cache
 def prep_kernels(dtype, features: Features):
     """The per-step preparation [D5–D9]: clock, wall and ramp, the activation's β̇ and v⁰, the previous state at the points, κ and the gauge drags."""
-    (WALL, FRICTION, PLUG, ACTIVE, PROFILE, vec9, vec9d, vec6, vec4, vecT, f64, ZERO, PointConsts,
+    (WALL, FRICTION, PLUG, ACTIVE, PROFILE, vec9, vec9d, vecR, vec4, vecT, f64, ZERO, PointConsts,
      CellParams, cell_params, wall_at_point, wall_at, point_terms, point_local, point_volume,
      point_flow, point_total, local_xi, wall_local, pack) = point_names(dtype, features)
 
@@ -490,7 +542,7 @@ def prep_kernels(dtype, features: Features):
 
     @wp.kernel(enable_backward=False, module="unique")
     def k_beta(nq: int, cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype),
-               refq: wp.array2d(dtype=vec6), tab: wp.array3d(dtype=f64)):
+               refq: wp.array2d(dtype=vecR), tab: wp.array3d(dtype=f64)):
         """[D7] β̇ of the volume-compensating offset β·e(σ): Newton on
         Σ W √(1+(B+βe)²) = Σ W √(1+(γ₀e)²) from β = γ₀/2 (as ``activation.offset``), then
         β̇ = −Σ W h B_t / Σ W h e."""
@@ -536,7 +588,7 @@ def prep_kernels(dtype, features: Features):
 
     @wp.kernel(enable_backward=False, module="unique")
     def k_v0(cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype),
-             refq: wp.array2d(dtype=vec6), v0q: wp.array2d(dtype=dtype),
+             refq: wp.array2d(dtype=vecR), v0q: wp.array2d(dtype=dtype),
              tab: wp.array3d(dtype=f64)):
         """[D7] v⁰ = ramp·clip(w(∂B/∂t + β̇e), ±v_max) at t^{n+1}."""
         c, q = wp.tid()
@@ -556,7 +608,7 @@ def prep_kernels(dtype, features: Features):
         oldq[c, q] = vec4(xi[0], xi[3], xi[6], xi[8])
 
     @wp.kernel(enable_backward=False, module="unique")
-    def k_kappa(nq: int, oldq: wp.array2d(dtype=vec4), refq: wp.array2d(dtype=vec6),
+    def k_kappa(nq: int, oldq: wp.array2d(dtype=vec4), refq: wp.array2d(dtype=vecR),
                 cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype),
                 wall: wp.array3d(dtype=f64), kappa: wp.array2d(dtype=dtype)):
         """[D5] Cumulative contact weight of the previous state, frozen for the step."""
@@ -578,7 +630,7 @@ def prep_kernels(dtype, features: Features):
             acc += cq
 
     @wp.kernel(enable_backward=False, module="unique")
-    def k_gauge(nq: int, oldq: wp.array2d(dtype=vec4), refq: wp.array2d(dtype=vec6),
+    def k_gauge(nq: int, oldq: wp.array2d(dtype=vec4), refq: wp.array2d(dtype=vecR),
                 cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype),
                 wall: wp.array3d(dtype=f64), S: wp.array2d(dtype=f64)):
         """[D6] Gauge drag of the step: the tiny c_g while friction holds the rigid modes (the
@@ -614,7 +666,7 @@ def prep_kernels(dtype, features: Features):
 @functools.cache
 def eval_kernels(dtype, features: Features):
     """The evaluation of R_Δt and its gradient: per point, per cell, the gathers onto the control points (per row on CUDA, per cell on the CPU) and the BC projection."""
-    (WALL, FRICTION, PLUG, ACTIVE, PROFILE, vec9, vec9d, vec6, vec4, vecT, f64, ZERO, PointConsts,
+    (WALL, FRICTION, PLUG, ACTIVE, PROFILE, vec9, vec9d, vecR, vec4, vecT, f64, ZERO, PointConsts,
      CellParams, cell_params, wall_at_point, wall_at, point_terms, point_local, point_volume,
      point_flow, point_total, local_xi, wall_local, pack) = point_names(dtype, features)
 
@@ -623,7 +675,7 @@ def eval_kernels(dtype, features: Features):
     def k_point(mask: wp.array(dtype=wp.int32), x: wp.array2d(dtype=dtype),
                 first: wp.array(dtype=wp.int32), Nb: wp.array3d(dtype=dtype),
                 cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype),
-                red: wp.array2d(dtype=f64), refq: wp.array2d(dtype=vec6),
+                red: wp.array2d(dtype=f64), refq: wp.array2d(dtype=vecR),
                 oldq: wp.array2d(dtype=vec4), kappa: wp.array2d(dtype=dtype),
                 v0q: wp.array2d(dtype=dtype), wall: wp.array3d(dtype=f64),
                 e_loc: wp.array2d(dtype=dtype), e_vol: wp.array2d(dtype=dtype),
@@ -863,13 +915,62 @@ def eval_kernels(dtype, features: Features):
         g[c, a] = m2
         g[c, a + 4] = m2
 
-    return dict(k_point=k_point, k_reduce=k_reduce, k_gather_grad=k_gather_grad, k_gather=k_gather, k_gather_grad_cells=k_gather_grad_cells, k_gather_cells=k_gather_cells, k_project=k_project)
+    out = dict(k_point=k_point, k_reduce=k_reduce, k_gather_grad=k_gather_grad, k_gather=k_gather, k_gather_grad_cells=k_gather_grad_cells, k_gather_cells=k_gather_cells, k_project=k_project)
+    if features.motor_split:
+        out.update(motor_eval_kernels(dtype, features))
+    return out
+
+
+@functools.cache
+def motor_eval_kernels(dtype, features: Features):
+    """[D12] The motor's own rule: its points after the surface's n_el·n_gauss (from q0 on),
+    its density and γ-partial per point, then its part of the gradient's γ rows, added to
+    what the surface's gather wrote (per cell: deterministic on every device)."""
+    P = point_funcs(dtype, features)
+    vec9, vec4, vecR, f64, local_xi, pack, point_motor = (P[k] for k in (
+        "vec9", "vec4", "vecR", "f64", "local_xi", "pack", "point_motor"))
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_motor_point(mask: wp.array(dtype=wp.int32), q0: int, x: wp.array2d(dtype=dtype),
+                      first: wp.array(dtype=wp.int32), Nb: wp.array3d(dtype=dtype),
+                      cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype),
+                      red: wp.array2d(dtype=f64), refq: wp.array2d(dtype=vecR),
+                      oldq: wp.array2d(dtype=vec4), kappa: wp.array2d(dtype=dtype),
+                      v0q: wp.array2d(dtype=dtype), wall: wp.array3d(dtype=f64),
+                      e_loc: wp.array2d(dtype=dtype), d_loc: wp.array2d(dtype=vec9)):
+        c, k = wp.tid()
+        if mask[c] == 0:
+            return
+        q = q0 + k
+        xi = local_xi(x, c, q, first, Nb)
+        pc = pack(c, q, xi[3], cellp, stepv, red, refq, oldq, kappa, v0q, wall)
+        gl, gpl = wp.grad(point_motor)(xi, pc)       # gradient before value (Warp 1.19)
+        d_loc[c, q] = gl
+        e_loc[c, q] = point_motor(xi, pc)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_gather_motor(mask: wp.array(dtype=wp.int32), n_el: int, mg: int, q0: int,
+                       Nb: wp.array3d(dtype=dtype), d_loc: wp.array2d(dtype=vec9),
+                       g: wp.array2d(dtype=dtype)):
+        c = wp.tid()
+        if mask[c] == 0:
+            return
+        for e in range(n_el):
+            for k in range(mg):
+                q = q0 + e * mg + k
+                d = d_loc[c, q][8]
+                for j in range(4):
+                    g[c, 4 * (e + j) + 3] = g[c, 4 * (e + j) + 3] + Nb[q, j, 0] * d
+
+    return dict(k_motor_point=k_motor_point, k_gather_motor=k_gather_motor)
 
 
 @functools.cache
 def observe_kernels(dtype, features: Features):
     """The per-cell observables of a step (``k_observe``)."""
-    (WALL, FRICTION, PLUG, ACTIVE, PROFILE, vec9, vec9d, vec6, vec4, vecT, f64, ZERO, PointConsts,
+    SPLIT = features.motor_split
+    point_motor = point_funcs(dtype, features)["point_motor"]
+    (WALL, FRICTION, PLUG, ACTIVE, PROFILE, vec9, vec9d, vecR, vec4, vecT, f64, ZERO, PointConsts,
      CellParams, cell_params, wall_at_point, wall_at, point_terms, point_local, point_volume,
      point_flow, point_total, local_xi, wall_local, pack) = point_names(dtype, features)
 
@@ -877,7 +978,7 @@ def observe_kernels(dtype, features: Features):
     def k_observe(nq: int, x: wp.array2d(dtype=dtype), first: wp.array(dtype=wp.int32),
                   Nb: wp.array3d(dtype=dtype), cellp: wp.array2d(dtype=dtype),
                   stepv: wp.array2d(dtype=dtype), red: wp.array2d(dtype=f64),
-                  refq: wp.array2d(dtype=vec6), oldq: wp.array2d(dtype=vec4),
+                  refq: wp.array2d(dtype=vecR), oldq: wp.array2d(dtype=vec4),
                   kappa: wp.array2d(dtype=dtype), v0q: wp.array2d(dtype=dtype),
                   wall: wp.array3d(dtype=f64), out: wp.array2d(dtype=f64)):
         """Per-cell observables of the step just taken (docs/model.md, "Observables").
@@ -902,6 +1003,12 @@ def observe_kernels(dtype, features: Features):
         mo = f64(0.0)
         dt = f64(cp.dt_w)
         for q in range(nq):
+            if wp.static(SPLIT):
+                if refq[c, q][2] == ZERO:     # a point of the motor's own rule [D12]
+                    xi = local_xi(x, c, q, first, Nb)
+                    pc = pack(c, q, xi[3], cellp, stepv, red, refq, oldq, kappa, v0q, wall)
+                    mo += f64(point_motor(xi, pc))
+                    continue
             xi = local_xi(x, c, q, first, Nb)
             pc = pack(c, q, xi[3], cellp, stepv, red, refq, oldq, kappa, v0q, wall)
             t = point_terms(xi, pc)
@@ -947,18 +1054,19 @@ def observe_kernels(dtype, features: Features):
 @functools.cache
 def hessian_kernels(dtype, features: Features):
     """The banded Hessian: the point Hessians (per point; by lanes on CUDA) and the band assembly (per row, per cell, or by block)."""
-    (WALL, FRICTION, PLUG, ACTIVE, PROFILE, vec9, vec9d, vec6, vec4, vecT, f64, ZERO, PointConsts,
+    (WALL, FRICTION, PLUG, ACTIVE, PROFILE, vec9, vec9d, vecR, vec4, vecT, f64, ZERO, PointConsts,
      CellParams, cell_params, wall_at_point, wall_at, point_terms, point_local, point_volume,
      point_flow, point_total, local_xi, wall_local, pack) = point_names(dtype, features)
 
     # --- Hessian -------------------------------------------------------------------------
     HREL = 1e-5 if dtype == wp.float64 else 3e-3
+    SPLIT = features.motor_split
 
     @wp.kernel(enable_backward=False, module="unique")
     def k_point_hess(mask: wp.array(dtype=wp.int32), x: wp.array2d(dtype=dtype),
                      first: wp.array(dtype=wp.int32), Nb: wp.array3d(dtype=dtype),
                      cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype),
-                     red: wp.array2d(dtype=f64), refq: wp.array2d(dtype=vec6),
+                     red: wp.array2d(dtype=f64), refq: wp.array2d(dtype=vecR),
                      oldq: wp.array2d(dtype=vec4), kappa: wp.array2d(dtype=dtype),
                      v0q: wp.array2d(dtype=dtype), wall: wp.array3d(dtype=f64),
                      hxi: wp.array3d(dtype=f64),
@@ -1001,7 +1109,7 @@ def hessian_kernels(dtype, features: Features):
     def k_point_hess_block(mask: wp.array(dtype=wp.int32), nq: int, x: wp.array2d(dtype=dtype),
                            first: wp.array(dtype=wp.int32), Nb: wp.array3d(dtype=dtype),
                            cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype),
-                           red: wp.array2d(dtype=f64), refq: wp.array2d(dtype=vec6),
+                           red: wp.array2d(dtype=f64), refq: wp.array2d(dtype=vecR),
                            oldq: wp.array2d(dtype=vec4), kappa: wp.array2d(dtype=dtype),
                            v0q: wp.array2d(dtype=dtype), wall: wp.array3d(dtype=f64),
                            hxi: wp.array3d(dtype=f64),
@@ -1201,16 +1309,74 @@ def hessian_kernels(dtype, features: Features):
                 band[c, i, k] = acc
             block_sync()
 
-    return dict(k_point_hess=k_point_hess, k_point_hess_block=k_point_hess_block, k_band_fields=k_band_fields, k_band_cells=k_band_cells, k_band_block=k_band_block)
+    out = dict(k_point_hess=k_point_hess, k_point_hess_block=k_point_hess_block, k_band_fields=k_band_fields, k_band_cells=k_band_cells, k_band_block=k_band_block)
+    if features.motor_split:
+        out.update(motor_hessian_kernels(dtype, features))
+    return out
+
+
+@functools.cache
+def motor_hessian_kernels(dtype, features: Features):
+    """[D12] The motor's own rule in the band: its density depends on γ alone, so a point's
+    Hessian is its (γ, γ) entry (a central difference of the exact partial, as
+    ``k_point_hess``'s), added onto the γ rows of the surface's band, per cell."""
+    P = point_funcs(dtype, features)
+    vec9, vec4, vecR, f64, local_xi, pack, point_motor = (P[k] for k in (
+        "vec9", "vec4", "vecR", "f64", "local_xi", "pack", "point_motor"))
+    HREL = 1e-5 if dtype == wp.float64 else 3e-3
+    GG = packed(8, 8)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_motor_hess(mask: wp.array(dtype=wp.int32), q0: int, x: wp.array2d(dtype=dtype),
+                     first: wp.array(dtype=wp.int32), Nb: wp.array3d(dtype=dtype),
+                     cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype),
+                     red: wp.array2d(dtype=f64), refq: wp.array2d(dtype=vecR),
+                     oldq: wp.array2d(dtype=vec4), kappa: wp.array2d(dtype=dtype),
+                     v0q: wp.array2d(dtype=dtype), wall: wp.array3d(dtype=f64),
+                     hxi: wp.array3d(dtype=f64)):
+        c, k = wp.tid()
+        if mask[c] == 0:
+            return
+        q = q0 + k
+        xi = local_xi(x, c, q, first, Nb)
+        pc = pack(c, q, xi[3], cellp, stepv, red, refq, oldq, kappa, v0q, wall)
+        h = dtype(HREL) * (dtype(1.0) + wp.abs(xi[8]))
+        xp = xi
+        xm = xi
+        xp[8] = xi[8] + h
+        xm[8] = xi[8] - h
+        gp, gpp = wp.grad(point_motor)(xp, pc)
+        gm, gpm = wp.grad(point_motor)(xm, pc)
+        hxi[c, q, wp.static(GG)] = f64(gp[8] - gm[8]) / f64(xp[8] - xm[8])
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_band_motor(mask: wp.array(dtype=wp.int32), n_el: int, mg: int, q0: int,
+                     Nb: wp.array3d(dtype=dtype), hxi: wp.array3d(dtype=f64),
+                     band: wp.array3d(dtype=f64)):
+        c = wp.tid()
+        if mask[c] == 0:
+            return
+        for e in range(n_el):
+            for k in range(mg):
+                q = q0 + e * mg + k
+                h = hxi[c, q, wp.static(GG)]
+                for li in range(wp.static(4)):
+                    for lj in range(wp.static(4)):
+                        if wp.static(lj <= li):
+                            i = 4 * (e + li) + 3
+                            kk = wp.static(4 * (li - lj))
+                            band[c, i, kk] = band[c, i, kk] + f64(Nb[q, li, 0]) * h * f64(Nb[q, lj, 0])
+
+    return dict(k_motor_hess=k_motor_hess, k_band_motor=k_band_motor)
 
 
 @functools.cache
 def build(dtype, features: Features):
     """Every kernel of one (dtype, features) variant by name, with the vector types
-    ``vec9``, ``vec6``, ``vec4``, ``vecT`` (the families are cached on their own)."""
+    ``vec9``, ``vecR``, ``vec4``, ``vecT`` (the families are cached on their own)."""
     P = point_funcs(dtype, features)
     K = dict(point_terms=P["point_terms"], local_xi=P["local_xi"], pack=P["pack"],
-             wall_at=P["wall_at"], vec9=P["vec9"], vec6=P["vec6"], vec4=P["vec4"],
+             wall_at=P["wall_at"], vec9=P["vec9"], vecR=P["vecR"], vec4=P["vec4"],
              vecT=P["vecT"])
     for family in (prep_kernels, eval_kernels, observe_kernels, hessian_kernels):
         K.update(family(dtype, features))

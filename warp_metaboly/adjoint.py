@@ -353,7 +353,7 @@ class _Tangents:
         for lo, hi, name in blocks:
             view = [pb["cellp"][lo:hi], pb["stepv"][lo:hi], pb["refq"][lo:hi]]
             if name in PATTERN_PARAMETERS:
-                ps._launch(K["k_beta"], C, [nq] + view + [pb["tab"][lo:hi]])
+                ps._launch(K["k_beta"], C, [b.quad.n_surface] + view + [pb["tab"][lo:hi]])
             if name in PATTERN_PARAMETERS or name == "v_max":
                 ps._launch(K["k_v0"], (C, nq), view + [pb["v0q"][lo:hi], pb["tab"][lo:hi]])
             else:

@@ -6,6 +6,8 @@ depend on the other cells of its batch: every kernel reads and writes only its o
 """
 from __future__ import annotations
 
+import dataclasses
+
 import math
 from dataclasses import dataclass, field
 
@@ -293,9 +295,12 @@ def make_batch(cells: list[Cell], numerics: Numerics, device: str | None = None,
     init_warp(quiet=False)          # the driver warning filtered; the caller's log level kept
     device = str(wp.get_device(device))
     features = features or features_for(cells)
-    quad = geometry.quadrature(numerics.n_el, numerics.n_gauss, numerics.pole_grading)
+    motor_gauss = numerics.motor_gauss
+    features = dataclasses.replace(features, motor_split=motor_gauss > 0)
+    quad = geometry.quadrature(numerics.n_el, numerics.n_gauss, numerics.pole_grading,
+                               motor_gauss)
     refs = [geometry.reference(numerics.n_el, numerics.n_gauss, numerics.pole_grading,
-                               *c.reference_shape) for c in cells]
+                               *c.reference_shape, motor_gauss=motor_gauss) for c in cells]
     from .activation import check_compensable
     # a sweep's cells mostly share one pattern and rest shape: check each distinct one once
     # (per cell, ≈ 75 ms each before the check was vectorized, 1e4 cells spent ≈ 12 min of
@@ -310,7 +315,7 @@ def make_batch(cells: list[Cell], numerics: Numerics, device: str | None = None,
     C, nq, n = len(cells), quad.nq, b.n_dof
     dt, npdt = b.dtype, b.np_dtype
     K = A.build(dt, features)
-    vec6, vec4, vec9 = K["vec6"], K["vec4"], K["vec9"]
+    vecR, vec4, vec9 = K["vecR"], K["vec4"], K["vec9"]
     arr = b.arrays
 
     def put(name, value, dtype):
@@ -320,9 +325,9 @@ def make_batch(cells: list[Cell], numerics: Numerics, device: str | None = None,
         arr[name] = wp.zeros(shape, dtype=dtype, device=device)
 
     put("cellp", np.stack([cell_parameter_row(c, numerics, r) for c, r in zip(cells, refs)]).astype(npdt), dt)
-    refq = np.stack([np.stack([r.rho0, r.a0, r.dS0, quad.weight, r.sigma, r.volume_weight], axis=1)
-                     for r in refs])
-    put("refq", refq.astype(npdt), vec6)
+    refq = np.stack([np.stack([r.rho0, r.a0, r.dS0, quad.weight, r.sigma, r.volume_weight,
+                               r.dS0_motor], axis=1) for r in refs])
+    put("refq", refq.astype(npdt), vecR)
     put("tab", pattern_table(cells, refs), wp.float64)
     put("wall", wall_table(cells), wp.float64)
     put("first", quad.first.astype(np.int32), wp.int32)

@@ -48,14 +48,26 @@ def basis_matrices(knots: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, ...]:
 
 @dataclass(frozen=True)
 class Quadrature:
-    """Gauss points of all spans, with the 4 nonzero basis functions at each point."""
+    """Gauss points of all spans, with the 4 nonzero basis functions at each point.
+
+    With ``motor_gauss`` > 0 the motor term has a rule of its own [D12]: the ``n_gauss``
+    points of every span (span by span, as without it) carry every other term, and after
+    them ``motor_gauss`` points per span carry the motor; ``weight`` is zero at the motor's
+    points and ``motor_weight`` at the others. Without, both weights are the one rule's."""
     knots: np.ndarray      # (n_ctrl + 4,)
-    u: np.ndarray          # (nq,) quadrature points
-    weight: np.ndarray     # (nq,) Gauss weights times span length
+    u: np.ndarray          # (nq,) quadrature points, ascending within each span and rule
+    weight: np.ndarray     # (nq,) Gauss weights times span length, of the surface's rule
     first: np.ndarray      # (nq,) int index of the first of the 4 nonzero basis functions
     N: np.ndarray          # (nq, 4, 3): N, N', N'' of basis first+j
     n_el: int
     n_gauss: int
+    motor_weight: np.ndarray = None  # (nq,) the motor's rule (``weight`` itself without one)
+    motor_gauss: int = 0
+
+    @property
+    def n_surface(self) -> int:
+        """Points of the surface's rule: the first n_el·n_gauss."""
+        return self.n_el * self.n_gauss
 
     @property
     def n_ctrl(self) -> int:
@@ -74,24 +86,36 @@ class Quadrature:
         return tuple(mats)
 
 
-@lru_cache(maxsize=64)
-def quadrature(n_el: int, n_gauss: int = 4, pole_grading: float = 0.0) -> Quadrature:
-    knots = knot_vector(n_el, pole_grading)
-    xg, wg = np.polynomial.legendre.leggauss(n_gauss)
-    breaks = knots[DEGREE:DEGREE + n_el + 1]
+def _gauss_on_spans(breaks: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    xg, wg = np.polynomial.legendre.leggauss(n)
     lo, hi = breaks[:-1], breaks[1:]
     u = (0.5 * (hi - lo)[:, None] * (xg[None, :] + 1.0) + lo[:, None]).ravel()
-    weight = (0.5 * (hi - lo)[:, None] * wg[None, :]).ravel()
+    return u, (0.5 * (hi - lo)[:, None] * wg[None, :]).ravel()
+
+
+@lru_cache(maxsize=64)
+def quadrature(n_el: int, n_gauss: int = 4, pole_grading: float = 0.0,
+               motor_gauss: int = 0) -> Quadrature:
+    knots = knot_vector(n_el, pole_grading)
+    breaks = knots[DEGREE:DEGREE + n_el + 1]
+    u, weight = _gauss_on_spans(breaks, n_gauss)
     span = np.repeat(np.arange(n_el), n_gauss)
+    motor_weight = weight
+    if motor_gauss:
+        um, wm = _gauss_on_spans(breaks, motor_gauss)
+        motor_weight = np.concatenate([np.zeros_like(weight), wm])
+        u = np.concatenate([u, um])
+        weight = np.concatenate([weight, np.zeros_like(wm)])
+        span = np.concatenate([span, np.repeat(np.arange(n_el), motor_gauss)])
     first = span  # clamped knots: span e has basis functions e .. e+3
     Nd = basis_matrices(knots, u)
     N = np.empty((len(u), 4, 3))
     for j in range(4):
         for d in range(3):
             N[:, j, d] = Nd[d][np.arange(len(u)), first + j]
-    for arr in (u, weight, first, N, knots):
+    for arr in (u, weight, motor_weight, first, N, knots):
         arr.setflags(write=False)
-    return Quadrature(knots, u, weight, first, N, n_el, n_gauss)
+    return Quadrature(knots, u, weight, first, N, n_el, n_gauss, motor_weight, motor_gauss)
 
 
 def constraint_projector(n_ctrl: int) -> np.ndarray:
@@ -132,6 +156,7 @@ class Reference:
     sigma: np.ndarray     # (nq,) reference arc length fraction from the posterior pole
     volume: float         # V[Γ] with the discrete volume
     volume_weight: np.ndarray  # (nq,) W_q = π ρ₀² z₀' ω, the volume per point of Γ [D7]
+    dS0_motor: np.ndarray = None  # (nq,) 2π ρ₀ a₀ ω of the motor's rule (``dS0`` without one)
 
 
 def prolate_controls(quad: Quadrature, a: float, b: float, n: float = 2.0) -> np.ndarray:
@@ -163,9 +188,9 @@ def fit_meridian(quad: Quadrature, us: np.ndarray, rho_s: np.ndarray, z_s: np.nd
 
 @lru_cache(maxsize=64)
 def reference(n_el: int, n_gauss: int, pole_grading: float, a: float, b: float,
-              n: float = 2.0) -> Reference:
+              n: float = 2.0, motor_gauss: int = 0) -> Reference:
     """The unsheared reference Γ: semi-axes a, b, meridian exponent n [D10]."""
-    quad = quadrature(n_el, n_gauss, pole_grading)
+    quad = quadrature(n_el, n_gauss, pole_grading, motor_gauss)
     ctrl = prolate_controls(quad, a, b, n)
     N, N1, _ = quad.dense()
     rho0 = N @ ctrl[:, RHO]
@@ -196,8 +221,9 @@ def reference(n_el: int, n_gauss: int, pole_grading: float, a: float, b: float,
     for e in range(quad.n_el):
         total += 0.5 * (hi[e] - lo[e]) * per_span[e]
     W = np.pi * rho0**2 * dz0 * quad.weight
-    out = Reference(ctrl, rho0, a0, dS0, s / total, float(np.sum(W)), W)
-    for arr in (ctrl, rho0, a0, dS0, out.sigma, W):
+    dS0_motor = dS0 if motor_gauss == 0 else 2.0 * np.pi * rho0 * a0 * quad.motor_weight
+    out = Reference(ctrl, rho0, a0, dS0, s / total, float(np.sum(W)), W, dS0_motor)
+    for arr in (ctrl, rho0, a0, dS0, dS0_motor, out.sigma, W):
         arr.setflags(write=False)
     return out
 

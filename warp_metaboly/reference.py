@@ -91,9 +91,10 @@ class ReferenceModel:
                              "differences)")
         self.cell = cell
         self.numerics = numerics
-        self.quad = geometry.quadrature(numerics.n_el, numerics.n_gauss, numerics.pole_grading)
+        self.quad = geometry.quadrature(numerics.n_el, numerics.n_gauss, numerics.pole_grading,
+                                        numerics.motor_gauss)
         self.ref = geometry.reference(numerics.n_el, numerics.n_gauss, numerics.pole_grading,
-                                      *cell.reference_shape)
+                                      *cell.reference_shape, motor_gauss=numerics.motor_gauss)
         self.n_ctrl = self.quad.n_ctrl
         self.nq = self.quad.nq
         N0, N1, N2 = self.quad.dense()
@@ -103,6 +104,8 @@ class ReferenceModel:
         self.rho0 = np.asarray(self.ref.rho0, dtype=float)
         self.a0 = np.asarray(self.ref.a0, dtype=float)
         self.dS0 = np.asarray(self.ref.dS0, dtype=float)
+        # the motor on its own rule [D12] (the other terms' weights vanish at its points)
+        self.dS0m = np.asarray(self.ref.dS0_motor, dtype=float)
         self.sigma = np.asarray(self.ref.sigma, dtype=float)
         self.V_bar = float(self.ref.volume)
         self._build_reduced()
@@ -313,10 +316,10 @@ class ReferenceModel:
             sw = c.strip_width
             v = sw * d_gam / dt
             a_m, da_m = motor_potential(v, ctx.v0[None], c.tau_stall, c.v_eps)
-            vals["motor"] = (dt / sw * a_m * dS0).sum(-1)
+            vals["motor"] = (dt / sw * a_m * self.dS0m).sum(-1)
             if grad:
                 G0, _, _ = new_local("motor", (0,))
-                G0[..., GAMMA] = da_m * dS0
+                G0[..., GAMMA] = da_m * self.dS0m
 
             # --- fluid [D5]
             kap = ctx.kappa[None]

@@ -75,7 +75,8 @@ WHOLE_RUN = {"cpu": 0.7, "cuda": 0.7}
 
 def _quadrature_sizes(numerics: Numerics) -> tuple[int, int]:
     """(quadrature points, control points) of a cell at these numerics."""
-    q = geometry.quadrature(numerics.n_el, numerics.n_gauss, numerics.pole_grading)
+    q = geometry.quadrature(numerics.n_el, numerics.n_gauss, numerics.pole_grading,
+                            numerics.motor_gauss)
     return q.nq, q.n_ctrl
 
 
@@ -91,7 +92,7 @@ def device_bytes_per_cell(numerics: Numerics, pattern_rows: int = 1,
     n = 4 * n_ctrl                                   # degrees of freedom (geometry.N_FIELDS)
     s = 8 if numerics.precision == "f64" else 4      # the state's float
     f8 = 8
-    batch = (A.NP * s + 6 * nq * s                   # cellp, refq
+    batch = (A.NP * s + 7 * nq * s                   # cellp, refq
              + nq * pattern_rows * f8 + profile_samples * 3 * f8     # tab, wall
              + 7 * n * s + A.NS * s + 2 * A.NR * f8  # x … d, stepv, red, redtrial
              + 4 * nq * s + 5 * nq * s + 27 * nq * s  # oldq, kappa … e_flow, d_loc … d_flow

@@ -470,18 +470,19 @@ class StepSolver:
         ``activity=False`` leaves the activation (β̇, v⁰ at the points) to the caller."""
         b, K = self.b, self.K
         C, nq = b.n_cells, b.nq
+        ns = b.quad.n_surface    # contact, plug and β̇ need the surface's points alone [D12]
         if isinstance(step, wp.array):
             self._launch(K["k_set_time_arr"], C, [step, b["cellp"], b["stepv"]])
         else:
             self._launch(K["k_set_time"], C, [step, b["cellp"], b["stepv"]])
         self._launch(K["k_old_values"], (C, nq), [b["xold"], b["first"], b["Nb"], b["oldq"]])
-        self._launch(K["k_gauge"], C, [nq, b["oldq"], b["refq"], b["cellp"], b["stepv"],
+        self._launch(K["k_gauge"], C, [ns, b["oldq"], b["refq"], b["cellp"], b["stepv"],
                                        b["wall"], b["S"]])
         if b.features.plug:
-            self._launch(K["k_kappa"], C, [nq, b["oldq"], b["refq"], b["cellp"], b["stepv"],
+            self._launch(K["k_kappa"], C, [ns, b["oldq"], b["refq"], b["cellp"], b["stepv"],
                                            b["wall"], b["kappa"]])
         if b.features.activity and activity:
-            self._launch(K["k_beta"], C, [nq, b["cellp"], b["stepv"], b["refq"], b["tab"]])
+            self._launch(K["k_beta"], C, [ns, b["cellp"], b["stepv"], b["refq"], b["tab"]])
             self._launch(K["k_v0"], (C, nq), [b["cellp"], b["stepv"], b["refq"], b["v0q"],
                                               b["tab"]])
 
@@ -490,9 +491,14 @@ class StepSolver:
         b, K = self.b, self.K
         mask = self.all if mask is None else mask
         C, nq, n = b.n_cells, b.nq, b.n_dof
-        self._launch(K["k_point"], (C, nq), [mask, b[x], b["first"], b["Nb"], b["cellp"],
+        ns = b.quad.n_surface
+        self._launch(K["k_point"], (C, ns), [mask, b[x], b["first"], b["Nb"], b["cellp"],
                      b["stepv"], b[red], b["refq"], b["oldq"], b["kappa"], b["v0q"], b["wall"],
                      b["e_loc"], b["e_vol"], b["e_flow"], b["d_loc"], b["d_vol"], b["d_flow"]])
+        if ns < nq:      # the motor's own rule [D12]
+            self._launch(K["k_motor_point"], (C, nq - ns), [mask, ns, b[x], b["first"],
+                         b["Nb"], b["cellp"], b["stepv"], b[red], b["refq"], b["oldq"],
+                         b["kappa"], b["v0q"], b["wall"], b["e_loc"], b["d_loc"]])
         self._launch(K["k_reduce"], C, [mask, nq, b.n_ctrl, b[x], b["xold"], b["cellp"],
                      b["stepv"], b["e_loc"], b["e_vol"], b["e_flow"], b[red]])
         args = [mask, b.numerics.n_el, b.numerics.n_gauss, b["Nb"], b["d_loc"], b["d_vol"],
@@ -501,6 +507,9 @@ class StepSolver:
             self._launch(K["k_gather_grad_cells"], C, args + [self.gacc, b[g]])
         else:
             self._launch(K["k_gather_grad"], (C, n), args + [b[g]])
+        if ns < nq:
+            self._launch(K["k_gather_motor"], C, [mask, b.numerics.n_el, b.quad.motor_gauss,
+                                                  ns, b["Nb"], b["d_loc"], b[g]])
         self._launch(K["k_project"], C, [mask, b.n_ctrl, b[g]])
 
     def hessian(self, mask=None, x="x", red="red") -> None:
@@ -508,15 +517,16 @@ class StepSolver:
         b, K = self.b, self.K
         mask = self.all if mask is None else mask
         C, nq, n = b.n_cells, b.nq, b.n_dof
+        ns = b.quad.n_surface        # the motor's own points [D12] follow the surface's
         pargs = [b[x], b["first"], b["Nb"], b["cellp"], b["stepv"], b[red], b["refq"],
                  b["oldq"], b["kappa"], b["v0q"], b["wall"], b["hxi"], b["d_vol"], b["d_flow"]]
         if self.hess_block:
             # every entry of every masked cell's points is written: no zeroing needed
-            wp.launch_tiled(K["k_point_hess_block"], dim=[C * ((nq + 2) // 3)],
-                            inputs=[mask, nq] + pargs, block_dim=32, device=b.device)
+            wp.launch_tiled(K["k_point_hess_block"], dim=[C * ((ns + 2) // 3)],
+                            inputs=[mask, ns] + pargs, block_dim=32, device=b.device)
         else:
             b["hxi"].zero_()
-            self._launch(K["k_point_hess"], (C, nq), [mask] + pargs)
+            self._launch(K["k_point_hess"], (C, ns), [mask] + pargs)
         ne, ng = b.numerics.n_el, b.numerics.n_gauss
         bargs = [mask, ne, ng, b["Nb"], b["hxi"], b["band"]]
         if self.band_name == "k_band_block":
@@ -525,6 +535,10 @@ class StepSolver:
         else:
             dim = C if self.band_name == "k_band_cells" else (C, n)
             self._launch(K[self.band_name], dim, bargs)
+        if ns < nq:
+            self._launch(K["k_motor_hess"], (C, nq - ns), [mask, ns] + pargs[:12])
+            self._launch(K["k_band_motor"], C, [mask, ne, b.quad.motor_gauss, ns, b["Nb"],
+                                                b["hxi"], b["band"]])
         gk, gdim = (K["k_gather_cells"], C) if self.gather_cells else (K["k_gather"], (C, n))
         self._launch(gk, gdim, [mask, ne, ng, b["Nb"], b["d_vol"], b["gradV"]])
         if b.features.plug:
