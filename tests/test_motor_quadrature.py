@@ -147,3 +147,29 @@ def test_the_motor_rule_converges_where_the_surface_rule_does_not():
     m0, m64, m128 = motor
     assert abs(m128 - m64) < 5e-3 * abs(m128), motor
     assert abs(m0 - m128) > 0.05 * abs(m128), motor
+
+
+def test_gradients_through_the_motor_rule_match_differences():
+    """The adjoint [Gradients] steps the batch the solver steps, so the motor's own points
+    are in its Hessian and its parameter derivatives (β̇ on the surface's points alone)."""
+    import dataclasses
+    from warp_metaboly import gradient_check as G
+    from warp_metaboly.adjoint import gradients
+    num = dataclasses.replace(G.NUMERICS, motor_gauss=24)
+    base = [Cell(confinement=1.0, activation=G.ACTIVATION)]
+    names = ("tau_stall", "v_max", "activation.shear")
+    res = gradients(base, num, objective="speed", wrt=names, device="cpu")
+    fds = []
+    for shrink in (1.0, 0.5):
+        batch = [G.with_value(base[0], n, G.parameter_value(base[0], n)
+                              * (1 + s * G.FD_STEP[n] * shrink)) for n in names for s in (1, -1)]
+        v = gradients(batch, num, objective="speed", wrt=(), device="cpu").value.reshape(-1, 2)
+        fds.append({n: (v[k, 0] - v[k, 1]) / (2 * G.FD_STEP[n] * shrink
+                                              * G.parameter_value(base[0], n))
+                    for k, n in enumerate(names)})
+    for n in names:
+        theta = G.parameter_value(base[0], n)
+        scale = max(abs(fds[0][n]), 1e-2 * abs(res.value[0]) / abs(theta))
+        err = abs(res.grad[n][0] - fds[0][n]) / scale
+        spread = abs(fds[0][n] - fds[1][n]) / scale
+        assert err <= G.TOL + 2 * spread, (n, err, spread)
