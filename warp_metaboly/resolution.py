@@ -68,9 +68,10 @@ def edge_note(confinements: Sequence[float | None], n_el: Sequence[int]) -> str 
     return (f"{_which(confinements, n_el, idx)}; near contact onset (d {EDGE_CONFINEMENT[0]:g}–"
             f"{EDGE_CONFINEMENT[1]:g}) the speed is resolution-limited below n_el "
             f"{EDGE_MIN_N_EL} (default activation at d = 1.6: 0.26 body lengths/cycle at "
-            f"n_el 20 against 0.52 converged; beyond d ≈ 1.65 within 2 % only from n_el 256 "
-            f"at T/800 with n_gauss 16 and time_scheme \"bdf2\", "
-            f"sweeps/edge_convergence_bdf2.toml). Set [numerics] n_el = {EDGE_MIN_N_EL} or "
+            f"n_el 20 against 0.52 converged; beyond d ≈ 1.65 within 2 % from n_el 64 at "
+            f"T/400 with time_scheme \"bdf2\" and the motor on its own rule, motor_gauss = 64 "
+            f"(its weight peaks where the activation changes sign; without: n_el 256 at T/800 "
+            f"with n_gauss 16; sweeps/edge_motor_bdf2.toml). Set [numerics] n_el = {EDGE_MIN_N_EL} or "
             f"more for these points, or speed_rtol = 0.02 with time_scheme = \"bdf2\" to have "
             f"each point's resolution chosen (warp_metaboly.resolution).")
 
