@@ -2,7 +2,9 @@
 
 Kernel families, each a factory cached per (dtype, features): ``point_funcs`` (the point-level
 densities and types every family shares), ``prep_kernels`` (per step), ``eval_kernels`` (R_Δt
-and its gradient), ``observe_kernels`` and ``hessian_kernels`` (point Hessians and the band);
+and its gradient), ``observe_kernels`` and ``hessian_kernels`` (point Hessians and the band),
+and with ``Features.motor_split`` [D12] ``motor_eval_kernels`` and ``motor_hessian_kernels``
+(the motor's own points, added onto the γ rows of the gradient and the band);
 ``build(dtype, features)`` returns all of one variant by name. Terms a scene does not need (no
 wall, no friction, no plug, no activity, no wall profile) are removed with ``wp.static``
 rather than multiplied by zero.
