@@ -173,3 +173,17 @@ def test_gradients_through_the_motor_rule_match_differences():
         err = abs(res.grad[n][0] - fds[0][n]) / scale
         spread = abs(fds[0][n] - fds[1][n]) / scale
         assert err <= G.TOL + 2 * spread, (n, err, spread)
+
+
+def test_a_sparse_motor_rule_gets_a_note():
+    """[D12] Too few motor points for the weight's peak (which narrows with v_ε) is said
+    before a run, with the motor_gauss that would do."""
+    from warp_metaboly.resolution import cells_note, motor_note
+    cells = [Cell(confinement=1.0)]
+    assert motor_note(cells, Numerics(n_el=64, motor_gauss=64)) is None
+    assert motor_note(cells, Numerics(n_el=64)) is None            # the rule is off
+    note = motor_note(cells, Numerics(n_el=8, motor_gauss=64))
+    assert "n_el·motor_gauss = 512" in note and "motor_gauss >= 512 at n_el 8" in note
+    fine = [Cell(confinement=1.0, motor_v_eps=2.5e-4)]               # half the default v_ε
+    note = cells_note(fine, Numerics(n_el=64, motor_gauss=64))
+    assert "needs about 8192" in note and "motor_gauss >= 128 at n_el 64" in note
