@@ -282,10 +282,11 @@ def point_funcs(dtype, features: Features):
         return rw
 
     @wp.func
-    def point_terms_one(xi: vec9, pc: PointConsts):
+    def point_terms(xi: vec9, pc: PointConsts):
         """Local densities at one point: stretch, bend, contact, friction, motor (× dS₀),
-        volume, flow (× ω) and contact pressure × dS₀ (the contact weight c_q): every term on
-        one rule."""
+        volume, flow (× ω) and contact pressure × dS₀ (the contact weight c_q); with the
+        motor on its own points [D12] the motor × dS₀ᵐ, so that each point carries the terms
+        of its rule (dS₀ and ω are zero at the motor's points, dS₀ᵐ at the others)."""
         rho = xi[0]
         drho = xi[1]
         dz = xi[4]
@@ -310,42 +311,11 @@ def point_funcs(dtype, features: Features):
             v0 = pc.v0
         e_m = motor_density(xi[8] - pc.gamma_n, v0, pc.tau, pc.w, pc.v_eps, pc.dt)
         dS0 = pc.dS0
-        return vecT(e_st * dS0, e_b * dS0, e_c * dS0, e_f * dS0, e_m * dS0,
+        wm = dS0
+        if wp.static(SPLIT):
+            wm = pc.dS0m
+        return vecT(e_st * dS0, e_b * dS0, e_c * dS0, e_f * dS0, e_m * wm,
                     volume_density(rho, dz) * pc.omega, e_q, cw)
-
-    @wp.func
-    def point_terms_split(xi: vec9, pc: PointConsts):
-        """:func:`point_terms_one` with the motor on its own points [D12]: each point
-        carries the terms of its rule, by its weights (dS₀ and ω zero at the motor's points,
-        dS₀ᵐ at the others)."""
-        rho = xi[0]
-        drho = xi[1]
-        dz = xi[4]
-        e_st = stretch_density(rho, drho, dz, xi[7], xi[8], pc.rho0, pc.a0, pc.Y)
-        H = mean_curvature(rho, drho, xi[2], dz, xi[5])
-        e_b = bend_density(H, pc.D)
-        e_c = ZERO
-        e_f = ZERO
-        e_q = ZERO
-        cw = ZERO
-        if wp.static(WALL):
-            rw = wall_at_point(xi[3], pc)
-            e_c = contact_potential(rho, rw, pc.k_c, pc.delta)
-            p = contact_pressure(rho, rw, pc.k_c, pc.delta)
-            cw = p * pc.dS0
-            if wp.static(FRICTION):
-                e_f = friction_density(p, xi[3] - pc.z_n, rho, xi[6] - pc.psi_n, pc.mu_bar, pc.dt)
-        if wp.static(PLUG):
-            e_q = flow_density(rho, drho, dz, rho - pc.rho_n, xi[3] - pc.z_n, pc.kappa, pc.dt) * pc.omega
-        v0 = ZERO
-        if wp.static(ACTIVE):
-            v0 = pc.v0
-        e_m = motor_density(xi[8] - pc.gamma_n, v0, pc.tau, pc.w, pc.v_eps, pc.dt)
-        dS0 = pc.dS0
-        return vecT(e_st * dS0, e_b * dS0, e_c * dS0, e_f * dS0, e_m * pc.dS0m,
-                    volume_density(rho, dz) * pc.omega, e_q, cw)
-
-    point_terms = point_terms_split if SPLIT else point_terms_one
 
     @wp.func
     def point_motor(xi: vec9, pc: PointConsts):

@@ -152,11 +152,9 @@ def test_kernels_match_reference(seed, bdf2):
                        np.random.default_rng(seed), bdf2=bdf2)
 
 
-def test_hessian_matches_finite_differences():
-    """The band plus the rank-one terms is the Hessian of R_Δt on the BC subspace."""
-    cells = [Cell(rest_shear=0.0, activation=NOCOMP, confinement=R_TOUCH, mu_bar=1e-3, zeta=1e-2)]
-    b, s, _ = pair(cells, numerics(n_el=6))
-    x, xold = states(b, np.random.default_rng(5), amp=0.5)
+def hessian_mismatch(b, s, x, xold) -> float:
+    """max |J − H| / max |J| of cell 0 on the BC subspace: H the band plus the rank-one terms
+    the solver assembles at (x, xold), J central differences of its gradient."""
     s.value_and_grad(x, xold, STEP)
     s.hessian()
     n = b.n_dof
@@ -178,7 +176,15 @@ def test_hessian_matches_finite_differences():
         _, gm = s.value_and_grad(x - e, xold, STEP)
         J[:, i] = (gp[0] - gm[0]) / (2 * h)
     J, Hp = J @ P, P @ H @ P
-    assert np.abs(J - Hp).max() <= 1e-6 * np.abs(J).max()
+    return float(np.abs(J - Hp).max() / np.abs(J).max())
+
+
+def test_hessian_matches_finite_differences():
+    """The band plus the rank-one terms is the Hessian of R_Δt on the BC subspace."""
+    cells = [Cell(rest_shear=0.0, activation=NOCOMP, confinement=R_TOUCH, mu_bar=1e-3, zeta=1e-2)]
+    b, s, _ = pair(cells, numerics(n_el=6))
+    x, xold = states(b, np.random.default_rng(5), amp=0.5)
+    assert hessian_mismatch(b, s, x, xold) <= 1e-6
 
 
 def test_rigid_invariance_of_energy():

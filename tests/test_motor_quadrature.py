@@ -13,7 +13,8 @@ from warp_metaboly.errors import ConfigError
 from warp_metaboly.params import Activation
 
 from helpers import STEP, numerics, pair
-from test_kernels import NOCOMP, R_TOUCH, _reference_compare, fd_projected_gradient, states
+from test_kernels import (NOCOMP, R_TOUCH, _reference_compare, fd_projected_gradient,
+                          hessian_mismatch, states)
 
 
 def test_rules_integrate_their_polynomials_and_keep_the_surface_layout():
@@ -66,27 +67,7 @@ def test_split_gradient_and_hessian_match_finite_differences():
     assert v0.min() < 0.0 < v0.max()                 # the motor's weight peaks between
     gfd = fd_projected_gradient(s, x, xold)
     assert np.abs(gfd[0] - g[0]).max() <= 1e-6 * np.abs(gfd[0]).max()
-    s.hessian()
-    n = b.n_dof
-    band = b["band"].numpy()[0]
-    from warp_metaboly.kernels import assemble as A
-    H = np.zeros((n, n))
-    for i in range(n):
-        for k in range(A.NBAND):
-            if i - k >= 0:
-                H[i, i - k] = H[i - k, i] = band[i, k]
-    U, S = b["U"].numpy()[0], b["S"].numpy()[0]
-    H += (U.T * S) @ U
-    P = geometry.constraint_projector(b.n_ctrl)
-    h = 1e-6
-    J = np.zeros((n, n))
-    for i in range(n):
-        e = np.zeros_like(x)
-        e[0, i] = h
-        _, gp = s.value_and_grad(x + e, xold, STEP)
-        _, gm = s.value_and_grad(x - e, xold, STEP)
-        J[:, i] = (gp[0] - gm[0]) / (2 * h)
-    assert np.abs(J @ P - P @ H @ P).max() <= 1e-6 * np.abs(J).max()
+    assert hessian_mismatch(b, s, x, xold) <= 1e-6
 
 
 def _band(b):

@@ -518,8 +518,9 @@ class StepSolver:
         mask = self.all if mask is None else mask
         C, nq, n = b.n_cells, b.nq, b.n_dof
         ns = b.quad.n_surface        # the motor's own points [D12] follow the surface's
-        pargs = [b[x], b["first"], b["Nb"], b["cellp"], b["stepv"], b[red], b["refq"],
-                 b["oldq"], b["kappa"], b["v0q"], b["wall"], b["hxi"], b["d_vol"], b["d_flow"]]
+        point = [b[x], b["first"], b["Nb"], b["cellp"], b["stepv"], b[red], b["refq"],
+                 b["oldq"], b["kappa"], b["v0q"], b["wall"], b["hxi"]]
+        pargs = point + [b["d_vol"], b["d_flow"]]
         if self.hess_block:
             # every entry of every masked cell's points is written: no zeroing needed
             wp.launch_tiled(K["k_point_hess_block"], dim=[C * ((ns + 2) // 3)],
@@ -536,7 +537,7 @@ class StepSolver:
             dim = C if self.band_name == "k_band_cells" else (C, n)
             self._launch(K[self.band_name], dim, bargs)
         if ns < nq:
-            self._launch(K["k_motor_hess"], (C, nq - ns), [mask, ns] + pargs[:12])
+            self._launch(K["k_motor_hess"], (C, nq - ns), [mask, ns] + point)
             self._launch(K["k_band_motor"], C, [mask, ne, b.quad.motor_gauss, ns, b["Nb"],
                                                 b["hxi"], b["band"]])
         gk, gdim = (K["k_gather_cells"], C) if self.gather_cells else (K["k_gather"], (C, n))
