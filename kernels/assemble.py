@@ -4,7 +4,8 @@ Kernel families, each a factory cached per (dtype, features): ``point_funcs`` (t
 densities and types every family shares), ``prep_kernels`` (per step), ``eval_kernels`` (R_Δt
 and its gradient), ``observe_kernels`` and ``hessian_kernels`` (point Hessians and the band),
 and with ``Features.motor_split`` [D12] ``motor_eval_kernels`` and ``motor_hessian_kernels``
-(the motor's own points, added onto the γ rows of the gradient and the band);
+(the motor's own rule: moments per span once a step, from which its integral, its γ-partials
+and its band entries follow exactly);
 ``build(dtype, features)`` returns all of one variant by name. Terms a scene does not need (no
 wall, no friction, no plug, no activity, no wall profile) are removed with ``wp.static``
 rather than multiplied by zero.
@@ -318,14 +319,6 @@ def point_funcs(dtype, features: Features):
                     volume_density(rho, dz) * pc.omega, e_q, cw)
 
     @wp.func
-    def point_motor(xi: vec9, pc: PointConsts):
-        """The motor's density alone × dS₀ᵐ: a point of the motor's own rule [D12]."""
-        v0 = ZERO
-        if wp.static(ACTIVE):
-            v0 = pc.v0
-        return motor_density(xi[8] - pc.gamma_n, v0, pc.tau, pc.w, pc.v_eps, pc.dt) * pc.dS0m
-
-    @wp.func
     def point_local(xi: vec9, pc: PointConsts):
         t = point_terms(xi, pc)
         return t[0] + t[1] + t[2] + t[3] + t[4]
@@ -441,7 +434,7 @@ def point_funcs(dtype, features: Features):
             pc = wall_local(c, z, int(cp.wall_n), wall, pc)
         return pc
 
-    return dict(WALL=WALL, FRICTION=FRICTION, PLUG=PLUG, ACTIVE=ACTIVE, PROFILE=PROFILE, vec9=vec9, vec9d=vec9d, vecR=vecR, vec4=vec4, vecT=vecT, f64=f64, ZERO=ZERO, PointConsts=PointConsts, CellParams=CellParams, cell_params=cell_params, wall_at_point=wall_at_point, wall_at=wall_at, point_terms=point_terms, point_local=point_local, point_volume=point_volume, point_flow=point_flow, point_total=point_total, local_xi=local_xi, wall_local=wall_local, pack=pack, point_motor=point_motor)
+    return dict(WALL=WALL, FRICTION=FRICTION, PLUG=PLUG, ACTIVE=ACTIVE, PROFILE=PROFILE, vec9=vec9, vec9d=vec9d, vecR=vecR, vec4=vec4, vecT=vecT, f64=f64, ZERO=ZERO, PointConsts=PointConsts, CellParams=CellParams, cell_params=cell_params, wall_at_point=wall_at_point, wall_at=wall_at, point_terms=point_terms, point_local=point_local, point_volume=point_volume, point_flow=point_flow, point_total=point_total, local_xi=local_xi, wall_local=wall_local, pack=pack)
 
 
 #: the names every kernel family binds from :func:`point_funcs` (closure variables of its
@@ -893,55 +886,118 @@ def eval_kernels(dtype, features: Features):
     return out
 
 
+#: [D12] a span's motor moments: the weighted mass matrix M_jl = Σ_k N_j N_l dS₀ᵐ/|v⁰|_ε
+#: packed as its lower triangle (``packed``'s order, 10 entries), then B_j = Σ_k N_j v⁰ dS₀ᵐ/|v⁰|_ε
+vecM = wp.types.vector(length=14, dtype=wp.float64)
+vec5d = wp.types.vector(length=5, dtype=wp.float64)
+
+
+@functools.cache
+def motor_funcs(dtype, features: Features):
+    """[D12] The motor on its own rule, per span: its density is quadratic in Δγ with a
+    weight that depends on the step alone (v⁰ at t^{n+1}, v_ε), so its integral over a span
+    is ½a ΔγᵀMΔγ − τ BᵀΔγ (a = τ_stall·w/Δt, Δγ the span's four γ controls minus X̂'s) with
+    the moments M, B of :data:`vecM` summed once per step, not once per iterate; equal to the
+    sum of the points' densities term by term."""
+    P = point_funcs(dtype, features)
+    CellParams, f64 = P["CellParams"], P["f64"]
+
+    @wp.func
+    def motor_span(c: int, e: int, x: wp.array2d(dtype=dtype), xold: wp.array2d(dtype=dtype),
+                   cp: CellParams, M: vecM):
+        """Span e's motor integral and its partials by the span's four γ controls."""
+        a = f64(cp.tau) * f64(cp.w) / f64(cp.dt_w)
+        tau = f64(cp.tau)
+        i = 4 * e + 3
+        d0 = f64(x[c, i] - xold[c, i])
+        d1 = f64(x[c, i + 4] - xold[c, i + 4])
+        d2 = f64(x[c, i + 8] - xold[c, i + 8])
+        d3 = f64(x[c, i + 12] - xold[c, i + 12])
+        m0 = M[0] * d0 + M[1] * d1 + M[3] * d2 + M[6] * d3
+        m1 = M[1] * d0 + M[2] * d1 + M[4] * d2 + M[7] * d3
+        m2 = M[3] * d0 + M[4] * d1 + M[5] * d2 + M[8] * d3
+        m3 = M[6] * d0 + M[7] * d1 + M[8] * d2 + M[9] * d3
+        E = (d0 * (f64(0.5) * a * m0 - tau * M[10]) + d1 * (f64(0.5) * a * m1 - tau * M[11])
+             + d2 * (f64(0.5) * a * m2 - tau * M[12]) + d3 * (f64(0.5) * a * m3 - tau * M[13]))
+        return vec5d(E, a * m0 - tau * M[10], a * m1 - tau * M[11], a * m2 - tau * M[12],
+                     a * m3 - tau * M[13])
+
+    return dict(motor_span=motor_span)
+
+
 @functools.cache
 def motor_eval_kernels(dtype, features: Features):
-    """[D12] The motor's own rule: its points after the surface's n_el·n_gauss (from q0 on),
-    its density and γ-partial per point, then its part of the gradient's γ rows, added to
-    what the surface's gather wrote (per cell: deterministic on every device)."""
+    """[D12] The motor's own rule: its moments per span at the step's start
+    (``k_motor_moments``), its integral per span into the energy's slot n_surface + e and
+    its γ-partials (``k_motor_span``), added onto the γ rows of the gradient the surface's
+    gather wrote (``k_gather_motor``, per cell: deterministic on every device)."""
     P = point_funcs(dtype, features)
-    vec9, vec4, vecR, f64, local_xi, pack, point_motor = (P[k] for k in (
-        "vec9", "vec4", "vecR", "f64", "local_xi", "pack", "point_motor"))
+    vecR, f64, cell_params, ZERO = P["vecR"], P["f64"], P["cell_params"], P["ZERO"]
+    vec9 = P["vec9"]
+    ACTIVE = features.activity
+    motor_span = motor_funcs(dtype, features)["motor_span"]
 
     @wp.kernel(enable_backward=False, module="unique")
-    def k_motor_point(mask: wp.array(dtype=wp.int32), q0: int, x: wp.array2d(dtype=dtype),
-                      first: wp.array(dtype=wp.int32), Nb: wp.array3d(dtype=dtype),
-                      cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype),
-                      red: wp.array2d(dtype=f64), refq: wp.array2d(dtype=vecR),
-                      oldq: wp.array2d(dtype=vec4), kappa: wp.array2d(dtype=dtype),
-                      v0q: wp.array2d(dtype=dtype), wall: wp.array3d(dtype=f64),
-                      e_loc: wp.array2d(dtype=dtype), d_loc: wp.array2d(dtype=vec9)):
-        c, k = wp.tid()
+    def k_motor_moments(q0: int, mg: int, cellp: wp.array2d(dtype=dtype),
+                        refq: wp.array2d(dtype=vecR), v0q: wp.array2d(dtype=dtype),
+                        Nb: wp.array3d(dtype=dtype), motm: wp.array2d(dtype=vecM)):
+        c, e = wp.tid()
+        cp = cell_params(cellp, c)
+        ve = cp.v_eps
+        acc = vecM()
+        for k in range(mg):
+            q = q0 + e * mg + k
+            v0 = ZERO
+            if wp.static(ACTIVE):
+                v0 = v0q[c, q]
+            # |v⁰|_ε in the batch's precision, as the points' density takes it
+            wgt = f64(refq[c, q][6]) / f64(wp.sqrt(v0 * v0 + ve * ve))
+            n0 = f64(Nb[q, 0, 0])
+            n1 = f64(Nb[q, 1, 0])
+            n2 = f64(Nb[q, 2, 0])
+            n3 = f64(Nb[q, 3, 0])
+            acc += wgt * vecM(n0 * n0, n1 * n0, n1 * n1, n2 * n0, n2 * n1, n2 * n2, n3 * n0,
+                              n3 * n1, n3 * n2, n3 * n3, n0 * f64(v0), n1 * f64(v0),
+                              n2 * f64(v0), n3 * f64(v0))
+        motm[c, e] = acc
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def k_motor_span(mask: wp.array(dtype=wp.int32), q0: int, x: wp.array2d(dtype=dtype),
+                     xold: wp.array2d(dtype=dtype), cellp: wp.array2d(dtype=dtype),
+                     motm: wp.array2d(dtype=vecM), e_loc: wp.array2d(dtype=dtype),
+                     d_loc: wp.array2d(dtype=vec9)):
+        c, e = wp.tid()
         if mask[c] == 0:
             return
-        q = q0 + k
-        xi = local_xi(x, c, q, first, Nb)
-        pc = pack(c, q, xi[3], cellp, stepv, red, refq, oldq, kappa, v0q, wall)
-        gl, gpl = wp.grad(point_motor)(xi, pc)       # gradient before value (Warp 1.19)
-        d_loc[c, q] = gl
-        e_loc[c, q] = point_motor(xi, pc)
+        r = motor_span(c, e, x, xold, cell_params(cellp, c), motm[c, e])
+        e_loc[c, q0 + e] = dtype(r[0])
+        d = vec9()
+        d[0] = dtype(r[1])
+        d[1] = dtype(r[2])
+        d[2] = dtype(r[3])
+        d[3] = dtype(r[4])
+        d_loc[c, q0 + e] = d
 
     @wp.kernel(enable_backward=False, module="unique")
-    def k_gather_motor(mask: wp.array(dtype=wp.int32), n_el: int, mg: int, q0: int,
-                       Nb: wp.array3d(dtype=dtype), d_loc: wp.array2d(dtype=vec9),
-                       g: wp.array2d(dtype=dtype)):
+    def k_gather_motor(mask: wp.array(dtype=wp.int32), n_el: int, q0: int,
+                       d_loc: wp.array2d(dtype=vec9), g: wp.array2d(dtype=dtype)):
         c = wp.tid()
         if mask[c] == 0:
             return
         for e in range(n_el):
-            for k in range(mg):
-                q = q0 + e * mg + k
-                d = d_loc[c, q][8]
-                for j in range(4):
-                    g[c, 4 * (e + j) + 3] = g[c, 4 * (e + j) + 3] + Nb[q, j, 0] * d
+            d = d_loc[c, q0 + e]
+            for j in range(4):
+                g[c, 4 * (e + j) + 3] = g[c, 4 * (e + j) + 3] + d[j]
 
-    return dict(k_motor_point=k_motor_point, k_gather_motor=k_gather_motor)
+    return dict(k_motor_moments=k_motor_moments, k_motor_span=k_motor_span,
+                k_gather_motor=k_gather_motor)
 
 
 @functools.cache
 def observe_kernels(dtype, features: Features):
     """The per-cell observables of a step (``k_observe``)."""
     SPLIT = features.motor_split
-    point_motor = point_funcs(dtype, features)["point_motor"]
+    motor_span = motor_funcs(dtype, features)["motor_span"]
     (WALL, FRICTION, PLUG, ACTIVE, PROFILE, vec9, vec9d, vecR, vec4, vecT, f64, ZERO, PointConsts,
      CellParams, cell_params, wall_at_point, wall_at, point_terms, point_local, point_volume,
      point_flow, point_total, local_xi, wall_local, pack) = point_names(dtype, features)
@@ -952,8 +1008,10 @@ def observe_kernels(dtype, features: Features):
                   stepv: wp.array2d(dtype=dtype), red: wp.array2d(dtype=f64),
                   refq: wp.array2d(dtype=vecR), oldq: wp.array2d(dtype=vec4),
                   kappa: wp.array2d(dtype=dtype), v0q: wp.array2d(dtype=dtype),
-                  wall: wp.array3d(dtype=f64), out: wp.array2d(dtype=f64)):
-        """Per-cell observables of the step just taken (docs/model.md, "Observables").
+                  wall: wp.array3d(dtype=f64), n_el: int, xold: wp.array2d(dtype=dtype),
+                  motm: wp.array2d(dtype=vecM), out: wp.array2d(dtype=f64)):
+        """Per-cell observables of the step just taken (docs/model.md, "Observables"), over
+        the surface's nq points (and with the motor's own rule [D12] its n_el spans).
 
         out: 0 E, 1 V, 2 area, 3 centroid z, 4 contact length, 5 Q, 6 friction force,
         7 hydraulic force, 8 A_eff, 9 stretch, 10 bend, 11 contact, 12 friction diss.·Δt,
@@ -974,13 +1032,10 @@ def observe_kernels(dtype, features: Features):
         fr = f64(0.0)
         mo = f64(0.0)
         dt = f64(cp.dt_w)
+        if wp.static(SPLIT):
+            for e in range(n_el):
+                mo += motor_span(c, e, x, xold, cp, motm[c, e])[0]
         for q in range(nq):
-            if wp.static(SPLIT):
-                if refq[c, q][2] == ZERO:     # a point of the motor's own rule [D12]
-                    xi = local_xi(x, c, q, first, Nb)
-                    pc = pack(c, q, xi[3], cellp, stepv, red, refq, oldq, kappa, v0q, wall)
-                    mo += f64(point_motor(xi, pc))
-                    continue
             xi = local_xi(x, c, q, first, Nb)
             pc = pack(c, q, xi[3], cellp, stepv, red, refq, oldq, kappa, v0q, wall)
             t = point_terms(xi, pc)
@@ -1289,57 +1344,29 @@ def hessian_kernels(dtype, features: Features):
 
 @functools.cache
 def motor_hessian_kernels(dtype, features: Features):
-    """[D12] The motor's own rule in the band: its density depends on γ alone, so a point's
-    Hessian is its (γ, γ) entry (a central difference of the exact partial, as
-    ``k_point_hess``'s), added onto the γ rows of the surface's band, per cell."""
-    P = point_funcs(dtype, features)
-    vec9, vec4, vecR, f64, local_xi, pack, point_motor = (P[k] for k in (
-        "vec9", "vec4", "vecR", "f64", "local_xi", "pack", "point_motor"))
-    HREL = 1e-5 if dtype == wp.float64 else 3e-3
-    GG = packed(8, 8)
+    """[D12] The motor's own rule in the band: a·M of each span (exact, the density being
+    quadratic in γ) added onto the γ rows of the surface's band, per cell."""
+    cell_params = point_funcs(dtype, features)["cell_params"]
+    f64 = wp.float64
 
     @wp.kernel(enable_backward=False, module="unique")
-    def k_motor_hess(mask: wp.array(dtype=wp.int32), q0: int, x: wp.array2d(dtype=dtype),
-                     first: wp.array(dtype=wp.int32), Nb: wp.array3d(dtype=dtype),
-                     cellp: wp.array2d(dtype=dtype), stepv: wp.array2d(dtype=dtype),
-                     red: wp.array2d(dtype=f64), refq: wp.array2d(dtype=vecR),
-                     oldq: wp.array2d(dtype=vec4), kappa: wp.array2d(dtype=dtype),
-                     v0q: wp.array2d(dtype=dtype), wall: wp.array3d(dtype=f64),
-                     hxi: wp.array3d(dtype=f64)):
-        c, k = wp.tid()
-        if mask[c] == 0:
-            return
-        q = q0 + k
-        xi = local_xi(x, c, q, first, Nb)
-        pc = pack(c, q, xi[3], cellp, stepv, red, refq, oldq, kappa, v0q, wall)
-        h = dtype(HREL) * (dtype(1.0) + wp.abs(xi[8]))
-        xp = xi
-        xm = xi
-        xp[8] = xi[8] + h
-        xm[8] = xi[8] - h
-        gp, gpp = wp.grad(point_motor)(xp, pc)
-        gm, gpm = wp.grad(point_motor)(xm, pc)
-        hxi[c, q, wp.static(GG)] = f64(gp[8] - gm[8]) / f64(xp[8] - xm[8])
-
-    @wp.kernel(enable_backward=False, module="unique")
-    def k_band_motor(mask: wp.array(dtype=wp.int32), n_el: int, mg: int, q0: int,
-                     Nb: wp.array3d(dtype=dtype), hxi: wp.array3d(dtype=f64),
-                     band: wp.array3d(dtype=f64)):
+    def k_band_motor(mask: wp.array(dtype=wp.int32), n_el: int, cellp: wp.array2d(dtype=dtype),
+                     motm: wp.array2d(dtype=vecM), band: wp.array3d(dtype=f64)):
         c = wp.tid()
         if mask[c] == 0:
             return
+        cp = cell_params(cellp, c)
+        a = f64(cp.tau) * f64(cp.w) / f64(cp.dt_w)
         for e in range(n_el):
-            for k in range(mg):
-                q = q0 + e * mg + k
-                h = hxi[c, q, wp.static(GG)]
-                for li in range(wp.static(4)):
-                    for lj in range(wp.static(4)):
-                        if wp.static(lj <= li):
-                            i = 4 * (e + li) + 3
-                            kk = wp.static(4 * (li - lj))
-                            band[c, i, kk] = band[c, i, kk] + f64(Nb[q, li, 0]) * h * f64(Nb[q, lj, 0])
+            M = motm[c, e]
+            for li in range(wp.static(4)):
+                for lj in range(wp.static(4)):
+                    if wp.static(lj <= li):
+                        i = 4 * (e + li) + 3
+                        kk = wp.static(4 * (li - lj))
+                        band[c, i, kk] = band[c, i, kk] + a * M[wp.static(packed(li, lj))]
 
-    return dict(k_motor_hess=k_motor_hess, k_band_motor=k_band_motor)
+    return dict(k_band_motor=k_band_motor)
 
 
 @functools.cache

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from warp_metaboly import gradient_check
-from warp_metaboly.adjoint import SCALARS, gradients, parameter_value
+from warp_metaboly.adjoint import REL_STEP, SCALARS, gradients, parameter_value
 from warp_metaboly.budget import power_budget
 from warp_metaboly.errors import ConfigError
 from warp_metaboly.fit import with_value
@@ -158,11 +158,17 @@ def test_table_gradient_matches_differences(table_cells, tmp_path):
     P = load_pattern(table_cells[0].activation.table)
     res = gradients(table_cells, NUM, wrt=("table", "mu_bar"), device="cpu")
     assert res.valid.all() and res.grad["table"].shape == (len(CONFINEMENTS),) + P.shape
+    # the tangent's own differences at twice their step: its rounding, as fd − fd2 is theirs
+    # (the free cell's table derivatives scatter by ~2e-5 relative with the CPU's rounding)
+    res2 = gradients(table_cells, NUM, wrt=("table",), device="cpu",
+                     rel_step={"table": 2.0 * REL_STEP["table"]})
     fd = _table_differences(table_cells, P, 1.0, tmp_path)
     fd2 = _table_differences(table_cells, P, 0.5, tmp_path)
     g = np.array([res.grad["table"][:, i, j] for i, j in TABLE_PICKS])
+    g2 = np.array([res2.grad["table"][:, i, j] for i, j in TABLE_PICKS])
     scale = np.maximum(np.abs(fd), 1e-2 * np.abs(res.value) / np.max(np.abs(P)))
-    err, spread = np.abs(g - fd) / scale, np.abs(fd - fd2) / scale
+    err = np.abs(g - fd) / scale
+    spread = (np.abs(fd - fd2) + np.abs(g - g2)) / scale
     assert np.all(err <= TOL + 2 * spread), (err, spread)
 
 

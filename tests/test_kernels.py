@@ -116,9 +116,7 @@ def _reference_compare(cells, num, rng, amp=1.0, bdf2=False):
         s.set_bdf2(True)      # [D11] increments from xold (X̂) over Δt_w, the clock at t^{n+1}
     R, g = s.value_and_grad(x, xold, STEP)
     P = geometry.constraint_projector(b.n_ctrl)
-    wp.launch(s.K["k_observe"], dim=b.n_cells, inputs=[b.nq, b["x"], b["first"], b["Nb"],
-              b["cellp"], b["stepv"], b["red"], b["refq"], b["oldq"], b["kappa"], b["v0q"],
-              b["wall"], obs := wp.zeros((b.n_cells, 14), dtype=wp.float64)], device="cpu")
+    s.observe(obs := wp.zeros((b.n_cells, 14), dtype=wp.float64, device="cpu"))
     obs = obs.numpy()
     for c, (cell, ref) in enumerate(zip(cells, refs)):
         t_new, dt = step_args(cell, num)
@@ -207,9 +205,7 @@ def test_sphere_bending_energy_is_8_pi_D():
     x = b.initial_state()
     s.value_and_grad(x, x, STEP)
     obs = wp.zeros((2, 14), dtype=wp.float64)
-    wp.launch(s.K["k_observe"], dim=2, inputs=[b.nq, b["x"], b["first"], b["Nb"], b["cellp"],
-              b["stepv"], b["red"], b["refq"], b["oldq"], b["kappa"], b["v0q"], b["wall"], obs],
-              device="cpu")
+    s.observe(obs)
     bend = obs.numpy()[:, 10]
     assert np.allclose(bend, [8 * math.pi * 5.0, 8 * math.pi * 2.0], rtol=1e-5)
 

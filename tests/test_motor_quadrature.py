@@ -121,9 +121,7 @@ def test_the_motor_rule_converges_where_the_surface_rule_does_not():
         v0 = b["v0q"].numpy()[0]
         assert v0.min() < 0.0 < v0.max()
         out = wp.zeros((1, 14), dtype=wp.float64, device="cpu")
-        wp.launch(s.K["k_observe"], dim=1, inputs=[b.nq, b["x"], b["first"], b["Nb"],
-                  b["cellp"], b["stepv"], b["red"], b["refq"], b["oldq"], b["kappa"],
-                  b["v0q"], b["wall"], out], device="cpu")
+        s.observe(out)
         motor.append(out.numpy()[0, 13])
     m0, m64, m128 = motor
     assert abs(m128 - m64) < 5e-3 * abs(m128), motor

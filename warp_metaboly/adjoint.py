@@ -99,12 +99,14 @@ OBJECTIVES = ("speed", "power", "shape", "area", "radius")
 SERIES = ("area", "radius")
 #: relative step, per parameter, of the central differences of the step gradient: 1e-5
 #: balances rounding (∝ 1/h) against curvature (∝ h²) for most; K's term (K/2)(V − V̄)² is
-#: tiny and R is linear in K, so its step is larger; the bulge's width and wavelength reshape
+#: tiny and R is linear in K, so its step is larger (1e-3: the free cell's speed derivative,
+#: 1.77e-7 µm/s per unit K, is 0.09 % from its forward differences there, 0.8 % at 1e-4 and
+#: 5 % at 1e-5, rounding-bound; the confined cells' move by < 2e-5 relative); the bulge's width and wavelength reshape
 #: the pattern along the whole cell, as do the table's values, and need smaller ones (measured:
 #: the power's width derivative moved by 3e-3 relative from a step of 1e-5 to 1e-6, by 3e-6
 #: from 3e-6 to 1e-6; a table value's speed derivative by 2e-5 from 1e-5 to 1e-6;
 #: tests/test_adjoint.py checks each against the forward run's differences)
-REL_STEP = {**dict.fromkeys(PARAMETERS, 1e-5), "K": 1e-4, "activation.width": 1e-6,
+REL_STEP = {**dict.fromkeys(PARAMETERS, 1e-5), "K": 1e-3, "activation.width": 1e-6,
             "activation.wavelength": 1e-6, "table": 1e-6}
 #: correction passes of each step's sensitivity solve (``_Tangents.step``)
 REFINE = 1
@@ -340,6 +342,7 @@ class _Tangents:
         b, pb, ps = self.sim.batch, self.pb, self.ps
         ps.prepare(step, activity=False)
         if not b.features.activity:
+            ps.motor_moments()
             return
         C, nq, P = b.n_cells, b.nq, len(self.wrt)
         K = ps.K
@@ -358,6 +361,7 @@ class _Tangents:
                 ps._launch(K["k_v0"], (C, nq), view + [pb["v0q"][lo:hi], pb["tab"][lo:hi]])
             else:
                 wp.copy(pb["v0q"][lo:hi], b["v0q"])
+        ps.motor_moments()
 
     def _same_switches(self) -> np.ndarray:
         """(2, P, C): whether the + and − copies of each slot prepared the step's switches as
@@ -434,9 +438,7 @@ def _energy(solver: StepSolver, x: str, red: str) -> np.ndarray:
     """(C,) E at the batch's array ``x`` (the observables kernel, as ``Simulation.observe``)."""
     b = solver.b
     out = wp.zeros((b.n_cells, 14), dtype=wp.float64, device=b.device)
-    wp.launch(solver.K["k_observe"], dim=b.n_cells, inputs=[
-        b.nq, b[x], b["first"], b["Nb"], b["cellp"], b["stepv"], b[red], b["refq"],
-        b["oldq"], b["kappa"], b["v0q"], b["wall"], out], device=b.device)
+    solver.observe(out, x, red)
     return out.numpy()[:, 0]
 
 

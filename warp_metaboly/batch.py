@@ -343,6 +343,8 @@ def make_batch(cells: list[Cell], numerics: Numerics, device: str | None = None,
     for name in ("d_loc", "d_vol", "d_flow"):
         zeros(name, (C, nq), vec9)
     zeros("hxi", (C, nq, A.NH), wp.float64)
+    # [D12] the motor's moments per span (prepared each step); a placeholder without its rule
+    zeros("motm", (C, numerics.n_el if features.motor_split else 1), A.vecM)
     for name, shape in (("band", (C, n, A.NBAND)), ("fact", (C, n, A.NBAND)), ("U", (C, 4, n))):
         arr[name] = per_cell_zeros(shape, wp.float64, device)
     zeros("S", (C, 4), wp.float64)

@@ -203,9 +203,7 @@ class Simulation:
         """Observables of the current state (and of the step that produced it)."""
         b = self.batch
         K = self.solver.K
-        wp.launch(K["k_observe"], dim=b.n_cells, inputs=[b.nq, b["x"], b["first"], b["Nb"],
-                  b["cellp"], b["stepv"], b["red"], b["refq"], b["oldq"], b["kappa"], b["v0q"],
-                  b["wall"], self._obs], device=b.device)
+        self.solver.observe(self._obs)
         o = self._obs.numpy()
         x = b.state().reshape(b.n_cells, b.n_ctrl, geometry.N_FIELDS)
         fields = {name: np.einsum("nk,ck->cn", self._Bn, x[:, :, f])

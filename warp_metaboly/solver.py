@@ -417,9 +417,12 @@ class StepSolver:
         eps = float(np.finfo(batch.np_dtype).eps)
         self.eps = eps
         self.eps_f = 50.0 * eps
+        # the energy slots R sums: the surface's points, then with the motor's own rule [D12]
+        # one per span (its points are summed into their span's moments, once a step)
+        self.n_summed = batch.quad.n_surface + (batch.numerics.n_el if batch.features.motor_split else 0)
         # R's rounding at the convergence floor: the points' own (eps_f) plus the sum's over
-        # nq points, which grows like √nq (at n_el 1024 × 16 points it is ~30 ε|R|)
-        self.eps_floor = (50.0 + math.sqrt(batch.nq)) * eps
+        # those slots, which grows like √n (at n_el 1024 × 16 points it is ~30 ε|R|)
+        self.eps_floor = (50.0 + math.sqrt(self.n_summed)) * eps
         num = batch.numerics
         scale = max(c.a for c in batch.cells)
         self.xtol = max(num.xtol, 10.0 * eps * scale)
@@ -475,7 +478,7 @@ class StepSolver:
             self._launch(K["k_set_time_arr"], C, [step, b["cellp"], b["stepv"]])
         else:
             self._launch(K["k_set_time"], C, [step, b["cellp"], b["stepv"]])
-        self._launch(K["k_old_values"], (C, nq), [b["xold"], b["first"], b["Nb"], b["oldq"]])
+        self._launch(K["k_old_values"], (C, ns), [b["xold"], b["first"], b["Nb"], b["oldq"]])
         self._launch(K["k_gauge"], C, [ns, b["oldq"], b["refq"], b["cellp"], b["stepv"],
                                        b["wall"], b["S"]])
         if b.features.plug:
@@ -485,6 +488,25 @@ class StepSolver:
             self._launch(K["k_beta"], C, [ns, b["cellp"], b["stepv"], b["refq"], b["tab"]])
             self._launch(K["k_v0"], (C, nq), [b["cellp"], b["stepv"], b["refq"], b["v0q"],
                                               b["tab"]])
+        if activity:
+            self.motor_moments()
+
+    def motor_moments(self) -> None:
+        """[D12] The motor's moments per span from v⁰ at the points of its own rule (after
+        ``prepare``, or after a caller that set v⁰ itself)."""
+        b = self.b
+        if b.features.motor_split:
+            self._launch(self.K["k_motor_moments"], (b.n_cells, b.numerics.n_el),
+                         [b.quad.n_surface, b.quad.motor_gauss, b["cellp"], b["refq"],
+                          b["v0q"], b["Nb"], b["motm"]])
+
+    def observe(self, out, x: str = "x", red: str = "red") -> None:
+        """The per-cell observables (``k_observe``) of the state ``x`` into ``out`` (C, 14)."""
+        b = self.b
+        self._launch(self.K["k_observe"], b.n_cells, [
+            b.quad.n_surface, b[x], b["first"], b["Nb"], b["cellp"], b["stepv"], b[red],
+            b["refq"], b["oldq"], b["kappa"], b["v0q"], b["wall"], b.numerics.n_el, b["xold"],
+            b["motm"], out])
 
     def evaluate(self, x="x", g="g", red="red", mask=None) -> None:
         """R_Δt and its projected gradient for the masked cells."""
@@ -495,11 +517,11 @@ class StepSolver:
         self._launch(K["k_point"], (C, ns), [mask, b[x], b["first"], b["Nb"], b["cellp"],
                      b["stepv"], b[red], b["refq"], b["oldq"], b["kappa"], b["v0q"], b["wall"],
                      b["e_loc"], b["e_vol"], b["e_flow"], b["d_loc"], b["d_vol"], b["d_flow"]])
-        if ns < nq:      # the motor's own rule [D12]
-            self._launch(K["k_motor_point"], (C, nq - ns), [mask, ns, b[x], b["first"],
-                         b["Nb"], b["cellp"], b["stepv"], b[red], b["refq"], b["oldq"],
-                         b["kappa"], b["v0q"], b["wall"], b["e_loc"], b["d_loc"]])
-        self._launch(K["k_reduce"], C, [mask, nq, b.n_ctrl, b[x], b["xold"], b["cellp"],
+        split = b.features.motor_split     # the motor's own rule [D12]: a slot per span
+        if split:
+            self._launch(K["k_motor_span"], (C, b.numerics.n_el), [mask, ns, b[x], b["xold"],
+                         b["cellp"], b["motm"], b["e_loc"], b["d_loc"]])
+        self._launch(K["k_reduce"], C, [mask, self.n_summed, b.n_ctrl, b[x], b["xold"], b["cellp"],
                      b["stepv"], b["e_loc"], b["e_vol"], b["e_flow"], b[red]])
         args = [mask, b.numerics.n_el, b.numerics.n_gauss, b["Nb"], b["d_loc"], b["d_vol"],
                 b["d_flow"], b[red], b["cellp"], b["stepv"]]
@@ -507,9 +529,8 @@ class StepSolver:
             self._launch(K["k_gather_grad_cells"], C, args + [self.gacc, b[g]])
         else:
             self._launch(K["k_gather_grad"], (C, n), args + [b[g]])
-        if ns < nq:
-            self._launch(K["k_gather_motor"], C, [mask, b.numerics.n_el, b.quad.motor_gauss,
-                                                  ns, b["Nb"], b["d_loc"], b[g]])
+        if split:
+            self._launch(K["k_gather_motor"], C, [mask, b.numerics.n_el, ns, b["d_loc"], b[g]])
         self._launch(K["k_project"], C, [mask, b.n_ctrl, b[g]])
 
     def hessian(self, mask=None, x="x", red="red") -> None:
@@ -536,10 +557,8 @@ class StepSolver:
         else:
             dim = C if self.band_name == "k_band_cells" else (C, n)
             self._launch(K[self.band_name], dim, bargs)
-        if ns < nq:
-            self._launch(K["k_motor_hess"], (C, nq - ns), [mask, ns] + point)
-            self._launch(K["k_band_motor"], C, [mask, ne, b.quad.motor_gauss, ns, b["Nb"],
-                                                b["hxi"], b["band"]])
+        if b.features.motor_split:
+            self._launch(K["k_band_motor"], C, [mask, ne, b["cellp"], b["motm"], b["band"]])
         gk, gdim = (K["k_gather_cells"], C) if self.gather_cells else (K["k_gather"], (C, n))
         self._launch(gk, gdim, [mask, ne, ng, b["Nb"], b["d_vol"], b["gradV"]])
         if b.features.plug:
