@@ -9,7 +9,7 @@ the cubin (sm_90: H100 and H200) and PTX (Warp's default PTX arch, used when the
 older than Warp's NVRTC) built here are the files `Module.load` looks for there. Every
 variant the package can build is compiled: assemble.build over both dtypes and all feature
 sets (wall / friction / plug / activity / wall profile), linalg.build, the solver's step kernels and its segment tally;
-not the motor's own rule (``numerics.motor_gauss``, Features.motor_split), which a GPU run compiles when it asks for it.
+not the motor's own rule (``numerics.motor_panels``, Features.motor_split), which a GPU run compiles when it asks for it.
 """
 from __future__ import annotations
 

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import warp as wp
 
-from .terms import (bulge, wall_radius, bend_density, contact_potential, contact_pressure,
+from .terms import (motor_panel_weights, bulge, wall_radius, bend_density, contact_potential, contact_pressure,
                     flow_density, friction_density, hermite_value, mean_curvature, motor_density,
                     pole_envelope, smoothstep, stretch_density, table_pattern, volume_density,
                     wall_interval, wall_profile_offset)
@@ -95,7 +95,7 @@ class Features:
     """Which terms a batch needs; each False compiles the term out. ``profile``: some cell
     has a general wall r(z) (``Cell.wall_profile``) — the interval lookup and the Hermite
     offset [D8]; off, the wall is r₀ + taper·z as before (the same code, bit for bit).
-    ``motor_split``: the motor term has its own quadrature points (``numerics.motor_gauss``
+    ``motor_split``: the motor term has its own quadrature points (``numerics.motor_panels``
     [D12]); a point then carries either the motor or every other term, by its weights."""
     wall: bool = True
     friction: bool = True
@@ -886,8 +886,9 @@ def eval_kernels(dtype, features: Features):
     return out
 
 
-#: [D12] a span's motor moments: the weighted mass matrix M_jl = Σ_k N_j N_l dS₀ᵐ/|v⁰|_ε
-#: packed as its lower triangle (``packed``'s order, 10 entries), then B_j = Σ_k N_j v⁰ dS₀ᵐ/|v⁰|_ε
+#: [D12] a span's motor moments: the weighted mass matrix M_jl = Σ_nodes N_j N_l ω dS₀ᵐ
+#: packed as its lower triangle (``packed``'s order, 10 entries), then B_j = Σ_nodes N_j κ dS₀ᵐ
+#: (ω, κ: the nodes' weights of 1/|v⁰|_ε and v⁰/|v⁰|_ε, ``motor_panel_weights``)
 vecM = wp.types.vector(length=14, dtype=wp.float64)
 vec5d = wp.types.vector(length=5, dtype=wp.float64)
 
@@ -897,8 +898,8 @@ def motor_funcs(dtype, features: Features):
     """[D12] The motor on its own rule, per span: its density is quadratic in Δγ with a
     weight that depends on the step alone (v⁰ at t^{n+1}, v_ε), so its integral over a span
     is ½a ΔγᵀMΔγ − τ BᵀΔγ (a = τ_stall·w/Δt, Δγ the span's four γ controls minus X̂'s) with
-    the moments M, B of :data:`vecM` summed once per step, not once per iterate; equal to the
-    sum of the points' densities term by term."""
+    the moments M, B of :data:`vecM` summed once per step, not once per iterate (the
+    nodes' weights in closed form, docs/model.md D12)."""
     P = point_funcs(dtype, features)
     CellParams, f64 = P["CellParams"], P["f64"]
 
@@ -932,33 +933,42 @@ def motor_eval_kernels(dtype, features: Features):
     its γ-partials (``k_motor_span``), added onto the γ rows of the gradient the surface's
     gather wrote (``k_gather_motor``, per cell: deterministic on every device)."""
     P = point_funcs(dtype, features)
-    vecR, f64, cell_params, ZERO = P["vecR"], P["f64"], P["cell_params"], P["ZERO"]
-    vec9 = P["vec9"]
+    vecR, f64, cell_params, vec9 = P["vecR"], P["f64"], P["cell_params"], P["vec9"]
     ACTIVE = features.activity
     motor_span = motor_funcs(dtype, features)["motor_span"]
 
     @wp.kernel(enable_backward=False, module="unique")
-    def k_motor_moments(q0: int, mg: int, cellp: wp.array2d(dtype=dtype),
+    def k_motor_moments(q0: int, mp: int, cellp: wp.array2d(dtype=dtype),
                         refq: wp.array2d(dtype=vecR), v0q: wp.array2d(dtype=dtype),
                         Nb: wp.array3d(dtype=dtype), motm: wp.array2d(dtype=vecM)):
+        """Span e's moments from its mp panels (2·mp + 1 nodes from q0 + e·(2·mp + 1)): the
+        nodes' weights ω, κ (``motor_panel_weights``) times dS₀ᵐ (the panel's width in it)."""
         c, e = wp.tid()
-        cp = cell_params(cellp, c)
-        ve = cp.v_eps
+        ve = f64(cell_params(cellp, c).v_eps)
         acc = vecM()
-        for k in range(mg):
-            q = q0 + e * mg + k
-            v0 = ZERO
+        base = q0 + e * (2 * mp + 1)
+        for k in range(mp):
+            q = base + 2 * k
+            va = f64(0.0)
+            vm = f64(0.0)
+            vb = f64(0.0)
             if wp.static(ACTIVE):
-                v0 = v0q[c, q]
-            # |v⁰|_ε in the batch's precision, as the points' density takes it
-            wgt = f64(refq[c, q][6]) / f64(wp.sqrt(v0 * v0 + ve * ve))
-            n0 = f64(Nb[q, 0, 0])
-            n1 = f64(Nb[q, 1, 0])
-            n2 = f64(Nb[q, 2, 0])
-            n3 = f64(Nb[q, 3, 0])
-            acc += wgt * vecM(n0 * n0, n1 * n0, n1 * n1, n2 * n0, n2 * n1, n2 * n2, n3 * n0,
-                              n3 * n1, n3 * n2, n3 * n3, n0 * f64(v0), n1 * f64(v0),
-                              n2 * f64(v0), n3 * f64(v0))
+                va = f64(v0q[c, q])
+                vm = f64(v0q[c, q + 1])
+                vb = f64(v0q[c, q + 2])
+            wk = motor_panel_weights(va, vm, vb, ve)
+            for i in range(3):
+                qi = q + i
+                dsm = f64(refq[c, qi][6])
+                om = wk[i] * dsm
+                ka = wk[3 + i] * dsm
+                n0 = f64(Nb[qi, 0, 0])
+                n1 = f64(Nb[qi, 1, 0])
+                n2 = f64(Nb[qi, 2, 0])
+                n3 = f64(Nb[qi, 3, 0])
+                acc += vecM(om * n0 * n0, om * n1 * n0, om * n1 * n1, om * n2 * n0,
+                            om * n2 * n1, om * n2 * n2, om * n3 * n0, om * n3 * n1,
+                            om * n3 * n2, om * n3 * n3, ka * n0, ka * n1, ka * n2, ka * n3)
         motm[c, e] = acc
 
     @wp.kernel(enable_backward=False, module="unique")

@@ -246,3 +246,74 @@ def pole_envelope(sigma: Any, p: Any):
     if p != type(sigma)(0.0):
         e = wp.pow(wp.max(wp.sin(type(sigma)(PI) * sigma), type(sigma)(0.0)), p)
     return e
+
+
+# [D12] the motor's own rule (warp_metaboly/motor_rule.py is the same arithmetic in NumPy)
+MOTOR_SMOOTH = 0.1
+GL4_T0 = 0.06943184420297371
+GL4_T1 = 0.33000947820757187
+GL4_W0 = 0.17392742256872692
+GL4_W1 = 0.3260725774312731
+
+
+@wp.func
+def motor_gl_term(t: wp.float64, wgt: wp.float64, B: wp.float64, A: wp.float64,
+                  eps: wp.float64):
+    """One Gauss–Legendre node's share of :func:`motor_segment` (tⁿ/|w|_ε, tⁿw/|w|_ε)."""
+    x = B + A * t
+    ir = wgt / wp.sqrt(x * x + eps * eps)
+    return wp.vector(ir, ir * t, ir * t * t, ir * x, ir * x * t, ir * x * t * t)
+
+
+@wp.func
+def motor_j(x: wp.float64, eps: wp.float64):
+    """Antiderivatives of 1, w, w², w³ over |w|_ε at x (asinh, r, (xr − ε²asinh)/2, r³/3 − ε²r)."""
+    r = wp.sqrt(x * x + eps * eps)
+    j0 = wp.log(x / eps + wp.sqrt(wp.float64(1.0) + (x / eps) * (x / eps)))
+    if x < wp.float64(0.0):          # asinh(x) = −asinh(−x): no cancellation for x ≪ 0
+        y = -x / eps
+        j0 = -wp.log(y + wp.sqrt(wp.float64(1.0) + y * y))
+    return wp.vec4d(j0, r, wp.float64(0.5) * (x * r - eps * eps * j0),
+                    r * r * r / wp.float64(3.0) - eps * eps * r)
+
+
+@wp.func
+def motor_segment(va: wp.float64, vb: wp.float64, eps: wp.float64):
+    """(I0, I1, I2, K0, K1, K2) = ∫₀¹ tⁿ/|w|_ε dt, ∫₀¹ tⁿ w/|w|_ε dt, w linear va → vb:
+    Gauss–Legendre where w hardly changes, the closed form elsewhere (motor_rule.segment)."""
+    A = vb - va
+    B = va
+    ra = wp.sqrt(va * va + eps * eps)
+    rb = wp.sqrt(vb * vb + eps * eps)
+    if wp.abs(A) <= wp.float64(MOTOR_SMOOTH) * wp.min(ra, rb):
+        out = motor_gl_term(wp.float64(GL4_T0), wp.float64(GL4_W0), B, A, eps)
+        out += motor_gl_term(wp.float64(GL4_T1), wp.float64(GL4_W1), B, A, eps)
+        out += motor_gl_term(wp.float64(1.0) - wp.float64(GL4_T1), wp.float64(GL4_W1), B, A, eps)
+        out += motor_gl_term(wp.float64(1.0) - wp.float64(GL4_T0), wp.float64(GL4_W0), B, A, eps)
+        return out
+    d = motor_j(vb, eps) - motor_j(va, eps)
+    ia = wp.float64(1.0) / A
+    i0 = d[0] * ia
+    i1 = (d[1] - B * d[0]) * ia * ia
+    i2 = (d[2] - wp.float64(2.0) * B * d[1] + B * B * d[0]) * ia * ia * ia
+    k0 = d[1] * ia
+    k1 = (d[2] - B * d[1]) * ia * ia
+    k2 = (d[3] - wp.float64(2.0) * B * d[2] + B * B * d[1]) * ia * ia * ia
+    return wp.vector(i0, i1, i2, k0, k1, k2)
+
+
+@wp.func
+def motor_panel_weights(va: wp.float64, vm: wp.float64, vb: wp.float64, eps: wp.float64):
+    """A panel's node weights (ω₀, ω½, ω₁, κ₀, κ½, κ₁) (motor_rule.panel_weights)."""
+    L = motor_segment(va, vm, eps)
+    R = motor_segment(vm, vb, eps)
+    s0 = wp.float64(0.5) * (L[0] + R[0])
+    s1 = wp.float64(0.25) * (L[1] + R[0] + R[1])
+    s2 = wp.float64(0.125) * (L[2] + R[0] + wp.float64(2.0) * R[1] + R[2])
+    t0 = wp.float64(0.5) * (L[3] + R[3])
+    t1 = wp.float64(0.25) * (L[4] + R[3] + R[4])
+    t2 = wp.float64(0.125) * (L[5] + R[3] + wp.float64(2.0) * R[4] + R[5])
+    return wp.vector(s0 - wp.float64(3.0) * s1 + wp.float64(2.0) * s2,
+                     wp.float64(4.0) * (s1 - s2), wp.float64(2.0) * s2 - s1,
+                     t0 - wp.float64(3.0) * t1 + wp.float64(2.0) * t2,
+                     wp.float64(4.0) * (t1 - t2), wp.float64(2.0) * t2 - t1)

@@ -1,14 +1,18 @@
-"""[D12] The motor term on its own Gauss rule (``numerics.motor_gauss``).
+"""[D12] The motor term on its own rule (``numerics.motor_panels``): panels whose weights
+1/|v⁰|_ε and v⁰/|v⁰|_ε are integrated in closed form (``warp_metaboly.motor_rule``).
 
-The rules, the kernels against the NumPy reference and finite differences, and the
-consistency check that needs no reference: with the motor's rule equal to the surface's,
-the split functional is the unsplit one, value, gradient, band and trajectory.
+The rule against adaptive quadrature, its Warp form against its NumPy form, the kernels
+against the NumPy reference and finite differences, the motor term's convergence, and the
+gradients through it.
 """
 import numpy as np
 import pytest
 import warp as wp
+from scipy.integrate import quad
+from scipy.optimize import brentq
 
-from warp_metaboly import Cell, Numerics, geometry, simulate
+from warp_metaboly.kernels import terms
+from warp_metaboly import Cell, Numerics, geometry, motor_rule
 from warp_metaboly.errors import ConfigError
 from warp_metaboly.params import Activation
 
@@ -17,33 +21,103 @@ from test_kernels import (NOCOMP, R_TOUCH, _reference_compare, fd_projected_grad
                           hessian_mismatch, states)
 
 
-def test_rules_integrate_their_polynomials_and_keep_the_surface_layout():
+def _exact(f, v, eps, a, b):
+    """∫ f/|v|_ε and ∫ f v/|v|_ε over [a, b] by adaptive quadrature split at v's roots."""
+    u = np.linspace(a, b, 2001)
+    s = np.sign(v(u))
+    brk = {a, b}
+    for i in np.nonzero(s[:-1] != s[1:])[0]:
+        r = brentq(v, u[i], u[i + 1], xtol=1e-15)
+        width = eps / abs((v(r + 1e-6) - v(r - 1e-6)) / 2e-6)   # the weight's peak
+        brk |= {x for k in range(12) for x in (r - width * 3.0 ** k, r, r + width * 3.0 ** k)
+                if a < x < b}
+    brk = sorted(brk)
+    out = []
+    for g in (lambda x: f(x) / np.hypot(v(x), eps), lambda x: f(x) * v(x) / np.hypot(v(x), eps)):
+        out.append(sum(quad(g, lo, hi, limit=500, epsabs=0.0, epsrel=1e-13)[0]
+                       for lo, hi in zip(brk[:-1], brk[1:])))
+    return np.array(out)
+
+
+def _rule(f, v, eps, n_el, panels):
+    u = np.concatenate([np.linspace(e / n_el, (e + 1) / n_el, 2 * panels + 1)
+                        for e in range(n_el)])
+    om, ka = motor_rule.node_weights(v(u), eps, panels)
+    h = 1.0 / (n_el * panels)
+    return np.array([np.sum(h * om * f(u)), np.sum(h * ka * f(u))])
+
+
+def test_nodes_keep_the_surface_layout():
     q0 = geometry.quadrature(6, 4)
-    q = geometry.quadrature(6, 4, 0.0, 9)
+    q = geometry.quadrature(6, 4, 0.0, 3)
     assert q0.n_surface == q0.nq == 24 and q0.motor_weight is q0.weight
-    assert q.n_surface == 24 and q.nq == 6 * 13
+    assert q.n_surface == 24 and q.nq == 24 + 6 * 7
     # the surface's points first, exactly as without the motor's rule (κ's cumulative order)
     ns = q.n_surface
     assert np.array_equal(q.u[:ns], q0.u) and np.array_equal(q.N[:ns], q0.N)
-    assert np.array_equal(q.first[ns:], np.repeat(np.arange(6), 9))
-    assert np.all(np.diff(q.u[ns:].reshape(6, 9), axis=1) > 0.0)
-    for k in range(8):                                 # 4 points: exact to degree 7
-        assert abs(np.sum(q.weight * q.u ** k) - 1.0 / (k + 1)) < 1e-14
-    for k in range(18):                                # 9 points: degree 17
-        assert abs(np.sum(q.motor_weight * q.u ** k) - 1.0 / (k + 1)) < 1e-14
+    assert np.array_equal(q.first[ns:], np.repeat(np.arange(6), 7))
+    nodes = q.u[ns:].reshape(6, 7)
+    assert np.allclose(nodes[1:, 0], nodes[:-1, -1]) and np.all(np.diff(nodes, axis=1) > 0.0)
+    assert 0.0 < nodes[0, 0] <= geometry.POLE_INSET and 1.0 - nodes[-1, -1] <= geometry.POLE_INSET
+    assert np.allclose(q.motor_weight[ns:], 1.0 / 18.0, rtol=0, atol=1e-15)
     assert np.all(q.weight[ns:] == 0.0) and np.all(q.motor_weight[:ns] == 0.0)
-    ref = geometry.reference(6, 4, 0.0, 30.0, 9.0, motor_gauss=9)
+    ref = geometry.reference(6, 4, 0.0, 30.0, 9.0, motor_panels=3)
     ref0 = geometry.reference(6, 4, 0.0, 30.0, 9.0)
     assert np.array_equal(ref.dS0[:ns], ref0.dS0) and np.all(ref.dS0[ns:] == 0.0)
     assert ref.volume == pytest.approx(ref0.volume, rel=1e-14)
     assert np.all(ref.volume_weight[ns:] == 0.0)
 
 
-@pytest.mark.parametrize("value", [1, -2, 129, 2.5, True])
-def test_bad_motor_gauss_is_refused(value):
-    with pytest.raises(ConfigError, match=r"numerics\.motor_gauss.*0 \(the motor on the "
-                                          r"n_gauss points\) or an integer in \[2, 128\]"):
-        Numerics(motor_gauss=value).validate()
+@pytest.mark.parametrize("eps", [1e-3, 1e-7])
+def test_a_panel_is_exact_for_linear_v0_and_quadratic_densities(eps):
+    """Through a root (the closed form) and away from it (Gauss–Legendre, smooth)."""
+    f = lambda x: 1.0 + 2.0 * x - 3.0 * x * x
+    for v in (lambda x: 0.7 * (x - 0.37), lambda x: 2.0 + 0.05 * x, lambda x: -0.3 * (x - 2e-3)):
+        ex = _exact(f, v, eps, 0.0, 1.0) if v(0.0) * v(1.0) < 0 else np.array(
+            [quad(lambda x: f(x) / np.hypot(v(x), eps), 0, 1, epsabs=0, epsrel=1e-13)[0],
+             quad(lambda x: f(x) * v(x) / np.hypot(v(x), eps), 0, 1, epsabs=0, epsrel=1e-13)[0]])
+        got = _rule(f, v, eps, 1, 1)
+        assert np.allclose(got, ex, rtol=1e-10, atol=1e-13 * np.abs(ex).max()), (got, ex)
+
+
+@pytest.mark.parametrize("eps", [1e-2, 1e-3, 1e-6])
+def test_the_rule_converges_whatever_v_eps(eps):
+    """A smooth v⁰ with two roots over the body: second order in the panel width, the same
+    whatever v_ε; a 4096-point Gauss rule is 1.3e-3 off at v_ε 1e-3 and 26 % at 1e-4."""
+    v = lambda u: 0.8 * np.sin(2 * np.pi * u / 1.1 + 0.3) + 0.1 * np.cos(5 * u)
+    f = lambda u: np.exp(-u) * (1 + u ** 3)
+    ex = _exact(f, v, eps, 0.0, 1.0)
+    e64 = np.abs(_rule(f, v, eps, 16, 4) / ex - 1.0)
+    e256 = np.abs(_rule(f, v, eps, 64, 4) / ex - 1.0)
+    assert e64.max() < 2.5e-4 and e256.max() < 1e-5, (e64, e256)
+
+
+def test_warp_panel_weights_equal_numpy():
+    @wp.kernel
+    def k(v: wp.array2d(dtype=wp.float64), out: wp.array2d(dtype=wp.float64)):
+        i = wp.tid()
+        w = terms.motor_panel_weights(v[i, 0], v[i, 1], v[i, 2], v[i, 3])
+        for j in range(6):
+            out[i, j] = w[j]
+
+    rng = np.random.default_rng(11)
+    va = rng.normal(size=400)
+    dv = rng.choice([1e-6, 1e-3, 0.05, 0.1, 0.2, 1.0], size=400) * rng.normal(size=400)
+    eps = rng.choice([1e-6, 1e-3, 1e-1], size=400)
+    v = np.stack([va, va + dv, va + 2.0 * dv + 1e-4 * rng.normal(size=400), eps], axis=1)
+    out = wp.zeros((400, 6), dtype=wp.float64, device="cpu")
+    wp.launch(k, dim=400, inputs=[wp.array(v, dtype=wp.float64, device="cpu"), out],
+              device="cpu")
+    om, ka = motor_rule.panel_weights(v[:, 0], v[:, 1], v[:, 2], v[:, 3])
+    want = np.concatenate([om, ka]).T
+    assert np.allclose(out.numpy(), want, rtol=1e-12, atol=1e-12 * np.abs(want).max())
+
+
+@pytest.mark.parametrize("value", [-1, 65, 2.5, True])
+def test_bad_motor_panels_is_refused(value):
+    with pytest.raises(ConfigError, match=r"numerics\.motor_panels.*0 \(the motor on the "
+                                          r"n_gauss points\) or an integer in \[1, 64\]"):
+        Numerics(motor_panels=value).validate()
 
 
 def test_kernels_match_reference_on_the_motor_rule():
@@ -52,14 +126,14 @@ def test_kernels_match_reference_on_the_motor_rule():
     cells = [Cell(rest_shear=0.0, confinement=R_TOUCH, mu_bar=1e-3, zeta=1e-3, activation=act),
              Cell(rest_shear=0.6, confinement=1.0, activation=act, D=2.0),
              Cell(confinement=1.0, activation=Activation(period=12.0))]
-    _reference_compare(cells, numerics(n_el=10, motor_gauss=7), np.random.default_rng(3))
-    _reference_compare(cells, numerics(n_el=10, motor_gauss=12), np.random.default_rng(4),
+    _reference_compare(cells, numerics(n_el=10, motor_panels=2), np.random.default_rng(3))
+    _reference_compare(cells, numerics(n_el=10, motor_panels=3), np.random.default_rng(4),
                        bdf2=True)
 
 
 def test_split_gradient_and_hessian_match_finite_differences():
     cells = [Cell(rest_shear=0.0, activation=NOCOMP, confinement=R_TOUCH, mu_bar=1e-3, zeta=1e-2)]
-    b, s, _ = pair(cells, numerics(n_el=6, motor_gauss=11))
+    b, s, _ = pair(cells, numerics(n_el=6, motor_panels=3))
     assert b.features.motor_split
     x, xold = states(b, np.random.default_rng(5), amp=0.5)
     _, g = s.value_and_grad(x, xold, STEP)
@@ -70,49 +144,17 @@ def test_split_gradient_and_hessian_match_finite_differences():
     assert hessian_mismatch(b, s, x, xold) <= 1e-6
 
 
-def _band(b):
-    return b["band"].numpy().copy()
-
-
-def test_the_surface_rule_as_the_motor_rule_is_the_unsplit_functional():
-    """motor_gauss = n_gauss duplicates every point, one copy per rule: the same sums in
-    another order (value, gradient, band to 1e-12), so the same run to 1e-9 µm."""
-    cells = [Cell(confinement=R_TOUCH, rest_shear=0.0, activation=NOCOMP, mu_bar=1e-3, zeta=1e-2),
-             Cell(confinement=1.0, mu_bar=1e-4, zeta=1e-3),
-             Cell(confinement=1.375, taper=0.01)]
-    from warp_metaboly.batch import make_batch
-    from warp_metaboly.solver import StepSolver
-    b0 = make_batch(cells, numerics(n_el=8), device="cpu")      # the reference has no taper
-    b1 = make_batch(cells, numerics(n_el=8, motor_gauss=4), device="cpu")
-    s0, s1 = StepSolver(b0), StepSolver(b1)
-    assert b1.nq == 2 * b0.nq
-    x, xold = states(b0, np.random.default_rng(7), amp=0.5)
-    R0, g0 = s0.value_and_grad(x, xold, STEP)
-    R1, g1 = s1.value_and_grad(x, xold, STEP)
-    assert np.all(np.abs(R1 - R0) <= 1e-12 * np.abs(R0))
-    assert np.abs(g1 - g0).max() <= 1e-12 * np.abs(g0).max()
-    s0.hessian()
-    s1.hessian()
-    assert np.abs(_band(b1) - _band(b0)).max() <= 1e-11 * np.abs(_band(b0)).max()
-    num = Numerics(n_el=10, steps_per_cycle=40, cycles=1.0, output_every=10,
-                   squeeze_cycles=0.25, ramp_cycles=0.25, error_estimate="none")
-    cells = [Cell(confinement=1.0), Cell(confinement=1.375)]
-    f0 = simulate(cells, num, device="cpu")
-    f1 = simulate(cells, Numerics(**{**num.__dict__, "motor_gauss": 4}), device="cpu")
-    assert np.abs(f1["centroid_z"] - f0["centroid_z"]).max() < 1e-9
-    assert (f0.status == 1).all() and (f1.status == 1).all()
-
-
 def test_the_motor_rule_converges_where_the_surface_rule_does_not():
     """The motor's weight τ/(2|v⁰|_ε) peaks where v⁰ changes sign, about 1e-4 of the body
     wide (v_ε = 1e-3 v_max): at n_el 64 its term on the 16 points of the surface's rule is
-    9 % off, on its own rule of 64 and 128 points it has settled to a quarter percent."""
+    9 % off; on its own rule it converges as the panels resolve v⁰'s own shape (its roots
+    are integrated exactly): 4 and 8 panels per span are 3.7e-4 and 8e-5 from 16."""
     from warp_metaboly.batch import make_batch
     from warp_metaboly.solver import StepSolver
-    cell = Cell(confinement=1.0)
     motor = []
-    for mg in (0, 64, 128):
-        num = numerics(n_el=64, n_gauss=16, motor_gauss=mg, squeeze_cycles=0.0)
+    cell = Cell(confinement=1.0)
+    for mp in (0, 4, 8, 16):
+        num = numerics(n_el=64, n_gauss=16, motor_panels=mp, squeeze_cycles=0.0)
         b = make_batch([cell], num, device="cpu")
         s = StepSolver(b)
         x0 = b.initial_state()
@@ -123,18 +165,18 @@ def test_the_motor_rule_converges_where_the_surface_rule_does_not():
         out = wp.zeros((1, 14), dtype=wp.float64, device="cpu")
         s.observe(out)
         motor.append(out.numpy()[0, 13])
-    m0, m64, m128 = motor
-    assert abs(m128 - m64) < 5e-3 * abs(m128), motor
-    assert abs(m0 - m128) > 0.05 * abs(m128), motor
+    m0, m4, m8, m16 = motor
+    assert abs(m4 - m16) < 1e-3 * abs(m16) and abs(m8 - m16) < 2e-4 * abs(m16), motor
+    assert abs(m0 - m16) > 0.05 * abs(m16), motor
 
 
 def test_gradients_through_the_motor_rule_match_differences():
-    """The adjoint [Gradients] steps the batch the solver steps, so the motor's own points
-    are in its Hessian and its parameter derivatives (β̇ on the surface's points alone)."""
+    """The adjoint [Gradients] steps the batch the solver steps, so the motor's own rule is
+    in its Hessian and its parameter derivatives (β̇ on the surface's points alone)."""
     import dataclasses
     from warp_metaboly import gradient_check as G
     from warp_metaboly.adjoint import gradients
-    num = dataclasses.replace(G.NUMERICS, motor_gauss=24)
+    num = dataclasses.replace(G.NUMERICS, motor_panels=2)
     base = [Cell(confinement=1.0, activation=G.ACTIVATION)]
     names = ("tau_stall", "v_max", "activation.shear")
     res = gradients(base, num, objective="speed", wrt=names, device="cpu")
@@ -152,17 +194,3 @@ def test_gradients_through_the_motor_rule_match_differences():
         err = abs(res.grad[n][0] - fds[0][n]) / scale
         spread = abs(fds[0][n] - fds[1][n]) / scale
         assert err <= G.TOL + 2 * spread, (n, err, spread)
-
-
-def test_a_sparse_motor_rule_gets_a_note():
-    """[D12] Too few motor points for the weight's peak (which narrows with v_ε) is said
-    before a run, with the motor_gauss that would do."""
-    from warp_metaboly.resolution import cells_note, motor_note
-    cells = [Cell(confinement=1.0)]
-    assert motor_note(cells, Numerics(n_el=64, motor_gauss=64)) is None
-    assert motor_note(cells, Numerics(n_el=64)) is None            # the rule is off
-    note = motor_note(cells, Numerics(n_el=8, motor_gauss=64))
-    assert "n_el·motor_gauss = 512" in note and "motor_gauss >= 512 at n_el 8" in note
-    fine = [Cell(confinement=1.0, motor_v_eps=2.5e-4)]               # half the default v_ε
-    note = cells_note(fine, Numerics(n_el=64, motor_gauss=64))
-    assert "needs about 8192" in note and "motor_gauss >= 128 at n_el 64" in note

@@ -295,12 +295,12 @@ def make_batch(cells: list[Cell], numerics: Numerics, device: str | None = None,
     init_warp(quiet=False)          # the driver warning filtered; the caller's log level kept
     device = str(wp.get_device(device))
     features = features or features_for(cells)
-    motor_gauss = numerics.motor_gauss
-    features = dataclasses.replace(features, motor_split=motor_gauss > 0)
+    motor_panels = numerics.motor_panels
+    features = dataclasses.replace(features, motor_split=motor_panels > 0)
     quad = geometry.quadrature(numerics.n_el, numerics.n_gauss, numerics.pole_grading,
-                               motor_gauss)
+                               motor_panels)
     refs = [geometry.reference(numerics.n_el, numerics.n_gauss, numerics.pole_grading,
-                               *c.reference_shape, motor_gauss=motor_gauss) for c in cells]
+                               *c.reference_shape, motor_panels=motor_panels) for c in cells]
     from .activation import check_compensable
     # a sweep's cells mostly share one pattern and rest shape: check each distinct one once
     # (per cell, ≈ 75 ms each before the check was vectorized, 1e4 cells spent ≈ 12 min of

@@ -46,14 +46,20 @@ def basis_matrices(knots: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, ...]:
     return tuple(out)
 
 
+#: how far inside a pole the motor's end nodes sit (in u) [D12]
+POLE_INSET = 1e-12
+
+
 @dataclass(frozen=True)
 class Quadrature:
     """Gauss points of all spans, with the 4 nonzero basis functions at each point.
 
-    With ``motor_gauss`` > 0 the motor term has a rule of its own [D12]: the ``n_gauss``
+    With ``motor_panels`` = m > 0 the motor term has a rule of its own [D12]: the ``n_gauss``
     points of every span (span by span, as without it) carry every other term, and after
-    them ``motor_gauss`` points per span carry the motor; ``weight`` is zero at the motor's
-    points and ``motor_weight`` at the others. Without, both weights are the one rule's."""
+    them each span's m panels carry the motor, by their 2m + 1 nodes (ends and middles,
+    ascending; ``warp_metaboly.motor_rule``); ``weight`` is zero at the motor's nodes and
+    ``motor_weight`` (the panel's width in u) at the others. Without, both weights are the
+    one rule's."""
     knots: np.ndarray      # (n_ctrl + 4,)
     u: np.ndarray          # (nq,) quadrature points, ascending within each span and rule
     weight: np.ndarray     # (nq,) Gauss weights times span length, of the surface's rule
@@ -62,7 +68,7 @@ class Quadrature:
     n_el: int
     n_gauss: int
     motor_weight: np.ndarray = None  # (nq,) the motor's rule (``weight`` itself without one)
-    motor_gauss: int = 0
+    motor_panels: int = 0
 
     @property
     def n_surface(self) -> int:
@@ -95,18 +101,25 @@ def _gauss_on_spans(breaks: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]
 
 @lru_cache(maxsize=64)
 def quadrature(n_el: int, n_gauss: int = 4, pole_grading: float = 0.0,
-               motor_gauss: int = 0) -> Quadrature:
+               motor_panels: int = 0) -> Quadrature:
     knots = knot_vector(n_el, pole_grading)
     breaks = knots[DEGREE:DEGREE + n_el + 1]
     u, weight = _gauss_on_spans(breaks, n_gauss)
     span = np.repeat(np.arange(n_el), n_gauss)
     motor_weight = weight
-    if motor_gauss:
-        um, wm = _gauss_on_spans(breaks, motor_gauss)
+    if motor_panels:
+        k = 2 * motor_panels + 1
+        lo, hi = breaks[:-1], breaks[1:]
+        um = (lo[:, None] + (hi - lo)[:, None] * np.linspace(0.0, 1.0, k)[None]).ravel()
+        # the poles' nodes 1e-12 inside: the NumPy reference evaluates every term at every
+        # point (by zero weights), and a pole's z′/ρ is 0/0; the motor's weight 2πρ₀a₀h
+        # vanishes there either way
+        um = np.clip(um, POLE_INSET, 1.0 - POLE_INSET)
+        wm = np.repeat((hi - lo) / motor_panels, k)
         motor_weight = np.concatenate([np.zeros_like(weight), wm])
         u = np.concatenate([u, um])
         weight = np.concatenate([weight, np.zeros_like(wm)])
-        span = np.concatenate([span, np.repeat(np.arange(n_el), motor_gauss)])
+        span = np.concatenate([span, np.repeat(np.arange(n_el), k)])
     first = span  # clamped knots: span e has basis functions e .. e+3
     Nd = basis_matrices(knots, u)
     N = np.empty((len(u), 4, 3))
@@ -115,7 +128,7 @@ def quadrature(n_el: int, n_gauss: int = 4, pole_grading: float = 0.0,
             N[:, j, d] = Nd[d][np.arange(len(u)), first + j]
     for arr in (u, weight, motor_weight, first, N, knots):
         arr.setflags(write=False)
-    return Quadrature(knots, u, weight, first, N, n_el, n_gauss, motor_weight, motor_gauss)
+    return Quadrature(knots, u, weight, first, N, n_el, n_gauss, motor_weight, motor_panels)
 
 
 def constraint_projector(n_ctrl: int) -> np.ndarray:
@@ -188,9 +201,9 @@ def fit_meridian(quad: Quadrature, us: np.ndarray, rho_s: np.ndarray, z_s: np.nd
 
 @lru_cache(maxsize=64)
 def reference(n_el: int, n_gauss: int, pole_grading: float, a: float, b: float,
-              n: float = 2.0, motor_gauss: int = 0) -> Reference:
+              n: float = 2.0, motor_panels: int = 0) -> Reference:
     """The unsheared reference Γ: semi-axes a, b, meridian exponent n [D10]."""
-    quad = quadrature(n_el, n_gauss, pole_grading, motor_gauss)
+    quad = quadrature(n_el, n_gauss, pole_grading, motor_panels)
     ctrl = prolate_controls(quad, a, b, n)
     N, N1, _ = quad.dense()
     rho0 = N @ ctrl[:, RHO]
@@ -221,7 +234,7 @@ def reference(n_el: int, n_gauss: int, pole_grading: float, a: float, b: float,
     for e in range(quad.n_el):
         total += 0.5 * (hi[e] - lo[e]) * per_span[e]
     W = np.pi * rho0**2 * dz0 * quad.weight
-    dS0_motor = dS0 if motor_gauss == 0 else 2.0 * np.pi * rho0 * a0 * quad.motor_weight
+    dS0_motor = dS0 if motor_panels == 0 else 2.0 * np.pi * rho0 * a0 * quad.motor_weight
     out = Reference(ctrl, rho0, a0, dS0, s / total, float(np.sum(W)), W, dS0_motor)
     for arr in (ctrl, rho0, a0, dS0, dS0_motor, out.sigma, W):
         arr.setflags(write=False)

@@ -38,8 +38,8 @@ class JaxStep:
         jax.config.update("jax_enable_x64", True)
         import jax.numpy as jnp
         from .reference import ReferenceModel
-        if numerics.motor_gauss:
-            raise ValueError("numerics.motor_gauss: the JAX baseline evaluates every term on "
+        if numerics.motor_panels:
+            raise ValueError("numerics.motor_panels: the JAX baseline evaluates every term on "
                              "one rule; allowed: 0")
         self.cells = list(cells)
         self.refs = [ReferenceModel(c, numerics) for c in self.cells]

@@ -435,15 +435,15 @@ class Numerics:
     error_estimate: str = "embedded"  # "embedded": a coarser twin solve gives each speed an error bar (error_estimate.py); "none"
     speed_rtol: float = 0.0     # > 0: each cell's n_el, Δt and n_gauss from the measured table for this speed error (accuracy.py); 0: as given
     time_scheme: str = "euler"  # "euler": backward Euler (first order in Δt); "bdf2": second order [D11]
-    motor_gauss: int = 0        # > 0: the motor term on its own rule of this many Gauss points per span (its weight peaks where v⁰ changes sign) [D12]; 0: on the n_gauss points
+    motor_panels: int = 0       # > 0: the motor term on its own rule, this many panels per span, its weight 1/|v⁰|_ε (a peak where v⁰ changes sign) integrated in closed form [D12]; 0: on the n_gauss points
 
     def validate(self, prefix: str = "numerics") -> "Numerics":
         check_int(f"{prefix}.n_el", self.n_el, 4, 2048)
         check_int(f"{prefix}.n_gauss", self.n_gauss, 2, 32)
-        mg = self.motor_gauss
-        if isinstance(mg, bool) or not isinstance(mg, int) or not (mg == 0 or 2 <= mg <= 128):
-            raise ConfigError(f"{prefix}.motor_gauss", mg, "must be 0 (the motor on the "
-                              "n_gauss points) or an integer in [2, 128]")
+        mg = self.motor_panels
+        if isinstance(mg, bool) or not isinstance(mg, int) or not (0 <= mg <= 64):
+            raise ConfigError(f"{prefix}.motor_panels", mg, "must be 0 (the motor on the "
+                              "n_gauss points) or an integer in [1, 64]")
         check_number(f"{prefix}.pole_grading", self.pole_grading, 0.0, 1.0)
         check_int(f"{prefix}.steps_per_cycle", self.steps_per_cycle, 4, 1_000_000)
         check_int(f"{prefix}.max_cycles", self.max_cycles, 2, 10_000)

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
-from . import geometry
+from . import geometry, motor_rule
 from .activation import v0 as activation_v0
 from .geometry import GAMMA, N_FIELDS, PSI, RHO, Z
 from .params import Cell, Numerics
@@ -92,9 +92,9 @@ class ReferenceModel:
         self.cell = cell
         self.numerics = numerics
         self.quad = geometry.quadrature(numerics.n_el, numerics.n_gauss, numerics.pole_grading,
-                                        numerics.motor_gauss)
+                                        numerics.motor_panels)
         self.ref = geometry.reference(numerics.n_el, numerics.n_gauss, numerics.pole_grading,
-                                      *cell.reference_shape, motor_gauss=numerics.motor_gauss)
+                                      *cell.reference_shape, motor_panels=numerics.motor_panels)
         self.n_ctrl = self.quad.n_ctrl
         self.nq = self.quad.nq
         N0, N1, N2 = self.quad.dense()
@@ -315,11 +315,22 @@ class ReferenceModel:
             # --- motor [D4]
             sw = c.strip_width
             v = sw * d_gam / dt
-            a_m, da_m = motor_potential(v, ctx.v0[None], c.tau_stall, c.v_eps)
-            vals["motor"] = (dt / sw * a_m * self.dS0m).sum(-1)
-            if grad:
-                G0, _, _ = new_local("motor", (0,))
-                G0[..., GAMMA] = da_m * self.dS0m
+            if self.quad.motor_panels:
+                # [D12] the weights 1/|v⁰|_ε and v⁰/|v⁰|_ε of the motor's nodes in closed form
+                ns, om, ka = self.quad.n_surface, np.zeros(self.nq), np.zeros(self.nq)
+                om[ns:], ka[ns:] = motor_rule.node_weights(ctx.v0[ns:], c.v_eps,
+                                                           self.quad.motor_panels)
+                vals["motor"] = (c.tau_stall * (0.5 * sw * d_gam * d_gam / dt * om
+                                                - d_gam * ka) * self.dS0m).sum(-1)
+                if grad:
+                    G0, _, _ = new_local("motor", (0,))
+                    G0[..., GAMMA] = c.tau_stall * (sw * d_gam / dt * om - ka) * self.dS0m
+            else:
+                a_m, da_m = motor_potential(v, ctx.v0[None], c.tau_stall, c.v_eps)
+                vals["motor"] = (dt / sw * a_m * self.dS0m).sum(-1)
+                if grad:
+                    G0, _, _ = new_local("motor", (0,))
+                    G0[..., GAMMA] = da_m * self.dS0m
 
             # --- fluid [D5]
             kap = ctx.kappa[None]

@@ -19,8 +19,9 @@ d      20     32     48     64
 and ``bench work-precision --confinement 1.6``: speed error 50 % at n_el 20, 2 % from 24.
 So a wall with d in :data:`EDGE_CONFINEMENT` at n_el < :data:`EDGE_MIN_N_EL` gets a note;
 beyond d ≈ 1.65 the speed converges to 2 % from n_el 64 at Δt = T/400 (BDF2) with the motor
-on its own rule, ``motor_gauss = 64`` (``sweeps/edge_motor_bdf2.toml``; without it n_el 256 at
-T/800 with 16 Gauss points per span), which the note says too. It is advice, not
+on its own rule, ``motor_panels = 8`` (within 1.9 % of n_el 256 at T/800 on that rule,
+``sweeps/edge_motor_bdf2.toml``; without it n_el 256 at T/800 with 16 Gauss points per span),
+which the note says too. It is advice, not
 a refusal: a coarse survey is a legitimate thing to run. ``numerics.speed_rtol`` chooses a
 resolution per cell instead (:mod:`warp_metaboly.accuracy`); the notes then speak of the n_el
 it chose, and say where even the finest level of its table misses the target.
@@ -33,11 +34,6 @@ stress matrix's scene): n_el 12 and 16 fail (controls down to −0.11 µm), n_el
 finish; at d = 0.65, n_el 12 the controls reach −3e-4 µm and the run just finishes. A wall
 narrower than that at n_el < :data:`SQUEEZE_MIN_N_EL` gets a note as well.
 
-The motor's own rule (``numerics.motor_gauss``, docs/model.md D12) resolves the motor's weight,
-which peaks where the activation changes sign over ≈ 1e-4 of the body at v_ε = 1e-3·v_max
-(narrower with v_ε), only with enough points: on one state at d = 1.0 the motor term is within
-0.25 % with n_el·motor_gauss = 64·64 = :data:`MOTOR_MIN_POINTS` (against 64·128), 1.5 % with
-32·64, 15 % with 8·64. Fewer than MOTOR_MIN_POINTS·(1e-3·v_max/v_ε) gets a note.
 """
 from __future__ import annotations
 
@@ -76,7 +72,7 @@ def edge_note(confinements: Sequence[float | None], n_el: Sequence[int]) -> str 
             f"{EDGE_CONFINEMENT[1]:g}) the speed is resolution-limited below n_el "
             f"{EDGE_MIN_N_EL} (default activation at d = 1.6: 0.26 body lengths/cycle at "
             f"n_el 20 against 0.52 converged; beyond d ≈ 1.65 within 2 % from n_el 64 at "
-            f"T/400 with time_scheme \"bdf2\" and the motor on its own rule, motor_gauss = 64 "
+            f"T/400 with time_scheme \"bdf2\" and the motor on its own rule, motor_panels = 8 "
             f"(its weight peaks where the activation changes sign; without: n_el 256 at T/800 "
             f"with n_gauss 16; sweeps/edge_motor_bdf2.toml). Set [numerics] n_el = {EDGE_MIN_N_EL} or "
             f"more for these points, or speed_rtol = 0.02 with time_scheme = \"bdf2\" to have "
@@ -107,25 +103,6 @@ def squeeze_note(confinements: Sequence[float | None], n_el: Sequence[int]) -> s
             f"(warp_metaboly.resolution).")
 
 
-#: motor points per cell (n_el·motor_gauss) that resolve the motor's weight at v_ε = 1e-3·v_max
-MOTOR_MIN_POINTS = 4096
-
-
-def motor_note(cells, numerics) -> str | None:
-    """A note where ``numerics.motor_gauss`` is on but too sparse for some cell's v_ε."""
-    m = numerics.motor_gauss
-    if not m:
-        return None
-    need = max(MOTOR_MIN_POINTS * 1e-3 * c.v_max / c.v_eps for c in cells)
-    have = numerics.n_el * m
-    if have >= need:
-        return None
-    return (f"note: the motor's own rule has n_el·motor_gauss = {have} points per cell; its "
-            f"weight peaks where the activation changes sign, about 1e-4 of the body wide at "
-            f"v_eps = 1e-3·v_max, and needs about {need:.0f} (motor_gauss >= "
-            f"{-(-int(need) // numerics.n_el)} at n_el {numerics.n_el}; docs/model.md D12).")
-
-
 def notes(confinements: Sequence[float | None], n_el: Sequence[int]) -> str | None:
     """:func:`edge_note` and :func:`squeeze_note`, one per line, or None."""
     found = [n for n in (edge_note(confinements, n_el), squeeze_note(confinements, n_el)) if n]
@@ -139,7 +116,6 @@ def _points_note(points, blocks) -> str | None:
     found = [notes([c.wall_confinement for c, _ in points],
                    [accuracy.choose(c, m).n_el for c, m in points])]
     found += [accuracy.notes(cells, m) for cells, m in blocks]
-    found += [motor_note(cells, m) for cells, m in blocks]
     return "\n".join(dict.fromkeys(n for n in found if n)) or None
 
 

@@ -76,7 +76,7 @@ WHOLE_RUN = {"cpu": 0.7, "cuda": 0.7}
 def _quadrature_sizes(numerics: Numerics) -> tuple[int, int]:
     """(quadrature points, control points) of a cell at these numerics."""
     q = geometry.quadrature(numerics.n_el, numerics.n_gauss, numerics.pole_grading,
-                            numerics.motor_gauss)
+                            numerics.motor_panels)
     return q.nq, q.n_ctrl
 
 

@@ -497,7 +497,7 @@ class StepSolver:
         b = self.b
         if b.features.motor_split:
             self._launch(self.K["k_motor_moments"], (b.n_cells, b.numerics.n_el),
-                         [b.quad.n_surface, b.quad.motor_gauss, b["cellp"], b["refq"],
+                         [b.quad.n_surface, b.quad.motor_panels, b["cellp"], b["refq"],
                           b["v0q"], b["Nb"], b["motm"]])
 
     def observe(self, out, x: str = "x", red: str = "red") -> None:

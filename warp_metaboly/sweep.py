@@ -140,7 +140,7 @@ class SweepSpec:
 
 #: numerics keys left out of the digest at these values: they compute what a spec without the
 #: key computed, so a store written before the key existed is still the spec's
-_NEUTRAL_NUMERICS = {"speed_rtol": 0.0, "time_scheme": "euler", "motor_gauss": 0}
+_NEUTRAL_NUMERICS = {"speed_rtol": 0.0, "time_scheme": "euler", "motor_panels": 0}
 
 
 def _without_neutral(numerics: Mapping) -> dict:
