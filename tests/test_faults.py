@@ -737,7 +737,7 @@ def test_device_bytes_are_what_warp_allocates():
                     n += v.capacity
         return n
     for num in (Numerics(n_el=6), Numerics(n_el=12, precision="f32"),
-                Numerics(n_el=8, solver="lbfgs")):
+                Numerics(n_el=8, solver="lbfgs"), Numerics(n_el=6, motor_panels=3)):
         sizes = []
         for c in (1, 2):
             b = make_batch([Cell()] * c, num, device="cpu")

@@ -5,10 +5,12 @@ The rule against adaptive quadrature, its Warp form against its NumPy form, the 
 against the NumPy reference and finite differences, the motor term's convergence, and the
 gradients through it.
 """
+import warnings
+
 import numpy as np
 import pytest
 import warp as wp
-from scipy.integrate import quad
+from scipy.integrate import IntegrationWarning, quad
 from scipy.optimize import brentq
 
 from warp_metaboly.kernels import terms
@@ -33,9 +35,12 @@ def _exact(f, v, eps, a, b):
                 if a < x < b}
     brk = sorted(brk)
     out = []
-    for g in (lambda x: f(x) / np.hypot(v(x), eps), lambda x: f(x) * v(x) / np.hypot(v(x), eps)):
-        out.append(sum(quad(g, lo, hi, limit=500, epsabs=0.0, epsrel=1e-13)[0]
-                       for lo, hi in zip(brk[:-1], brk[1:])))
+    with warnings.catch_warnings():          # epsrel 1e-13 meets the rounding: said, not lost
+        warnings.simplefilter("ignore", IntegrationWarning)
+        for g in (lambda x: f(x) / np.hypot(v(x), eps),
+                  lambda x: f(x) * v(x) / np.hypot(v(x), eps)):
+            out.append(sum(quad(g, lo, hi, limit=500, epsabs=0.0, epsrel=1e-13)[0]
+                           for lo, hi in zip(brk[:-1], brk[1:])))
     return np.array(out)
 
 

@@ -149,7 +149,12 @@ def test_demo_prints_the_readme_excerpt(tmp_path, monkeypatch, capsys):
     from warp_metaboly.cli import main
     monkeypatch.chdir(tmp_path)
     assert main(["demo", "--device", "cpu"]) == 0
-    out = [ln.rstrip() for ln in capsys.readouterr().out.splitlines()]
+    cap = capsys.readouterr()
+    out = [ln.rstrip() for ln in cap.out.splitlines()]
+    # the accurate form's cost, from the run-time model (measured on the CPU: 27x)
+    m = re.search(r"--speed-rtol 0.02' runs every cell within 2 % .*about (\d+)x the simulation "
+                  r"time", cap.err)
+    assert m and 10 <= int(m.group(1)) <= 60, cap.err
     it = iter(out)
     for want in block("## Quickstart", "text").strip().splitlines():
         if want.startswith("wall time:"):

@@ -197,6 +197,20 @@ def _summary(fr, names) -> None:
             for name, m in zip(names, fr.numerics)))
 
 
+def _accurate_demo_cost(cfg, device: str) -> float:
+    """How many times the default demo's simulation ``demo --speed-rtol 0.02`` takes: the
+    run-time estimate of each resolution group it chooses, against the default's
+    (``resources.estimate``; measured on the CPU: 186.7 against 6.9 s, 27x)."""
+    import collections
+
+    from . import accuracy, resources
+    from .config import demo_config
+    fine = demo_config(0.02)
+    groups = collections.Counter(accuracy.choose(c, fine.numerics) for c in fine.cells)
+    return (sum(resources.estimate([(m, n)], device).seconds for m, n in groups.items())
+            / resources.estimate([(cfg.numerics, cfg.n_cells)], device).seconds)
+
+
 def cmd_demo(args) -> int:
     _quiet_warp()
     from .config import demo_config
@@ -215,7 +229,8 @@ def cmd_demo(args) -> int:
     _edge_note(cfg.cells, cfg.numerics)
     if args.speed_rtol is None:
         print("note: 'warp-metaboly demo --speed-rtol 0.02' runs every cell within 2 % "
-              "(BDF2, each cell at its measured resolution; about 18x the time)",
+              f"(BDF2, each cell at its measured resolution; about "
+              f"{_accurate_demo_cost(cfg, device):.0f}x the simulation time)",
               file=sys.stderr, flush=True)
     if args.device in (None, "auto"):
         _gpu_small_note(cfg.n_cells, device)

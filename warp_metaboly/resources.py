@@ -97,7 +97,8 @@ def device_bytes_per_cell(numerics: Numerics, pattern_rows: int = 1,
              + 7 * n * s + A.NS * s + 2 * A.NR * f8  # x … d, stepv, red, redtrial
              + 4 * nq * s + 5 * nq * s + 27 * nq * s  # oldq, kappa … e_flow, d_loc … d_flow
              + nq * A.NH * f8                         # hxi
-             + 2 * n * A.NBAND * f8 + 4 * n * f8 + 4 * f8 + 2 * n * f8)  # band, fact, U, S, gradV/Q
+             + 2 * n * A.NBAND * f8 + 4 * n * f8 + 4 * f8 + 2 * n * f8  # band, fact, U, S, gradV/Q
+             + 14 * f8 * (numerics.n_el if numerics.motor_panels else 1))  # motm [D12]
     solver = (10 * 4 + f8                            # the per-cell int32 flags, alpha
               + L.NI * f8 + 4 * n * f8 + 16 * f8 + L.NF * f8 + L.NWORK * n * f8  # info … work
               + n * f8 + 2 * f8)                     # gacc, rigid_scale
