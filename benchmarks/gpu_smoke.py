@@ -1,6 +1,7 @@
 """Short CPU/GPU agreement check of the current kernels (Newton and L-BFGS, f64 and f32; on
 the GPU both the host loop and the captured-graph loop): two cells, 10 steps from a
-stress-free start, states compared with the CPU host loop. Then the default cell's rest
+stress-free start, states compared with the CPU host loop (also with the motor on its own
+rule, ``motor_panels = 4``). Then the default cell's rest
 relaxation (D10) on both devices, and a short
 run on CUDA with the host reads deferred to output times (check mode "segment", the CUDA
 default) against per-step reads.
@@ -20,12 +21,13 @@ from warp_metaboly.params import Activation, Cell, Numerics   # noqa: E402
 from warp_metaboly.simulate import Simulation                 # noqa: E402
 
 
-def run(device, solver, precision, loop=None):
+def run(device, solver, precision, loop=None, motor_panels=0):
     act = Activation(period=12.0, width=0.2, compensate=False)
     cells = [Cell(rest_shear=0.0, confinement=0.95, activation=act),
              Cell(rest_shear=0.0, activation=act)]
     num = Numerics(n_el=8, steps_per_cycle=40, squeeze_cycles=0.0, ramp_cycles=0.0,
-                   solver=solver, precision=precision, max_iter=50 if solver == "newton" else 200)
+                   solver=solver, precision=precision, max_iter=50 if solver == "newton" else 200,
+                   motor_panels=motor_panels)
     sim = Simulation(cells, num, device=device)
     if loop is not None:
         sim.solver.loop = loop
@@ -60,14 +62,16 @@ def main(out):
     res["conditional_graphs"] = bool(wp.is_conditional_graph_supported())
     from warp_metaboly.solver import band_kernel
     res["band_kernel"] = {"cuda:0": band_kernel("cuda:0"), "cpu": band_kernel("cpu")}
-    for solver, prec in (("newton", "f64"), ("lbfgs", "f64"), ("newton", "f32")):
-        xc, sc, tc = run("cpu", solver, prec, "host")
+    # the last: the motor on its own rule [D12] (its moments and per-cell gathers on CUDA)
+    for solver, prec, mp in (("newton", "f64", 0), ("lbfgs", "f64", 0), ("newton", "f32", 0),
+                             ("newton", "f64", 4)):
+        xc, sc, tc = run("cpu", solver, prec, "host", mp)
         xh = None
         for loop in ("host", "graph"):       # the CUDA graph path against the CPU host loop
             if loop == "graph" and not res["conditional_graphs"]:
                 continue
-            xg, sg, tg = run("cuda:0", solver, prec, loop)
-            key = f"{solver}_{prec}_{loop}"
+            xg, sg, tg = run("cuda:0", solver, prec, loop, mp)
+            key = f"{solver}_{prec}_{loop}" + (f"_motor{mp}" if mp else "")
             res[key] = {"max_state_diff_um": float(np.abs(xg - xc).max()),
                         "status_gpu": sg, "status_cpu": sc,
                         "wall_s_gpu_incl_compile": tg, "wall_s_cpu_incl_compile": tc}

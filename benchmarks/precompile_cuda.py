@@ -9,7 +9,8 @@ the cubin (sm_90: H100 and H200) and PTX (Warp's default PTX arch, used when the
 older than Warp's NVRTC) built here are the files `Module.load` looks for there. Every
 variant the package can build is compiled: assemble.build over both dtypes and all feature
 sets (wall / friction / plug / activity / wall profile), linalg.build, the solver's step kernels and its segment tally;
-not the motor's own rule (``numerics.motor_panels``, Features.motor_split), which a GPU run compiles when it asks for it.
+and the motor's own rule (``numerics.motor_panels``, Features.motor_split) for the default scene in
+float64 (what benchmarks/gpu_smoke.py runs); its other variants compile on the GPU when asked for.
 """
 from __future__ import annotations
 
@@ -42,6 +43,8 @@ def main(argv: list[str]) -> int:
                                                     activity=activity, profile=profile))
         linalg.build(dtype)
         solver._step_kernels(dtype)
+    assemble.build(wp.float64, assemble.Features(wall=True, friction=True, plug=True,
+                                                 activity=True, motor_split=True))
     solver._track_kernel()
     # the per-cell band and gathers are CPU variants (one thread per cell): a GPU session
     # loads them only when told to (WARP_METABOLY_BAND=cells, WARP_METABOLY_GATHER=cells);

@@ -95,8 +95,8 @@ class Features:
     """Which terms a batch needs; each False compiles the term out. ``profile``: some cell
     has a general wall r(z) (``Cell.wall_profile``) — the interval lookup and the Hermite
     offset [D8]; off, the wall is r₀ + taper·z as before (the same code, bit for bit).
-    ``motor_split``: the motor term has its own quadrature points (``numerics.motor_panels``
-    [D12]); a point then carries either the motor or every other term, by its weights."""
+    ``motor_split``: the motor term has its own rule (``numerics.motor_panels`` [D12]): its
+    nodes follow the surface's points, which carry every other term."""
     wall: bool = True
     friction: bool = True
     plug: bool = True
