@@ -13,7 +13,8 @@ from .cli_common import device_arg, quiet_warp
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     p = subparsers.add_parser("bench", help="benchmarks: stress (numerical stability matrix), "
-                                            "work-precision, throughput")
+                                            "work-precision, throughput, scale, adjoint, "
+                                            "gradient-check, error-estimate, motor-rule")
     sub = p.add_subparsers(dest="bench", required=True)
     s = sub.add_parser("stress", help="hard scenes: finished / recovered / failed, worst "
                                       "volume, area, penetration and force-balance errors")
@@ -94,7 +95,27 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     e.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda:0 "
                                                   "when present)")
     e.set_defaults(func=run_error_estimate_cmd)
+    m = sub.add_parser("motor-rule", help="the motor's own rule (numerics.motor_panels): its "
+                                          "error against v_eps and panels, the motor term's "
+                                          "convergence, its cost")
+    m.add_argument("--subset", choices=("full", "ci"), default="full",
+                   help="full: 6 panel counts x 4 v_eps, n_el 64, 7 cells for the cost "
+                        "(default); ci: a few small cases")
+    m.add_argument("--out", default="bench_motor_rule", help="output directory")
+    m.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda:0 "
+                                                  "when present)")
+    m.set_defaults(func=run_motor_rule_cmd)
     return p
+
+
+def run_motor_rule_cmd(args) -> int:
+    quiet_warp()
+    from .motor_bench import run_motor_bench, table
+    rep = run_motor_bench(args.subset, args.out, device_arg(args.device))
+    print("\n".join(table(rep)))
+    print(f"written: {args.out}/motor_rule.json, {args.out}/motor_rule.png "
+          f"({rep['wall_time']:.0f} s on {rep['device']})")
+    return 0
 
 
 def run_error_estimate_cmd(args) -> int:

@@ -12,9 +12,13 @@ is taken linear between its nodes, so that
 are integrated exactly for a quadratic f through the three nodes (f: the density that
 multiplies the weight, Δγ² or Δγ times dS₀/du). The results are per-node weights ω and κ
 (Σ_panels h Σ_nodes f_i ω_i, likewise κ), which depend on v⁰ and v_ε alone: once a step.
-Accuracy (a smooth v⁰ with a root, against adaptive quadrature split at it): 1.5e-4 with
-64 panels over the body, 5e-6 with 256, whatever v_ε (1e-2 … 1e-6): second order in h, from
-v⁰'s linearization. A 4096-point Gauss rule is 1.3e-3 off at v_ε 1e-3 and 26 % at 1e-4.
+Accuracy (a smooth v⁰ with two roots, against adaptive quadrature split at them; ``warp-metaboly
+bench motor-rule``): 1.5e-4 with 64 panels over the body, 2e-6–9e-6 with 256, whatever v_ε
+(1e-2 … 1e-6), where a Gauss rule with as many points is 2.7e-1 off at v_ε 1e-3. Away from a
+root the error is second order in h, from v⁰'s linearization; in the half-panel that holds a
+root the linearization moves the root by O(h²) against a weight ∝ 1/h there, so that panel
+errs at first order and the total stops falling monotonically near 1e-5 (512 panels: 8e-6 at
+v_ε 1e-4, 1024: 1e-6).
 
 This module is the NumPy form (for ``reference.py`` and tests); ``kernels/terms.py``
 (``motor_segment``, ``motor_panel_weights``) is the same arithmetic in Warp.
