@@ -16,9 +16,11 @@ Accuracy (a smooth v⁰ with two roots, against adaptive quadrature split at the
 bench motor-rule``): 1.5e-4 with 64 panels over the body, 2e-6–9e-6 with 256, whatever v_ε
 (1e-2 … 1e-6), where a Gauss rule with as many points is 2.7e-1 off at v_ε 1e-3. Away from a
 root the error is second order in h, from v⁰'s linearization; in the half-panel that holds a
-root the linearization moves the root by O(h²) against a weight ∝ 1/h there, so that panel
-errs at first order and the total stops falling monotonically near 1e-5 (512 panels: 8e-6 at
-v_ε 1e-4, 1024: 1e-6).
+root the secant's slope stands for v⁰'s slope at the root in the weight's logarithmic peak, so
+that half-panel errs at first order in h and the total stops falling monotonically near 1e-5
+(512 panels: 8e-6 at v_ε 1e-4, 1024: 1e-6). Splitting that half at the root of the quadratic
+through the panel's nodes does not cure it (measured: 512 panels 8.8e-6 at v_ε 1e-6); a
+graded split towards the root would.
 
 This module is the NumPy form (for ``reference.py`` and tests); ``kernels/terms.py``
 (``motor_segment``, ``motor_panel_weights``) is the same arithmetic in Warp.
