@@ -19,10 +19,14 @@ import time
 import warnings
 
 import numpy as np
+import warp as wp
 
 from . import __version__, motor_rule
+from .batch import make_batch
 from .benchio import device_name, save_report
 from .params import Cell, Numerics
+from .simulate import simulate
+from .solver import StepSolver
 
 __all__ = ["PATTERN", "PLAN", "rule_errors", "run_motor_bench", "table"]
 
@@ -83,10 +87,6 @@ def rule_errors(panels: int, v_eps: float, exact: float) -> tuple[float, float]:
 def _motor_term(cell: Cell, n_el: int, panels: int, device: str) -> float:
     """The motor term (k_observe's motor·Δt) of one state: a uniform γ increment of 0.02 from
     the cell's start, v⁰ at t = 8·T/50 without a ramp."""
-    import warp as wp
-
-    from .batch import make_batch
-    from .solver import StepSolver
     num = Numerics(n_el=n_el, n_gauss=16, motor_panels=panels, steps_per_cycle=50,
                    squeeze_cycles=0.0, ramp_cycles=0.0)
     b = make_batch([cell], num, device=device)
@@ -100,7 +100,6 @@ def _motor_term(cell: Cell, n_el: int, panels: int, device: str) -> float:
 
 
 def _cost(ds, numerics: Numerics, device: str) -> dict:
-    from .simulate import simulate
     cells = [Cell(confinement=d, mu_bar=1e-5, zeta=5e-5) for d in ds]
     rows = {}
     for mp in (0, 8):
