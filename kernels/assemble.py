@@ -666,12 +666,15 @@ def eval_kernels(dtype, features: Features):
         e_vol[c, q] = point_volume(xi, pc)
 
     @wp.kernel(enable_backward=False, module="unique")
-    def k_reduce(mask: wp.array(dtype=wp.int32), nq: int, nc: int, x: wp.array2d(dtype=dtype),
+    def k_reduce(mask: wp.array(dtype=wp.int32), ns: int, nq: int, nc: int,
+                 x: wp.array2d(dtype=dtype),
                  xold: wp.array2d(dtype=dtype), cellp: wp.array2d(dtype=dtype),
                  stepv: wp.array2d(dtype=dtype),
                  e_loc: wp.array2d(dtype=dtype), e_vol: wp.array2d(dtype=dtype),
                  e_flow: wp.array2d(dtype=dtype), red: wp.array2d(dtype=f64)):
-        """Per-cell sums in float64 and the multipliers λ_V = K(V − V̄), λ_Q = ζΔtQ/π."""
+        """Per-cell sums in float64 and the multipliers λ_V = K(V − V̄), λ_Q = ζΔtQ/π: R over
+        its nq slots, the volume and flow over the surface's ns points (the slots after them
+        are the motor's spans, D12)."""
         c = wp.tid()
         cp = cell_params(cellp, c)
         if mask[c] == 0:
@@ -680,12 +683,15 @@ def eval_kernels(dtype, features: Features):
         ab = f64(0.0)
         vol = f64(0.0)
         Q = f64(0.0)
-        for q in range(nq):
+        for q in range(ns):
             el += f64(e_loc[c, q])
             ab += wp.abs(f64(e_loc[c, q]))
             vol += f64(e_vol[c, q])
             if wp.static(PLUG):
                 Q += f64(e_flow[c, q])
+        for q in range(ns, nq):
+            el += f64(e_loc[c, q])
+            ab += wp.abs(f64(e_loc[c, q]))
         mz = f64(0.0)
         mp = f64(0.0)
         for I in range(nc):

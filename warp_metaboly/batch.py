@@ -337,12 +337,17 @@ def make_batch(cells: list[Cell], numerics: Numerics, device: str | None = None,
     zeros("stepv", (C, A.NS), dt)
     for name in ("red", "redtrial"):
         zeros(name, (C, A.NR), wp.float64)
-    zeros("oldq", (C, nq), vec4)
-    for name in ("kappa", "v0q", "e_loc", "e_vol", "e_flow"):
-        zeros(name, (C, nq), dt)
-    for name in ("d_loc", "d_vol", "d_flow"):
-        zeros(name, (C, nq), vec9)
-    zeros("hxi", (C, nq, A.NH), wp.float64)
+    # the surface's points carry the per-point work; the motor's nodes [D12] only their v⁰
+    # and, after the surface's, one energy and γ-partial slot per span
+    ns = quad.n_surface
+    slots = ns + (numerics.n_el if features.motor_split else 0)
+    zeros("oldq", (C, ns), vec4)
+    zeros("v0q", (C, nq), dt)
+    for name, m in (("kappa", ns), ("e_loc", slots), ("e_vol", ns), ("e_flow", ns)):
+        zeros(name, (C, m), dt)
+    for name, m in (("d_loc", slots), ("d_vol", ns), ("d_flow", ns)):
+        zeros(name, (C, m), vec9)
+    zeros("hxi", (C, ns, A.NH), wp.float64)
     # [D12] the motor's moments per span (prepared each step); a placeholder without its rule
     zeros("motm", (C, numerics.n_el if features.motor_split else 1), A.vecM)
     for name, shape in (("band", (C, n, A.NBAND)), ("fact", (C, n, A.NBAND)), ("U", (C, 4, n))):

@@ -75,9 +75,21 @@ WHOLE_RUN = {"cpu": 0.7, "cuda": 0.7}
 
 def _quadrature_sizes(numerics: Numerics) -> tuple[int, int]:
     """(quadrature points, control points) of a cell at these numerics."""
-    q = geometry.quadrature(numerics.n_el, numerics.n_gauss, numerics.pole_grading,
-                            numerics.motor_panels)
+    q = _quadrature(numerics)
     return q.nq, q.n_ctrl
+
+
+def _quadrature(numerics: Numerics):
+    return geometry.quadrature(numerics.n_el, numerics.n_gauss, numerics.pole_grading,
+                               numerics.motor_panels)
+
+
+def _point_sizes(numerics: Numerics) -> tuple[int, int, int]:
+    """(all points, the surface's points, energy slots): the motor's nodes [D12] carry v⁰
+    alone, and one slot per span after the surface's."""
+    q = _quadrature(numerics)
+    ns = q.n_surface
+    return q.nq, ns, ns + (numerics.n_el if numerics.motor_panels else 0)
 
 
 def device_bytes_per_cell(numerics: Numerics, pattern_rows: int = 1,
@@ -89,14 +101,16 @@ def device_bytes_per_cell(numerics: Numerics, pattern_rows: int = 1,
     Warp's graphs. ``pattern_rows``: time rows of the longest user pattern (kind "table"),
     ``profile_samples``: samples of the longest wall profile."""
     nq, n_ctrl = _quadrature_sizes(numerics)
+    _, ns, slots = _point_sizes(numerics)
     n = 4 * n_ctrl                                   # degrees of freedom (geometry.N_FIELDS)
     s = 8 if numerics.precision == "f64" else 4      # the state's float
     f8 = 8
     batch = (A.NP * s + 7 * nq * s                   # cellp, refq
              + nq * pattern_rows * f8 + profile_samples * 3 * f8     # tab, wall
              + 7 * n * s + A.NS * s + 2 * A.NR * f8  # x … d, stepv, red, redtrial
-             + 4 * nq * s + 5 * nq * s + 27 * nq * s  # oldq, kappa … e_flow, d_loc … d_flow
-             + nq * A.NH * f8                         # hxi
+             + 4 * ns * s + (nq + 3 * ns + slots) * s  # oldq; v0q, kappa, e_vol, e_flow, e_loc
+             + 9 * (2 * ns + slots) * s               # d_vol, d_flow, d_loc
+             + ns * A.NH * f8                         # hxi
              + 2 * n * A.NBAND * f8 + 4 * n * f8 + 4 * f8 + 2 * n * f8  # band, fact, U, S, gradV/Q
              + 14 * f8 * (numerics.n_el if numerics.motor_panels else 1))  # motm [D12]
     solver = (10 * 4 + f8                            # the per-cell int32 flags, alpha
@@ -112,8 +126,9 @@ def snapshot_bytes_per_cell(numerics: Numerics) -> int:
     """Bytes of one cell's copy of the step arrays that a deferred segment keeps to replay
     a failed one (``solver._STEP_ARRAYS``: x, xold, xhist, g, stepv, red, oldq, kappa, v0q)."""
     nq, n_ctrl = _quadrature_sizes(numerics)
+    _, ns, _ = _point_sizes(numerics)
     n, s = 4 * n_ctrl, (8 if numerics.precision == "f64" else 4)
-    return int(4 * n * s + A.NS * s + A.NR * 8 + 4 * nq * s + 2 * nq * s)
+    return int(4 * n * s + A.NS * s + A.NR * 8 + 4 * ns * s + ns * s + nq * s)
 
 
 def frames_per_run(numerics: Numerics) -> int:

@@ -521,7 +521,7 @@ class StepSolver:
         if split:
             self._launch(K["k_motor_span"], (C, b.numerics.n_el), [mask, ns, b[x], b["xold"],
                          b["cellp"], b["motm"], b["e_loc"], b["d_loc"]])
-        self._launch(K["k_reduce"], C, [mask, self.n_summed, b.n_ctrl, b[x], b["xold"], b["cellp"],
+        self._launch(K["k_reduce"], C, [mask, ns, self.n_summed, b.n_ctrl, b[x], b["xold"], b["cellp"],
                      b["stepv"], b["e_loc"], b["e_vol"], b["e_flow"], b[red]])
         args = [mask, b.numerics.n_el, b.numerics.n_gauss, b["Nb"], b["d_loc"], b["d_vol"],
                 b["d_flow"], b[red], b["cellp"], b["stepv"]]
