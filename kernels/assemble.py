@@ -15,8 +15,8 @@ Layout (one batch = C cells with the same knot vector):
 - per-cell parameters ``cellp[c]`` (columns P_*, read in kernels by name: ``CellParams``);
   per-step values ``stepv[c, S_*]``;
 - per-quadrature-point tables ``refq[c, q]`` = (ρ₀, a₀, dS₀, ω, σ, W = πρ₀²z₀′ω, dS₀ᵐ) (the
-  last: the motor term's weight, dS₀ itself unless the motor has its own points,
-  ``Features.motor_split`` [D12]), ``oldq[c, q]`` = the
+  last: the motor's weight at its own rule's nodes, ``Features.motor_split`` [D12], read by
+  ``k_motor_moments``), ``oldq[c, q]`` = the
   previous state (ρⁿ, zⁿ, ψⁿ, γⁿ), ``kappa[c, q]`` [D5], ``v0q[c, q]`` [D7];
 - wall profiles [D8]: ``wall[c, i]`` = (z_i, r_i − r(0), m_i), the samples of cell c's
   r(z), their offsets from r(0) and the PCHIP node slopes (``batch.wall_table``), n_c =
@@ -221,12 +221,10 @@ def point_funcs(dtype, features: Features):
         the arc weight dS₀, the axial weight ω), the previous state there (ρⁿ, zⁿ, ψⁿ, γⁿ),
         the contact weight κ [D5], the motor velocity v⁰, the cell's moduli and contact, the
         wall at z = 0 and its taper, µ̄, the motor law (τ, w, v_ε), Δt, the frozen multipliers
-        λ_V, λ_Q, and (profile walls [D8]) the Hermite interval of the point's z; dS0m: the
-        motor term's weight (with the motor on its own points [D12]; dS0 otherwise)."""
+        λ_V, λ_Q, and (profile walls [D8]) the Hermite interval of the point's z."""
         rho0: dtype
         a0: dtype
         dS0: dtype
-        dS0m: dtype
         omega: dtype
         rho_n: dtype
         z_n: dtype
@@ -286,8 +284,7 @@ def point_funcs(dtype, features: Features):
     def point_terms(xi: vec9, pc: PointConsts):
         """Local densities at one point: stretch, bend, contact, friction, motor (× dS₀),
         volume, flow (× ω) and contact pressure × dS₀ (the contact weight c_q); with the
-        motor on its own points [D12] the motor × dS₀ᵐ, so that each point carries the terms
-        of its rule (dS₀ and ω are zero at the motor's points, dS₀ᵐ at the others)."""
+        motor on its own rule [D12] its term is not on these points (zero)."""
         rho = xi[0]
         drho = xi[1]
         dz = xi[4]
@@ -307,15 +304,14 @@ def point_funcs(dtype, features: Features):
                 e_f = friction_density(p, xi[3] - pc.z_n, rho, xi[6] - pc.psi_n, pc.mu_bar, pc.dt)
         if wp.static(PLUG):
             e_q = flow_density(rho, drho, dz, rho - pc.rho_n, xi[3] - pc.z_n, pc.kappa, pc.dt) * pc.omega
-        v0 = ZERO
-        if wp.static(ACTIVE):
-            v0 = pc.v0
-        e_m = motor_density(xi[8] - pc.gamma_n, v0, pc.tau, pc.w, pc.v_eps, pc.dt)
+        e_m = ZERO
+        if wp.static(not SPLIT):
+            v0 = ZERO
+            if wp.static(ACTIVE):
+                v0 = pc.v0
+            e_m = motor_density(xi[8] - pc.gamma_n, v0, pc.tau, pc.w, pc.v_eps, pc.dt)
         dS0 = pc.dS0
-        wm = dS0
-        if wp.static(SPLIT):
-            wm = pc.dS0m
-        return vecT(e_st * dS0, e_b * dS0, e_c * dS0, e_f * dS0, e_m * wm,
+        return vecT(e_st * dS0, e_b * dS0, e_c * dS0, e_f * dS0, e_m * dS0,
                     volume_density(rho, dz) * pc.omega, e_q, cw)
 
     @wp.func
@@ -409,7 +405,6 @@ def point_funcs(dtype, features: Features):
         pc.rho0 = rf[0]
         pc.a0 = rf[1]
         pc.dS0 = rf[2]
-        pc.dS0m = rf[6]
         pc.omega = rf[3]
         pc.rho_n = od[0]
         pc.z_n = od[1]
@@ -1103,7 +1098,6 @@ def hessian_kernels(dtype, features: Features):
 
     # --- Hessian -------------------------------------------------------------------------
     HREL = 1e-5 if dtype == wp.float64 else 3e-3
-    SPLIT = features.motor_split
 
     @wp.kernel(enable_backward=False, module="unique")
     def k_point_hess(mask: wp.array(dtype=wp.int32), x: wp.array2d(dtype=dtype),
