@@ -339,11 +339,15 @@ class _Tangents:
         they and those of v_max (v⁰'s cap) compute v⁰; the others take the batch's β̇ and v⁰,
         which their perturbation leaves as they are. Measured: the copies' activation
         kernels took 7.5 of the 33.5 s of all 11 gradients of 32 cells (CPU)."""
-        b, pb, ps = self.sim.batch, self.pb, self.ps
+        ps = self.ps
         ps.prepare(step, activity=False)
-        if not b.features.activity:
-            ps.motor_moments()
-            return
+        if self.sim.batch.features.activity:
+            self._copies_activation()
+        ps.motor_moments()
+
+    def _copies_activation(self) -> None:
+        """β̇ and v⁰ of the perturbed copies (:meth:`_prepare_copies`)."""
+        b, pb, ps = self.sim.batch, self.pb, self.ps
         C, nq, P = b.n_cells, b.nq, len(self.wrt)
         K = ps.K
         blocks = [((sgn * P + k) * C, (sgn * P + k + 1) * C, name)
@@ -361,7 +365,6 @@ class _Tangents:
                 ps._launch(K["k_v0"], (C, nq), view + [pb["v0q"][lo:hi], pb["tab"][lo:hi]])
             else:
                 wp.copy(pb["v0q"][lo:hi], b["v0q"])
-        ps.motor_moments()
 
     def _same_switches(self) -> np.ndarray:
         """(2, P, C): whether the + and − copies of each slot prepared the step's switches as

@@ -339,8 +339,7 @@ def make_batch(cells: list[Cell], numerics: Numerics, device: str | None = None,
         zeros(name, (C, A.NR), wp.float64)
     # the surface's points carry the per-point work; the motor's nodes [D12] only their v⁰
     # and, after the surface's, one energy and γ-partial slot per span
-    ns = quad.n_surface
-    slots = ns + (numerics.n_el if features.motor_split else 0)
+    ns, slots = quad.n_surface, quad.n_slots
     zeros("oldq", (C, ns), vec4)
     zeros("v0q", (C, nq), dt)
     for name, m in (("kappa", ns), ("e_loc", slots), ("e_vol", ns), ("e_flow", ns)):

@@ -86,46 +86,47 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     c.add_argument("--out", default="bench_scale", help="output directory")
     c.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda:0 when present)")
     c.set_defaults(func=run_scale_cmd)
-    e = sub.add_parser("error-estimate", help="the speed-error estimate of every cell "
-                                              "against a run at 2x n_el and 2x steps")
-    e.add_argument("--subset", choices=("full", "ci"), default="full",
-                   help="full: 36 cells over d 0.6-2.5 and 3 frictions (default); ci: 2 "
-                        "small cells")
-    e.add_argument("--out", default="bench_error_estimate", help="output directory")
-    e.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda:0 "
-                                                  "when present)")
-    e.set_defaults(func=run_error_estimate_cmd)
-    m = sub.add_parser("motor-rule", help="the motor's own rule (numerics.motor_panels): its "
-                                          "error against v_eps and panels, the motor term's "
-                                          "convergence, its cost")
-    m.add_argument("--subset", choices=("full", "ci"), default="full",
-                   help="full: 6 panel counts x 4 v_eps, n_el 64, 7 cells for the cost "
-                        "(default); ci: a few small cases")
-    m.add_argument("--out", default="bench_motor_rule", help="output directory")
-    m.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda:0 "
-                                                  "when present)")
-    m.set_defaults(func=run_motor_rule_cmd)
+    _subset_bench(sub, "error-estimate", "the speed-error estimate of every cell against a "
+                  "run at 2x n_el and 2x steps", "full: 36 cells over d 0.6-2.5 and 3 "
+                  "frictions (default); ci: 2 small cells", run_error_estimate_cmd)
+    _subset_bench(sub, "motor-rule", "the motor's own rule (numerics.motor_panels): its error "
+                  "against v_eps and panels, the motor term's convergence, its cost",
+                  "full: 6 panel counts x 4 v_eps, n_el 64, 7 cells for the cost (default); "
+                  "ci: a few small cases", run_motor_rule_cmd)
     return p
 
 
-def run_motor_rule_cmd(args) -> int:
+def _subset_bench(sub, name: str, help: str, subset_help: str, func) -> None:
+    """A bench of a full or a ci subset, written into --out (default bench_<name>)."""
+    b = sub.add_parser(name, help=help)
+    b.add_argument("--subset", choices=("full", "ci"), default="full", help=subset_help)
+    b.add_argument("--out", default="bench_" + name.replace("-", "_"), help="output directory")
+    b.add_argument("--device", default=None, help="cpu, cuda or cuda:N (default: cuda:0 "
+                                                  "when present)")
+    b.set_defaults(func=func)
+
+
+def _run_subset_bench(args, run, table, seconds) -> int:
+    """Run a :func:`_subset_bench`'s bench, print its table and where it wrote (its report
+    is named for the command)."""
     quiet_warp()
-    from .motor_bench import run_motor_bench, table
-    rep = run_motor_bench(args.subset, args.out, device_arg(args.device))
+    name = args.bench.replace("-", "_")
+    rep = run(args.subset, args.out, device_arg(args.device))
     print("\n".join(table(rep)))
-    print(f"written: {args.out}/motor_rule.json, {args.out}/motor_rule.png "
-          f"({rep['wall_time']:.0f} s on {rep['device']})")
+    print(f"written: {args.out}/{name}.json, {args.out}/{name}.png "
+          f"({seconds(rep):.0f} s on {rep['device']})")
     return 0
+
+
+def run_motor_rule_cmd(args) -> int:
+    from .motor_bench import run_motor_bench, table
+    return _run_subset_bench(args, run_motor_bench, table, lambda rep: rep["wall_time"])
 
 
 def run_error_estimate_cmd(args) -> int:
-    quiet_warp()
     from .error_bench import run_error_bench, table
-    rep = run_error_bench(args.subset, args.out, device_arg(args.device))
-    print("\n".join(table(rep)))
-    print(f"written: {args.out}/error_estimate.json, {args.out}/error_estimate.png "
-          f"({rep['wall_time']['total']:.0f} s on {rep['device']})")
-    return 0
+    return _run_subset_bench(args, run_error_bench, table,
+                             lambda rep: rep["wall_time"]["total"])
 
 
 def run_adjoint_cmd(args) -> int:

@@ -76,6 +76,12 @@ class Quadrature:
         return self.n_el * self.n_gauss
 
     @property
+    def n_slots(self) -> int:
+        """Energy slots a cell's R sums: the surface's points, then with the motor's own rule
+        one per span (its nodes are summed into their span's moments, once a step) [D12]."""
+        return self.n_surface + (self.n_el if self.motor_panels else 0)
+
+    @property
     def n_ctrl(self) -> int:
         return self.n_el + DEGREE
 

@@ -314,7 +314,6 @@ class ReferenceModel:
 
             # --- motor [D4]
             sw = c.strip_width
-            v = sw * d_gam / dt
             if self.quad.motor_panels:
                 # [D12] the weights 1/|v⁰|_ε and v⁰/|v⁰|_ε of the motor's nodes in closed form
                 ns, om, ka = self.quad.n_surface, np.zeros(self.nq), np.zeros(self.nq)
@@ -326,7 +325,8 @@ class ReferenceModel:
                     G0, _, _ = new_local("motor", (0,))
                     G0[..., GAMMA] = c.tau_stall * (sw * d_gam / dt * om - ka) * self.dS0m
             else:
-                a_m, da_m = motor_potential(v, ctx.v0[None], c.tau_stall, c.v_eps)
+                a_m, da_m = motor_potential(sw * d_gam / dt, ctx.v0[None], c.tau_stall,
+                                            c.v_eps)
                 vals["motor"] = (dt / sw * a_m * self.dS0m).sum(-1)
                 if grad:
                     G0, _, _ = new_local("motor", (0,))

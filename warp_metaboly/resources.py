@@ -86,10 +86,9 @@ def _quadrature(numerics: Numerics):
 
 def _point_sizes(numerics: Numerics) -> tuple[int, int, int]:
     """(all points, the surface's points, energy slots): the motor's nodes [D12] carry v⁰
-    alone, and one slot per span after the surface's."""
+    alone (``Quadrature.n_slots``)."""
     q = _quadrature(numerics)
-    ns = q.n_surface
-    return q.nq, ns, ns + (numerics.n_el if numerics.motor_panels else 0)
+    return q.nq, q.n_surface, q.n_slots
 
 
 def device_bytes_per_cell(numerics: Numerics, pattern_rows: int = 1,

@@ -202,7 +202,6 @@ class Simulation:
     def observe(self) -> dict:
         """Observables of the current state (and of the step that produced it)."""
         b = self.batch
-        K = self.solver.K
         self.solver.observe(self._obs)
         o = self._obs.numpy()
         x = b.state().reshape(b.n_cells, b.n_ctrl, geometry.N_FIELDS)

@@ -417,9 +417,7 @@ class StepSolver:
         eps = float(np.finfo(batch.np_dtype).eps)
         self.eps = eps
         self.eps_f = 50.0 * eps
-        # the energy slots R sums: the surface's points, then with the motor's own rule [D12]
-        # one per span (its points are summed into their span's moments, once a step)
-        self.n_summed = batch.quad.n_surface + (batch.numerics.n_el if batch.features.motor_split else 0)
+        self.n_summed = batch.quad.n_slots
         # R's rounding at the convergence floor: the points' own (eps_f) plus the sum's over
         # those slots, which grows like √n (at n_el 1024 × 16 points it is ~30 ε|R|)
         self.eps_floor = (50.0 + math.sqrt(self.n_summed)) * eps
@@ -512,7 +510,7 @@ class StepSolver:
         """R_Δt and its projected gradient for the masked cells."""
         b, K = self.b, self.K
         mask = self.all if mask is None else mask
-        C, nq, n = b.n_cells, b.nq, b.n_dof
+        C, n = b.n_cells, b.n_dof
         ns = b.quad.n_surface
         self._launch(K["k_point"], (C, ns), [mask, b[x], b["first"], b["Nb"], b["cellp"],
                      b["stepv"], b[red], b["refq"], b["oldq"], b["kappa"], b["v0q"], b["wall"],
@@ -537,11 +535,10 @@ class StepSolver:
         """Banded local Hessian and the rank-one vectors ∇V, ∇Q at ``x`` (λ's from ``red``)."""
         b, K = self.b, self.K
         mask = self.all if mask is None else mask
-        C, nq, n = b.n_cells, b.nq, b.n_dof
-        ns = b.quad.n_surface        # the motor's own points [D12] follow the surface's
-        point = [b[x], b["first"], b["Nb"], b["cellp"], b["stepv"], b[red], b["refq"],
-                 b["oldq"], b["kappa"], b["v0q"], b["wall"], b["hxi"]]
-        pargs = point + [b["d_vol"], b["d_flow"]]
+        C, n = b.n_cells, b.n_dof
+        ns = b.quad.n_surface        # the motor's own nodes [D12] follow the surface's
+        pargs = [b[x], b["first"], b["Nb"], b["cellp"], b["stepv"], b[red], b["refq"],
+                 b["oldq"], b["kappa"], b["v0q"], b["wall"], b["hxi"], b["d_vol"], b["d_flow"]]
         if self.hess_block:
             # every entry of every masked cell's points is written: no zeroing needed
             wp.launch_tiled(K["k_point_hess_block"], dim=[C * ((ns + 2) // 3)],
