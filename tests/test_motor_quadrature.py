@@ -5,43 +5,19 @@ The rule against adaptive quadrature, its Warp form against its NumPy form, the 
 against the NumPy reference and finite differences, the motor term's convergence, and the
 gradients through it.
 """
-import warnings
-
 import numpy as np
 import pytest
 import warp as wp
-from scipy.integrate import IntegrationWarning, quad
-from scipy.optimize import brentq
 
 from warp_metaboly.kernels import terms
 from warp_metaboly import Cell, Numerics, geometry, motor_rule
 from warp_metaboly.errors import ConfigError
+from warp_metaboly.motor_bench import adaptive_integrals
 from warp_metaboly.params import Activation
 
 from helpers import STEP, numerics, pair
 from test_kernels import (NOCOMP, R_TOUCH, _reference_compare, fd_projected_gradient,
                           hessian_mismatch, states)
-
-
-def _exact(f, v, eps, a, b):
-    """∫ f/|v|_ε and ∫ f v/|v|_ε over [a, b] by adaptive quadrature split at v's roots."""
-    u = np.linspace(a, b, 2001)
-    s = np.sign(v(u))
-    brk = {a, b}
-    for i in np.nonzero(s[:-1] != s[1:])[0]:
-        r = brentq(v, u[i], u[i + 1], xtol=1e-15)
-        width = eps / abs((v(r + 1e-6) - v(r - 1e-6)) / 2e-6)   # the weight's peak
-        brk |= {x for k in range(12) for x in (r - width * 3.0 ** k, r, r + width * 3.0 ** k)
-                if a < x < b}
-    brk = sorted(brk)
-    out = []
-    with warnings.catch_warnings():          # epsrel 1e-13 meets the rounding: said, not lost
-        warnings.simplefilter("ignore", IntegrationWarning)
-        for g in (lambda x: f(x) / np.hypot(v(x), eps),
-                  lambda x: f(x) * v(x) / np.hypot(v(x), eps)):
-            out.append(sum(quad(g, lo, hi, limit=500, epsabs=0.0, epsrel=1e-13)[0]
-                           for lo, hi in zip(brk[:-1], brk[1:])))
-    return np.array(out)
 
 
 def _rule(f, v, eps, n_el, panels):
@@ -78,9 +54,7 @@ def test_a_panel_is_exact_for_linear_v0_and_quadratic_densities(eps):
     """Through a root (the closed form) and away from it (Gauss–Legendre, smooth)."""
     f = lambda x: 1.0 + 2.0 * x - 3.0 * x * x
     for v in (lambda x: 0.7 * (x - 0.37), lambda x: 2.0 + 0.05 * x, lambda x: -0.3 * (x - 2e-3)):
-        ex = _exact(f, v, eps, 0.0, 1.0) if v(0.0) * v(1.0) < 0 else np.array(
-            [quad(lambda x: f(x) / np.hypot(v(x), eps), 0, 1, epsabs=0, epsrel=1e-13)[0],
-             quad(lambda x: f(x) * v(x) / np.hypot(v(x), eps), 0, 1, epsabs=0, epsrel=1e-13)[0]])
+        ex = adaptive_integrals(f, v, eps)
         got = _rule(f, v, eps, 1, 1)
         assert np.allclose(got, ex, rtol=1e-10, atol=1e-13 * np.abs(ex).max()), (got, ex)
 
@@ -91,7 +65,7 @@ def test_the_rule_converges_whatever_v_eps(eps):
     whatever v_ε; a 4096-point Gauss rule is 1.3e-3 off at v_ε 1e-3 and 26 % at 1e-4."""
     v = lambda u: 0.8 * np.sin(2 * np.pi * u / 1.1 + 0.3) + 0.1 * np.cos(5 * u)
     f = lambda u: np.exp(-u) * (1 + u ** 3)
-    ex = _exact(f, v, eps, 0.0, 1.0)
+    ex = adaptive_integrals(f, v, eps)
     e64 = np.abs(_rule(f, v, eps, 16, 4) / ex - 1.0)
     e256 = np.abs(_rule(f, v, eps, 64, 4) / ex - 1.0)
     assert e64.max() < 2.5e-4 and e256.max() < 1e-5, (e64, e256)

@@ -20,6 +20,8 @@ import warnings
 
 import numpy as np
 import warp as wp
+from scipy.integrate import IntegrationWarning, quad
+from scipy.optimize import brentq
 
 from . import __version__, motor_rule
 from .batch import make_batch
@@ -28,7 +30,7 @@ from .params import Cell, Numerics
 from .simulate import simulate
 from .solver import StepSolver
 
-__all__ = ["PATTERN", "PLAN", "rule_errors", "run_motor_bench", "table"]
+__all__ = ["PATTERN", "PLAN", "adaptive_integrals", "rule_errors", "run_motor_bench", "table"]
 
 
 def PATTERN(u):
@@ -53,23 +55,26 @@ PLAN = {
 }
 
 
-def _exact(v_eps: float) -> float:
-    from scipy.integrate import IntegrationWarning, quad
-    from scipy.optimize import brentq
-    u = np.linspace(0.0, 1.0, 2001)
-    s = np.sign(PATTERN(u))
-    brk = {0.0, 1.0}
+def adaptive_integrals(f, v, eps: float, a: float = 0.0, b: float = 1.0) -> np.ndarray:
+    """∫ f/|v|_ε and ∫ f v/|v|_ε over [a, b] by adaptive quadrature, split at v's roots and
+    graded around them over the weight's peak (the rule's reference here and in the tests)."""
+    u = np.linspace(a, b, 2001)
+    s = np.sign(v(u))
+    brk = {a, b}
     for i in np.nonzero(s[:-1] != s[1:])[0]:
-        r = brentq(PATTERN, u[i], u[i + 1], xtol=1e-15)
-        width = v_eps / abs((PATTERN(r + 1e-6) - PATTERN(r - 1e-6)) / 2e-6)
+        r = brentq(v, u[i], u[i + 1], xtol=1e-15)
+        width = eps / abs((v(r + 1e-6) - v(r - 1e-6)) / 2e-6)
         brk |= {x for k in range(12) for x in (r - width * 3.0 ** k, r, r + width * 3.0 ** k)
-                if 0.0 < x < 1.0}
+                if a < x < b}
     brk = sorted(brk)
-    with warnings.catch_warnings():
+    out = []
+    with warnings.catch_warnings():          # epsrel 1e-13 meets the rounding: said, not lost
         warnings.simplefilter("ignore", IntegrationWarning)
-        return sum(quad(lambda x: _density(x) / np.hypot(PATTERN(x), v_eps), lo, hi,
-                        limit=500, epsabs=0.0, epsrel=1e-13)[0]
-                   for lo, hi in zip(brk[:-1], brk[1:]))
+        for g in (lambda x: f(x) / np.hypot(v(x), eps),
+                  lambda x: f(x) * v(x) / np.hypot(v(x), eps)):
+            out.append(sum(quad(g, lo, hi, limit=500, epsabs=0.0, epsrel=1e-13)[0]
+                           for lo, hi in zip(brk[:-1], brk[1:])))
+    return np.array(out)
 
 
 def rule_errors(panels: int, v_eps: float, exact: float) -> tuple[float, float]:
@@ -123,7 +128,7 @@ def run_motor_bench(subset: str = "full", out_dir: str | None = None,
     t0 = time.perf_counter()
     rule = []
     for ve in p["v_eps"]:
-        ex = _exact(ve)
+        ex = adaptive_integrals(_density, PATTERN, ve)[0]
         for n in p["panels"]:
             e_p, e_g = rule_errors(n, ve, ex)
             rule.append({"v_eps": ve, "panels": n, "nodes": 2 * n + 1, "error_panels": e_p,
